@@ -1,0 +1,94 @@
+"""The `companion` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from companion.errors import CompanionError
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from companion.demo import DEFAULT_CONFIG, DEFAULT_SCENARIO, run_demo
+
+    out = Path(args.out)
+    summary = run_demo(
+        out, Path(args.config or DEFAULT_CONFIG), Path(args.scenario or DEFAULT_SCENARIO)
+    )
+    print(
+        f"scenario {summary['scenario']}: min true separation "
+        f"{summary['min_true_separation_m']:.3f} m (r_min {summary['r_min_m']} m), "
+        f"violations {summary['violations']}, reached goal {summary['reached_goal']} "
+        f"at t = {summary['time_to_goal_s']} s"
+    )
+    print(f"report: {out.resolve()}/summary.json and {', '.join(summary['figures'])}")
+    return 0
+
+
+def _cmd_bench_tick(args: argparse.Namespace) -> int:
+    from companion.bench import bench_tick, format_table
+
+    rows = bench_tick(ticks=args.ticks, backends=args.backend or ("piqp", "daqp"))
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        print(
+            format_table(
+                rows,
+                [
+                    "backend",
+                    "n",
+                    "ticks",
+                    "qp_share",
+                    "tick_p50_us",
+                    "tick_p99_us",
+                    "qp_p50_us",
+                    "qp_p99_us",
+                    "overhead_ratio_p50",
+                ],
+            )
+        )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="companion", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser("demo", help="run the paper scenario offline and write its report")
+    demo.add_argument("--out", default="out/demo", help="report folder")
+    demo.add_argument("--config", help="companion TOML (default configs/paper.toml)")
+    demo.add_argument("--scenario", help="scenario TOML (default configs/scenarios/paper.toml)")
+    demo.set_defaults(func=_cmd_demo)
+
+    bench = sub.add_parser("bench", help="benchmarks that print figures")
+    bench_sub = bench.add_subparsers(dest="bench", required=True)
+    tick = bench_sub.add_parser("tick", help="row assembly + QP cost per tick vs bare solve")
+    tick.add_argument("--json", action="store_true", help="machine-readable output")
+    tick.add_argument("--ticks", type=int, default=2000)
+    tick.add_argument("--backend", action="append", choices=["piqp", "daqp"])
+    tick.set_defaults(func=_cmd_bench_tick)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        rc: int = args.func(args)
+    except CompanionError as exc:
+        print(f"companion: error: {exc}", file=sys.stderr)
+        return 2
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

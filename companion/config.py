@@ -1,0 +1,206 @@
+"""Typed, validated configuration.
+
+Every section is a frozen dataclass whose fields carry their allowed range in the field
+metadata. `load_section` builds one from a plain mapping (parsed TOML): unknown keys, wrong
+types and out-of-range values raise `ConfigError` naming the dotted key.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, Literal, TypeVar, get_args, get_origin
+
+from companion.errors import ConfigError
+
+T = TypeVar("T")
+
+
+def rng(
+    lo: float | None = None, hi: float | None = None, *, open_lo: bool = False
+) -> dict[str, Any]:
+    """Field metadata: inclusive range [lo, hi] (lo exclusive with `open_lo`)."""
+    return {"lo": lo, "hi": hi, "open_lo": open_lo}
+
+
+def _range_text(meta: Mapping[str, Any]) -> str:
+    lo, hi = meta.get("lo"), meta.get("hi")
+    left = "(" if meta.get("open_lo") else "["
+    return f"{left}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
+
+
+def _check_range(key: str, value: float, meta: Mapping[str, Any]) -> None:
+    lo, hi = meta.get("lo"), meta.get("hi")
+    bad = (
+        not math.isfinite(value)
+        or (lo is not None and (value <= lo if meta.get("open_lo") else value < lo))
+        or (hi is not None and value > hi)
+    )
+    if bad:
+        raise ConfigError(f"{key} = {value!r} is out of range; allowed {_range_text(meta)}")
+
+
+def _convert(key: str, tp: Any, value: Any, meta: Mapping[str, Any]) -> Any:
+    origin = get_origin(tp)
+    if is_dataclass(tp) and isinstance(tp, type):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key} must be a table, got {type(value).__name__}")
+        return load_section(tp, value, prefix=key)
+    if origin is Literal:
+        choices = get_args(tp)
+        if value not in choices:
+            raise ConfigError(f"{key} = {value!r} is not one of {list(choices)}")
+        return value
+    if origin in (types.UnionType, typing.Union):
+        members = [a for a in get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _convert(key, members[0], value, meta)
+    if origin is tuple:
+        args = get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key} must be an array, got {type(value).__name__}")
+        items: tuple[Any, ...] = tuple(value)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(f"{key}[{i}]", args[0], v, meta) for i, v in enumerate(items))
+        if len(items) != len(args):
+            raise ConfigError(f"{key} must have {len(args)} elements, got {len(items)}")
+        return tuple(
+            _convert(f"{key}[{i}]", a, v, meta)
+            for i, (a, v) in enumerate(zip(args, items, strict=True))
+        )
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key} must be an integer, got {value!r}")
+        _check_range(key, float(value), meta)
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key} must be a number, got {value!r}")
+        _check_range(key, float(value), meta)
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported field type {tp!r}")  # pragma: no cover
+
+
+def load_section(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
+    """Build dataclass `cls` from `data`, rejecting unknown keys by their dotted name."""
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in fields(cls)}  # type: ignore[arg-type]
+    for key in data:
+        if key not in known:
+            dotted = f"{prefix}.{key}" if prefix else key
+            raise ConfigError(f"unknown key {dotted!r}; known keys: {sorted(known)}")
+    kwargs: dict[str, Any] = {}
+    for name, f in known.items():
+        dotted = f"{prefix}.{name}" if prefix else name
+        if name in data:
+            kwargs[name] = _convert(dotted, hints[name], data[name], f.metadata)
+        elif f.default is MISSING and f.default_factory is MISSING:
+            raise ConfigError(f"missing required key {dotted!r}")
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{prefix or cls.__name__}: {exc}") from exc
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """Parse a TOML file, translating I/O and syntax errors into `ConfigError`."""
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """The companion's model of its own vehicle (PX4 velocity loop as a first-order lag).
+
+    `tau_s` is the velocity-loop time constant; horizontal limits are norms (as PX4's
+    MPC_XY_VEL_MAX / MPC_ACC_HOR), vertical limits are absolute values.
+    """
+
+    tau_s: float = field(default=0.3, metadata=rng(0.0, 2.0, open_lo=True))
+    speed_hor_max_mps: float = field(default=12.0, metadata=rng(0.0, 50.0, open_lo=True))
+    speed_vert_max_mps: float = field(default=3.0, metadata=rng(0.0, 20.0, open_lo=True))
+    accel_hor_max_mps2: float = field(default=5.0, metadata=rng(0.0, 30.0, open_lo=True))
+    accel_vert_max_mps2: float = field(default=3.0, metadata=rng(0.0, 30.0, open_lo=True))
+
+
+@dataclass(frozen=True)
+class BarrierConfig:
+    """AI-CBF shape and robustness margins (DESIGN 3.3).
+
+    `form = "distance"`: h = ‖p − p̂‖_Q − (r_h + b) − braking term; `"paper"`: the paper's
+    h = ‖p − p̂‖²_Q − b − r_h, kept for comparison (no lag model).
+    """
+
+    form: Literal["distance", "paper"] = "distance"
+    r_h_m: float = field(default=10.0, metadata=rng(0.0, 10_000.0, open_lo=True))
+    r_v_m: float = field(default=10.0, metadata=rng(0.0, 10_000.0, open_lo=True))
+    alpha_per_s: float = field(default=1.0, metadata=rng(0.0, 100.0, open_lo=True))
+    lag_model: bool = True
+    brake_accel_mps2: float = field(default=2.0, metadata=rng(0.0, 30.0, open_lo=True))
+    neighbor_accel_max_mps2: float = field(default=0.5, metadata=rng(0.0, 30.0))
+    velocity_error_mps: float = field(default=0.5, metadata=rng(0.0, 50.0))
+    max_neighbors: int = field(default=200, metadata=rng(1, 5000))
+
+    def __post_init__(self) -> None:
+        if self.form == "paper" and self.lag_model:
+            raise ConfigError("barrier.lag_model = true needs barrier.form = 'distance'")
+
+
+@dataclass(frozen=True)
+class QpConfig:
+    """Safety-filter QP (DESIGN 3.4): backend, CLF rate c and slack weight p."""
+
+    backend: Literal["piqp", "daqp"] = "piqp"
+    clf_rate_per_s: float = field(default=0.1, metadata=rng(0.0, 100.0))
+    slack_weight: float = field(default=0.5, metadata=rng(0.0, 1e9, open_lo=True))
+    max_iter: int = field(default=60, metadata=rng(5, 10_000))
+    soft_violation_weight: float = field(default=1e4, metadata=rng(0.0, 1e12, open_lo=True))
+
+
+@dataclass(frozen=True)
+class GoalConfig:
+    """Nominal command in `goal` mode: fly to a destination at a cruise speed."""
+
+    cruise_mps: float = field(default=8.0, metadata=rng(0.0, 50.0, open_lo=True))
+    gain_per_s: float = field(default=1.0, metadata=rng(0.0, 100.0, open_lo=True))
+    arrive_radius_m: float = field(default=1.0, metadata=rng(0.0, 10_000.0, open_lo=True))
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Everything the pure safety filter needs."""
+
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    barrier: BarrierConfig = field(default_factory=BarrierConfig)
+    qp: QpConfig = field(default_factory=QpConfig)
+    goal: GoalConfig = field(default_factory=GoalConfig)
+
+    def __post_init__(self) -> None:
+        box_accel = self.vehicle.accel_hor_max_mps2 * math.cos(math.pi / 8)
+        if self.barrier.lag_model and self.barrier.brake_accel_mps2 > box_accel:
+            raise ConfigError(
+                f"barrier.brake_accel_mps2 = {self.barrier.brake_accel_mps2} exceeds what the "
+                f"vehicle can always deliver ({box_accel:.3f} m/s², "
+                "from vehicle.accel_hor_max_mps2)"
+            )

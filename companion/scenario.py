@@ -1,0 +1,233 @@
+"""Scenario files (TOML): the world a run happens in — own start and goal, intruders.
+
+Schema (unknown keys are rejected with their dotted name):
+
+    name = "paper"                 # free text
+    duration_s = 40.0              # run length
+    dt_s = 0.02                    # control tick / simulation step
+    [own]
+    start_ned_m = [n, e, d]
+    goal_ned_m = [n, e, d]
+    [[intruder]]                   # any number
+    id = "UAV-1"
+    icao = 10485761                # 24-bit ICAO address (ADS-B), 1..0xFFFFFF
+    callsign = "UAV1"
+    [intruder.motion]
+    kind = "straight" | "turning" | "lissajous" | "waypoints" | "random_accel"
+         | "head_on" | "crossing"
+    ...                            # the fields of that kind, see the *Motion classes
+    [intruder.report]              # how the intruder is reported (observer, simulator)
+    rate_hz, latency_s, pos_noise_m, vel_noise_mps, dropout, velocity_valid
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.config import load_section, read_toml, rng
+from companion.core import intruders as im
+from companion.errors import ConfigError, ScenarioError
+
+Triple = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class StraightMotion:
+    p0_ned_m: Triple
+    v_ned_mps: Triple
+
+
+@dataclass(frozen=True)
+class TurningMotion:
+    center_ned_m: Triple
+    radius_m: float = field(metadata=rng(0.0, None, open_lo=True))
+    speed_mps: float = field(metadata=rng(0.0, None))
+    phase_deg: float = 0.0
+    clockwise: bool = True
+
+
+@dataclass(frozen=True)
+class LissajousMotion:
+    center_ned_m: Triple
+    amplitude_m: Triple
+    omega_rad_s: Triple
+    phase_rad: Triple = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class WaypointsMotion:
+    points_ned_m: tuple[Triple, ...]
+    speed_mps: float = field(metadata=rng(0.0, None, open_lo=True))
+    accel_max_mps2: float = field(default=2.0, metadata=rng(0.0, None, open_lo=True))
+    loop: bool = True
+
+
+@dataclass(frozen=True)
+class RandomAccelMotion:
+    p0_ned_m: Triple
+    v0_ned_mps: Triple
+    accel_std_mps2: float = field(metadata=rng(0.0, None))
+    accel_max_mps2: float = field(metadata=rng(0.0, None))
+    speed_max_mps: float = field(metadata=rng(0.0, None, open_lo=True))
+    seed: int = 0
+    corr_time_s: float = field(default=2.0, metadata=rng(0.0, None, open_lo=True))
+
+
+@dataclass(frozen=True)
+class EncounterMotion:
+    """Straight intruder placed relative to the own start→goal line flown at `own_speed_mps`."""
+
+    speed_mps: float = field(metadata=rng(0.0, None))
+    meet_time_s: float = field(metadata=rng(0.0, None))
+    own_speed_mps: float = field(metadata=rng(0.0, None, open_lo=True))
+    angle_deg: float = 180.0
+    lateral_offset_m: float = 0.0
+
+
+_MOTION_KINDS: dict[str, type[Any]] = {
+    "straight": StraightMotion,
+    "turning": TurningMotion,
+    "lissajous": LissajousMotion,
+    "waypoints": WaypointsMotion,
+    "random_accel": RandomAccelMotion,
+    "head_on": EncounterMotion,
+    "crossing": EncounterMotion,
+}
+
+
+@dataclass(frozen=True)
+class ReportModel:
+    """How an intruder's position reaches the companion (ADS-B-like)."""
+
+    rate_hz: float = field(default=2.0, metadata=rng(0.0, 100.0, open_lo=True))
+    latency_s: float = field(default=0.0, metadata=rng(0.0, 10.0))
+    pos_noise_m: float = field(default=0.0, metadata=rng(0.0, 1000.0))
+    vel_noise_mps: float = field(default=0.0, metadata=rng(0.0, 100.0))
+    dropout: float = field(default=0.0, metadata=rng(0.0, 0.99))
+    velocity_valid: bool = True
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class OwnSpec:
+    start_ned_m: Triple
+    goal_ned_m: Triple
+
+
+@dataclass(frozen=True)
+class IntruderSpec:
+    id: str
+    motion_kind: str
+    motion: Any
+    report: ReportModel
+    icao: int = 0
+    callsign: str = ""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    duration_s: float
+    dt_s: float
+    own: OwnSpec
+    intruders: tuple[IntruderSpec, ...]
+
+    def build_motions(self) -> list[im.IntruderMotion]:
+        """Fresh motion models (truth) for each intruder, in file order."""
+        return [_build_motion(s, self.own) for s in self.intruders]
+
+
+def _build_motion(spec: IntruderSpec, own: OwnSpec) -> im.IntruderMotion:
+    m = spec.motion
+    arr = np.asarray
+    if isinstance(m, StraightMotion):
+        return im.Straight(arr(m.p0_ned_m), arr(m.v_ned_mps))
+    if isinstance(m, TurningMotion):
+        return im.Turning(arr(m.center_ned_m), m.radius_m, m.speed_mps, m.phase_deg, m.clockwise)
+    if isinstance(m, LissajousMotion):
+        return im.Lissajous(
+            arr(m.center_ned_m), arr(m.amplitude_m), arr(m.omega_rad_s), arr(m.phase_rad)
+        )
+    if isinstance(m, WaypointsMotion):
+        return im.Waypoints(arr(m.points_ned_m), m.speed_mps, m.accel_max_mps2, m.loop)
+    if isinstance(m, RandomAccelMotion):
+        return im.RandomAccel(
+            arr(m.p0_ned_m),
+            arr(m.v0_ned_mps),
+            m.accel_std_mps2,
+            m.accel_max_mps2,
+            m.speed_max_mps,
+            m.seed,
+            m.corr_time_s,
+        )
+    if isinstance(m, EncounterMotion):
+        start, goal = arr(own.start_ned_m, dtype=float), arr(own.goal_ned_m, dtype=float)
+        path = goal - start
+        own_v = path / np.linalg.norm(path) * m.own_speed_mps
+        angle = 180.0 if spec.motion_kind == "head_on" else m.angle_deg
+        return im.crossing(start, own_v, m.speed_mps, m.meet_time_s, angle, m.lateral_offset_m)
+    raise ScenarioError(f"intruder {spec.id!r}: unknown motion {m!r}")  # pragma: no cover
+
+
+def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
+    """Validate a parsed scenario mapping."""
+    data = dict(data)
+    known = {"name", "duration_s", "dt_s", "own", "intruder"}
+    for key in data:
+        if key not in known:
+            raise ConfigError(f"{source}: unknown key {key!r}; known keys: {sorted(known)}")
+    for key in ("name", "duration_s", "own"):
+        if key not in data:
+            raise ConfigError(f"{source}: missing required key {key!r}")
+
+    @dataclass(frozen=True)
+    class _Top:
+        name: str
+        duration_s: float = field(metadata=rng(0.0, 1e6, open_lo=True))
+        dt_s: float = field(default=0.02, metadata=rng(0.0, 1.0, open_lo=True))
+
+    top = load_section(_Top, {k: data[k] for k in ("name", "duration_s", "dt_s") if k in data})
+    own = load_section(OwnSpec, data["own"], prefix="own")
+    raw_intruders = data.get("intruder", [])
+    if not isinstance(raw_intruders, list):
+        raise ConfigError(f"{source}: 'intruder' must be an array of tables ([[intruder]])")
+    specs: list[IntruderSpec] = []
+    seen: set[str] = set()
+    for i, raw in enumerate(raw_intruders):
+        prefix = f"intruder[{i}]"
+        if not isinstance(raw, dict):
+            raise ConfigError(f"{prefix} must be a table")
+        allowed = {"id", "icao", "callsign", "motion", "report"}
+        for key in raw:
+            if key not in allowed:
+                raise ConfigError(f"unknown key {prefix}.{key!r}; known keys: {sorted(allowed)}")
+        ident = raw.get("id")
+        if not isinstance(ident, str) or not ident:
+            raise ConfigError(f"{prefix}.id must be a non-empty string")
+        if ident in seen:
+            raise ScenarioError(f"{prefix}.id {ident!r} is used twice")
+        seen.add(ident)
+        icao = raw.get("icao", 0)
+        if isinstance(icao, bool) or not isinstance(icao, int) or not 0 <= icao <= 0xFFFFFF:
+            raise ConfigError(f"{prefix}.icao must be an integer in [0, 0xFFFFFF]")
+        callsign = raw.get("callsign", "")
+        if not isinstance(callsign, str) or len(callsign) > 8:
+            raise ConfigError(f"{prefix}.callsign must be a string of at most 8 characters")
+        motion_raw = dict(raw.get("motion", {}))
+        kind = motion_raw.pop("kind", None)
+        if kind not in _MOTION_KINDS:
+            raise ConfigError(
+                f"{prefix}.motion.kind = {kind!r} is not one of {sorted(_MOTION_KINDS)}"
+            )
+        motion: Any = load_section(_MOTION_KINDS[kind], motion_raw, prefix=f"{prefix}.motion")
+        report = load_section(ReportModel, raw.get("report", {}), prefix=f"{prefix}.report")
+        specs.append(IntruderSpec(ident, kind, motion, report, icao, callsign))
+    return Scenario(top.name, top.duration_s, top.dt_s, own, tuple(specs))
+
+
+def load_scenario(path: Path) -> Scenario:
+    return parse_scenario(read_toml(path), source=str(path))

@@ -1,0 +1,33 @@
+import json
+from pathlib import Path
+
+import pytest
+
+from companion.cli import main
+
+
+def test_demo_writes_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "min true separation" in out and str(tmp_path) in out
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["min_true_separation_m"] > summary["r_min_m"]
+    for name in summary["figures"]:
+        assert (tmp_path / name).stat().st_size > 10_000
+
+
+def test_bench_tick_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "tick", "--json", "--ticks", "30"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert {r["backend"] for r in rows} == {"piqp", "daqp"}
+    assert sorted({r["n"] for r in rows}) == [1, 2, 10, 50, 200]
+    for r in rows:
+        assert r["qp_share"] == 1.0
+        assert 0 < r["qp_p50_us"] <= r["tick_p50_us"] <= r["tick_p99_us"]
+
+
+def test_bad_config_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[barrier]\nr_h_mm = 3\n")
+    assert main(["demo", "--out", str(tmp_path / "o"), "--config", str(cfg)]) == 2
+    assert "unknown key 'barrier.r_h_mm'" in capsys.readouterr().err

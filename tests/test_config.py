@@ -1,0 +1,82 @@
+from pathlib import Path
+
+import pytest
+
+from companion.config import BarrierConfig, FilterConfig, load_section
+from companion.demo import DEFAULT_CONFIG, load_filter_config
+from companion.errors import ConfigError
+from companion.scenario import load_scenario, parse_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_unknown_key_is_named() -> None:
+    with pytest.raises(ConfigError, match=r"unknown key 'barrier\.r_mni_m'"):
+        load_section(FilterConfig, {"barrier": {"r_mni_m": 3.0}})
+
+
+def test_out_of_range_names_key_and_range() -> None:
+    with pytest.raises(
+        ConfigError, match=r"vehicle\.tau_s = -1\.0 is out of range; allowed \(0\.0, 2\.0\]"
+    ):
+        load_section(FilterConfig, {"vehicle": {"tau_s": -1.0}})
+
+
+def test_wrong_type_and_choice() -> None:
+    with pytest.raises(ConfigError, match=r"qp\.backend = 'osqp' is not one of"):
+        load_section(FilterConfig, {"qp": {"backend": "osqp"}})
+    with pytest.raises(ConfigError, match=r"barrier\.lag_model must be true or false"):
+        load_section(FilterConfig, {"barrier": {"lag_model": 1}})
+    with pytest.raises(ConfigError, match=r"barrier\.max_neighbors must be an integer"):
+        load_section(FilterConfig, {"barrier": {"max_neighbors": 2.5}})
+
+
+def test_inconsistent_sections_rejected() -> None:
+    with pytest.raises(ConfigError, match="lag_model"):
+        BarrierConfig(form="paper", lag_model=True)
+    with pytest.raises(ConfigError, match="brake_accel_mps2"):
+        load_section(FilterConfig, {"barrier": {"brake_accel_mps2": 4.8}})
+
+
+def test_bundled_files_load() -> None:
+    cfg = load_filter_config(DEFAULT_CONFIG)
+    assert cfg.barrier.r_h_m == pytest.approx(0.2)
+    for path in sorted((ROOT / "configs" / "scenarios").glob("*.toml")):
+        sc = load_scenario(path)
+        assert sc.duration_s > 0
+        assert len(sc.build_motions()) == len(sc.intruders)
+
+
+def test_scenario_errors_name_the_key(tmp_path: Path) -> None:
+    base = {
+        "name": "x",
+        "duration_s": 1.0,
+        "own": {"start_ned_m": [0, 0, 0], "goal_ned_m": [1, 0, 0]},
+    }
+    bad_motion = base | {
+        "intruder": [
+            {
+                "id": "a",
+                "motion": {
+                    "kind": "straight",
+                    "p0_ned_m": [0, 0, 0],
+                    "v_ned_mps": [1, 0, 0],
+                    "speeed": 2,
+                },
+            }
+        ]
+    }
+    with pytest.raises(ConfigError, match=r"intruder\[0\]\.motion\.speeed"):
+        parse_scenario(bad_motion)
+    with pytest.raises(ConfigError, match=r"intruder\[0\]\.motion\.kind = 'teleport'"):
+        parse_scenario(base | {"intruder": [{"id": "a", "motion": {"kind": "teleport"}}]})
+    with pytest.raises(ConfigError, match=r"unknown key 'durration_s'"):
+        parse_scenario(base | {"durration_s": 3})
+    with pytest.raises(ConfigError, match=r"own\.start_ned_m must have 3 elements"):
+        parse_scenario(base | {"own": {"start_ned_m": [0, 0], "goal_ned_m": [1, 0, 0]}})
+    broken = tmp_path / "broken.toml"
+    broken.write_text("name = \n")
+    with pytest.raises(ConfigError, match="invalid TOML"):
+        load_scenario(broken)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_scenario(tmp_path / "missing.toml")

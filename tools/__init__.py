@@ -1,0 +1,1 @@
+"""Post-processing: figures and reports built from a run's recorded history."""
