@@ -2,16 +2,25 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
-from companion.config import FilterConfig, QpConfig
+from companion.config import EstimatorConfig, FilterConfig, QpConfig
+from companion.core import intruders as im
 from companion.core.barrier import NeighborEstimates, barrier_rows
 from companion.core.filter import Action, SafetyFilter
+from companion.core.intruders import IntruderMotion
+from companion.core.observer import EstimatorBank
 from companion.core.qp import make_backend
+from companion.reports import ReportGenerator
+from companion.scenario import ReportModel
+
+Arr = NDArray[np.float64]
 
 
 def _neighbor_sets(n: int, ticks: int, rng: np.random.Generator) -> list[NeighborEstimates]:
@@ -88,7 +97,7 @@ def format_table(rows: list[dict[str, Any]], columns: Sequence[str]) -> str:
 
     def cell(v: Any) -> str:
         if isinstance(v, float):
-            return f"{v:.3g}" if abs(v) < 1e4 else f"{v:.0f}"
+            return f"{v:.4g}" if abs(v) < 1e4 else f"{v:.0f}"
         return str(v)
 
     body = [[cell(r.get(c, "")) for c in columns] for r in rows]
@@ -96,3 +105,144 @@ def format_table(rows: list[dict[str, Any]], columns: Sequence[str]) -> str:
     lines = ["  ".join(c.rjust(w) for c, w in zip(columns, widths, strict=True))]
     lines += ["  ".join(x.rjust(w) for x, w in zip(b, widths, strict=True)) for b in body]
     return "\n".join(lines)
+
+
+ESTIMATION_MOTIONS = ("straight", "turning", "random_accel")
+
+
+def _bench_motion(kind: str, seed: int) -> IntruderMotion:
+    if kind == "straight":
+        return im.Straight(np.array([0.0, 0.0, -100.0]), np.array([20.0, 5.0, 0.0]))
+    if kind == "turning":
+        return im.Turning(np.array([0.0, 0.0, -100.0]), 300.0, 20.0, phase_deg=float(seed * 37))
+    return im.RandomAccel(
+        np.array([0.0, 0.0, -100.0]), np.array([15.0, 0.0, 0.0]), 1.5, 3.0, 30.0, seed
+    )
+
+
+def estimation_case(
+    estimator: EstimatorConfig,
+    motion: str,
+    report: ReportModel,
+    velocity_error_mps: float,
+    neighbor_accel_max_mps2: float,
+    duration_s: float = 120.0,
+    dt_s: float = 0.1,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """One intruder, one report model: error, one-interval prediction error, bound coverage."""
+    truth = _bench_motion(motion, seed)
+    gen = ReportGenerator("X", report, seed)
+    bank = EstimatorBank(estimator, velocity_error_mps, neighbor_accel_max_mps2)
+    steps = round(duration_s / dt_s) + 1
+    p_true = np.zeros((steps, 3))
+    errs: list[float] = []
+    covered: list[bool] = []
+    bounds: list[float] = []
+    predictions: list[tuple[int, Arr]] = []
+    horizon = round(1.0 / (report.rate_hz * dt_s))
+    for k in range(steps):
+        t = k * dt_s
+        p_true[k] = truth.p_ned_m
+        for rep in gen.poll(t, truth.p_ned_m, truth.v_ned_mps):
+            if bank.ingest(rep, t).accepted:
+                k_meas = round(rep.t_s / dt_s)
+                pred = bank.predict_position("X", rep.t_s + horizon * dt_s)
+                if pred is not None:
+                    predictions.append((k_meas + horizon, pred))
+        ids, est = bank.step(t)
+        if ids:
+            err = float(np.linalg.norm(est.p_ned_m[0] - truth.p_ned_m))
+            errs.append(err)
+            bounds.append(float(est.bound_m[0]))
+            covered.append(err <= float(est.bound_m[0]))
+        truth.step(dt_s)
+    pred_err = [float(np.linalg.norm(p - p_true[k])) for k, p in predictions if k < steps]
+    e = np.asarray(errs)
+    return {
+        "estimator": estimator.kind,
+        "motion": motion,
+        "rate_hz": report.rate_hz,
+        "latency_s": report.latency_s,
+        "noise_m": report.pos_noise_m,
+        "dropout": report.dropout,
+        "rmse_m": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
+        "pred_err_m": float(np.mean(pred_err)) if pred_err else float("nan"),
+        "coverage": float(np.mean(covered)) if covered else float("nan"),
+        "bound_mean_m": float(np.mean(bounds)) if bounds else float("nan"),
+        "rejected": int(sum(bank.rejected.values())),
+    }
+
+
+def estimation_grid(
+    rates: Sequence[float] = (1.0, 5.0),
+    latencies: Sequence[float] = (0.0, 0.5),
+    noises: Sequence[float] = (0.0, 3.0),
+    dropouts: Sequence[float] = (0.0, 0.3),
+    motions: Sequence[str] = ESTIMATION_MOTIONS,
+) -> list[tuple[str, ReportModel, int]]:
+    """The seeded set of (motion, report model, seed) cases."""
+    cases = []
+    for i, (motion, rate, lat, noise, drop) in enumerate(
+        itertools.product(motions, rates, latencies, noises, dropouts)
+    ):
+        model = ReportModel(
+            rate_hz=rate,
+            latency_s=lat,
+            pos_noise_m=noise,
+            vel_noise_mps=noise / 6.0,
+            dropout=drop,
+            seed=100 + i,
+        )
+        cases.append((motion, model, i))
+    return cases
+
+
+def bench_estimation(
+    estimators: Sequence[str] = ("nn", "kalman"),
+    velocity_error_mps: float = 1.0,
+    neighbor_accel_max_mps2: float = 3.0,
+    duration_s: float = 120.0,
+    cases: Sequence[tuple[str, ReportModel, int]] | None = None,
+) -> list[dict[str, Any]]:
+    """NN observer and Kalman baseline side by side on the same seeded cases."""
+    rows = []
+    for motion, model, seed in cases if cases is not None else estimation_grid():
+        for kind in estimators:
+            cfg = EstimatorConfig(kind=kind)  # type: ignore[arg-type]
+            rows.append(
+                estimation_case(
+                    cfg,
+                    motion,
+                    model,
+                    velocity_error_mps,
+                    neighbor_accel_max_mps2,
+                    duration_s,
+                    seed=seed,
+                )
+            )
+    return rows
+
+
+def summarise_estimation(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (estimator, motion, rate): means over the latency/noise/dropout cases."""
+    groups: dict[tuple[str, str, float], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["estimator"], r["motion"], r["rate_hz"]), []).append(r)
+    out = []
+    for (est, motion, rate), rs in sorted(
+        groups.items(), key=lambda kv: (kv[0][1], kv[0][2], kv[0][0])
+    ):
+        out.append(
+            {
+                "motion": motion,
+                "rate_hz": rate,
+                "estimator": est,
+                "cases": len(rs),
+                "rmse_m": float(np.mean([r["rmse_m"] for r in rs])),
+                "pred_err_m": float(np.mean([r["pred_err_m"] for r in rs])),
+                "coverage": float(np.min([r["coverage"] for r in rs])),
+                "bound_mean_m": float(np.mean([r["bound_mean_m"] for r in rs])),
+            }
+        )
+    return out

@@ -55,6 +55,32 @@ def _cmd_bench_tick(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_estimation(args: argparse.Namespace) -> int:
+    from companion.bench import bench_estimation, format_table, summarise_estimation
+
+    rows = bench_estimation(duration_s=args.duration)
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    print(
+        format_table(
+            summarise_estimation(rows),
+            [
+                "motion",
+                "rate_hz",
+                "estimator",
+                "cases",
+                "rmse_m",
+                "pred_err_m",
+                "coverage",
+                "bound_mean_m",
+            ],
+        )
+    )
+    print("(means over latency 0/0.5 s, noise 0/3 m, dropout 0/30 %; coverage is the worst case)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="companion", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -73,6 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
     tick.add_argument("--ticks", type=int, default=2000)
     tick.add_argument("--backend", action="append", choices=["piqp", "daqp"])
     tick.set_defaults(func=_cmd_bench_tick)
+    est = bench_sub.add_parser("estimation", help="NN observer vs Kalman baseline on seeded cases")
+    est.add_argument("--json", action="store_true", help="machine-readable rows, one per case")
+    est.add_argument("--duration", type=float, default=120.0, help="simulated seconds per case")
+    est.set_defaults(func=_cmd_bench_estimation)
     return parser
 
 

@@ -204,3 +204,56 @@ class FilterConfig:
                 f"vehicle can always deliver ({box_accel:.3f} m/s², "
                 "from vehicle.accel_hor_max_mps2)"
             )
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Neighbor estimator (DESIGN 3.1) and error-bound model (DESIGN 3.2).
+
+    Scales normalise the network input (positions relative to the newest report, speeds);
+    the bound also uses barrier.velocity_error_mps (ε_v) and
+    barrier.neighbor_accel_max_mps2 (a_max), so barrier and bound assume the same envelope.
+    """
+
+    kind: Literal["nn", "kalman"] = "nn"
+    bound: Literal["default", "paper"] = "default"
+    gamma: float = field(default=1.5, metadata=rng(0.0, 1e6, open_lo=True))
+    bound_sigmas: float = field(default=3.0, metadata=rng(0.0, 100.0))
+    default_accuracy_m: float = field(default=10.0, metadata=rng(0.0, 1e5, open_lo=True))
+    cv_damping_per_s: float = field(default=0.001, metadata=rng(0.0, 10.0, open_lo=True))
+    hidden: int = field(default=24, metadata=rng(1, 1024))
+    learning_rate: float = field(default=0.5, metadata=rng(0.0, 1e6))
+    dead_zone: float = field(default=1.0, metadata=rng(0.0, 100.0))
+    sigma_mod: float = field(default=0.02, metadata=rng(0.0, 1e3))
+    weight_max: float = field(default=20.0, metadata=rng(0.0, 1e6, open_lo=True))
+    length_scale_m: float = field(default=100.0, metadata=rng(0.0, 1e7, open_lo=True))
+    speed_scale_mps: float = field(default=10.0, metadata=rng(0.0, 1e4, open_lo=True))
+    kalman_accel_psd: float = field(default=1.0, metadata=rng(0.0, 1e6, open_lo=True))
+    retire_after_s: float = field(default=20.0, metadata=rng(0.0, 1e5, open_lo=True))
+    max_speed_mps: float = field(default=300.0, metadata=rng(0.0, 1e4, open_lo=True))
+    future_tolerance_s: float = field(default=0.5, metadata=rng(0.0, 60.0))
+    max_tracks: int = field(default=1000, metadata=rng(1, 100_000))
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class CompanionConfig:
+    """The whole companion configuration file (one TOML, every section optional)."""
+
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    barrier: BarrierConfig = field(default_factory=BarrierConfig)
+    qp: QpConfig = field(default_factory=QpConfig)
+    goal: GoalConfig = field(default_factory=GoalConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+
+    @property
+    def filter(self) -> FilterConfig:
+        return FilterConfig(self.vehicle, self.barrier, self.qp, self.goal)
+
+    def __post_init__(self) -> None:
+        _ = self.filter  # cross-section checks
+
+
+def load_config(path: Path) -> CompanionConfig:
+    """Read and validate a companion TOML file."""
+    return load_section(CompanionConfig, read_toml(path))

@@ -1,4 +1,4 @@
-"""`companion demo`: the paper's scenario, figures and a summary JSON."""
+"""`companion demo`: the paper's scenario with the full method, figures and a summary JSON."""
 
 from __future__ import annotations
 
@@ -8,18 +8,16 @@ import math
 from pathlib import Path
 from typing import Any
 
-from companion.config import FilterConfig, load_section, read_toml
-from companion.offline import NeighborSource, RunRecord, run_closed_loop
-from companion.scenario import load_scenario
+from companion.config import CompanionConfig, load_config
+from companion.core.observer import EstimatorBank
+from companion.offline import RunRecord, run_closed_loop
+from companion.reports import ObservedNeighbors
+from companion.scenario import Scenario, load_scenario
 from tools import plots
 
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = PACKAGE_ROOT / "configs" / "paper.toml"
 DEFAULT_SCENARIO = PACKAGE_ROOT / "configs" / "scenarios" / "paper.toml"
-
-
-def load_filter_config(path: Path) -> FilterConfig:
-    return load_section(FilterConfig, read_toml(path))
 
 
 def json_safe(obj: Any) -> Any:
@@ -48,14 +46,34 @@ def write_report(rec: RunRecord, out: Path, extra: dict[str, Any] | None = None)
     return summary
 
 
+def run_observed(
+    scenario: Scenario, cfg: CompanionConfig, logger: logging.Logger | None = None
+) -> tuple[RunRecord, EstimatorBank]:
+    """Closed loop with the configured estimator on simulated reports (not truth)."""
+    bank = EstimatorBank(
+        cfg.estimator, cfg.barrier.velocity_error_mps, cfg.barrier.neighbor_accel_max_mps2
+    )
+    rec = run_closed_loop(
+        scenario, cfg.filter, source=ObservedNeighbors(scenario, bank), logger=logger
+    )
+    return rec, bank
+
+
 def run_demo(
     out: Path,
     config_path: Path = DEFAULT_CONFIG,
     scenario_path: Path = DEFAULT_SCENARIO,
-    source: NeighborSource | None = None,
     logger: logging.Logger | None = None,
 ) -> dict[str, Any]:
-    cfg = load_filter_config(config_path)
+    cfg = load_config(config_path)
     scenario = load_scenario(scenario_path)
-    rec = run_closed_loop(scenario, cfg, source=source, logger=logger)
-    return write_report(rec, out, {"config": str(config_path), "estimator": "truth"})
+    rec, bank = run_observed(scenario, cfg, logger)
+    extra = {
+        "config": str(config_path),
+        "estimator": cfg.estimator.kind,
+        "bound_model": cfg.estimator.bound,
+        "reports_accepted": bank.accepted,
+        "reports_rejected": dict(bank.rejected),
+        "weight_norms": bank.weight_norms(),
+    }
+    return write_report(rec, out, extra)

@@ -27,8 +27,16 @@ from companion.scenario import Scenario
 Arr = NDArray[np.float64]
 
 
+def _nan_stat(fn: Any, values: Arr) -> float:
+    """nanmin/nanmean that return NaN instead of warning on an all-NaN column."""
+    return float(fn(values)) if np.isfinite(values).any() else math.nan
+
+
 class NeighborSource(Protocol):
-    """Turns the intruders' true states at time t into what the filter sees."""
+    """Turns the intruders' true states at time t into what the filter sees.
+
+    Rows of neighbors the source does not (yet) track are NaN; they get no barrier row.
+    """
 
     def observe(self, t_s: float, p_true_ned_m: Arr, v_true_ned_mps: Arr) -> NeighborEstimates: ...
 
@@ -65,6 +73,12 @@ class RunRecord:
     time_to_goal_s: float | None = None
 
     @property
+    def estimation_error_m(self) -> Arr:
+        """‖p̂_i − p_i‖ (steps, N); NaN where the neighbor had no track yet."""
+        err: Arr = np.linalg.norm(self.p_est_ned_m - self.p_true_ned_m, axis=2)
+        return err
+
+    @property
     def min_true_separation_m(self) -> float:
         """Smallest true ellipsoidal distance ‖p − p_i‖_Q to any intruder (horizontal metres)."""
         return float(np.min(self.protection_m)) if self.protection_m.size else math.inf
@@ -75,13 +89,16 @@ class RunRecord:
             if self.protection_m.size
             else np.zeros(0, dtype=bool)
         )
-        est_err = np.linalg.norm(self.p_est_ned_m - self.p_true_ned_m, axis=2)
+        est_err = self.estimation_error_m
+        tracked = np.isfinite(est_err)
+        covered = tracked & (est_err <= self.bound_m)
         per = {
             ident: {
                 "min_true_separation_m": float(np.min(self.protection_m[:, i])),
-                "min_h": float(np.nanmin(self.h[:, i])),
+                "min_h": _nan_stat(np.nanmin, self.h[:, i]),
                 "final_estimation_error_m": float(est_err[-1, i]),
-                "mean_estimation_error_m": float(np.mean(est_err[:, i])),
+                "mean_estimation_error_m": _nan_stat(np.nanmean, est_err[:, i]),
+                "bound_coverage": float(covered[:, i].sum() / max(tracked[:, i].sum(), 1)),
             }
             for i, ident in enumerate(self.intruder_ids)
         }
@@ -100,6 +117,7 @@ class RunRecord:
             "interventions_steps": int(sum(a != "pass" for a in self.actions)),
             "actions": dict(Counter(self.actions)),
             "qp_status_counts": dict(Counter(self.qp_statuses)),
+            "bound_coverage": float(covered.sum() / max(tracked.sum(), 1)),
             "qp_solve_p50_us": float(np.percentile(self.solve_time_us, 50)),
             "qp_solve_p99_us": float(np.percentile(self.solve_time_us, 99)),
             "intruders": per,
@@ -137,8 +155,11 @@ def run_closed_loop(
         p_true = np.array([m.p_ned_m for m in motions]).reshape(n, 3)
         v_true = np.array([m.v_ned_mps for m in motions]).reshape(n, 3)
         est = source.observe(t, p_true, v_true)
+        tracked = np.flatnonzero(np.all(np.isfinite(est.p_ned_m), axis=1))
         u_nom = goal_velocity(own.p_ned_m, goal, cfg.goal)
-        res = filt.step(own.p_ned_m, own.v_ned_mps, u_nom, est, goal)
+        res = filt.step(own.p_ned_m, own.v_ned_mps, u_nom, est.select(tracked), goal)
+        h_all = np.full(n, np.nan)
+        h_all[tracked] = res.h
         d = own.p_ned_m[None, :] - p_true
         t_l.append(t)
         cols["p"].append(own.p_ned_m.copy())
@@ -148,7 +169,7 @@ def run_closed_loop(
         cols["pt"].append(p_true)
         cols["pe"].append(est.p_ned_m.copy())
         cols["b"].append(est.bound_m.copy())
-        cols["h"].append(res.h)
+        cols["h"].append(h_all)
         cols["sep"].append(np.linalg.norm(d, axis=1))
         cols["prot"].append(q_distance(d, cfg.barrier))
         solve_l.append(res.solve_time_us)

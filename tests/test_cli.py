@@ -31,3 +31,15 @@ def test_bad_config_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixtu
     cfg.write_text("[barrier]\nr_h_mm = 3\n")
     assert main(["demo", "--out", str(tmp_path / "o"), "--config", str(cfg)]) == 2
     assert "unknown key 'barrier.r_h_mm'" in capsys.readouterr().err
+
+
+def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "estimation", "--json", "--duration", "20"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert {r["estimator"] for r in rows} == {"nn", "kalman"}
+    assert {r["motion"] for r in rows} == {"straight", "turning", "random_accel"}
+    assert {r["rate_hz"] for r in rows} == {1.0, 5.0}
+    for r in rows:
+        for key in ("rmse_m", "pred_err_m", "coverage", "bound_mean_m"):
+            assert r[key] >= 0.0
+        assert 0.0 <= r["coverage"] <= 1.0

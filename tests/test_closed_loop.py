@@ -4,8 +4,8 @@ from typing import Any
 
 import pytest
 
-from companion.config import BarrierConfig, FilterConfig, GoalConfig, VehicleConfig
-from companion.demo import DEFAULT_CONFIG, DEFAULT_SCENARIO, load_filter_config
+from companion.config import BarrierConfig, FilterConfig, GoalConfig, VehicleConfig, load_config
+from companion.demo import DEFAULT_CONFIG, DEFAULT_SCENARIO
 from companion.offline import run_closed_loop
 from companion.scenario import load_scenario, parse_scenario
 
@@ -66,7 +66,7 @@ def test_crossing_encounters_keep_separation(angle: float) -> None:
 
 
 def test_paper_scenario_with_perfect_knowledge() -> None:
-    rec = run_closed_loop(load_scenario(DEFAULT_SCENARIO), load_filter_config(DEFAULT_CONFIG))
+    rec = run_closed_loop(load_scenario(DEFAULT_SCENARIO), load_config(DEFAULT_CONFIG).filter)
     s = rec.summary()
     assert s["reached_goal"]
     assert s["violations"] == 0

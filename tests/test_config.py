@@ -2,8 +2,8 @@ from pathlib import Path
 
 import pytest
 
-from companion.config import BarrierConfig, FilterConfig, load_section
-from companion.demo import DEFAULT_CONFIG, load_filter_config
+from companion.config import BarrierConfig, FilterConfig, load_config, load_section
+from companion.demo import DEFAULT_CONFIG
 from companion.errors import ConfigError
 from companion.scenario import load_scenario, parse_scenario
 
@@ -39,7 +39,7 @@ def test_inconsistent_sections_rejected() -> None:
 
 
 def test_bundled_files_load() -> None:
-    cfg = load_filter_config(DEFAULT_CONFIG)
+    cfg = load_config(DEFAULT_CONFIG).filter
     assert cfg.barrier.r_h_m == pytest.approx(0.2)
     for path in sorted((ROOT / "configs" / "scenarios").glob("*.toml")):
         sc = load_scenario(path)

@@ -1,0 +1,106 @@
+"""Simulated neighbor reports: rate, latency, noise, dropout and ADS-B quantisation.
+
+Pure and seeded. `ReportGenerator.poll(t, p, v)` is called every simulation step with the
+intruder's true state; it returns the reports that *arrive* at t (measured earlier, at
+their own `t_s`, when latency > 0).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.core.barrier import NeighborEstimates
+from companion.core.observer import EstimatorBank, NeighborReport
+from companion.scenario import ReportModel, Scenario
+
+Arr = NDArray[np.float64]
+
+# ADS-B carries lat/lon in 1e-7 deg (≈ 1.1 cm), altitude in mm, velocity in cm/s.
+QUANT_POS_M = np.array([0.0111, 0.0111, 0.001])
+QUANT_VEL_MPS = 0.01
+# A report claims a 95 % position bound; 3.5 σ per axis covers the 3-D error norm (≈ 99 %).
+ACCURACY_PER_SIGMA = 3.5
+ACCURACY_FLOOR_M = 0.05
+
+
+class ReportGenerator:
+    """Reports of one intruder as its source would send them."""
+
+    def __init__(self, ident: str, model: ReportModel, seed_offset: int = 0) -> None:
+        self.ident = ident
+        self.model = model
+        self._rng = np.random.default_rng(model.seed + 7919 * seed_offset)
+        self._period = 1.0 / model.rate_hz
+        self._next_t = float(self._rng.uniform(0.0, self._period))
+        self._in_flight: deque[tuple[float, NeighborReport]] = deque()
+        self.accuracy_m = max(ACCURACY_PER_SIGMA * model.pos_noise_m, ACCURACY_FLOOR_M)
+        self.sent = 0
+        self.dropped = 0
+
+    def poll(self, t_s: float, p_true_ned_m: Arr, v_true_ned_mps: Arr) -> list[NeighborReport]:
+        m = self.model
+        while self._next_t <= t_s + 1e-12:
+            t_meas = t_s  # measured at this step, from the truth we were given
+            self._next_t += self._period
+            if self._rng.uniform() < m.dropout:
+                self.dropped += 1
+                continue
+            p = (
+                p_true_ned_m + self._rng.normal(0.0, m.pos_noise_m, 3)
+                if m.pos_noise_m
+                else p_true_ned_m
+            )
+            p = np.round(p / QUANT_POS_M) * QUANT_POS_M
+            v = None
+            if m.velocity_valid:
+                v = v_true_ned_mps + (
+                    self._rng.normal(0.0, m.vel_noise_mps, 3) if m.vel_noise_mps else 0.0
+                )
+                v = np.round(v / QUANT_VEL_MPS) * QUANT_VEL_MPS
+            rep = NeighborReport(self.ident, t_meas, p, v, self.accuracy_m, "sim")
+            self._in_flight.append((t_meas + m.latency_s, rep))
+            self.sent += 1
+        out = []
+        while self._in_flight and self._in_flight[0][0] <= t_s + 1e-12:
+            out.append(self._in_flight.popleft()[1])
+        return out
+
+
+class ObservedNeighbors:
+    """`NeighborSource` for the offline loop: simulated reports → estimator bank.
+
+    Returns estimates in scenario intruder order; rows of neighbors without a track are NaN
+    (the offline loop hands only tracked neighbors to the filter).
+    """
+
+    def __init__(self, scenario: Scenario, bank: EstimatorBank) -> None:
+        self.bank = bank
+        self.ids = [s.id for s in scenario.intruders]
+        self.generators = [
+            ReportGenerator(s.id, s.report, i) for i, s in enumerate(scenario.intruders)
+        ]
+
+    def observe(self, t_s: float, p_true_ned_m: Arr, v_true_ned_mps: Arr) -> NeighborEstimates:
+        for i, gen in enumerate(self.generators):
+            for rep in gen.poll(t_s, p_true_ned_m[i], v_true_ned_mps[i]):
+                self.bank.ingest(rep, t_s)
+        ids, est = self.bank.step(t_s)
+        n = len(self.ids)
+        p = np.full((n, 3), np.nan)
+        v = np.full((n, 3), np.nan)
+        b = np.full(n, np.nan)
+        bd = np.full(n, np.nan)
+        index = {k: j for j, k in enumerate(ids)}
+        for i, ident in enumerate(self.ids):
+            j = index.get(ident)
+            if j is not None:
+                p[i], v[i], b[i], bd[i] = (
+                    est.p_ned_m[j],
+                    est.v_ned_mps[j],
+                    est.bound_m[j],
+                    est.bound_rate_mps[j],
+                )
+        return NeighborEstimates(p, v, b, bd)

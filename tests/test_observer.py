@@ -1,0 +1,163 @@
+"""Observer bank: convergence, bounded weights, honest bound, rejection of bad reports."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from companion.bench import estimation_case, estimation_grid
+from companion.config import EstimatorConfig, load_config
+from companion.core import intruders as im
+from companion.core.observer import EstimatorBank, NeighborReport
+from companion.demo import DEFAULT_CONFIG, DEFAULT_SCENARIO, run_observed
+from companion.reports import ReportGenerator
+from companion.scenario import ReportModel, load_scenario
+
+
+def _bank(**kw: object) -> EstimatorBank:
+    return EstimatorBank(EstimatorConfig(**kw), velocity_error_mps=1.0, neighbor_accel_max_mps2=3.0)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("kind", ["nn", "kalman"])
+@pytest.mark.parametrize("velocity_valid", [True, False])
+def test_converges_on_noiseless_dense_reports(kind: str, velocity_valid: bool) -> None:
+    """5 Hz noiseless reports (ADS-B quantisation ≈ 1 cm only). With velocity: a 20 m/s,
+    300 m turn, errors < 0.3 m and 0.3 m/s. Position only (the paper's y = C z): a straight
+    track, where the velocity must be inferred, errors < 0.1 m and 0.1 m/s."""
+    if velocity_valid:
+        truth: im.IntruderMotion = im.Turning(np.array([0.0, 0.0, -100.0]), 300.0, 20.0)
+        tol_p, tol_v = 0.3, 0.3
+    else:
+        truth = im.Straight(np.array([0.0, 0.0, -100.0]), np.array([18.0, -7.0, 0.5]))
+        tol_p, tol_v = 0.1, 0.1
+    gen = ReportGenerator("T", ReportModel(rate_hz=5.0, velocity_valid=velocity_valid))
+    bank = _bank(kind=kind)
+    p_err, v_err = [], []
+    for k in range(1201):
+        t = k * 0.05
+        for rep in gen.poll(t, truth.p_ned_m, truth.v_ned_mps):
+            assert bank.ingest(rep, t).accepted
+        _, est = bank.step(t)
+        if t > 40.0:
+            p_err.append(float(np.linalg.norm(est.p_ned_m[0] - truth.p_ned_m)))
+            v_err.append(float(np.linalg.norm(est.v_ned_mps[0] - truth.v_ned_mps)))
+        truth.step(0.05)
+    assert max(p_err) < tol_p
+    assert max(v_err) < tol_v
+
+
+def test_weights_stay_bounded_under_noise_for_10000_s() -> None:
+    # No dead zone: every noisy innovation drives the gradient, as in the paper's law.
+    cfg = EstimatorConfig(kind="nn", weight_max=5.0, dead_zone=0.0, learning_rate=2.0)
+    bank = EstimatorBank(cfg, 1.0, 3.0)
+    truth = im.RandomAccel(np.zeros(3), np.array([10.0, 0, 0]), 1.5, 3.0, 25.0, seed=3)
+    gen = ReportGenerator(
+        "R", ReportModel(rate_hz=1.0, pos_noise_m=5.0, vel_noise_mps=1.0, dropout=0.2, seed=9)
+    )
+    worst = 0.0
+    for k in range(10_001):
+        t = float(k)
+        for rep in gen.poll(t, truth.p_ned_m, truth.v_ned_mps):
+            bank.ingest(rep, t)
+        _, est = bank.step(t)
+        assert np.all(np.isfinite(est.p_ned_m)) and np.all(np.isfinite(est.bound_m))
+        worst = max(worst, bank.weight_norms().get("R", 0.0))
+        truth.step(1.0)
+    assert worst <= 5.0 + 1e-9
+    assert worst > 0.0  # it did learn something
+    assert bank.accepted > 7000
+
+
+def test_default_bound_coverage_floor_on_seeded_set() -> None:
+    """≥ 99 % of ticks have true error ≤ b on the benchmark's seeded set (NN observer)."""
+    worst = 1.0
+    for motion, model, seed in estimation_grid():
+        row = estimation_case(EstimatorConfig(kind="nn"), motion, model, 1.0, 3.0, 60.0, seed=seed)
+        worst = min(worst, row["coverage"])
+    assert worst >= 0.99
+
+
+def test_paper_bound_is_innovation_over_sqrt_gamma() -> None:
+    bank = _bank(kind="kalman", bound="paper", gamma=4.0)
+    bank.ingest(NeighborReport("a", 0.0, np.zeros(3), np.array([1.0, 0, 0]), 1.0), 0.0)
+    bank.step(1.0)
+    bank.ingest(
+        NeighborReport("a", 1.0, np.array([3.0, 0.0, 0.0]), np.array([1.0, 0, 0]), 1.0), 1.0
+    )
+    _, est = bank.step(1.0)
+    assert est.bound_m[0] == pytest.approx(2.0 / 2.0)  # innovation 2 m, √γ = 2
+    assert est.bound_rate_mps[0] == 0.0
+
+
+def test_default_bound_grows_with_age() -> None:
+    bank = _bank(kind="nn", bound_sigmas=0.0)
+    bank.ingest(NeighborReport("a", 0.0, np.zeros(3), np.zeros(3), 2.0), 0.0)
+    _, e0 = bank.step(0.0)
+    _, e2 = bank.step(2.0)
+    assert e0.bound_m[0] == pytest.approx(2.0)
+    assert e2.bound_m[0] == pytest.approx(2.0 + 1.0 * 2.0 + 0.5 * 3.0 * 4.0)
+    assert e2.bound_rate_mps[0] == pytest.approx(1.0 + 3.0 * 2.0)
+    with_cov = _bank(kind="nn", bound_sigmas=3.0)
+    with_cov.ingest(NeighborReport("a", 0.0, np.zeros(3), np.zeros(3), 2.0), 0.0)
+    _, e = with_cov.step(0.0)
+    # initial covariance: position variance accuracy² per axis → 3·√(3·4)
+    assert e.bound_m[0] == pytest.approx(3.0 * math.sqrt(12.0))
+
+
+def test_bad_reports_rejected_with_reasons() -> None:
+    bank = _bank(kind="nn", max_speed_mps=300.0)
+    ok = NeighborReport("a", 10.0, np.array([0.0, 0.0, -50.0]), np.array([10.0, 0, 0]), 5.0)
+    assert bank.ingest(ok, 10.0).accepted
+    bank.step(10.0)
+    cases = {
+        "non-finite position or time": NeighborReport("a", 11.0, np.array([np.nan, 0, 0])),
+        "non-finite velocity": NeighborReport("a", 11.0, np.zeros(3), np.array([0, np.inf, 0])),
+        "out of order or duplicate": NeighborReport("a", 9.0, np.array([1.0, 0, -50])),
+        "implausible jump": NeighborReport("a", 10.2, np.array([5000.0, 0.0, -50.0])),
+        "future time stamp": NeighborReport("a", 20.0, np.array([100.0, 0.0, -50.0])),
+        "invalid accuracy": NeighborReport("a", 11.0, np.zeros(3), None, -1.0),
+    }
+    for reason, rep in cases.items():
+        res = bank.ingest(rep, 11.0)
+        assert not res.accepted and res.reason == reason
+        assert bank.rejected[reason] == 1
+    dup = NeighborReport("a", 10.0, np.array([0.0, 0.0, -50.0]))  # same id, same time
+    assert bank.ingest(dup, 11.0).reason == "out of order or duplicate"
+    ids, est = bank.step(11.0)
+    assert ids == ["a"] and np.all(np.isfinite(est.p_ned_m))
+    assert est.p_ned_m[0] == pytest.approx([10.0, 0.0, -50.0], abs=0.02)
+
+
+def test_tracks_created_and_retired() -> None:
+    bank = _bank(kind="kalman", retire_after_s=5.0, max_tracks=2)
+    for ident in ("a", "b"):
+        assert bank.ingest(NeighborReport(ident, 0.0, np.zeros(3)), 0.0).accepted
+    assert bank.ingest(NeighborReport("c", 0.0, np.zeros(3)), 0.0).reason == "too many tracks"
+    ids, _ = bank.step(4.0)
+    assert ids == ["a", "b"]
+    assert bank.ingest(NeighborReport("b", 4.0, np.zeros(3)), 4.0).accepted
+    ids, _ = bank.step(7.0)
+    assert ids == ["b"] and bank.retired == 1
+    assert bank.ingest(NeighborReport("c", 7.0, np.zeros(3)), 7.0).accepted
+
+
+def test_paper_scenario_full_method() -> None:
+    cfg = load_config(DEFAULT_CONFIG)
+    assert cfg.estimator.kind == "nn"
+    sc = load_scenario(DEFAULT_SCENARIO)
+    rec, bank = run_observed(sc, cfg)
+    s = rec.summary()
+    assert s["reached_goal"] and s["violations"] == 0
+    # h_i evaluated on the *true* positions (distance form, no bound) stays positive.
+    true_h = rec.protection_m - cfg.barrier.r_h_m
+    assert np.all(true_h > 0)
+    err = rec.estimation_error_m
+    n = len(err)
+    assert np.nanmean(err[: n // 10]) > np.nanmean(err[n // 2 :])
+    assert s["bound_coverage"] >= 0.99
+    assert bank.accepted > 100 and not bank.rejected
+    assert math.isfinite(s["min_true_separation_m"])
+    kalman = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, kind="kalman"))
+    rec_k, _ = run_observed(sc, kalman)
+    assert rec_k.summary()["violations"] == 0
