@@ -16,8 +16,8 @@ demo: $(STAMP)
 	$(VENV)/bin/companion demo --out out/demo
 
 lint: $(STAMP)
-	$(PY) -m ruff check companion tools tests
-	$(PY) -m ruff format --check companion tools tests
+	$(PY) -m ruff check companion sim_bridge tools tests
+	$(PY) -m ruff format --check companion sim_bridge tools tests
 	$(PY) -m mypy
 
 test: $(STAMP) lint

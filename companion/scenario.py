@@ -16,15 +16,22 @@ Schema (unknown keys are rejected with their dotted name):
     kind = "straight" | "turning" | "lissajous" | "waypoints" | "random_accel"
          | "head_on" | "crossing"
     ...                            # the fields of that kind, see the *Motion classes
+    emitter_type = 14              # ADSB_EMITTER_TYPE (14 = UAV)
+    announce = "adsb"              # "adsb": ADSB_VEHICLE; "mavlink": a cooperative system
+    sysid = 0                      # its MAVLink system id when announce = "mavlink" (2-255)
     [intruder.report]              # how the intruder is reported (observer, simulator)
-    rate_hz, latency_s, pos_noise_m, vel_noise_mps, dropout, velocity_valid
+    rate_hz, latency_s, pos_noise_m, vel_noise_mps, dropout, velocity_valid,
+    altitude_type ("geometric" | "pressure"), seed
+    [sim]                          # optional: how sim_bridge presents the world
+    home_lat_deg, home_lon_deg, home_alt_m, offboard_loss_timeout_s, wind_ned_mps,
+    gust_accel_mps2, physics_dt_s, seed
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -109,6 +116,21 @@ class ReportModel:
     vel_noise_mps: float = field(default=0.0, metadata=rng(0.0, 100.0))
     dropout: float = field(default=0.0, metadata=rng(0.0, 0.99))
     velocity_valid: bool = True
+    altitude_type: Literal["geometric", "pressure"] = "geometric"
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class SimSpec:
+    """How `sim_bridge` presents the world: home position, PX4 behaviour, wind."""
+
+    home_lat_deg: float = field(default=47.397742, metadata=rng(-90.0, 90.0))
+    home_lon_deg: float = field(default=8.545594, metadata=rng(-180.0, 180.0))
+    home_alt_m: float = field(default=488.0, metadata=rng(-500.0, 9000.0))
+    offboard_loss_timeout_s: float = field(default=1.0, metadata=rng(0.0, 60.0, open_lo=True))
+    wind_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_accel_mps2: float = field(default=0.0, metadata=rng(0.0, 20.0))
+    physics_dt_s: float = field(default=0.01, metadata=rng(0.0, 0.1, open_lo=True))
     seed: int = 0
 
 
@@ -126,6 +148,9 @@ class IntruderSpec:
     report: ReportModel
     icao: int = 0
     callsign: str = ""
+    emitter_type: int = 14  # ADSB_EMITTER_TYPE_UAV
+    announce: str = "adsb"  # "adsb" (ADSB_VEHICLE) or "mavlink" (own sysid, GLOBAL_POSITION_INT)
+    sysid: int = 0
 
 
 @dataclass(frozen=True)
@@ -135,6 +160,7 @@ class Scenario:
     dt_s: float
     own: OwnSpec
     intruders: tuple[IntruderSpec, ...]
+    sim: SimSpec = field(default_factory=SimSpec)
 
     def build_motions(self) -> list[im.IntruderMotion]:
         """Fresh motion models (truth) for each intruder, in file order."""
@@ -176,7 +202,7 @@ def _build_motion(spec: IntruderSpec, own: OwnSpec) -> im.IntruderMotion:
 def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
     """Validate a parsed scenario mapping."""
     data = dict(data)
-    known = {"name", "duration_s", "dt_s", "own", "intruder"}
+    known = {"name", "duration_s", "dt_s", "own", "intruder", "sim"}
     for key in data:
         if key not in known:
             raise ConfigError(f"{source}: unknown key {key!r}; known keys: {sorted(known)}")
@@ -201,7 +227,16 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
         prefix = f"intruder[{i}]"
         if not isinstance(raw, dict):
             raise ConfigError(f"{prefix} must be a table")
-        allowed = {"id", "icao", "callsign", "motion", "report"}
+        allowed = {
+            "id",
+            "icao",
+            "callsign",
+            "motion",
+            "report",
+            "emitter_type",
+            "announce",
+            "sysid",
+        }
         for key in raw:
             if key not in allowed:
                 raise ConfigError(f"unknown key {prefix}.{key!r}; known keys: {sorted(allowed)}")
@@ -217,6 +252,19 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
         callsign = raw.get("callsign", "")
         if not isinstance(callsign, str) or len(callsign) > 8:
             raise ConfigError(f"{prefix}.callsign must be a string of at most 8 characters")
+        emitter = raw.get("emitter_type", 14)
+        if isinstance(emitter, bool) or not isinstance(emitter, int) or not 0 <= emitter <= 19:
+            raise ConfigError(f"{prefix}.emitter_type must be an ADSB_EMITTER_TYPE in [0, 19]")
+        announce = raw.get("announce", "adsb")
+        if announce not in ("adsb", "mavlink"):
+            raise ConfigError(f"{prefix}.announce = {announce!r} is not one of ['adsb', 'mavlink']")
+        sysid = raw.get("sysid", 0)
+        if isinstance(sysid, bool) or not isinstance(sysid, int) or not 0 <= sysid <= 255:
+            raise ConfigError(f"{prefix}.sysid must be an integer in [0, 255]")
+        if announce == "mavlink" and not 2 <= sysid <= 255:
+            raise ConfigError(f"{prefix}.sysid must be in [2, 255] when announce = 'mavlink'")
+        if announce == "adsb" and not 1 <= icao <= 0xFFFFFF:
+            raise ConfigError(f"{prefix}.icao must be in [1, 0xFFFFFF] for an ADS-B intruder")
         motion_raw = dict(raw.get("motion", {}))
         kind = motion_raw.pop("kind", None)
         if kind not in _MOTION_KINDS:
@@ -225,8 +273,11 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
             )
         motion: Any = load_section(_MOTION_KINDS[kind], motion_raw, prefix=f"{prefix}.motion")
         report = load_section(ReportModel, raw.get("report", {}), prefix=f"{prefix}.report")
-        specs.append(IntruderSpec(ident, kind, motion, report, icao, callsign))
-    return Scenario(top.name, top.duration_s, top.dt_s, own, tuple(specs))
+        specs.append(
+            IntruderSpec(ident, kind, motion, report, icao, callsign, emitter, announce, sysid)
+        )
+    sim = load_section(SimSpec, data.get("sim", {}), prefix="sim")
+    return Scenario(top.name, top.duration_s, top.dt_s, own, tuple(specs), sim)
 
 
 def load_scenario(path: Path) -> Scenario:

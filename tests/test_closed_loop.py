@@ -22,6 +22,7 @@ def _encounter(kind: str, angle: float = 180.0, speed: float = 12.0, offset: flo
             "intruder": [
                 {
                     "id": "X",
+                    "icao": 0xABC123,
                     "motion": {
                         "kind": kind,
                         "speed_mps": speed,

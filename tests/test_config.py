@@ -57,6 +57,7 @@ def test_scenario_errors_name_the_key(tmp_path: Path) -> None:
         "intruder": [
             {
                 "id": "a",
+                "icao": 1,
                 "motion": {
                     "kind": "straight",
                     "p0_ned_m": [0, 0, 0],
@@ -69,7 +70,9 @@ def test_scenario_errors_name_the_key(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"intruder\[0\]\.motion\.speeed"):
         parse_scenario(bad_motion)
     with pytest.raises(ConfigError, match=r"intruder\[0\]\.motion\.kind = 'teleport'"):
-        parse_scenario(base | {"intruder": [{"id": "a", "motion": {"kind": "teleport"}}]})
+        parse_scenario(
+            base | {"intruder": [{"id": "a", "icao": 1, "motion": {"kind": "teleport"}}]}
+        )
     with pytest.raises(ConfigError, match=r"unknown key 'durration_s'"):
         parse_scenario(base | {"durration_s": 3})
     with pytest.raises(ConfigError, match=r"own\.start_ned_m must have 3 elements"):

@@ -1,0 +1,564 @@
+"""The simulator's world and its MAVLink face, stepped explicitly.
+
+`SimBridge.receive(data)` takes MAVLink bytes from any client; `SimBridge.step(dt)` advances
+the truth model and returns the MAVLink packets due in that interval. The UDP server
+(real time) and the lockstep harness both drive this class, so both use the same encode and
+decode path. Frames: local NED about the configured home; geodesy by pymap3d.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pymap3d
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.config import VehicleConfig
+from companion.core.intruders import IntruderMotion
+from companion.core.vehicle import PointMassVehicle, clip_setpoint
+from companion.reports import ReportGenerator
+from companion.scenario import IntruderSpec, Scenario
+from sim_bridge.px4 import Mode
+from sim_bridge.truth import TruthWriter
+
+Arr = NDArray[np.float64]
+M = mavlink
+MavMessage = Any  # pymavlink messages are untyped
+
+SYSID = 1
+COMPID = 1
+_TAKEOFF_DEFAULT_M = 2.5
+_CLIMB_MPS = 1.5
+_LAND_MPS = 1.0
+_SETPOINT_FRESH_S = 0.5  # offboard may start only if a setpoint arrived this recently
+
+# SET_POSITION_TARGET type_mask bits
+_IGNORE_POS = 0b111
+_IGNORE_VEL = 0b111000
+
+DEFAULT_RATES_HZ: dict[int, float] = {
+    M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+    M.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 0.5,
+    M.MAVLINK_MSG_ID_ALTITUDE: 2.0,
+}
+
+
+@dataclass
+class SimCounters:
+    """Everything the simulator refused or noticed, by reason."""
+
+    rejected: Counter[str] = field(default_factory=Counter)
+    received: Counter[str] = field(default_factory=Counter)
+    setpoints: int = 0
+    adsb_sent: int = 0
+    offboard_losses: int = 0
+
+
+@dataclass
+class _Neighbor:
+    spec: IntruderSpec
+    motion: IntruderMotion
+    reports: ReportGenerator
+    mav: Any  # own MAVLink identity when announced as a cooperative system
+
+
+class SimBridge:
+    """One simulated PX4 multicopter (sysid 1) and the scenario's intruders."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        vehicle: VehicleConfig | None = None,
+        truth_path: Path | None = None,
+        signing_key: bytes | None = None,
+        logger: logging.Logger | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.sim = scenario.sim
+        self._log = logger or logging.getLogger(__name__)
+        self.limits = vehicle or VehicleConfig()
+        start = np.asarray(scenario.own.start_ned_m, dtype=float)
+        self.vehicle = PointMassVehicle(self.limits, start)
+        self.airborne = bool(start[2] < -0.5)
+        self.armed = self.airborne
+        self.mode = Mode.HOLD if self.airborne else Mode.POSCTL
+        self.hold_ned_m = start.copy()
+        self.t_s = 0.0
+        self.counters = SimCounters()
+        self.setpoint: tuple[str, Arr] | None = None
+        self.setpoint_t_s = -math.inf
+        self._takeoff_target_d = start[2]
+        self._landed_since_s: float | None = None
+        self._rng = np.random.default_rng(self.sim.seed)
+        self._gust = np.zeros(3)
+        self.mav = M.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
+        self.mav.robust_parsing = True
+        self._signing_key = signing_key
+        if signing_key is not None:
+            self._setup_signing(self.mav, signing_key)
+        self.rates_hz = dict(DEFAULT_RATES_HZ)
+        self._next_due: dict[int, float] = {mid: 0.0 for mid in self.rates_hz}
+        self._pending: list[bytes] = []
+        self.neighbors = [
+            _Neighbor(
+                spec, motion, ReportGenerator(spec.id, spec.report, i), self._neighbor_mav(spec)
+            )
+            for i, (spec, motion) in enumerate(
+                zip(scenario.intruders, scenario.build_motions(), strict=True)
+            )
+        ]
+        self.truth = TruthWriter(truth_path) if truth_path is not None else None
+        self.on_statustext: Callable[[str], None] | None = None
+
+    # -- identities -------------------------------------------------------------------------
+    def _setup_signing(self, mav: Any, key: bytes) -> None:
+        mav.signing.secret_key = key
+        mav.signing.sign_outgoing = True
+        mav.signing.link_id = 0
+        mav.signing.timestamp = 0
+
+    def _neighbor_mav(self, spec: IntruderSpec) -> Any:
+        if spec.announce != "mavlink":
+            return None
+        mav = M.MAVLink(None, srcSystem=spec.sysid, srcComponent=1)
+        if self._signing_key is not None:
+            self._setup_signing(mav, self._signing_key)
+        return mav
+
+    # -- geodesy ----------------------------------------------------------------------------
+    def geodetic(self, p_ned_m: Arr) -> tuple[float, float, float]:
+        """(lat_deg, lon_deg, alt_amsl_m) of a local NED point."""
+        s = self.sim
+        lat, lon, alt = pymap3d.ned2geodetic(
+            float(p_ned_m[0]),
+            float(p_ned_m[1]),
+            float(p_ned_m[2]),
+            s.home_lat_deg,
+            s.home_lon_deg,
+            s.home_alt_m,
+        )
+        return float(lat), float(lon), float(alt)
+
+    # -- input ------------------------------------------------------------------------------
+    def receive(self, data: bytes) -> None:
+        """Parse one datagram of MAVLink bytes; every refusal is counted with its reason.
+
+        A datagram holds whole frames: bytes left over at its end are a truncated frame and
+        are dropped, so one bad datagram cannot corrupt the next.
+        """
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except M.MAVError as exc:
+            self.counters.rejected[f"parse error: {exc}"[:60]] += 1
+            msgs = []
+        if self.mav.buf_len() > 0:
+            self.counters.rejected["truncated frame"] += 1
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = M.HEADER_LEN_V1 + 2
+        for msg in msgs:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self.counters.rejected["malformed frame"] += 1
+                continue
+            self.counters.received[kind] += 1
+            handler = _HANDLERS.get(kind)
+            if handler is None:
+                continue
+            try:
+                handler(self, msg)
+            except (ValueError, TypeError, OverflowError) as exc:
+                self._log.warning("rejected %s: %s", kind, exc)
+                self.counters.rejected[f"invalid {kind} fields"] += 1
+
+    def _for_us(self, msg: MavMessage) -> bool:
+        if msg.target_system not in (0, SYSID):
+            self.counters.rejected["wrong target system"] += 1
+            return False
+        return True
+
+    def _ack(self, command: int, result: int, msg: MavMessage) -> None:
+        self._send(
+            self.mav.command_ack_encode(
+                command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+        )
+
+    def _on_command(self, msg: MavMessage) -> None:
+        if not self._for_us(msg):
+            return
+        cmd = msg.command
+        p = [msg.param1, msg.param2, msg.param3, msg.param4]
+        p7 = msg.param7 if msg.get_type() == "COMMAND_LONG" else msg.z
+        if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            self._ack(cmd, self._arm(p[0] > 0.5, p[1] == 21196.0), msg)
+        elif cmd == M.MAV_CMD_DO_SET_MODE:
+            if not (math.isfinite(p[1]) and math.isfinite(p[2])):
+                self._ack(cmd, M.MAV_RESULT_DENIED, msg)
+                return
+            self._ack(cmd, self._set_mode(int(p[1]), int(p[2])), msg)
+        elif cmd == M.MAV_CMD_NAV_TAKEOFF:
+            self._ack(cmd, self._takeoff(p7), msg)
+        elif cmd == M.MAV_CMD_NAV_LAND:
+            self._ack(cmd, self._switch(Mode.LAND) if self.airborne else M.MAV_RESULT_DENIED, msg)
+        elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            ok = math.isfinite(p[0]) and math.isfinite(p[1])
+            self._ack(cmd, self._set_interval(int(p[0]), p[1]) if ok else M.MAV_RESULT_DENIED, msg)
+        elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
+            ok = math.isfinite(p[0])
+            self._ack(cmd, self._request_message(int(p[0])) if ok else M.MAV_RESULT_DENIED, msg)
+        else:
+            self._ack(cmd, M.MAV_RESULT_UNSUPPORTED, msg)
+
+    def _arm(self, arm: bool, force: bool) -> int:
+        if arm:
+            self.armed = True
+            return M.MAV_RESULT_ACCEPTED
+        if self.airborne and not force:
+            return M.MAV_RESULT_DENIED
+        self.armed = False
+        return M.MAV_RESULT_ACCEPTED
+
+    def _set_mode(self, main: int, sub: int) -> int:
+        mode = Mode.from_custom(main, sub)
+        if mode is None:
+            return M.MAV_RESULT_UNSUPPORTED
+        if mode is Mode.OFFBOARD and self.t_s - self.setpoint_t_s > _SETPOINT_FRESH_S:
+            self.statustext(M.MAV_SEVERITY_WARNING, "Offboard refused: no setpoint stream")
+            return M.MAV_RESULT_TEMPORARILY_REJECTED
+        if mode is Mode.TAKEOFF:
+            return self._takeoff(math.nan)
+        return self._switch(mode)
+
+    def _switch(self, mode: Mode) -> int:
+        if mode is Mode.HOLD or (mode is Mode.POSCTL and self.mode is not Mode.POSCTL):
+            self.hold_ned_m = self.vehicle.state.p_ned_m.copy()
+        self.mode = mode
+        return M.MAV_RESULT_ACCEPTED
+
+    def _takeoff(self, alt_amsl_m: float) -> int:
+        if not self.armed:
+            return M.MAV_RESULT_DENIED
+        if math.isfinite(alt_amsl_m):
+            target_d = -(alt_amsl_m - self.sim.home_alt_m)
+        else:
+            target_d = -_TAKEOFF_DEFAULT_M
+        self._takeoff_target_d = min(target_d, -0.5)
+        self.mode = Mode.TAKEOFF
+        self.airborne = True
+        return M.MAV_RESULT_ACCEPTED
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> int:
+        if msg_id not in DEFAULT_RATES_HZ and msg_id != M.MAVLINK_MSG_ID_ADSB_VEHICLE:
+            return M.MAV_RESULT_UNSUPPORTED
+        if msg_id == M.MAVLINK_MSG_ID_ADSB_VEHICLE:
+            return M.MAV_RESULT_ACCEPTED  # intruder rates come from the scenario's report model
+        if interval_us == -1:
+            self.rates_hz.pop(msg_id, None)
+        elif interval_us == 0:
+            self.rates_hz[msg_id] = DEFAULT_RATES_HZ[msg_id]
+        elif interval_us > 0:
+            self.rates_hz[msg_id] = min(1e6 / interval_us, 200.0)
+        else:
+            return M.MAV_RESULT_DENIED
+        self._next_due[msg_id] = self.t_s
+        return M.MAV_RESULT_ACCEPTED
+
+    def _request_message(self, msg_id: int) -> int:
+        if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            self._send(self._autopilot_version())
+        elif msg_id in DEFAULT_RATES_HZ:
+            self._send(self._encode(msg_id))
+        else:
+            return M.MAV_RESULT_UNSUPPORTED
+        return M.MAV_RESULT_ACCEPTED
+
+    def _on_setpoint(self, msg: MavMessage) -> None:
+        if not self._for_us(msg):
+            return
+        if msg.coordinate_frame != M.MAV_FRAME_LOCAL_NED:
+            self.counters.rejected["unsupported setpoint frame"] += 1
+            return
+        mask = msg.type_mask
+        if not mask & _IGNORE_VEL:
+            vec = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+            kind = "velocity"
+        elif not mask & _IGNORE_POS:
+            vec = np.array([msg.x, msg.y, msg.z], dtype=float)
+            kind = "position"
+        else:
+            self.counters.rejected["setpoint without position or velocity"] += 1
+            return
+        if not np.all(np.isfinite(vec)):
+            self.counters.rejected["non-finite setpoint"] += 1
+            return
+        self.setpoint = (kind, vec)
+        self.setpoint_t_s = self.t_s
+        self.counters.setpoints += 1
+
+    # -- output -----------------------------------------------------------------------------
+    def _send(self, msg: MavMessage, mav: Any = None) -> None:
+        self._pending.append(msg.pack(mav or self.mav))
+
+    def statustext(self, severity: int, text: str) -> None:
+        self._log.info("STATUSTEXT %s", text)
+        self._send(self.mav.statustext_encode(severity, text.encode()[:50]))
+        if self.on_statustext is not None:
+            self.on_statustext(text)
+
+    def _boot_ms(self) -> int:
+        return int(self.t_s * 1000.0) & 0xFFFFFFFF
+
+    def _heartbeat(self) -> MavMessage:
+        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED
+        base |= M.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self.armed:
+            base |= M.MAV_MODE_FLAG_SAFETY_ARMED
+        status = M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
+        return self.mav.heartbeat_encode(
+            M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, self.mode.custom_mode, status
+        )
+
+    def _encode(self, msg_id: int) -> MavMessage:
+        st = self.vehicle.state
+        p, v = st.p_ned_m, st.v_ned_mps
+        s = self.sim
+        home_mm = int(round(s.home_alt_m * 1000))
+        lat0, lon0 = int(round(s.home_lat_deg * 1e7)), int(round(s.home_lon_deg * 1e7))
+        mav = self.mav
+        if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
+            return self._heartbeat()
+        if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            return mav.local_position_ned_encode(self._boot_ms(), *map(float, p), *map(float, v))
+        if msg_id == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            lat, lon, alt = self.geodetic(p)
+            hdg = (
+                int(round(math.degrees(math.atan2(v[1], v[0])) % 360 * 100))
+                if np.hypot(v[0], v[1]) > 0.1
+                else 65535
+            )
+            return mav.global_position_int_encode(
+                self._boot_ms(),
+                int(round(lat * 1e7)),
+                int(round(lon * 1e7)),
+                int(round(alt * 1000)),
+                int(round(-p[2] * 1000)),
+                *(int(round(x * 100)) for x in v),
+                hdg,
+            )
+        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
+            yaw = math.atan2(v[1], v[0]) if np.hypot(v[0], v[1]) > 0.1 else 0.0
+            return mav.attitude_encode(self._boot_ms(), 0.0, 0.0, yaw, 0.0, 0.0, 0.0)
+        if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            landed = M.MAV_LANDED_STATE_IN_AIR if self.airborne else M.MAV_LANDED_STATE_ON_GROUND
+            if self.mode is Mode.TAKEOFF:
+                landed = M.MAV_LANDED_STATE_TAKEOFF
+            elif self.mode is Mode.LAND and self.airborne:
+                landed = M.MAV_LANDED_STATE_LANDING
+            return mav.extended_sys_state_encode(M.MAV_VTOL_STATE_MC, landed)
+        if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
+            sensors = 0x0020_003F
+            return mav.sys_status_encode(
+                sensors, sensors, sensors, 100, 16000, -1, 90, 0, 0, 0, 0, 0, 0
+            )
+        if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
+            return mav.home_position_encode(
+                lat0,
+                lon0,
+                home_mm,
+                0.0,
+                0.0,
+                0.0,
+                [1.0, 0.0, 0.0, 0.0],
+                0.0,
+                0.0,
+                0.0,
+                int(self.t_s * 1e6),
+            )
+        if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+            return mav.gps_global_origin_encode(lat0, lon0, home_mm, int(self.t_s * 1e6))
+        if msg_id == M.MAVLINK_MSG_ID_ALTITUDE:
+            amsl = s.home_alt_m - float(p[2])
+            return mav.altitude_encode(
+                int(self.t_s * 1e6),
+                amsl,
+                amsl,
+                -float(p[2]),
+                -float(p[2]),
+                -float(p[2]),
+                -float(p[2]),
+            )
+        raise ValueError(f"no encoder for message id {msg_id}")  # pragma: no cover
+
+    def _autopilot_version(self) -> MavMessage:
+        caps = (
+            M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+        )
+        return self.mav.autopilot_version_encode(
+            caps, (1 << 24) | (15 << 16), 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5349_4D42
+        )
+
+    def _adsb(self, nb: _Neighbor, t_s: float) -> None:
+        for rep in nb.reports.poll(t_s, nb.motion.p_ned_m, nb.motion.v_ned_mps):
+            lat, lon, alt = self.geodetic(rep.p_ned_m)
+            tslc = int(min(max(t_s - rep.t_s, 0.0), 255.0))
+            if nb.mav is not None:
+                v = rep.v_ned_mps if rep.v_ned_mps is not None else np.zeros(3)
+                msg = nb.mav.global_position_int_encode(
+                    int(round(rep.t_s * 1000)) & 0xFFFFFFFF,
+                    int(round(lat * 1e7)),
+                    int(round(lon * 1e7)),
+                    int(round(alt * 1000)),
+                    int(round(-rep.p_ned_m[2] * 1000)),
+                    *(int(round(x * 100)) for x in v),
+                    65535,
+                )
+                self._send(msg, nb.mav)
+                continue
+            flags = (
+                M.ADSB_FLAGS_VALID_COORDS
+                | M.ADSB_FLAGS_VALID_ALTITUDE
+                | M.ADSB_FLAGS_SIMULATED
+                | (M.ADSB_FLAGS_VALID_CALLSIGN if nb.spec.callsign else 0)
+            )
+            heading = hor = ver = 0
+            if rep.v_ned_mps is not None:
+                vn, ve, vd = (float(x) for x in rep.v_ned_mps)
+                heading = int(round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100)) % 36000
+                hor = min(int(round(math.hypot(vn, ve) * 100)), 65535)
+                ver = int(round(-vd * 100))
+                flags |= M.ADSB_FLAGS_VALID_HEADING | M.ADSB_FLAGS_VALID_VELOCITY
+                flags |= M.ADSB_FLAGS_VERTICAL_VELOCITY_VALID
+            alt_type = (
+                M.ADSB_ALTITUDE_TYPE_GEOMETRIC
+                if nb.spec.report.altitude_type == "geometric"
+                else M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH
+            )
+            if alt_type == M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH:
+                flags |= M.ADSB_FLAGS_BARO_VALID
+            msg = self.mav.adsb_vehicle_encode(
+                nb.spec.icao,
+                int(round(lat * 1e7)),
+                int(round(lon * 1e7)),
+                alt_type,
+                int(round(alt * 1000)),
+                heading,
+                hor,
+                ver,
+                nb.spec.callsign.encode()[:9].ljust(9, b"\0"),
+                nb.spec.emitter_type,
+                tslc,
+                flags,
+                1200,
+            )
+            self._send(msg)
+            self.counters.adsb_sent += 1
+
+    # -- dynamics ---------------------------------------------------------------------------
+    def _command(self) -> Arr:
+        st = self.vehicle.state
+        if not self.armed or not self.airborne:
+            return np.zeros(3)
+        if self.mode is Mode.OFFBOARD and self.setpoint is not None:
+            kind, vec = self.setpoint
+            if kind == "velocity":
+                return vec
+            return clip_setpoint(1.0 * (vec - st.p_ned_m), self.limits)
+        if self.mode is Mode.TAKEOFF:
+            err_d = self._takeoff_target_d - st.p_ned_m[2]
+            if abs(err_d) < 0.1:
+                self._switch(Mode.HOLD)
+            return np.array([0.0, 0.0, float(np.clip(err_d, -_CLIMB_MPS, _CLIMB_MPS))])
+        if self.mode is Mode.LAND:
+            return np.array([0.0, 0.0, _LAND_MPS])
+        return clip_setpoint(1.0 * (self.hold_ned_m - st.p_ned_m), self.limits)
+
+    def _physics(self, dt: float) -> None:
+        if (
+            self.mode is Mode.OFFBOARD
+            and self.t_s - self.setpoint_t_s > self.sim.offboard_loss_timeout_s
+        ):
+            self.counters.offboard_losses += 1
+            self._switch(Mode.HOLD)
+            self.statustext(
+                M.MAV_SEVERITY_CRITICAL, "Failsafe: offboard setpoints lost, switching to Hold"
+            )
+        if not self.airborne:
+            self.vehicle.state.v_ned_mps[:] = 0.0
+            if (
+                self._landed_since_s is not None
+                and self.armed
+                and self.t_s - self._landed_since_s > 2.0
+            ):
+                self.armed = False
+                self._landed_since_s = None
+                self.statustext(M.MAV_SEVERITY_INFO, "Landing detected, disarmed")
+            return
+        disturbance = None
+        if self.sim.gust_accel_mps2 > 0:
+            decay = math.exp(-dt / 2.0)
+            self._gust = decay * self._gust + self._rng.normal(
+                0, self.sim.gust_accel_mps2, 3
+            ) * math.sqrt(1 - decay**2)
+            disturbance = self._gust
+        wind = np.asarray(self.sim.wind_ned_mps, dtype=float)
+        if np.any(wind):
+            # Steady wind the velocity loop has not fully rejected: a drag-like pull.
+            drag = 0.05 * (wind - self.vehicle.state.v_ned_mps)
+            disturbance = drag if disturbance is None else disturbance + drag
+        self.vehicle.step(self._command(), dt, disturbance)
+        st = self.vehicle.state
+        if st.p_ned_m[2] >= 0.0 and st.v_ned_mps[2] >= 0.0 and self.mode is not Mode.TAKEOFF:
+            st.p_ned_m[2] = 0.0
+            st.v_ned_mps[:] = 0.0
+            self.airborne = False
+            self._landed_since_s = self.t_s if self.mode is Mode.LAND else None
+        else:
+            self._landed_since_s = None
+
+    def step(self, dt_s: float) -> list[bytes]:
+        """Advance the world by dt_s (sub-stepped at physics_dt_s); return packets to send."""
+        n_sub = max(1, math.ceil(dt_s / self.sim.physics_dt_s - 1e-9))
+        h = dt_s / n_sub
+        for _ in range(n_sub):
+            self._physics(h)
+            for nb in self.neighbors:
+                nb.motion.step(h)
+            self.t_s += h
+            for nb in self.neighbors:
+                self._adsb(nb, self.t_s)
+            if self.truth is not None:
+                self.truth.write(self)
+        for msg_id, rate in self.rates_hz.items():
+            if self.t_s + 1e-9 >= self._next_due.get(msg_id, 0.0):
+                self._send(self._encode(msg_id))
+                self._next_due[msg_id] = max(self._next_due.get(msg_id, 0.0) + 1.0 / rate, self.t_s)
+        out, self._pending = self._pending, []
+        return out
+
+    def close(self) -> None:
+        if self.truth is not None:
+            self.truth.close()
+
+
+_HANDLERS: dict[str, Callable[[SimBridge, MavMessage], None]] = {
+    "COMMAND_LONG": SimBridge._on_command,
+    "COMMAND_INT": SimBridge._on_command,
+    "SET_POSITION_TARGET_LOCAL_NED": SimBridge._on_setpoint,
+}

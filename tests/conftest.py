@@ -1,0 +1,66 @@
+"""Shared fixtures: free loopback ports and simulator processes."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "configs" / "scenarios"
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class SimProcess:
+    """A `sim-bridge` OS process on loopback ports."""
+
+    def __init__(self, scenario: Path, tmp: Path, extra: list[str] | None = None) -> None:
+        self.vehicle_port = free_udp_port()
+        self.client_port = free_udp_port()
+        self.truth = tmp / "truth.csv"
+        self.log = tmp / "sim.log"
+        cmd = [
+            sys.executable,
+            "-m",
+            "sim_bridge",
+            "--scenario",
+            str(scenario),
+            "--bind",
+            f"127.0.0.1:{self.vehicle_port}",
+            "--target",
+            f"127.0.0.1:{self.client_port}",
+            "--truth",
+            str(self.truth),
+            *(extra or []),
+        ]
+        self._log_fh = self.log.open("w")
+        self.proc = subprocess.Popen(cmd, stdout=self._log_fh, stderr=subprocess.STDOUT)
+        time.sleep(0.3)
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self._log_fh.close()
+        return int(self.proc.returncode)
+
+
+@pytest.fixture
+def sim_process(tmp_path: Path) -> Iterator[SimProcess]:
+    sim = SimProcess(SCENARIOS / "head_on.toml", tmp_path)
+    yield sim
+    sim.stop()
