@@ -81,6 +81,45 @@ def _cmd_bench_estimation(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from companion.config import load_config
+    from companion.daemon import run_daemon
+
+    cfg = load_config(Path(args.config))
+    daemon = asyncio.run(run_daemon(cfg, Path(args.out) if args.out else None, args.duration))
+    print(
+        f"companion: {daemon.core.ticks} ticks, {daemon.overruns} overruns, "
+        f"log {daemon.log.mcap_path if daemon.log else '-'}"
+    )
+    return 0
+
+
+def _cmd_sitl(args: argparse.Namespace) -> int:
+    from companion.config import CompanionConfig, load_config
+    from companion.scenario import load_scenario
+    from companion.sitl import run_lockstep, run_realtime
+
+    scenario_path = Path(args.scenario)
+    scenario = load_scenario(scenario_path)
+    cfg = load_config(Path(args.config)) if args.config else CompanionConfig()
+    out = Path(args.out)
+    if args.lockstep:
+        summary = run_lockstep(scenario, cfg, out)
+    else:
+        summary = run_realtime(scenario, scenario_path, cfg, out)
+    print(
+        f"scenario {summary['scenario']}: "
+        f"min true separation {summary['min_true_separation_m']:.2f} m "
+        f"(r_min {summary['r_min_m']} m), violations {summary['violations']}, "
+        f"reached goal {summary['reached_goal']}, ticks {summary['ticks']}, "
+        f"overruns {summary['tick_overruns']}"
+    )
+    print(f"summary: {(out / 'summary.json').resolve()}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="companion", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -91,6 +130,19 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--config", help="companion TOML (default configs/paper.toml)")
     demo.add_argument("--scenario", help="scenario TOML (default configs/scenarios/paper.toml)")
     demo.set_defaults(func=_cmd_demo)
+
+    run = sub.add_parser("run", help="the daemon: MAVLink in, AI-CBF, velocity setpoints out")
+    run.add_argument("--config", required=True, help="companion TOML (configs/companion.toml)")
+    run.add_argument("--out", help="log folder (default: daemon.log_dir)")
+    run.add_argument("--duration", type=float, help="stop after this many seconds")
+    run.set_defaults(func=_cmd_run)
+
+    sitl = sub.add_parser("sitl", help="fly a scenario against sim_bridge and summarise it")
+    sitl.add_argument("--scenario", required=True)
+    sitl.add_argument("--config", help="companion TOML (default: built-in defaults)")
+    sitl.add_argument("--out", required=True)
+    sitl.add_argument("--lockstep", action="store_true", help="faster than real time, one process")
+    sitl.set_defaults(func=_cmd_sitl)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
     bench_sub = bench.add_subparsers(dest="bench", required=True)

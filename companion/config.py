@@ -237,6 +237,57 @@ class EstimatorConfig:
 
 
 @dataclass(frozen=True)
+class LinkConfig:
+    """MAVLink endpoints, in pymavlink's connection-string style.
+
+    `vehicle`: the autopilot (PX4 SITL default: listen on 14540, where PX4 sends).
+    `upstream`: in filter mode, where an offboard program sends its setpoints ("" = none).
+    """
+
+    vehicle: str = "udpin:127.0.0.1:14540"
+    upstream: str = ""
+    upstream_sysid: int = field(default=2, metadata=rng(1, 255))
+    vehicle_sysid: int = field(default=1, metadata=rng(1, 255))
+    vehicle_compid: int = field(default=1, metadata=rng(0, 255))
+    own_compid: int = field(default=191, metadata=rng(1, 255))
+
+
+@dataclass(frozen=True)
+class TrafficConfig:
+    """Which neighbor reports are used (ADS-B and cooperative GLOBAL_POSITION_INT)."""
+
+    own_icao: int = field(default=0, metadata=rng(0, 0xFFFFFF))
+    max_range_m: float = field(default=10_000.0, metadata=rng(0.0, 1e6, open_lo=True))
+    max_alt_diff_m: float = field(default=1_000.0, metadata=rng(0.0, 1e5, open_lo=True))
+    adsb_accuracy_m: float = field(default=15.0, metadata=rng(0.0, 1e4, open_lo=True))
+    pressure_altitude_extra_m: float = field(default=30.0, metadata=rng(0.0, 1e4))
+    cooperative_accuracy_m: float = field(default=5.0, metadata=rng(0.0, 1e4, open_lo=True))
+    adsb: bool = True
+    cooperative: bool = True
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """Control loop, nominal command and offboard discipline of `companion run`.
+
+    mode "goal": fly to `destination_ned_m` at goal.cruise_mps; mode "filter": pass on the
+    upstream program's velocity setpoints, filtered.
+    """
+
+    tick_hz: float = field(default=50.0, metadata=rng(10.0, 200.0))
+    mode: Literal["goal", "filter"] = "goal"
+    destination_ned_m: tuple[float, float, float] = (0.0, 0.0, -10.0)
+    own_state_timeout_s: float = field(default=0.5, metadata=rng(0.0, 10.0, open_lo=True))
+    upstream_timeout_s: float = field(default=0.5, metadata=rng(0.0, 10.0, open_lo=True))
+    request_offboard: bool = False
+    hold_on_exit: bool = True
+    statustext_interval_s: float = field(default=2.0, metadata=rng(0.0, 600.0))
+    heartbeat_hz: float = field(default=1.0, metadata=rng(0.1, 10.0))
+    status_hz: float = field(default=1.0, metadata=rng(0.1, 50.0))
+    log_dir: str = "logs"
+
+
+@dataclass(frozen=True)
 class CompanionConfig:
     """The whole companion configuration file (one TOML, every section optional)."""
 
@@ -245,13 +296,16 @@ class CompanionConfig:
     qp: QpConfig = field(default_factory=QpConfig)
     goal: GoalConfig = field(default_factory=GoalConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    link: LinkConfig = field(default_factory=LinkConfig)
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
 
     @property
     def filter(self) -> FilterConfig:
         return FilterConfig(self.vehicle, self.barrier, self.qp, self.goal)
 
     def __post_init__(self) -> None:
-        _ = self.filter  # cross-section checks
+        _ = self.filter
 
 
 def load_config(path: Path) -> CompanionConfig:

@@ -65,15 +65,32 @@ def run_demo(
     scenario_path: Path = DEFAULT_SCENARIO,
     logger: logging.Logger | None = None,
 ) -> dict[str, Any]:
+    """The paper scenario through the real daemon code path: `sim_bridge` and the companion
+    exchanging MAVLink in lockstep; figures from the simulator's truth and the flight log."""
+    from companion.sitl import Lockstep, run_record
+
     cfg = load_config(config_path)
     scenario = load_scenario(scenario_path)
-    rec, bank = run_observed(scenario, cfg, logger)
+    run = Lockstep(scenario, cfg, out)
+    sitl = run.run()
+    rec = run_record(scenario, run.cfg, out, out / "companion.mcap")
     extra = {
         "config": str(config_path),
+        "path": "sitl-lockstep",
         "estimator": cfg.estimator.kind,
         "bound_model": cfg.estimator.bound,
-        "reports_accepted": bank.accepted,
-        "reports_rejected": dict(bank.rejected),
-        "weight_norms": bank.weight_norms(),
+        "sitl": {
+            k: sitl[k]
+            for k in (
+                "ticks",
+                "ticks_commanding",
+                "tick_compute_p50_us",
+                "tick_compute_p99_us",
+                "qp_status_counts",
+                "counters",
+                "logs",
+            )
+        },
+        "weight_norms": run.core.bank.weight_norms(),
     }
     return write_report(rec, out, extra)

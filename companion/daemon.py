@@ -1,0 +1,227 @@
+"""`companion run`: the asyncio daemon around `CompanionCore` (DESIGN 2).
+
+`Daemon` is an async context manager owning a TaskGroup of named loops: `receive-vehicle`,
+`receive-upstream` (filter mode), `heartbeat`, `control-tick`, `log-writer`, `status`. The
+tick runs on the loop's monotonic clock at `daemon.tick_hz`; a late tick skips the slots it
+missed (counted as overruns, never run in a burst). The tick never waits on I/O: sends are
+non-blocking datagram writes and log records go to a queue the `log-writer` task drains.
+On exit (or SIGINT/SIGTERM) the last tick finishes, a zero-velocity setpoint is sent if the
+companion was commanding (and HOLD requested if it had asked for offboard), logs close.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import time
+from collections import deque
+from dataclasses import asdict
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from companion.config import CompanionConfig
+from companion.flightlog import FlightLog
+from companion.runtime import CompanionCore
+from companion.transport import Transport, open_transport
+
+
+class Daemon:
+    def __init__(
+        self,
+        cfg: CompanionConfig,
+        out_dir: Path | None = None,
+        vehicle: Transport | None = None,
+        upstream: Transport | None = None,
+        logger: logging.Logger | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.out_dir = out_dir or Path(cfg.daemon.log_dir)
+        self._log = logger or logging.getLogger(__name__)
+        self.core = CompanionCore(cfg, self._log)
+        self._vehicle = vehicle
+        self._upstream = upstream
+        self._stack = contextlib.AsyncExitStack()
+        self._stop = asyncio.Event()
+        self._tasks: list[asyncio.Task[None]] = []
+        self._records: deque[tuple[int, dict[str, Any]]] = deque()
+        self._raw: deque[tuple[int, bytes]] = deque()
+        self.log: FlightLog | None = None
+        self.overruns = 0
+        self._t0 = 0.0
+
+    # -- lifecycle --------------------------------------------------------------------------
+    async def __aenter__(self) -> Daemon:
+        loop = asyncio.get_running_loop()
+        self._t0 = loop.time()
+        try:
+            if self._vehicle is None:
+                self._vehicle = await self._stack.enter_async_context(
+                    open_transport(self.cfg.link.vehicle)
+                )
+            if (
+                self._upstream is None
+                and self.cfg.daemon.mode == "filter"
+                and self.cfg.link.upstream
+            ):
+                self._upstream = await self._stack.enter_async_context(
+                    open_transport(self.cfg.link.upstream)
+                )
+            self.core.decoder.stream = self._vehicle.stream
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            self.log = FlightLog(
+                self.out_dir / f"companion-{stamp}.mcap", self.out_dir / f"companion-{stamp}.tlog"
+            )
+            self.log.meta(
+                time.time_ns(), {"config": asdict(self.cfg), "started_unix_s": time.time()}
+            )
+            tg = await self._stack.enter_async_context(asyncio.TaskGroup())
+        except BaseException:
+            await self._stack.aclose()
+            raise
+        self._tasks = [
+            tg.create_task(
+                self._receive(self._vehicle, self.core.handle_vehicle), name="receive-vehicle"
+            ),
+            tg.create_task(self._heartbeat(), name="heartbeat"),
+            tg.create_task(self._control(), name="control-tick"),
+            tg.create_task(self._log_writer(), name="log-writer"),
+            tg.create_task(self._status(), name="status"),
+        ]
+        if self._upstream is not None:
+            self.core.upstream_decoder.stream = self._upstream.stream
+            self._tasks.append(
+                tg.create_task(
+                    self._receive(self._upstream, self.core.handle_upstream),
+                    name="receive-upstream",
+                )
+            )
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, self._stop.set)
+        self._log.info(
+            "companion running: vehicle %s, mode %s, %.0f Hz",
+            self.cfg.link.vehicle,
+            self.cfg.daemon.mode,
+            self.cfg.daemon.tick_hz,
+        )
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    async def wait(self) -> None:
+        await self._stop.wait()
+
+    async def __aexit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self._stop.set()
+        control = next((t for t in self._tasks if t.get_name() == "control-tick"), None)
+        if control is not None:
+            with contextlib.suppress(asyncio.CancelledError):
+                await asyncio.wait_for(asyncio.shield(control), 1.0)
+        for task in self._tasks:
+            if task.get_name() != "log-writer":
+                task.cancel()
+        t = self._now()
+        for pkt in self.core.shutdown(t):
+            self._send(pkt)
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.remove_signal_handler(sig)
+        await self._stack.aclose()  # waits for tasks (log-writer drains and exits), closes links
+        self._drain()
+        if self.log is not None:
+            self.log.meta(time.time_ns(), self.core.counters() | {"tick_overruns": self.overruns})
+            self.log.close()
+        self._log.info(
+            "companion stopped after %d ticks (%d overruns)", self.core.ticks, self.overruns
+        )
+
+    # -- loops ------------------------------------------------------------------------------
+    def _now(self) -> float:
+        return asyncio.get_running_loop().time() - self._t0
+
+    def _send(self, pkt: bytes) -> None:
+        assert self._vehicle is not None
+        self._vehicle.send(pkt)
+        self._raw.append((time.time_ns() // 1000, pkt))
+
+    async def _receive(self, tr: Transport, handler: Any) -> None:
+        while True:
+            data = await tr.recv()
+            handler(data, self._now())
+            self._raw.append((time.time_ns() // 1000, data))
+
+    async def _heartbeat(self) -> None:
+        period = 1.0 / self.cfg.daemon.heartbeat_hz
+        while not self._stop.is_set():
+            self._send(self.core.heartbeat())
+            await asyncio.sleep(period)
+
+    async def _control(self) -> None:
+        loop = asyncio.get_running_loop()
+        period = 1.0 / self.cfg.daemon.tick_hz
+        start = loop.time()
+        k = 0
+        while not self._stop.is_set():
+            k += 1
+            deadline = start + k * period
+            delay = deadline - loop.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            late = loop.time() - deadline
+            if late >= period:
+                missed = int(late // period)
+                self.overruns += missed
+                k += missed
+            out = self.core.tick(self._now())
+            out.record["jitter_ms"] = late * 1e3
+            for pkt in out.packets:
+                self._send(pkt)
+            self._records.append((time.time_ns(), out.record))
+
+    def _drain(self) -> None:
+        if self.log is None:
+            return
+        while self._records:
+            self.log.tick(*self._records.popleft())
+        while self._raw:
+            self.log.raw(*self._raw.popleft())
+        self.log.flush()
+
+    async def _log_writer(self) -> None:
+        while not self._stop.is_set():
+            await asyncio.sleep(0.25)
+            self._drain()
+
+    async def _status(self) -> None:
+        period = 1.0 / self.cfg.daemon.status_hz
+        while not self._stop.is_set():
+            await asyncio.sleep(period)
+            c = self.core
+            self._log.info(
+                "ticks %d, commanding %s%s, tracks %d, overruns %d",
+                c.ticks,
+                c.commanding,
+                f" ({c.not_ready_reason})" if c.not_ready_reason else "",
+                c.bank.n_tracks(),
+                self.overruns,
+            )
+
+
+async def run_daemon(
+    cfg: CompanionConfig, out_dir: Path | None = None, duration_s: float | None = None
+) -> Daemon:
+    """Run until SIGINT/SIGTERM (or `duration_s`); returns the stopped daemon for its counters."""
+    async with Daemon(cfg, out_dir) as daemon:
+        if duration_s is None:
+            await daemon.wait()
+        else:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(daemon.wait(), duration_s)
+    return daemon

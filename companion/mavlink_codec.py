@@ -1,0 +1,349 @@
+"""MAVLink ⇄ domain events for the companion (DESIGN 4). pymavlink lives here and only here.
+
+Decoding turns datagrams into typed events with every refusal counted by reason: own state
+(LOCAL_POSITION_NED), the NED origin (GPS_GLOBAL_ORIGIN, else HOME_POSITION), vehicle
+status (HEARTBEAT, EXTENDED_SYS_STATE), neighbor reports (ADSB_VEHICLE; GLOBAL_POSITION_INT
+of other systems) and upstream velocity setpoints. Encoding builds what the companion sends.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pymap3d
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as M
+
+from companion.config import LinkConfig, TrafficConfig
+from companion.core.observer import NeighborReport
+
+Arr = NDArray[np.float64]
+MavMessage = Any  # pymavlink messages are untyped
+
+VELOCITY_ONLY_MASK = 0b0000_1101_1100_0111  # ignore position, acceleration, yaw, yaw rate
+_IGNORE_VEL = 0b111000
+PX4_MAIN_OFFBOARD = 6
+PX4_MAIN_AUTO = 4
+PX4_SUB_LOITER = 3
+
+
+@dataclass(frozen=True)
+class OwnState:
+    t_s: float  # receive time, companion clock
+    p_ned_m: Arr
+    v_ned_mps: Arr
+
+
+@dataclass(frozen=True)
+class Origin:
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    source: str
+
+
+@dataclass(frozen=True)
+class VehicleStatus:
+    t_s: float
+    armed: bool
+    custom_mode: int
+
+    @property
+    def offboard(self) -> bool:
+        return (self.custom_mode >> 16) & 0xFF == PX4_MAIN_OFFBOARD
+
+
+@dataclass(frozen=True)
+class LandedState:
+    t_s: float
+    landed: bool
+
+
+@dataclass(frozen=True)
+class UpstreamSetpoint:
+    t_s: float
+    v_ned_mps: Arr
+
+
+@dataclass(frozen=True)
+class CommandAck:
+    command: int
+    result: int
+
+
+Event = (
+    OwnState | Origin | VehicleStatus | LandedState | NeighborReport | UpstreamSetpoint | CommandAck
+)
+
+
+class LocalFrame:
+    """Geodetic ⇄ the autopilot's local NED frame about its origin (pymap3d, WGS-84)."""
+
+    def __init__(self, origin: Origin) -> None:
+        self.origin = origin
+
+    def to_ned(self, lat_deg: float, lon_deg: float, alt_m: float) -> Arr:
+        n, e, d = pymap3d.geodetic2ned(
+            lat_deg, lon_deg, alt_m, self.origin.lat_deg, self.origin.lon_deg, self.origin.alt_m
+        )
+        return np.array([float(n), float(e), float(d)])
+
+
+class Decoder:
+    """Parses datagrams from one link; `counters` holds accepted kinds and refusals."""
+
+    def __init__(
+        self, link: LinkConfig, traffic: TrafficConfig, upstream: bool = False, stream: bool = False
+    ) -> None:
+        self.link = link
+        self.stream = stream  # byte stream (TCP, serial): keep partial frames between reads
+        self.traffic = traffic
+        self.upstream = upstream
+        self.mav = M.MAVLink(None)
+        self.mav.robust_parsing = True
+        self.rejected: Counter[str] = Counter()
+        self.received: Counter[str] = Counter()
+        self.frame: LocalFrame | None = None
+        self.own_p_ned_m: Arr | None = None
+
+    def _reject(self, reason: str) -> None:
+        self.rejected[reason] += 1
+
+    def decode(self, data: bytes, t_rx_s: float) -> list[Event]:
+        """Events in received bytes. A datagram holds whole frames: a truncated tail is
+        counted and dropped so one bad datagram cannot corrupt the next."""
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except M.MAVError:
+            self._reject("parse error")
+            msgs = []
+        if not self.stream:
+            if self.mav.buf_len() > 0:
+                self._reject("truncated frame")
+            self.mav.buf = bytearray()
+            self.mav.buf_index = 0
+            self.mav.expected_length = M.HEADER_LEN_V1 + 2
+        events: list[Event] = []
+        for msg in msgs:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self._reject("malformed frame")
+                continue
+            self.received[kind] += 1
+            try:
+                ev = self._event(kind, msg, t_rx_s)
+            except (ValueError, TypeError, OverflowError):
+                self._reject(f"invalid {kind} fields")
+                continue
+            if ev is not None:
+                events.append(ev)
+        return events
+
+    def _event(self, kind: str, msg: MavMessage, t: float) -> Event | None:
+        if self.upstream:
+            return self._upstream(kind, msg, t)
+        src = msg.get_srcSystem()
+        from_vehicle = (
+            src == self.link.vehicle_sysid and msg.get_srcComponent() == self.link.vehicle_compid
+        )
+        if kind == "ADSB_VEHICLE":
+            return self._adsb(msg, t) if self.traffic.adsb else None
+        if kind == "GLOBAL_POSITION_INT" and src != self.link.vehicle_sysid:
+            return self._cooperative(msg, t) if self.traffic.cooperative else None
+        if not from_vehicle:
+            return None
+        if kind == "LOCAL_POSITION_NED":
+            p = np.array([msg.x, msg.y, msg.z], dtype=float)
+            v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+            if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+                self._reject("non-finite own state")
+                return None
+            self.own_p_ned_m = p
+            return OwnState(t, p, v)
+        if kind in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION"):
+            lat, lon = msg.latitude * 1e-7, msg.longitude * 1e-7
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+                self._reject("origin out of range")
+                return None
+            origin = Origin(lat, lon, msg.altitude * 1e-3, kind)
+            if (
+                self.frame is None
+                or kind == "GPS_GLOBAL_ORIGIN"
+                or self.frame.origin.source != "GPS_GLOBAL_ORIGIN"
+            ):
+                self.frame = LocalFrame(origin)
+            return origin
+        if kind == "HEARTBEAT":
+            if msg.autopilot == M.MAV_AUTOPILOT_INVALID:
+                return None
+            return VehicleStatus(
+                t, bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED), int(msg.custom_mode)
+            )
+        if kind == "EXTENDED_SYS_STATE":
+            return LandedState(
+                t, msg.landed_state in (M.MAV_LANDED_STATE_ON_GROUND, M.MAV_LANDED_STATE_UNDEFINED)
+            )
+        if kind == "COMMAND_ACK":
+            return CommandAck(int(msg.command), int(msg.result))
+        return None
+
+    def _gate(self, p: Arr) -> bool:
+        if self.own_p_ned_m is None:
+            return True
+        d = p - self.own_p_ned_m
+        if float(np.hypot(d[0], d[1])) > self.traffic.max_range_m:
+            self._reject("out of range")
+            return False
+        if abs(float(d[2])) > self.traffic.max_alt_diff_m:
+            self._reject("out of altitude band")
+            return False
+        return True
+
+    def _adsb(self, msg: MavMessage, t: float) -> NeighborReport | None:
+        icao = int(msg.ICAO_address)
+        if icao == 0 or icao > 0xFFFFFF:
+            self._reject("invalid ICAO address")
+            return None
+        if icao == self.traffic.own_icao:
+            self._reject("own ICAO address")
+            return None
+        need = M.ADSB_FLAGS_VALID_COORDS | M.ADSB_FLAGS_VALID_ALTITUDE
+        if msg.flags & need != need:
+            self._reject("coordinates or altitude not valid")
+            return None
+        if self.frame is None:
+            self._reject("no NED origin yet")
+            return None
+        lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            self._reject("lat/lon out of range")
+            return None
+        p = self.frame.to_ned(lat, lon, msg.altitude * 1e-3)
+        if not self._gate(p):
+            return None
+        v = None
+        if msg.flags & M.ADSB_FLAGS_VALID_VELOCITY and msg.flags & M.ADSB_FLAGS_VALID_HEADING:
+            hdg = math.radians(msg.heading / 100.0)
+            hor = msg.hor_velocity / 100.0
+            vd = (
+                -msg.ver_velocity / 100.0
+                if msg.flags & M.ADSB_FLAGS_VERTICAL_VELOCITY_VALID
+                else 0.0
+            )
+            v = np.array([hor * math.cos(hdg), hor * math.sin(hdg), vd])
+        accuracy = self.traffic.adsb_accuracy_m
+        if msg.altitude_type == M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH:
+            accuracy += self.traffic.pressure_altitude_extra_m
+        return NeighborReport(f"icao:{icao:06X}", t - float(msg.tslc), p, v, accuracy, "adsb")
+
+    def _cooperative(self, msg: MavMessage, t: float) -> NeighborReport | None:
+        if self.frame is None:
+            self._reject("no NED origin yet")
+            return None
+        lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            self._reject("lat/lon out of range")
+            return None
+        p = self.frame.to_ned(lat, lon, msg.alt * 1e-3)
+        if not self._gate(p):
+            return None
+        v = np.array([msg.vx, msg.vy, msg.vz], dtype=float) / 100.0
+        return NeighborReport(
+            f"sys:{msg.get_srcSystem()}", t, p, v, self.traffic.cooperative_accuracy_m, "mavlink"
+        )
+
+    def _upstream(self, kind: str, msg: MavMessage, t: float) -> Event | None:
+        if kind != "SET_POSITION_TARGET_LOCAL_NED":
+            return None
+        if msg.get_srcSystem() != self.link.upstream_sysid:
+            self._reject("upstream setpoint from unexpected system")
+            return None
+        if msg.coordinate_frame != M.MAV_FRAME_LOCAL_NED or msg.type_mask & _IGNORE_VEL:
+            self._reject("upstream setpoint is not a LOCAL_NED velocity")
+            return None
+        v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+        if not np.all(np.isfinite(v)):
+            self._reject("non-finite upstream setpoint")
+            return None
+        return UpstreamSetpoint(t, v)
+
+
+class Encoder:
+    """Messages the companion sends, as the onboard computer of the vehicle's system."""
+
+    def __init__(self, link: LinkConfig) -> None:
+        self.link = link
+        self.mav = M.MAVLink(None, srcSystem=link.vehicle_sysid, srcComponent=link.own_compid)
+
+    def heartbeat(self) -> bytes:
+        return bytes(
+            self.mav.heartbeat_encode(
+                M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE
+            ).pack(self.mav)
+        )
+
+    def velocity_setpoint(self, t_s: float, v_ned_mps: Arr) -> bytes:
+        msg = self.mav.set_position_target_local_ned_encode(
+            int(t_s * 1000) & 0xFFFFFFFF,
+            self.link.vehicle_sysid,
+            self.link.vehicle_compid,
+            M.MAV_FRAME_LOCAL_NED,
+            VELOCITY_ONLY_MASK,
+            0.0,
+            0.0,
+            0.0,
+            float(v_ned_mps[0]),
+            float(v_ned_mps[1]),
+            float(v_ned_mps[2]),
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        )
+        return bytes(msg.pack(self.mav))
+
+    def statustext(self, severity: int, text: str) -> bytes:
+        return bytes(self.mav.statustext_encode(severity, text.encode()[:50]).pack(self.mav))
+
+    def set_mode(self, main: int, sub: int) -> bytes:
+        msg = self.mav.command_long_encode(
+            self.link.vehicle_sysid,
+            self.link.vehicle_compid,
+            M.MAV_CMD_DO_SET_MODE,
+            0,
+            M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            main,
+            sub,
+            0,
+            0,
+            0,
+            0,
+        )
+        return bytes(msg.pack(self.mav))
+
+    def collision(
+        self, icao: int, threat_level: int, t_cpa_s: float, d_hor_m: float, d_alt_m: float
+    ) -> bytes:
+        msg = self.mav.collision_encode(
+            M.MAV_COLLISION_SRC_ADSB,
+            icao,
+            M.MAV_COLLISION_ACTION_MOVE_HORIZONTALLY,
+            threat_level,
+            float(t_cpa_s),
+            float(d_alt_m),
+            float(d_hor_m),
+        )
+        return bytes(msg.pack(self.mav))
+
+
+SEVERITY_INFO = M.MAV_SEVERITY_INFO
+SEVERITY_WARNING = M.MAV_SEVERITY_WARNING
+SEVERITY_CRITICAL = M.MAV_SEVERITY_CRITICAL
+THREAT_NONE = M.MAV_COLLISION_THREAT_LEVEL_NONE
+THREAT_LOW = M.MAV_COLLISION_THREAT_LEVEL_LOW
+THREAT_HIGH = M.MAV_COLLISION_THREAT_LEVEL_HIGH

@@ -1,0 +1,360 @@
+"""The companion's control logic, synchronous and deterministic (DESIGN 2, 4).
+
+`CompanionCore` takes received bytes (`handle_vehicle`, `handle_upstream`) and is ticked
+at a fixed rate (`tick`); it returns the bytes to send and the tick's flight record. The
+asyncio daemon drives it from sockets and a monotonic clock; the lockstep harness drives it
+from `sim_bridge` on a simulated clock. No I/O happens here.
+
+Offboard discipline: a setpoint is produced only by a tick whose inputs are fresh (own state
+younger than `own_state_timeout_s`, NED origin known, vehicle armed and not landed, and in
+filter mode an upstream setpoint younger than `upstream_timeout_s`). Otherwise the tick
+sends nothing, so PX4's offboard-loss failsafe fires; nothing re-sends old setpoints.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.config import CompanionConfig
+from companion.core.filter import Action, FilterResult, SafetyFilter
+from companion.core.nominal import goal_velocity
+from companion.core.observer import EstimatorBank, NeighborReport
+from companion.mavlink_codec import (
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    PX4_SUB_LOITER,
+    SEVERITY_CRITICAL,
+    SEVERITY_INFO,
+    SEVERITY_WARNING,
+    THREAT_HIGH,
+    THREAT_LOW,
+    THREAT_NONE,
+    CommandAck,
+    Decoder,
+    Encoder,
+    LandedState,
+    Origin,
+    OwnState,
+    UpstreamSetpoint,
+    VehicleStatus,
+)
+
+Arr = NDArray[np.float64]
+
+_STREAM_BEFORE_OFFBOARD_S = 1.0
+_OFFBOARD_RETRY_S = 2.0
+_COLLISION_PERIOD_S = 1.0
+_THREAT_HORIZON_S = 30.0
+
+
+@dataclass
+class TickOutput:
+    packets: list[bytes]
+    record: dict[str, Any]
+
+
+@dataclass
+class Threat:
+    id: str
+    level: int
+    h: float
+    t_cpa_s: float
+    d_cpa_hor_m: float
+    d_cpa_alt_m: float
+
+
+@dataclass
+class _Notices:
+    """Rate-limited STATUSTEXT: at most one per interval; the newest pending text wins."""
+
+    interval_s: float
+    last_t_s: float = -math.inf
+    pending: list[tuple[int, str]] = field(default_factory=list)
+
+    def push(self, severity: int, text: str) -> None:
+        self.pending = [p for p in self.pending if p[1] != text] + [(severity, text)]
+
+    def due(self, t_s: float) -> tuple[int, str] | None:
+        if not self.pending or t_s - self.last_t_s < self.interval_s:
+            return None
+        self.last_t_s = t_s
+        crit = [p for p in self.pending if p[0] <= SEVERITY_CRITICAL]
+        item = crit[0] if crit else self.pending[-1]
+        self.pending.remove(item)
+        return item
+
+
+class CompanionCore:
+    """State and decisions of one companion; see the module docstring for the contract."""
+
+    def __init__(self, cfg: CompanionConfig, logger: logging.Logger | None = None) -> None:
+        self.cfg = cfg
+        self._log = logger or logging.getLogger(__name__)
+        self.decoder = Decoder(cfg.link, cfg.traffic)
+        self.upstream_decoder = Decoder(cfg.link, cfg.traffic, upstream=True)
+        self.encoder = Encoder(cfg.link)
+        self.bank = EstimatorBank(
+            cfg.estimator, cfg.barrier.velocity_error_mps, cfg.barrier.neighbor_accel_max_mps2
+        )
+        self.filter = SafetyFilter(cfg.filter, logger=self._log)
+        self.own: OwnState | None = None
+        self.status: VehicleStatus | None = None
+        self.landed: bool | None = None
+        self.origin: Origin | None = None
+        self.upstream: UpstreamSetpoint | None = None
+        self.commanding = False
+        self.stream_since_s: float | None = None
+        self.offboard_requested_s = -math.inf
+        self.we_requested_offboard = False
+        self.intervening = False
+        self.not_ready_reason = "starting"
+        self.notices = _Notices(cfg.daemon.statustext_interval_s)
+        self.last_collision_s = -math.inf
+        self.last_threat: Threat | None = None
+        self.ticks = 0
+        self.setpoints_sent = 0
+        self.reports_used = 0
+        self.last_result: FilterResult | None = None
+        self.last_u_ned_mps: Arr | None = None
+
+    # -- input ------------------------------------------------------------------------------
+    def handle_vehicle(self, data: bytes, t_rx_s: float) -> None:
+        for ev in self.decoder.decode(data, t_rx_s):
+            if isinstance(ev, OwnState):
+                self.own = ev
+            elif isinstance(ev, NeighborReport):
+                if self.bank.ingest(ev, t_rx_s).accepted:
+                    self.reports_used += 1
+            elif isinstance(ev, VehicleStatus):
+                self.status = ev
+            elif isinstance(ev, LandedState):
+                self.landed = ev.landed
+            elif isinstance(ev, Origin):
+                self.origin = ev
+            elif isinstance(ev, CommandAck) and ev.result != 0:
+                self._log.warning("vehicle refused command %d (result %d)", ev.command, ev.result)
+
+    def handle_upstream(self, data: bytes, t_rx_s: float) -> None:
+        for ev in self.upstream_decoder.decode(data, t_rx_s):
+            if isinstance(ev, UpstreamSetpoint):
+                self.upstream = ev
+
+    def heartbeat(self) -> bytes:
+        return self.encoder.heartbeat()
+
+    def counters(self) -> dict[str, Any]:
+        """What was received, used and refused, by reason (for logs and status)."""
+        return {
+            "ticks": self.ticks,
+            "setpoints_sent": self.setpoints_sent,
+            "reports_used": self.reports_used,
+            "rejected_mavlink": dict(self.decoder.rejected),
+            "rejected_upstream": dict(self.upstream_decoder.rejected),
+            "rejected_reports": dict(self.bank.rejected),
+            "received": dict(self.decoder.received),
+        }
+
+    # -- decisions --------------------------------------------------------------------------
+    def _readiness(self, t_s: float) -> str:
+        d = self.cfg.daemon
+        if self.own is None:
+            return "no own state"
+        if t_s - self.own.t_s > d.own_state_timeout_s:
+            return "own state lost"
+        if self.decoder.frame is None:
+            return "no NED origin"
+        if self.status is None or not self.status.armed:
+            return "disarmed"
+        if self.landed:
+            return "landed"
+        if d.mode == "filter":
+            if self.upstream is None:
+                return "no upstream setpoints"
+            if t_s - self.upstream.t_s > d.upstream_timeout_s:
+                return "upstream setpoints stale"
+        return ""
+
+    def _threats(
+        self, ids: list[str], res: FilterResult, p: Arr, v: Arr, est_p: Arr, est_v: Arr
+    ) -> Threat | None:
+        if not ids:
+            return None
+        r = self.cfg.barrier.r_h_m
+        best: Threat | None = None
+        for i, ident in enumerate(ids):
+            if not res.valid[i]:
+                continue
+            d = est_p[i] - p
+            w = est_v[i] - v
+            ww = float(w @ w)
+            t_cpa = max(0.0, -float(d @ w) / ww) if ww > 1e-9 else 0.0
+            cpa = d + w * t_cpa
+            d_hor, d_alt = float(np.hypot(cpa[0], cpa[1])), abs(float(cpa[2]))
+            h = float(res.h[i])
+            if h <= 0.0 or res.active[i]:
+                level = THREAT_HIGH
+            elif t_cpa < _THREAT_HORIZON_S and d_hor < 2 * r and d_alt < 2 * self.cfg.barrier.r_v_m:
+                level = THREAT_LOW
+            else:
+                level = THREAT_NONE
+            cand = Threat(ident, level, h, t_cpa, d_hor, d_alt)
+            if best is None or (cand.level, -cand.h) > (best.level, -best.h):
+                best = cand
+        return best
+
+    def tick(self, t_s: float) -> TickOutput:
+        """One control step at time t_s: estimates → barrier rows → QP → setpoint."""
+        t0 = time.perf_counter()
+        self.ticks += 1
+        packets: list[bytes] = []
+        ids, est = self.bank.step(t_s)
+        reason = self._readiness(t_s)
+        res: FilterResult | None = None
+        u_nom: Arr | None = None
+        threat: Threat | None = None
+        if reason:
+            if self.commanding:
+                self.notices.push(SEVERITY_WARNING, f"Companion stops commanding: {reason}")
+            self.commanding = False
+            self.stream_since_s = None
+        else:
+            assert self.own is not None
+            p, v = self.own.p_ned_m, self.own.v_ned_mps
+            goal = None
+            if self.cfg.daemon.mode == "goal":
+                goal = np.asarray(self.cfg.daemon.destination_ned_m, dtype=float)
+                u_nom = goal_velocity(p, goal, self.cfg.goal)
+            else:
+                assert self.upstream is not None
+                u_nom = self.upstream.v_ned_mps
+            res = self.filter.step(p, v, u_nom, est, goal)
+            self.last_result = res
+            packets.append(self.encoder.velocity_setpoint(t_s, res.u_ned_mps))
+            self.setpoints_sent += 1
+            self.last_u_ned_mps = res.u_ned_mps
+            if not self.commanding:
+                self.notices.push(SEVERITY_INFO, "Companion commanding velocity")
+                self.stream_since_s = t_s
+            self.commanding = True
+            packets += self._offboard(t_s)
+            if res.intervened != self.intervening:
+                n_act = int(res.active.sum())
+                self.notices.push(
+                    SEVERITY_WARNING if res.intervened else SEVERITY_INFO,
+                    f"Avoidance active: {n_act} threat(s)" if res.intervened else "Avoidance clear",
+                )
+                self.intervening = res.intervened
+            if res.action is Action.BRAKE:
+                self.notices.push(SEVERITY_CRITICAL, f"Avoidance braking: {res.reason}"[:50])
+            threat = self._threats(ids, res, p, v, est.p_ned_m, est.v_ned_mps)
+            packets += self._collision(t_s, threat)
+        self.not_ready_reason = reason
+        note = self.notices.due(t_s)
+        if note is not None:
+            packets.append(self.encoder.statustext(*note))
+        compute_us = (time.perf_counter() - t0) * 1e6
+        return TickOutput(
+            packets, self._record(t_s, ids, est, res, u_nom, threat, reason, compute_us)
+        )
+
+    def _offboard(self, t_s: float) -> list[bytes]:
+        d = self.cfg.daemon
+        if not d.request_offboard or self.status is None or self.status.offboard:
+            return []
+        if self.stream_since_s is None or t_s - self.stream_since_s < _STREAM_BEFORE_OFFBOARD_S:
+            return []  # stream setpoints before asking for offboard (PX4 refuses otherwise)
+        if t_s - self.offboard_requested_s < _OFFBOARD_RETRY_S:
+            return []
+        self.offboard_requested_s = t_s
+        self.we_requested_offboard = True
+        return [self.encoder.set_mode(PX4_MAIN_OFFBOARD, 0)]
+
+    def _collision(self, t_s: float, threat: Threat | None) -> list[bytes]:
+        self.last_threat = threat
+        if (
+            threat is None
+            or threat.level == THREAT_NONE
+            or t_s - self.last_collision_s < _COLLISION_PERIOD_S
+        ):
+            return []
+        self.last_collision_s = t_s
+        kind, _, num = threat.id.partition(":")
+        ident = int(num, 16) if kind == "icao" else int(num)
+        return [
+            self.encoder.collision(
+                ident, threat.level, threat.t_cpa_s, threat.d_cpa_hor_m, threat.d_cpa_alt_m
+            )
+        ]
+
+    def shutdown(self, t_s: float) -> list[bytes]:
+        """Leave the vehicle in a defined state: zero velocity, then HOLD if we took offboard."""
+        out: list[bytes] = []
+        if self.commanding:
+            out.append(self.encoder.velocity_setpoint(t_s, np.zeros(3)))
+            out.append(self.encoder.statustext(SEVERITY_WARNING, "Companion exiting: hold"))
+            if self.cfg.daemon.hold_on_exit and self.we_requested_offboard:
+                out.append(self.encoder.set_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER))
+        self.commanding = False
+        return out
+
+    # -- record -----------------------------------------------------------------------------
+    def _record(
+        self,
+        t_s: float,
+        ids: list[str],
+        est: Any,
+        res: FilterResult | None,
+        u_nom: Arr | None,
+        threat: Threat | None,
+        reason: str,
+        compute_us: float,
+    ) -> dict[str, Any]:
+        def vec(a: Arr | None) -> list[float] | None:
+            return None if a is None else [float(x) for x in a]
+
+        neighbors = []
+        for i, ident in enumerate(ids):
+            neighbors.append(
+                {
+                    "id": ident,
+                    "source": self.bank.source_of(ident),
+                    "p_est_ned_m": vec(est.p_ned_m[i]),
+                    "v_est_ned_mps": vec(est.v_ned_mps[i]),
+                    "bound_m": float(est.bound_m[i]),
+                    "h": None
+                    if res is None or not math.isfinite(float(res.h[i]))
+                    else float(res.h[i]),
+                    "active": bool(res.active[i]) if res is not None else False,
+                }
+            )
+        return {
+            "t_s": t_s,
+            "own_p_ned_m": vec(self.own.p_ned_m) if self.own else None,
+            "own_v_ned_mps": vec(self.own.v_ned_mps) if self.own else None,
+            "commanding": self.commanding,
+            "not_ready": reason,
+            "u_nom_ned_mps": vec(res.u_nom_ned_mps) if res is not None else vec(u_nom),
+            "u_cmd_ned_mps": vec(res.u_ned_mps) if res is not None else None,
+            "action": res.action.value if res is not None else "none",
+            "qp_status": res.qp_status.value if res is not None else "not_run",
+            "soft_status": res.soft_status.value if res is not None else "not_run",
+            "solve_time_us": res.solve_time_us if res is not None else 0.0,
+            "compute_us": compute_us,
+            "reason": res.reason if res is not None else "",
+            "neighbors": neighbors,
+            "threat": None
+            if threat is None
+            else {
+                "id": threat.id,
+                "level": threat.level,
+                "t_cpa_s": threat.t_cpa_s,
+                "d_cpa_hor_m": threat.d_cpa_hor_m,
+            },
+        }

@@ -1,0 +1,356 @@
+"""`companion sitl`: a scenario flown by the daemon against `sim_bridge`.
+
+Real time: two OS processes (`sim-bridge`, `companion run`) talking MAVLink over loopback
+UDP. `--lockstep`: the same `SimBridge` and `CompanionCore` code, the same MAVLink bytes in
+both directions, stepped together on one simulated clock (a 60 s encounter in seconds).
+The summary is computed from the simulator's ground truth and the companion's flight log.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.config import CompanionConfig
+from companion.core.barrier import q_distance
+from companion.demo import json_safe
+from companion.flightlog import FlightLog, iter_log
+from companion.offline import RunRecord
+from companion.runtime import CompanionCore
+from companion.scenario import Scenario
+from sim_bridge.core import SimBridge
+
+_EPOCH_US = 1_700_000_000_000_000  # lockstep logs: simulated time on a fixed epoch
+
+
+def sitl_config(
+    scenario: Scenario, cfg: CompanionConfig, vehicle_url: str, out: Path
+) -> CompanionConfig:
+    """The companion configuration for a scenario: its goal, offboard requested, logs in out."""
+    daemon = dataclasses.replace(
+        cfg.daemon,
+        mode="goal",
+        destination_ned_m=scenario.own.goal_ned_m,
+        request_offboard=True,
+        log_dir=str(out),
+    )
+    link = dataclasses.replace(cfg.link, vehicle=vehicle_url)
+    return dataclasses.replace(cfg, daemon=daemon, link=link)
+
+
+@dataclass
+class LinkFaults:
+    """What the lockstep link does at a given time (fault injection)."""
+
+    drop_to_companion: bool = False
+    drop_to_vehicle: bool = False
+
+
+class Lockstep:
+    """`SimBridge` and `CompanionCore` stepped together; every byte crosses as MAVLink."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        cfg: CompanionConfig,
+        out: Path,
+        faults: Callable[[float], LinkFaults] | None = None,
+    ) -> None:
+        out.mkdir(parents=True, exist_ok=True)
+        self.out = out
+        self.scenario = scenario
+        self.cfg = sitl_config(scenario, cfg, "lockstep", out)
+        self.sim = SimBridge(scenario, self.cfg.vehicle, out / "truth.csv")
+        self.core = CompanionCore(self.cfg)
+        self.log = FlightLog(out / "companion.mcap", out / "companion.tlog")
+        self.log.meta(_EPOCH_US * 1000, {"config": dataclasses.asdict(self.cfg), "lockstep": True})
+        self.faults = faults or (lambda t: LinkFaults())
+        self.dt = 1.0 / self.cfg.daemon.tick_hz
+        self.upstream: Callable[[float], bytes | None] | None = None
+        self.sent_setpoints: list[tuple[float, Any]] = []
+        self._next_hb = 0.0
+        self._last_flush = 0.0
+
+    def _stamp_us(self) -> int:
+        return _EPOCH_US + int(self.sim.t_s * 1e6)
+
+    def step(self) -> None:
+        f = self.faults(self.sim.t_s)
+        for pkt in self.sim.step(self.dt):
+            if not f.drop_to_companion:
+                self.core.handle_vehicle(pkt, self.sim.t_s)
+                self.log.raw(self._stamp_us(), pkt)
+        if self.upstream is not None:
+            up = self.upstream(self.sim.t_s)
+            if up is not None:
+                self.core.handle_upstream(up, self.sim.t_s)
+        outp = self.core.tick(self.sim.t_s)
+        outp.record["jitter_ms"] = 0.0
+        if self.sim.t_s >= self._next_hb:
+            outp.packets.append(self.core.heartbeat())
+            self._next_hb += 1.0 / self.cfg.daemon.heartbeat_hz
+        if outp.record["u_cmd_ned_mps"] is not None and outp.record["commanding"]:
+            self.sent_setpoints.append((self.sim.t_s, outp.record))
+        for pkt in outp.packets:
+            if not f.drop_to_vehicle:
+                self.sim.receive(pkt)
+                self.log.raw(self._stamp_us(), pkt)
+        self.log.tick(self._stamp_us() * 1000, outp.record)
+        if self.sim.t_s - self._last_flush >= 1.0:
+            self.log.flush()
+            self._last_flush = self.sim.t_s
+
+    def run(self, duration_s: float | None = None) -> dict[str, Any]:
+        for _ in range(math.ceil((duration_s or self.scenario.duration_s) / self.dt)):
+            self.step()
+        return self.finish()
+
+    def finish(self) -> dict[str, Any]:
+        for pkt in self.core.shutdown(self.sim.t_s):
+            self.sim.receive(pkt)
+        self.log.meta(self._stamp_us() * 1000, self.core.counters() | {"tick_overruns": 0})
+        self.log.close()
+        self.sim.close()
+        return summarise(self.scenario, self.cfg, self.out, self.out / "companion.mcap")
+
+
+def run_lockstep(scenario: Scenario, cfg: CompanionConfig, out: Path) -> dict[str, Any]:
+    return Lockstep(scenario, cfg, out).run()
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def write_toml(cfg: CompanionConfig, path: Path) -> None:
+    """Serialise a configuration (all sections) so `companion run --config` reads it back."""
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, tuple | list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+
+    lines: list[str] = []
+    for section, body in dataclasses.asdict(cfg).items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {value(v)}" for k, v in body.items()]
+        lines.append("")
+    path.write_text("\n".join(lines))
+
+
+def run_realtime(
+    scenario: Scenario, scenario_path: Path, cfg: CompanionConfig, out: Path
+) -> dict[str, Any]:
+    out.mkdir(parents=True, exist_ok=True)
+    vport, cport = _free_udp_port(), _free_udp_port()
+    cfg = sitl_config(scenario, cfg, f"udpin:127.0.0.1:{cport}", out)
+    cfg_path = out / "companion.toml"
+    write_toml(cfg, cfg_path)
+    env = os.environ | {"PYTHONUNBUFFERED": "1"}
+    sim_log = (out / "sim.log").open("w")
+    comp_log = (out / "companion.log").open("w")
+    sim = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sim_bridge",
+            "--scenario",
+            str(scenario_path),
+            "--bind",
+            f"127.0.0.1:{vport}",
+            "--target",
+            f"127.0.0.1:{cport}",
+            "--truth",
+            str(out / "truth.csv"),
+            "--config",
+            str(cfg_path),
+            "--duration",
+            str(scenario.duration_s + 2.0),
+        ],
+        stdout=sim_log,
+        stderr=subprocess.STDOUT,
+        env=env,
+    )
+    comp = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "companion",
+            "-v",
+            "run",
+            "--config",
+            str(cfg_path),
+            "--out",
+            str(out),
+        ],
+        stdout=comp_log,
+        stderr=subprocess.STDOUT,
+        env=env,
+    )
+    try:
+        deadline = time.monotonic() + scenario.duration_s + 1.0
+        while time.monotonic() < deadline and sim.poll() is None and comp.poll() is None:
+            time.sleep(0.1)
+    finally:
+        for proc in (comp, sim):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in (comp, sim):
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+        sim_log.close()
+        comp_log.close()
+    logs = sorted(out.glob("companion-*.mcap"))
+    return summarise(
+        scenario,
+        cfg,
+        out,
+        logs[-1] if logs else None,
+        exit_codes={"sim_bridge": sim.returncode, "companion": comp.returncode},
+    )
+
+
+def read_truth(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(t_s (T,), {id: (T, 6) [p, v]}) from a sim_bridge ground-truth CSV."""
+    rows: dict[str, list[list[float]]] = {}
+    times: list[float] = []
+    with path.open() as fh:
+        for r in csv.DictReader(fh):
+            if r["id"] == "own":
+                times.append(float(r["t_s"]))
+            rows.setdefault(r["id"], []).append(
+                [float(r[k]) for k in ("north_m", "east_m", "down_m", "vn_mps", "ve_mps", "vd_mps")]
+            )
+    n = len(times)
+    return np.asarray(times), {k: np.asarray(v[:n]) for k, v in rows.items()}
+
+
+def summarise(
+    scenario: Scenario,
+    cfg: CompanionConfig,
+    out: Path,
+    log_path: Path | None,
+    exit_codes: dict[str, int] | None = None,
+) -> dict[str, Any]:
+    t, truth = read_truth(out / "truth.csv")
+    own = truth["own"]
+    r_min = cfg.barrier.r_h_m
+    seps = {
+        k: q_distance(own[:, :3] - v[:, :3], cfg.barrier) for k, v in truth.items() if k != "own"
+    }
+    sep_all = np.min(np.stack(list(seps.values())), axis=0) if seps else np.full(len(t), np.inf)
+    goal = np.asarray(scenario.own.goal_ned_m)
+    at_goal = np.flatnonzero(np.linalg.norm(own[:, :3] - goal, axis=1) < cfg.goal.arrive_radius_m)
+    ticks: list[dict[str, Any]] = []
+    final: dict[str, Any] = {}
+    if log_path is not None and log_path.exists():
+        for topic, rec in iter_log(log_path):
+            if topic == "/companion/tick":
+                ticks.append(rec)
+            elif "ticks" in rec:
+                final = rec
+    compute = np.array([r.get("compute_us", 0.0) for r in ticks]) if ticks else np.zeros(1)
+    jitter = np.array([abs(r.get("jitter_ms", 0.0)) for r in ticks]) if ticks else np.zeros(1)
+    summary = {
+        "scenario": scenario.name,
+        "duration_s": float(t[-1]) if t.size else 0.0,
+        "min_true_separation_m": float(np.min(sep_all)) if t.size else math.inf,
+        "r_min_m": r_min,
+        "violations": int(np.sum(sep_all < r_min)),
+        "per_intruder_min_separation_m": {k: float(np.min(v)) for k, v in seps.items()},
+        "reached_goal": bool(at_goal.size),
+        "time_to_goal_s": float(t[at_goal[0]]) if at_goal.size else None,
+        "ticks": len(ticks),
+        "ticks_commanding": int(sum(r.get("commanding", False) for r in ticks)),
+        "interventions_ticks": int(sum(r.get("action") not in ("pass", "none") for r in ticks)),
+        "tick_overruns": int(final.get("tick_overruns", 0)),
+        "tick_compute_p50_us": float(np.percentile(compute, 50)),
+        "tick_compute_p99_us": float(np.percentile(compute, 99)),
+        "tick_jitter_p99_ms": float(np.percentile(jitter, 99)),
+        "qp_status_counts": dict(Counter(r.get("qp_status", "?") for r in ticks)),
+        "actions": dict(Counter(r.get("action", "?") for r in ticks)),
+        "counters": final,
+        "logs": {
+            "flight_log": str(log_path) if log_path else None,
+            "truth": str(out / "truth.csv"),
+            "tlog": str(log_path.with_suffix(".tlog")) if log_path else None,
+        },
+    }
+    if exit_codes is not None:
+        summary["exit_codes"] = exit_codes
+    (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2) + "\n")
+    return summary
+
+
+def run_record(scenario: Scenario, cfg: CompanionConfig, out: Path, log_path: Path) -> RunRecord:
+    """A `RunRecord` (the offline loop's history type, which the figures read) from a SITL
+    run's ground truth and flight log, sampled at the companion's ticks."""
+    t_truth, truth = read_truth(out / "truth.csv")
+    ids = [s.id for s in scenario.intruders]
+    ticks = [r for topic, r in iter_log(log_path) if topic == "/companion/tick"]
+    ticks = [r for r in ticks if r.get("own_p_ned_m") is not None]
+    rec = RunRecord(
+        scenario.name, cfg.barrier.r_h_m, np.asarray(scenario.own.goal_ned_m, dtype=float), ids
+    )
+    t = np.array([r["t_s"] for r in ticks])
+    k = np.clip(np.searchsorted(t_truth, t), 0, len(t_truth) - 1)
+    rec.t_s = t
+    rec.p_own_ned_m = truth["own"][k, :3]
+    rec.v_own_ned_mps = truth["own"][k, 3:]
+    nan3 = [math.nan] * 3
+    rec.u_nom_ned_mps = np.array([r["u_nom_ned_mps"] or nan3 for r in ticks])
+    rec.u_cmd_ned_mps = np.array([r["u_cmd_ned_mps"] or nan3 for r in ticks])
+    rec.p_true_ned_m = (
+        np.stack([truth[i][k, :3] for i in ids], axis=1) if ids else np.zeros((len(t), 0, 3))
+    )
+    n = len(ids)
+    rec.p_est_ned_m = np.full((len(t), n, 3), np.nan)
+    rec.bound_m = np.full((len(t), n), np.nan)
+    rec.h = np.full((len(t), n), np.nan)
+    # Match tracks to intruders by ICAO (ADS-B) or system id (cooperative).
+    key = {
+        (f"icao:{s.icao:06X}" if s.announce == "adsb" else f"sys:{s.sysid}"): j
+        for j, s in enumerate(scenario.intruders)
+    }
+    for i, r in enumerate(ticks):
+        for nb in r["neighbors"]:
+            j = key.get(nb["id"])
+            if j is not None:
+                rec.p_est_ned_m[i, j] = nb["p_est_ned_m"]
+                rec.bound_m[i, j] = nb["bound_m"]
+                rec.h[i, j] = math.nan if nb["h"] is None else nb["h"]
+    d = rec.p_own_ned_m[:, None, :] - rec.p_true_ned_m
+    rec.separation_m = np.linalg.norm(d, axis=2)
+    rec.protection_m = q_distance(d, cfg.barrier)
+    rec.solve_time_us = np.array([r["solve_time_us"] for r in ticks])
+    rec.actions = [r["action"] for r in ticks]
+    rec.qp_statuses = [r["qp_status"] for r in ticks]
+    at_goal = np.flatnonzero(
+        np.linalg.norm(rec.p_own_ned_m - rec.goal_ned_m, axis=1) < cfg.goal.arrive_radius_m
+    )
+    rec.time_to_goal_s = float(t[at_goal[0]]) if at_goal.size else None
+    return rec

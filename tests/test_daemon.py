@@ -1,0 +1,322 @@
+"""The daemon end to end: encounters, filter mode, faults, logs — truth from sim_bridge."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as M
+
+from companion.config import CompanionConfig, load_config
+from companion.flightlog import iter_log, read_ticks
+from companion.scenario import load_scenario, parse_scenario
+from companion.sitl import LinkFaults, Lockstep, run_lockstep, write_toml
+from sim_bridge.px4 import Mode
+from tests.conftest import ROOT, SCENARIOS, free_udp_port
+
+CFG = load_config(ROOT / "configs" / "companion.toml")
+PAPER_CFG = load_config(ROOT / "configs" / "paper.toml")
+ENCOUNTERS = ["head_on", "crossing", "overtaking", "converging3"]
+
+
+def _cfg_for(name: str) -> tuple[Path, CompanionConfig]:
+    if name == "paper":
+        return ROOT / "configs" / "paper.toml", PAPER_CFG
+    return ROOT / "configs" / "companion.toml", CFG
+
+
+@pytest.mark.parametrize("name", [*ENCOUNTERS, "paper"])
+def test_lockstep_encounters_keep_separation(name: str, tmp_path: Path) -> None:
+    _, cfg = _cfg_for(name)
+    s = run_lockstep(load_scenario(SCENARIOS / f"{name}.toml"), cfg, tmp_path)
+    assert s["violations"] == 0, s
+    assert s["min_true_separation_m"] >= s["r_min_m"]
+    assert s["reached_goal"], s
+    assert s["ticks_commanding"] > 0.9 * s["ticks"]
+    assert s["interventions_ticks"] > 0  # the intruders were actually in the way
+
+
+@pytest.mark.slow
+def test_realtime_two_processes_over_udp(tmp_path: Path) -> None:
+    """`companion sitl` (sim_bridge + companion run as OS processes, loopback UDP), all
+    five scenarios at once (they share the 2 cores; the slowest takes 95 s)."""
+    procs = {}
+    for name in [*ENCOUNTERS, "paper"]:
+        cfg_path, _ = _cfg_for(name)
+        out = tmp_path / name
+        procs[name] = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "companion",
+                "sitl",
+                "--scenario",
+                str(SCENARIOS / f"{name}.toml"),
+                "--config",
+                str(cfg_path),
+                "--out",
+                str(out),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+    for name, proc in procs.items():
+        _, err = proc.communicate(timeout=200)
+        assert proc.returncode == 0, err.decode()[-2000:]
+        s = json.loads((tmp_path / name / "summary.json").read_text())
+        assert s["exit_codes"] == {"sim_bridge": 0, "companion": 0}
+        assert s["violations"] == 0, (name, s)
+        assert s["reached_goal"], (name, s)
+        assert s["ticks"] > 0.9 * s["duration_s"] * 50
+        tlog = Path(s["logs"]["tlog"])
+        conn = mavutil.mavlink_connection(str(tlog), dialect="common")
+        kinds = set()
+        while (m := conn.recv_match()) is not None:
+            kinds.add(m.get_type())
+        conn.close()
+        assert {
+            "SET_POSITION_TARGET_LOCAL_NED",
+            "ADSB_VEHICLE",
+            "LOCAL_POSITION_NED",
+            "HEARTBEAT",
+        } <= kinds
+
+
+def _straight_upstream(v: tuple[float, float, float]) -> object:
+    enc = M.MAVLink(None, srcSystem=2, srcComponent=1)
+
+    def send(t: float) -> bytes:
+        msg = enc.set_position_target_local_ned_encode(
+            int(t * 1000),
+            1,
+            191,
+            M.MAV_FRAME_LOCAL_NED,
+            0b0000_1101_1100_0111,
+            0,
+            0,
+            0,
+            *v,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+        return bytes(msg.pack(enc))
+
+    return send
+
+
+def _filter_cfg() -> CompanionConfig:
+    return dataclasses.replace(CFG, daemon=dataclasses.replace(CFG.daemon, mode="filter"))
+
+
+def test_filter_mode_passes_input_unchanged_without_traffic(tmp_path: Path) -> None:
+    sc = parse_scenario(
+        {
+            "name": "empty",
+            "duration_s": 10.0,
+            "own": {"start_ned_m": [0, 0, -50], "goal_ned_m": [100, 0, -50]},
+        }
+    )
+    run = Lockstep(sc, _filter_cfg(), tmp_path)
+    run.cfg = dataclasses.replace(
+        run.cfg, daemon=dataclasses.replace(run.cfg.daemon, mode="filter")
+    )
+    run.core.cfg = run.cfg
+    run.upstream = _straight_upstream((6.0, 1.0, 0.0))  # type: ignore[assignment]
+    run.run()
+    sent = [r for _, r in run.sent_setpoints]
+    assert len(sent) > 400
+    assert all(r["u_cmd_ned_mps"] == [6.0, 1.0, 0.0] for r in sent)
+    assert all(r["action"] == "pass" for r in sent)
+
+
+def test_filter_mode_shields_a_straight_path_through_an_intruder(tmp_path: Path) -> None:
+    sc = load_scenario(SCENARIOS / "head_on.toml")
+    run = Lockstep(sc, _filter_cfg(), tmp_path)
+    run.cfg = dataclasses.replace(
+        run.cfg, daemon=dataclasses.replace(run.cfg.daemon, mode="filter")
+    )
+    run.core.cfg = run.cfg
+    run.upstream = _straight_upstream((8.0, 0.0, 0.0))  # type: ignore[assignment]
+    s = run.run(45.0)
+    assert s["violations"] == 0 and s["min_true_separation_m"] >= 10.0
+    sent = [r for _, r in run.sent_setpoints]
+    changed = [r for r in sent if r["action"] != "pass"]
+    assert 0 < len(changed) < 0.5 * len(sent)  # minimally invasive: most of the time untouched
+    passed = [r for r in sent if r["action"] == "pass"]
+    assert all(r["u_cmd_ned_mps"] == [8.0, 0.0, 0.0] for r in passed)
+
+
+def test_own_state_loss_stops_commanding_and_px4_failsafe_fires(tmp_path: Path) -> None:
+    sc = load_scenario(SCENARIOS / "head_on.toml")
+    run = Lockstep(
+        sc, CFG, tmp_path, faults=lambda t: LinkFaults(drop_to_companion=10.0 <= t < 14.0)
+    )
+    mode_at: dict[float, Mode] = {}
+    setpoints_at: dict[float, int] = {}
+    for _ in range(round(25.0 / run.dt)):
+        run.step()
+        t = round(run.sim.t_s, 2)
+        mode_at[t] = run.sim.mode
+        setpoints_at[t] = run.sim.counters.setpoints
+    s = run.finish()
+    assert mode_at[9.9] is Mode.OFFBOARD
+    # within own_state_timeout (0.5 s) the companion stops; PX4's 1 s offboard loss → HOLD
+    assert setpoints_at[13.0] == setpoints_at[11.0]
+    assert mode_at[12.0] is Mode.HOLD
+    # link back: commanding resumes, offboard is requested again after 1 s of streaming
+    assert setpoints_at[20.0] > setpoints_at[14.5]
+    assert mode_at[20.0] is Mode.OFFBOARD
+    ticks = read_ticks(tmp_path / "companion.mcap")
+    assert any(r["not_ready"] == "own state lost" for r in ticks)
+    assert s["violations"] == 0
+
+
+def test_link_loss_both_ways_and_return(tmp_path: Path) -> None:
+    sc = load_scenario(SCENARIOS / "crossing.toml")
+    down = lambda t: LinkFaults(drop_to_companion=5.0 <= t < 8.0, drop_to_vehicle=5.0 <= t < 8.0)  # noqa: E731
+    run = Lockstep(sc, CFG, tmp_path, faults=down)
+    s = run.run()
+    assert s["violations"] == 0 and s["reached_goal"]
+    assert run.sim.counters.offboard_losses == 1
+
+
+def test_neighbor_silent_then_back(tmp_path: Path) -> None:
+    sc = load_scenario(SCENARIOS / "head_on.toml")
+    run = Lockstep(sc, CFG, tmp_path)
+    nb = run.sim.neighbors[0]
+    real_poll = nb.reports.poll
+    nb.reports.poll = lambda t, p, v: [] if 8.0 <= t < 14.0 else real_poll(t, p, v)  # type: ignore[method-assign,assignment]
+    s = run.run()
+    ticks = read_ticks(tmp_path / "companion.mcap")
+    bounds = {round(r["t_s"], 1): r["neighbors"][0]["bound_m"] for r in ticks if r["neighbors"]}
+    assert bounds[13.9] > 3 * bounds[7.9]  # staleness widens the bound while silent
+    assert bounds[16.0] < bounds[13.9]  # and it shrinks once reports are back
+    assert s["violations"] == 0
+
+
+def test_boxed_in_qp_infeasible_falls_back_and_logs(tmp_path: Path) -> None:
+    ring = [
+        {
+            "id": f"R{i}",
+            "icao": 0xD00000 + i,
+            "motion": {
+                "kind": "straight",
+                "p0_ned_m": [100 * math.cos(a), 100 * math.sin(a), -50.0],
+                "v_ned_mps": [-12 * math.cos(a), -12 * math.sin(a), 0.0],
+            },
+            "report": {"rate_hz": 2.0},
+        }
+        for i, a in enumerate(np.linspace(0, 2 * np.pi, 8, endpoint=False))
+    ]
+    sc = parse_scenario(
+        {
+            "name": "boxed",
+            "duration_s": 12.0,
+            "own": {"start_ned_m": [0, 0, -50], "goal_ned_m": [300, 0, -50]},
+            "intruder": ring,
+        }
+    )
+    run = Lockstep(sc, CFG, tmp_path)
+    run.run()
+    ticks = read_ticks(tmp_path / "companion.mcap")
+    actions = {r["action"] for r in ticks}
+    assert actions & {"softened", "brake"}
+    soft = [r for r in ticks if r["action"] == "softened"]
+    assert all(r["qp_status"] != "solved" for r in soft)
+    assert all(
+        all(math.isfinite(x) for x in r["u_cmd_ned_mps"]) for r in ticks if r["u_cmd_ned_mps"]
+    )
+    assert any("softened" in r["reason"] for r in soft)
+
+
+def _mode(run: Lockstep) -> Mode:
+    return run.sim.mode
+
+
+def test_shutdown_leaves_vehicle_in_hold(tmp_path: Path) -> None:
+    run = Lockstep(load_scenario(SCENARIOS / "head_on.toml"), CFG, tmp_path)
+    for _ in range(round(5.0 / run.dt)):
+        run.step()
+    assert _mode(run) is Mode.OFFBOARD
+    run.finish()
+    assert _mode(run) is Mode.HOLD
+    assert run.sim.setpoint == ("velocity", pytest.approx(np.zeros(3)))
+
+
+def _start(cmd: list[str], log: Path) -> subprocess.Popen[bytes]:
+    with log.open("w") as fh:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(
+            cmd, stdout=fh, stderr=subprocess.STDOUT, env=os.environ | {"PYTHONUNBUFFERED": "1"}
+        )
+
+
+def test_sim_killed_then_companion_killed_minus_9(tmp_path: Path) -> None:
+    vport, cport = free_udp_port(), free_udp_port()
+    cfg_path = tmp_path / "c.toml"
+    sc = load_scenario(SCENARIOS / "head_on.toml")
+    from companion.sitl import sitl_config
+
+    write_toml(sitl_config(sc, CFG, f"udpin:127.0.0.1:{cport}", tmp_path), cfg_path)
+    sim = _start(
+        [
+            sys.executable,
+            "-m",
+            "sim_bridge",
+            "--scenario",
+            str(SCENARIOS / "head_on.toml"),
+            "--bind",
+            f"127.0.0.1:{vport}",
+            "--target",
+            f"127.0.0.1:{cport}",
+        ],
+        tmp_path / "sim.log",
+    )
+    comp = _start(
+        [
+            sys.executable,
+            "-m",
+            "companion",
+            "-v",
+            "run",
+            "--config",
+            str(cfg_path),
+            "--out",
+            str(tmp_path),
+        ],
+        tmp_path / "comp.log",
+    )
+    try:
+        time.sleep(6.0)
+        sim.kill()
+        sim.wait(5)
+        time.sleep(3.0)
+        assert comp.poll() is None  # the companion survives its autopilot vanishing
+        comp.send_signal(signal.SIGKILL)
+        comp.wait(5)
+    finally:
+        for p in (sim, comp):
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+    log = next(tmp_path.glob("companion-*.mcap"))
+    ticks = read_ticks(log)  # a log cut by kill -9 reads up to its last whole record
+    assert len(ticks) > 300
+    last = ticks[-1]["t_s"]
+    assert last > 9.0 - 1.5  # at most about a second lost
+    assert any(r["commanding"] for r in ticks)
+    assert any(r["not_ready"] == "own state lost" for r in ticks)
+    assert not ticks[-1]["commanding"]
+    assert next(iter(iter_log(log)))[0] == "/companion/meta"
