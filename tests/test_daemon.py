@@ -253,7 +253,9 @@ def test_shutdown_leaves_vehicle_in_hold(tmp_path: Path) -> None:
     assert _mode(run) is Mode.OFFBOARD
     run.finish()
     assert _mode(run) is Mode.HOLD
-    assert run.sim.setpoint == ("velocity", pytest.approx(np.zeros(3)))
+    assert run.sim.setpoint is not None
+    kind, vec = run.sim.setpoint
+    assert kind == "velocity" and np.array_equal(vec, np.zeros(3))
 
 
 def _start(cmd: list[str], log: Path) -> subprocess.Popen[bytes]:
