@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import itertools
 import time
 from collections.abc import Sequence
@@ -246,3 +247,122 @@ def summarise_estimation(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             }
         )
     return out
+
+
+def _flood_scenario(n_intruders: int, rate_hz: float) -> str:
+    parts = [
+        'name = "flood"\nduration_s = 3600.0\n[own]\nstart_ned_m = [0.0, 0.0, -50.0]\n'
+        "goal_ned_m = [5000.0, 0.0, -50.0]\n"
+    ]
+    for i in range(n_intruders):
+        a = 2 * np.pi * i / n_intruders
+        n, e = 600 * np.cos(a), 600 * np.sin(a)
+        parts.append(
+            f'[[intruder]]\nid = "F{i}"\nicao = {0xE00000 + i}\n'
+            f'[intruder.motion]\nkind = "turning"\ncenter_ned_m = [{n:.1f}, {e:.1f}, -60.0]\n'
+            f"radius_m = 200.0\nspeed_mps = 15.0\n"
+            f"[intruder.report]\nrate_hz = {rate_hz}\npos_noise_m = 2.0\nseed = {i}\n"
+        )
+    return "\n".join(parts)
+
+
+async def _bare_loop(duration_s: float, tick_hz: float) -> list[float]:
+    loop = asyncio.get_running_loop()
+    period = 1.0 / tick_hz
+    start = loop.time()
+    late: list[float] = []
+    for k in range(1, round(duration_s * tick_hz)):
+        delay = start + k * period - loop.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        late.append((loop.time() - start - k * period) * 1e3)
+    return late
+
+
+def bench_loop(
+    duration_s: float = 20.0, n_intruders: int = 20, report_hz: float = 45.0
+) -> list[dict[str, Any]]:
+    """The daemon at 50 Hz against sim_bridge (another process) flooding ~1000 msg/s."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    from companion.config import CompanionConfig, DaemonConfig, LinkConfig, TrafficConfig
+    from companion.daemon import Daemon
+    from companion.flightlog import read_ticks
+    from companion.sitl import _free_udp_port
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp_path = Path(tmp)
+        (tmp_path / "flood.toml").write_text(_flood_scenario(n_intruders, report_hz))
+        vport, cport = _free_udp_port(), _free_udp_port()
+        sim = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "sim_bridge",
+                "--scenario",
+                str(tmp_path / "flood.toml"),
+                "--bind",
+                f"127.0.0.1:{vport}",
+                "--target",
+                f"127.0.0.1:{cport}",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        cfg = CompanionConfig(
+            link=LinkConfig(vehicle=f"udpin:127.0.0.1:{cport}"),
+            traffic=TrafficConfig(max_range_m=50_000.0),
+            daemon=DaemonConfig(
+                tick_hz=50.0, destination_ned_m=(5000.0, 0.0, -50.0), log_dir=str(tmp_path)
+            ),
+        )
+
+        async def measure() -> tuple[list[float], Daemon, float]:
+            bare = await _bare_loop(duration_s / 2, 50.0)  # same process, same flood, no work
+            async with Daemon(cfg, tmp_path) as d:
+                t0 = time.monotonic()
+                await asyncio.sleep(duration_s)
+                elapsed = time.monotonic() - t0
+            return bare, d, elapsed
+
+        try:
+            time.sleep(0.5)
+            bare, daemon, elapsed = asyncio.run(measure())
+        finally:
+            sim.terminate()
+            sim.wait(10)
+        ticks = read_ticks(daemon.log.mcap_path) if daemon.log else []
+    received = sum(daemon.core.decoder.received.values())
+    compute = [r["compute_us"] for r in ticks]
+    jitter = [r["jitter_ms"] for r in ticks]
+    commanding = sum(r["commanding"] for r in ticks)
+    return [
+        {
+            "case": "bare asyncio loop",
+            "tick_hz": 50.0,
+            "ticks": len(bare),
+            "msgs_per_s": float("nan"),
+            "tick_compute_p50_us": 0.0,
+            "tick_compute_p99_us": 0.0,
+            "jitter_p50_ms": _pct(bare, 50),
+            "jitter_p99_ms": _pct(bare, 99),
+            "overruns": 0,
+            "tracks": 0,
+        },
+        {
+            "case": "daemon",
+            "tick_hz": 50.0,
+            "ticks": len(ticks),
+            "msgs_per_s": received / elapsed,
+            "tick_compute_p50_us": _pct(compute, 50),
+            "tick_compute_p99_us": _pct(compute, 99),
+            "jitter_p50_ms": _pct(jitter, 50),
+            "jitter_p99_ms": _pct(jitter, 99),
+            "overruns": daemon.overruns,
+            "tracks": daemon.core.bank.n_tracks(),
+            "commanding_share": commanding / max(len(ticks), 1),
+        },
+    ]

@@ -120,6 +120,33 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_loop(args: argparse.Namespace) -> int:
+    from companion.bench import bench_loop, format_table
+
+    rows = bench_loop(duration_s=args.duration)
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        print(
+            format_table(
+                rows,
+                [
+                    "case",
+                    "tick_hz",
+                    "ticks",
+                    "msgs_per_s",
+                    "tick_compute_p50_us",
+                    "tick_compute_p99_us",
+                    "jitter_p50_ms",
+                    "jitter_p99_ms",
+                    "overruns",
+                    "tracks",
+                ],
+            )
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="companion", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -155,6 +182,10 @@ def build_parser() -> argparse.ArgumentParser:
     est.add_argument("--json", action="store_true", help="machine-readable rows, one per case")
     est.add_argument("--duration", type=float, default=120.0, help="simulated seconds per case")
     est.set_defaults(func=_cmd_bench_estimation)
+    lp = bench_sub.add_parser("loop", help="daemon tick compute and jitter under a MAVLink flood")
+    lp.add_argument("--json", action="store_true")
+    lp.add_argument("--duration", type=float, default=20.0, help="seconds of daemon run")
+    lp.set_defaults(func=_cmd_bench_loop)
     return parser
 
 

@@ -43,3 +43,13 @@ def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
         for key in ("rmse_m", "pred_err_m", "coverage", "bound_mean_m"):
             assert r[key] >= 0.0
         assert 0.0 <= r["coverage"] <= 1.0
+
+
+def test_bench_loop_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "loop", "--json", "--duration", "4"]) == 0
+    rows = {r["case"]: r for r in json.loads(capsys.readouterr().out)}
+    d = rows["daemon"]
+    assert d["msgs_per_s"] > 500  # the flood really arrived
+    assert d["tracks"] == 20
+    assert 0 < d["tick_compute_p50_us"] <= d["tick_compute_p99_us"]
+    assert d["ticks"] > 150

@@ -70,9 +70,17 @@ def test_realtime_two_processes_over_udp(tmp_path: Path) -> None:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
         )
+    errors = {}
+    try:
+        for name, proc in procs.items():
+            errors[name] = proc.communicate(timeout=200)[1]
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(10)
     for name, proc in procs.items():
-        _, err = proc.communicate(timeout=200)
-        assert proc.returncode == 0, err.decode()[-2000:]
+        assert proc.returncode == 0, errors[name].decode()[-2000:]
         s = json.loads((tmp_path / name / "summary.json").read_text())
         assert s["exit_codes"] == {"sim_bridge": 0, "companion": 0}
         assert s["violations"] == 0, (name, s)
