@@ -147,6 +147,46 @@ def _cmd_bench_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    from tools.flightdata import read, read_truth
+    from tools.report import analyse
+
+    fd = read(Path(args.log))
+    truth = read_truth(Path(args.truth)) if args.truth else None
+    ids = dict(pair.split("=", 1) for pair in args.match or [])
+    if truth is not None and args.scenario:
+        from companion.scenario import load_scenario
+
+        sc = load_scenario(Path(args.scenario))
+        for s in sc.intruders:
+            ids[f"icao:{s.icao:06X}" if s.announce == "adsb" else f"sys:{s.sysid}"] = s.id
+    metrics = analyse(fd, Path(args.out), truth, ids)
+    print(
+        f"{fd.kind} log, {metrics.get('records')} records; "
+        f"min {metrics.get('separation_kind')} separation {metrics.get('min_separation_m')} m"
+    )
+    for note in fd.notes:
+        print(f"note: {note}")
+    print(f"report: {(Path(args.out) / 'report.html').resolve()}")
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from companion.config import read_toml
+    from tools.replay import replay
+
+    overrides = read_toml(Path(args.config)) if args.config else None
+    metrics = replay(Path(args.log), Path(args.out), overrides)
+    r = metrics["replay"]
+    print(
+        f"replayed {r['ticks']} ticks ({'same' if r['same_parameters'] else 'other'} parameters): "
+        f"max command difference {r['max_command_difference_mps']:.3g} m/s, "
+        f"min h recorded {r['recorded_min_h']:.3g} → replayed {r['replayed_min_h']:.3g}"
+    )
+    print(f"report: {(Path(args.out) / 'report.html').resolve()}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="companion", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -170,6 +210,20 @@ def build_parser() -> argparse.ArgumentParser:
     sitl.add_argument("--out", required=True)
     sitl.add_argument("--lockstep", action="store_true", help="faster than real time, one process")
     sitl.set_defaults(func=_cmd_sitl)
+
+    an = sub.add_parser("analyze", help="report for a companion log, a .tlog or a PX4 .ulg")
+    an.add_argument("log")
+    an.add_argument("--out", required=True)
+    an.add_argument("--truth", help="sim_bridge ground-truth CSV")
+    an.add_argument("--scenario", help="scenario TOML, to match tracks to truth ids")
+    an.add_argument("--match", action="append", help="TRACK=TRUTH_ID pairs, e.g. icao:C0FFEE=HEAD")
+    an.set_defaults(func=_cmd_analyze)
+
+    rp = sub.add_parser("replay", help="recorded inputs through the filter with other parameters")
+    rp.add_argument("log", help="companion MCAP log (its .tlog beside it)")
+    rp.add_argument("--config", help="TOML with the parameters to change (others as recorded)")
+    rp.add_argument("--out", required=True)
+    rp.set_defaults(func=_cmd_replay)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
     bench_sub = bench.add_subparsers(dest="bench", required=True)

@@ -51,6 +51,7 @@ class Daemon:
         self.log: FlightLog | None = None
         self.overruns = 0
         self._t0 = 0.0
+        self._unix0_us = 0  # .tlog stamps = this + companion clock, so replay recovers t_rx
 
     # -- lifecycle --------------------------------------------------------------------------
     async def __aenter__(self) -> Daemon:
@@ -74,8 +75,9 @@ class Daemon:
             self.log = FlightLog(
                 self.out_dir / f"companion-{stamp}.mcap", self.out_dir / f"companion-{stamp}.tlog"
             )
+            self._unix0_us = time.time_ns() // 1000 - round(self._now() * 1e6)
             self.log.meta(
-                time.time_ns(), {"config": asdict(self.cfg), "started_unix_s": time.time()}
+                time.time_ns(), {"config": asdict(self.cfg), "clock_unix0_us": self._unix0_us}
             )
             tg = await self._stack.enter_async_context(asyncio.TaskGroup())
         except BaseException:
@@ -149,13 +151,14 @@ class Daemon:
     def _send(self, pkt: bytes) -> None:
         assert self._vehicle is not None
         self._vehicle.send(pkt)
-        self._raw.append((time.time_ns() // 1000, pkt))
+        self._raw.append((self._unix0_us + round(self._now() * 1e6), pkt))
 
     async def _receive(self, tr: Transport, handler: Any) -> None:
         while True:
             data = await tr.recv()
-            handler(data, self._now())
-            self._raw.append((time.time_ns() // 1000, data))
+            now = self._now()
+            handler(data, now)
+            self._raw.append((self._unix0_us + round(now * 1e6), data))
 
     async def _heartbeat(self) -> None:
         period = 1.0 / self.cfg.daemon.heartbeat_hz

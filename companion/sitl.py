@@ -78,7 +78,10 @@ class Lockstep:
         self.sim = SimBridge(scenario, self.cfg.vehicle, out / "truth.csv")
         self.core = CompanionCore(self.cfg)
         self.log = FlightLog(out / "companion.mcap", out / "companion.tlog")
-        self.log.meta(_EPOCH_US * 1000, {"config": dataclasses.asdict(self.cfg), "lockstep": True})
+        self.log.meta(
+            _EPOCH_US * 1000,
+            {"config": dataclasses.asdict(self.cfg), "lockstep": True, "clock_unix0_us": _EPOCH_US},
+        )
         self.faults = faults or (lambda t: LinkFaults())
         self.dt = 1.0 / self.cfg.daemon.tick_hz
         self.upstream: Callable[[float], bytes | None] | None = None
@@ -87,7 +90,7 @@ class Lockstep:
         self._last_flush = 0.0
 
     def _stamp_us(self) -> int:
-        return _EPOCH_US + int(self.sim.t_s * 1e6)
+        return _EPOCH_US + round(self.sim.t_s * 1e6)
 
     def step(self) -> None:
         f = self.faults(self.sim.t_s)

@@ -1,0 +1,278 @@
+"""`companion analyze`: figures, metrics.json and a self-contained report.html."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.demo import json_safe
+from tools.flightdata import ACTIONS, FlightData, Truth
+
+Arr = NDArray[np.float64]
+_COLORS = [
+    "tab:blue",
+    "tab:green",
+    "tab:purple",
+    "tab:orange",
+    "tab:brown",
+    "tab:pink",
+    "tab:olive",
+]
+
+
+def _save(fig: Any, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _legend(ax: Any, **kw: Any) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
+
+
+def _truth_id(ident: str, truth: Truth, scenario_ids: dict[str, str]) -> str | None:
+    return scenario_ids.get(ident) or (ident if ident in truth.tracks else None)
+
+
+def _pct(x: Arr, q: float) -> float:
+    return float(np.percentile(x, q)) if x.size else math.nan
+
+
+def analyse(
+    fd: FlightData,
+    out: Path,
+    truth: Truth | None = None,
+    truth_ids: dict[str, str] | None = None,
+    title: str = "",
+) -> dict[str, Any]:
+    """Write figures, metrics.json and report.html for `fd`; returns the metrics."""
+    out.mkdir(parents=True, exist_ok=True)
+    truth_ids = truth_ids or {}
+    own, cmd, ticks = fd.own.array(), fd.cmd.array(), fd.ticks.array()
+    tracks = {k: v.rows.array() for k, v in fd.neighbors.items()}
+    figures: list[tuple[str, Path]] = []
+    metrics: dict[str, Any] = {
+        "source": fd.kind,
+        "log": str(fd.path),
+        "records": fd.n_records,
+        "notes": fd.notes,
+    }
+    if own.size:
+        metrics["duration_s"] = float(own[-1, 0] - own[0, 0])
+
+    # 1. trajectories
+    fig, ax = plt.subplots(figsize=(6.4, 6.0))
+    if own.size:
+        ax.plot(own[:, 2], own[:, 1], color="tab:red", lw=2, label="own")
+    for i, (ident, rows) in enumerate(tracks.items()):
+        col = _COLORS[i % len(_COLORS)]
+        ax.plot(
+            rows[:, 2],
+            rows[:, 1],
+            ".",
+            ms=2,
+            color=col,
+            label=f"{ident} ({fd.neighbors[ident].source})",
+        )
+        tid = _truth_id(ident, truth, truth_ids) if truth else None
+        if truth and tid:
+            ax.plot(
+                truth.tracks[tid][:, 1], truth.tracks[tid][:, 0], "-", lw=0.8, color=col, alpha=0.6
+            )
+    if truth and "own" in truth.tracks:
+        ax.plot(
+            truth.tracks["own"][:, 1],
+            truth.tracks["own"][:, 0],
+            ":",
+            color="k",
+            lw=0.8,
+            label="own truth",
+        )
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    _legend(ax, fontsize=7)
+    ax.set_title("trajectories (dots: neighbor estimates or reports; lines: truth)")
+    figures.append(("Trajectories", _save(fig, out / "trajectories.png")))
+
+    # 2-3. h_i(t) and estimates vs truth / bound vs true error
+    if any(np.isfinite(r[:, 5]).any() for r in tracks.values()):
+        fig, ax = plt.subplots(figsize=(7.0, 3.6))
+        for i, (ident, rows) in enumerate(tracks.items()):
+            ax.plot(rows[:, 0], rows[:, 5], color=_COLORS[i % len(_COLORS)], label=ident)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("AI-CBF h_i")
+        ax.grid(True, alpha=0.3)
+        _legend(ax, fontsize=7)
+        ax.set_title("barrier values h_i(t)")
+        figures.append(("Barrier values", _save(fig, out / "barrier.png")))
+        metrics["min_h"] = {k: json_safe(v.min_h) for k, v in fd.neighbors.items()}
+
+    est_metrics: dict[str, Any] = {}
+    if truth is not None and fd.kind == "companion":
+        fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7.0, 6.0), sharex=True)
+        for i, (ident, rows) in enumerate(tracks.items()):
+            tid = _truth_id(ident, truth, truth_ids)
+            if tid is None:
+                continue
+            col = _COLORS[i % len(_COLORS)]
+            k = np.clip(np.searchsorted(truth.t_s, rows[:, 0]), 0, len(truth.t_s) - 1)
+            err = np.linalg.norm(rows[:, 1:4] - truth.tracks[tid][k, :3], axis=1)
+            ax1.plot(rows[:, 0], rows[:, 1], "--", color=col, label=f"{ident} north est.")
+            ax1.plot(
+                truth.t_s, truth.tracks[tid][:, 0], color=col, lw=0.8, label=f"{tid} north true"
+            )
+            ax2.plot(rows[:, 0], err, color=col, label=f"{ident} error")
+            ax2.plot(rows[:, 0], rows[:, 4], ":", color=col, label=f"{ident} bound b_i")
+            est_metrics[ident] = {
+                "truth_id": tid,
+                "rmse_m": float(np.sqrt(np.mean(err**2))),
+                "bound_coverage": float(np.mean(err <= rows[:, 4])),
+            }
+        ax1.set_ylabel("north [m]")
+        ax2.set_ylabel("position error [m]")
+        ax2.set_xlabel("t [s]")
+        for a in (ax1, ax2):
+            a.grid(True, alpha=0.3)
+            _legend(a, fontsize=6, ncol=2)
+        ax1.set_title("estimated vs true neighbor positions; bound b_i vs true error")
+        figures.append(("Estimates and bounds vs truth", _save(fig, out / "estimates.png")))
+        metrics["estimation"] = est_metrics
+
+    # 4. separation over time
+    fig, ax = plt.subplots(figsize=(7.0, 3.6))
+    sep_kind = "estimated"
+    min_sep = math.inf
+    if truth is not None and "own" in truth.tracks:
+        sep_kind = "true"
+        for i, (tid, tr) in enumerate((k, v) for k, v in truth.tracks.items() if k != "own"):
+            sep = np.linalg.norm(truth.tracks["own"][:, :3] - tr[:, :3], axis=1)
+            min_sep = min(min_sep, float(sep.min()))
+            ax.plot(truth.t_s, sep, color=_COLORS[i % len(_COLORS)], label=tid)
+    elif own.size:
+        for i, (ident, rows) in enumerate(tracks.items()):
+            k = np.clip(np.searchsorted(own[:, 0], rows[:, 0]), 0, len(own) - 1)
+            sep = np.linalg.norm(own[k, 1:4] - rows[:, 1:4], axis=1)
+            if sep.size:
+                min_sep = min(min_sep, float(sep.min()))
+            ax.plot(rows[:, 0], sep, color=_COLORS[i % len(_COLORS)], label=ident)
+    if fd.r_min_m is not None:
+        ax.axhline(fd.r_min_m, color="tab:red", ls="--", label="r_min")
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(f"{sep_kind} separation [m]")
+    ax.grid(True, alpha=0.3)
+    _legend(ax, fontsize=7)
+    ax.set_title(f"{sep_kind} separation to each neighbor")
+    figures.append(("Separation", _save(fig, out / "separation.png")))
+    metrics["separation_kind"] = sep_kind
+    metrics["min_separation_m"] = json_safe(min_sep)
+    if fd.r_min_m is not None:
+        metrics["r_min_m"] = fd.r_min_m
+
+    # 5. nominal vs filtered command
+    if cmd.size:
+        fig, axes = plt.subplots(3, 1, figsize=(7.0, 6.0), sharex=True)
+        for axis, (ax, name) in enumerate(zip(axes, ("north", "east", "down"), strict=True)):
+            if np.isfinite(cmd[:, 1 + axis]).any():
+                ax.plot(cmd[:, 0], cmd[:, 1 + axis], color="0.5", label="nominal")
+            ax.plot(cmd[:, 0], cmd[:, 4 + axis], color="tab:red", lw=1, label="sent")
+            ax.set_ylabel(f"v_{name} [m/s]")
+            ax.grid(True, alpha=0.3)
+        _legend(axes[0], fontsize=7)
+        axes[-1].set_xlabel("t [s]")
+        axes[0].set_title("velocity setpoints: nominal vs filtered")
+        figures.append(("Commands", _save(fig, out / "commands.png")))
+        metrics["setpoints"] = int(len(cmd)) * fd.cmd.stride
+
+    # 6-8. interventions, QP, timing (companion logs)
+    if fd.kind == "companion" and ticks.size:
+        act = ticks[:, 1]
+        intervening = (act >= 1) & (act <= 3)
+        starts = np.flatnonzero(np.diff(np.concatenate([[0], intervening.astype(int)])) == 1)
+        fig, ax = plt.subplots(figsize=(7.0, 2.4))
+        for code, name in enumerate(ACTIONS):
+            m = act == code
+            ax.plot(ticks[m, 0], np.full(m.sum(), code), "|", ms=12, label=name)
+        ax.set_yticks(range(len(ACTIONS)), ACTIONS)
+        ax.set_xlabel("t [s]")
+        ax.set_title("filter action per tick (intervention timeline)")
+        figures.append(("Interventions", _save(fig, out / "interventions.png")))
+        fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(10.0, 3.2))
+        ax1.bar(list(fd.qp_status), list(fd.qp_status.values()))
+        ax1.set_title("QP status")
+        ax1.tick_params(axis="x", rotation=45, labelsize=7)
+        solve = ticks[ticks[:, 2] > 0, 2]
+        ax2.hist(solve, bins=40)
+        ax2.set_title("QP solve time [µs]")
+        ax3.hist(ticks[:, 4], bins=40)
+        ax3.set_title("tick jitter [ms]")
+        figures.append(("QP and timing", _save(fig, out / "timing.png")))
+        metrics |= {
+            "ticks": fd.n_records,
+            "commanding_share": fd.commanding / max(fd.n_records, 1),
+            "actions": dict(fd.actions),
+            "qp_status_counts": dict(fd.qp_status),
+            "interventions": int(starts.size),
+            "intervention_time_s": float(
+                intervening.sum() * fd.ticks.stride * np.median(np.diff(ticks[:, 0]))
+            )
+            if len(ticks) > 1
+            else 0.0,
+            "qp_solve_p50_us": _pct(solve, 50),
+            "qp_solve_p99_us": _pct(solve, 99),
+            "tick_compute_p50_us": _pct(ticks[:, 3], 50),
+            "tick_compute_p99_us": _pct(ticks[:, 3], 99),
+            "tick_jitter_p99_ms": _pct(ticks[:, 4], 99),
+        }
+        if fd.final_counters:
+            metrics["counters"] = fd.final_counters
+    metrics["neighbors"] = {
+        k: {"source": v.source, "samples": len(v.rows) * v.rows.stride}
+        for k, v in fd.neighbors.items()
+    }
+    if fd.commands:
+        metrics["vehicle_commands"] = dict(fd.commands)
+    metrics = json_safe(metrics)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    _html(out / "report.html", title or f"Flight report: {fd.path.name}", metrics, figures)
+    return metrics
+
+
+def _html(path: Path, title: str, metrics: dict[str, Any], figures: list[tuple[str, Path]]) -> None:
+    def cell(v: Any) -> str:
+        return html.escape(v if isinstance(v, str) else json.dumps(v))
+
+    rows = "".join(
+        f"<tr><th>{html.escape(k)}</th><td><code>{cell(v)}</code></td></tr>"
+        for k, v in metrics.items()
+    )
+    imgs = "".join(
+        f"<h2>{html.escape(name)}</h2><img alt='{html.escape(name)}' "
+        f"src='data:image/png;base64,{base64.b64encode(p.read_bytes()).decode()}'>"
+        for name, p in figures
+    )
+    path.write_text(
+        "<!doctype html><html><head><meta charset='utf-8'>"
+        f"<title>{html.escape(title)}</title><style>"
+        "body{font-family:sans-serif;max-width:1100px;margin:auto}"
+        "table{border-collapse:collapse}"
+        "th,td{border:1px solid #ccc;padding:3px 8px;text-align:left;vertical-align:top}"
+        "img{max-width:100%}code{white-space:pre-wrap;word-break:break-all}</style>"
+        f"</head><body><h1>{html.escape(title)}</h1><table>{rows}</table>{imgs}</body></html>\n"
+    )
