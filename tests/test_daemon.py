@@ -330,3 +330,46 @@ def test_sim_killed_then_companion_killed_minus_9(tmp_path: Path) -> None:
     assert any(r["not_ready"] == "own state lost" for r in ticks)
     assert not ticks[-1]["commanding"]
     assert next(iter(iter_log(log)))[0] == "/companion/meta"
+
+
+def test_daemon_over_in_memory_transport(tmp_path: Path) -> None:
+    """The asyncio Daemon (named tasks, tick loop, log writer) on the in-memory seam, with
+    sim_bridge stepped in real time on the other end; COLLISION and STATUSTEXT go out."""
+    import asyncio
+
+    from companion.daemon import Daemon
+    from companion.sitl import sitl_config
+    from companion.transport import MemoryTransport
+    from sim_bridge.core import SimBridge
+
+    sc = load_scenario(SCENARIOS / "head_on.toml")
+    cfg = sitl_config(sc, CFG, "memory", tmp_path)
+    sim = SimBridge(sc, cfg.vehicle)
+    ours, theirs = MemoryTransport.pair()
+    seen: list[str] = []
+
+    async def fly() -> Daemon:
+        async with Daemon(cfg, tmp_path, vehicle=ours) as daemon:
+            loop = asyncio.get_running_loop()
+            t0 = loop.time()
+            while loop.time() - t0 < 22.0:
+                await asyncio.sleep(0.01)
+                while not theirs.queue.empty():
+                    pkt = theirs.queue.get_nowait()
+                    sim.receive(pkt)
+                    for m in M.MAVLink(None).parse_buffer(pkt) or []:
+                        seen.append(m.get_type())
+                for pkt in sim.step(0.01):
+                    theirs.send(pkt)
+            names = {t.get_name() for t in daemon._tasks}
+            assert {"receive-vehicle", "heartbeat", "control-tick", "log-writer", "status"} <= names
+        return daemon
+
+    daemon = asyncio.run(fly())
+    assert sim.mode is Mode.OFFBOARD or sim.mode is Mode.HOLD
+    assert daemon.core.setpoints_sent > 800
+    assert seen.count("HEARTBEAT") >= 15
+    assert "COLLISION" in seen and "STATUSTEXT" in seen
+    ticks = read_ticks(daemon.log.mcap_path) if daemon.log else []
+    assert len(ticks) > 0.9 * 22 * 50
+    assert any(r["action"] == "filter" for r in ticks)
