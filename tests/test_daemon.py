@@ -314,6 +314,7 @@ def test_sim_killed_then_companion_killed_minus_9(tmp_path: Path) -> None:
         sim.wait(5)
         time.sleep(3.0)
         assert comp.poll() is None  # the companion survives its autopilot vanishing
+        kill_unix_us = time.time_ns() // 1000
         comp.send_signal(signal.SIGKILL)
         comp.wait(5)
     finally:
@@ -324,8 +325,9 @@ def test_sim_killed_then_companion_killed_minus_9(tmp_path: Path) -> None:
     log = next(tmp_path.glob("companion-*.mcap"))
     ticks = read_ticks(log)  # a log cut by kill -9 reads up to its last whole record
     assert len(ticks) > 300
-    last = ticks[-1]["t_s"]
-    assert last > 9.0 - 1.5  # at most about a second lost
+    meta = next(iter(iter_log(log)))[1]
+    kill_t = (kill_unix_us - meta["clock_unix0_us"]) * 1e-6  # the kill on the companion's clock
+    assert ticks[-1]["t_s"] > kill_t - 1.0  # at most a second lost
     assert any(r["commanding"] for r in ticks)
     assert any(r["not_ready"] == "own state lost" for r in ticks)
     assert not ticks[-1]["commanding"]
