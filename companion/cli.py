@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from companion.errors import CompanionError
+from companion.errors import CompanionError, ConfigError
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -104,7 +105,13 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     scenario_path = Path(args.scenario)
     scenario = load_scenario(scenario_path)
     cfg = load_config(Path(args.config)) if args.config else CompanionConfig()
+    if args.backend:
+        cfg = dataclasses.replace(cfg, link=dataclasses.replace(cfg.link, backend=args.backend))
     out = Path(args.out)
+    if args.lockstep and cfg.link.backend == "mavsdk":
+        raise ConfigError(
+            "--lockstep drives the pymavlink core directly; MAVSDK runs in real time only"
+        )
     if args.lockstep:
         summary = run_lockstep(scenario, cfg, out)
     else:
@@ -209,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     sitl.add_argument("--config", help="companion TOML (default: built-in defaults)")
     sitl.add_argument("--out", required=True)
     sitl.add_argument("--lockstep", action="store_true", help="faster than real time, one process")
+    sitl.add_argument("--backend", choices=["pymavlink", "mavsdk"], help="override link.backend")
     sitl.set_defaults(func=_cmd_sitl)
 
     an = sub.add_parser("analyze", help="report for a companion log, a .tlog or a PX4 .ulg")

@@ -245,6 +245,7 @@ class LinkConfig:
     """
 
     vehicle: str = "udpin:127.0.0.1:14540"
+    backend: Literal["pymavlink", "mavsdk"] = "pymavlink"
     upstream: str = ""
     upstream_sysid: int = field(default=2, metadata=rng(1, 255))
     vehicle_sysid: int = field(default=1, metadata=rng(1, 255))

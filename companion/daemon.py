@@ -58,7 +58,11 @@ class Daemon:
         loop = asyncio.get_running_loop()
         self._t0 = loop.time()
         try:
-            if self._vehicle is None:
+            if self._vehicle is None and self.cfg.link.backend == "mavsdk":
+                from companion.mavsdk_link import open_mavsdk
+
+                self._vehicle = await self._stack.enter_async_context(open_mavsdk(self.cfg.link))
+            elif self._vehicle is None:
                 self._vehicle = await self._stack.enter_async_context(
                     open_transport(self.cfg.link.vehicle)
                 )
