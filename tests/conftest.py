@@ -24,9 +24,15 @@ def free_udp_port() -> int:
 class SimProcess:
     """A `sim-bridge` OS process on loopback ports."""
 
-    def __init__(self, scenario: Path, tmp: Path, extra: list[str] | None = None) -> None:
-        self.vehicle_port = free_udp_port()
-        self.client_port = free_udp_port()
+    def __init__(
+        self,
+        scenario: Path,
+        tmp: Path,
+        extra: list[str] | None = None,
+        ports: tuple[int, int] | None = None,
+    ) -> None:
+        self.vehicle_port, self.client_port = ports or (free_udp_port(), free_udp_port())
+        tmp.mkdir(parents=True, exist_ok=True)
         self.truth = tmp / "truth.csv"
         self.log = tmp / "sim.log"
         cmd = [
@@ -48,6 +54,8 @@ class SimProcess:
         time.sleep(0.3)
 
     def stop(self) -> int:
+        if self._log_fh.closed:
+            return int(self.proc.returncode)
         if self.proc.poll() is None:
             self.proc.terminate()
             try:

@@ -34,7 +34,7 @@ def test_connection_strings() -> None:
 @pytest.mark.slow
 def test_bundled_scenarios_through_mavsdk(tmp_path: Path) -> None:
     procs = {}
-    for name in ["head_on", "crossing", "converging3", "paper"]:
+    for name in ["head_on", "crossing", "overtaking", "converging3", "paper"]:
         cfg_path = ROOT / "configs" / ("paper.toml" if name == "paper" else "companion.toml")
         procs[name] = subprocess.Popen(
             [
@@ -162,3 +162,42 @@ def test_offboard_rejected_is_translated(tmp_path: Path) -> None:
         sim.stop()
     assert any("offboard.start() failed" in e for e in tr.errors), tr.errors
     assert tr.dropped_out["STATUSTEXT"] == 1
+
+
+def test_connection_lost_and_back(tmp_path: Path) -> None:
+    """The autopilot vanishes for 3 s and comes back: the companion stops commanding (own
+    state lost, logged), then resumes and takes offboard again through MAVSDK."""
+    first = SimProcess(SCENARIOS / "head_on.toml", tmp_path / "a")
+    sc = load_scenario(SCENARIOS / "head_on.toml")
+    cfg = sitl_config(sc, CFG, f"udpin:127.0.0.1:{first.client_port}", tmp_path)
+    cfg = dataclasses.replace(cfg, link=dataclasses.replace(cfg.link, backend="mavsdk"))
+    second: SimProcess | None = None
+
+    async def fly() -> tuple[int, int, str]:
+        nonlocal second
+        async with Daemon(cfg, tmp_path) as daemon:
+            await asyncio.sleep(6.0)
+            first.stop()
+            await asyncio.sleep(3.0)
+            lost = daemon.core.not_ready_reason
+            sent_before = daemon.core.setpoints_sent
+            second = SimProcess(
+                SCENARIOS / "head_on.toml",
+                tmp_path / "b",
+                ports=(first.vehicle_port, first.client_port),
+            )
+            await asyncio.sleep(10.0)
+            return sent_before, daemon.core.setpoints_sent, lost
+
+    try:
+        sent_before, sent_after, lost = asyncio.run(fly())
+    finally:
+        first.stop()
+        if second is not None:
+            second.stop()
+    assert lost == "own state lost"
+    assert sent_after > sent_before + 200
+    assert second is not None
+    with second.truth.open() as fh:
+        modes = [line.split(",")[8] for line in fh if ",own," in line]
+    assert "OFFBOARD" in modes
