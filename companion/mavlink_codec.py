@@ -203,6 +203,19 @@ class Decoder:
             return False
         return True
 
+    def _position(self, lat_e7: int, lon_e7: int, alt_mm: int) -> Arr | None:
+        """A neighbor's MAVLink position (1e-7 deg, mm AMSL) in local NED, or None (counted)
+        without an origin, out of range, or outside the range and altitude gates."""
+        if self.frame is None:
+            self._reject("no NED origin yet")
+            return None
+        lat, lon = lat_e7 * 1e-7, lon_e7 * 1e-7
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            self._reject("lat/lon out of range")
+            return None
+        p = self.frame.to_ned(lat, lon, alt_mm * 1e-3)
+        return p if self._gate(p) else None
+
     def _adsb(self, msg: MavMessage, t: float) -> NeighborReport | None:
         icao = int(msg.ICAO_address)
         if icao == 0 or icao > 0xFFFFFF:
@@ -215,15 +228,8 @@ class Decoder:
         if msg.flags & need != need:
             self._reject("coordinates or altitude not valid")
             return None
-        if self.frame is None:
-            self._reject("no NED origin yet")
-            return None
-        lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
-        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
-            self._reject("lat/lon out of range")
-            return None
-        p = self.frame.to_ned(lat, lon, msg.altitude * 1e-3)
-        if not self._gate(p):
+        p = self._position(msg.lat, msg.lon, msg.altitude)
+        if p is None:
             return None
         v = None
         if msg.flags & M.ADSB_FLAGS_VALID_VELOCITY and msg.flags & M.ADSB_FLAGS_VALID_HEADING:
@@ -241,15 +247,8 @@ class Decoder:
         return NeighborReport(f"icao:{icao:06X}", t - float(msg.tslc), p, v, accuracy, "adsb")
 
     def _cooperative(self, msg: MavMessage, t: float) -> NeighborReport | None:
-        if self.frame is None:
-            self._reject("no NED origin yet")
-            return None
-        lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
-        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
-            self._reject("lat/lon out of range")
-            return None
-        p = self.frame.to_ned(lat, lon, msg.alt * 1e-3)
-        if not self._gate(p):
+        p = self._position(msg.lat, msg.lon, msg.alt)
+        if p is None:
             return None
         v = np.array([msg.vx, msg.vy, msg.vz], dtype=float) / 100.0
         return NeighborReport(

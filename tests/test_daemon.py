@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import signal
@@ -22,7 +21,7 @@ from companion.flightlog import iter_log, read_ticks
 from companion.scenario import load_scenario, parse_scenario
 from companion.sitl import LinkFaults, Lockstep, run_lockstep, write_toml
 from sim_bridge.px4 import Mode
-from tests.conftest import ROOT, SCENARIOS, free_udp_port
+from tests.conftest import ROOT, SCENARIOS, free_udp_port, run_sitl_processes
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 PAPER_CFG = load_config(ROOT / "configs" / "paper.toml")
@@ -50,39 +49,7 @@ def test_lockstep_encounters_keep_separation(name: str, tmp_path: Path) -> None:
 def test_realtime_two_processes_over_udp(tmp_path: Path) -> None:
     """`companion sitl` (sim_bridge + companion run as OS processes, loopback UDP), all
     five scenarios at once (they share the 2 cores; the slowest takes 95 s)."""
-    procs = {}
-    for name in [*ENCOUNTERS, "paper"]:
-        cfg_path, _ = _cfg_for(name)
-        out = tmp_path / name
-        procs[name] = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "companion",
-                "sitl",
-                "--scenario",
-                str(SCENARIOS / f"{name}.toml"),
-                "--config",
-                str(cfg_path),
-                "--out",
-                str(out),
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-        )
-    errors = {}
-    try:
-        for name, proc in procs.items():
-            errors[name] = proc.communicate(timeout=200)[1]
-    finally:
-        for proc in procs.values():
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(10)
-    for name, proc in procs.items():
-        assert proc.returncode == 0, errors[name].decode()[-2000:]
-        s = json.loads((tmp_path / name / "summary.json").read_text())
-        assert s["exit_codes"] == {"sim_bridge": 0, "companion": 0}
+    for name, s in run_sitl_processes([*ENCOUNTERS, "paper"], tmp_path).items():
         assert s["violations"] == 0, (name, s)
         assert s["reached_goal"], (name, s)
         assert s["ticks"] > 0.9 * s["duration_s"] * 50

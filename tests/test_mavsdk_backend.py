@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,7 +17,7 @@ from companion.mavsdk_link import MavsdkTransport, mavsdk_url
 from companion.scenario import load_scenario
 from companion.sitl import sitl_config
 from sim_bridge.px4 import Mode
-from tests.conftest import ROOT, SCENARIOS, SimProcess
+from tests.conftest import ROOT, SCENARIOS, SimProcess, run_sitl_processes
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 
@@ -33,40 +30,8 @@ def test_connection_strings() -> None:
 
 @pytest.mark.slow
 def test_bundled_scenarios_through_mavsdk(tmp_path: Path) -> None:
-    procs = {}
-    for name in ["head_on", "crossing", "overtaking", "converging3", "paper"]:
-        cfg_path = ROOT / "configs" / ("paper.toml" if name == "paper" else "companion.toml")
-        procs[name] = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "companion",
-                "sitl",
-                "--scenario",
-                str(SCENARIOS / f"{name}.toml"),
-                "--config",
-                str(cfg_path),
-                "--backend",
-                "mavsdk",
-                "--out",
-                str(tmp_path / name),
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-        )
-    errors = {}
-    try:
-        for name, proc in procs.items():
-            errors[name] = proc.communicate(timeout=200)[1]
-    finally:
-        for proc in procs.values():
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(10)
-    for name, proc in procs.items():
-        assert proc.returncode == 0, errors[name].decode()[-2000:]
-        s = json.loads((tmp_path / name / "summary.json").read_text())
-        assert s["exit_codes"] == {"sim_bridge": 0, "companion": 0}
+    names = ["head_on", "crossing", "overtaking", "converging3", "paper"]
+    for name, s in run_sitl_processes(names, tmp_path, backend="mavsdk").items():
         assert s["violations"] == 0, (name, s)
         assert s["reached_goal"], (name, s)
 

@@ -18,24 +18,25 @@ from companion.config import VehicleConfig
 Vec = NDArray[np.float64]
 
 
+def _limit(vec: Vec, hor_max: float, vert_max: float) -> Vec:
+    """Copy of NED vector (3,) with its horizontal norm ≤ hor_max and |down| ≤ vert_max."""
+    out = np.array(vec, dtype=float, copy=True)
+    hor = float(np.hypot(out[0], out[1]))
+    if hor > hor_max:
+        out[:2] *= hor_max / hor
+    out[2] = np.clip(out[2], -vert_max, vert_max)
+    return out
+
+
 def clip_setpoint(u_ned_mps: Vec, limits: VehicleConfig) -> Vec:
     """Velocity setpoint (3,) limited to the vehicle's horizontal and vertical speed."""
-    out = np.array(u_ned_mps, dtype=float, copy=True)
-    hor = float(np.hypot(out[0], out[1]))
-    if hor > limits.speed_hor_max_mps:
-        out[:2] *= limits.speed_hor_max_mps / hor
-    out[2] = np.clip(out[2], -limits.speed_vert_max_mps, limits.speed_vert_max_mps)
-    return out
+    return _limit(u_ned_mps, limits.speed_hor_max_mps, limits.speed_vert_max_mps)
 
 
 def velocity_rate(u_ned_mps: Vec, v_ned_mps: Vec, limits: VehicleConfig) -> Vec:
     """v̇ (3,) in m/s² produced by setpoint `u` at velocity `v` (lag, then accel limits)."""
     a = (clip_setpoint(u_ned_mps, limits) - v_ned_mps) / limits.tau_s
-    hor = float(np.hypot(a[0], a[1]))
-    if hor > limits.accel_hor_max_mps2:
-        a[:2] *= limits.accel_hor_max_mps2 / hor
-    a[2] = np.clip(a[2], -limits.accel_vert_max_mps2, limits.accel_vert_max_mps2)
-    return a
+    return _limit(a, limits.accel_hor_max_mps2, limits.accel_vert_max_mps2)
 
 
 def effective_setpoint(u_ned_mps: Vec, v_ned_mps: Vec, limits: VehicleConfig) -> Vec:
