@@ -261,6 +261,7 @@ class TrafficConfig:
     max_range_m: float = field(default=10_000.0, metadata=rng(0.0, 1e6, open_lo=True))
     max_alt_diff_m: float = field(default=1_000.0, metadata=rng(0.0, 1e5, open_lo=True))
     adsb_accuracy_m: float = field(default=15.0, metadata=rng(0.0, 1e4, open_lo=True))
+    adsb_latency_s: float = field(default=0.0, metadata=rng(0.0, 10.0))
     pressure_altitude_extra_m: float = field(default=30.0, metadata=rng(0.0, 1e4))
     cooperative_accuracy_m: float = field(default=5.0, metadata=rng(0.0, 1e4, open_lo=True))
     adsb: bool = True

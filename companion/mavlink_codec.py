@@ -244,7 +244,9 @@ class Decoder:
         accuracy = self.traffic.adsb_accuracy_m
         if msg.altitude_type == M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH:
             accuracy += self.traffic.pressure_altitude_extra_m
-        return NeighborReport(f"icao:{icao:06X}", t - float(msg.tslc), p, v, accuracy, "adsb")
+        # tslc counts whole seconds; the receiver's known sub-second latency is configured.
+        t_meas = t - float(msg.tslc) - self.traffic.adsb_latency_s
+        return NeighborReport(f"icao:{icao:06X}", t_meas, p, v, accuracy, "adsb")
 
     def _cooperative(self, msg: MavMessage, t: float) -> NeighborReport | None:
         p = self._position(msg.lat, msg.lon, msg.alt)

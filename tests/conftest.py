@@ -75,9 +75,7 @@ def sim_process(tmp_path: Path) -> Iterator[SimProcess]:
     sim.stop()
 
 
-def run_sitl_processes(
-    names: list[str], out: Path, backend: str = "pymavlink"
-) -> dict[str, Any]:
+def run_sitl_processes(names: list[str], out: Path, backend: str = "pymavlink") -> dict[str, Any]:
     """`companion sitl` (real time, two OS processes each) for several bundled scenarios at
     once; returns each summary after asserting that every run exited cleanly."""
     import json
