@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as M
@@ -14,7 +16,7 @@ HOME = (47.397742, 8.545594, 488.0)
 VALID = M.ADSB_FLAGS_VALID_COORDS | M.ADSB_FLAGS_VALID_ALTITUDE
 
 
-def _decoder(**traffic: object) -> tuple[Decoder, M.MAVLink]:
+def _decoder(**traffic: object) -> tuple[Decoder, Any]:
     dec = Decoder(LinkConfig(), TrafficConfig(**traffic))  # type: ignore[arg-type]
     ap = M.MAVLink(None, srcSystem=1, srcComponent=1)
     origin = ap.gps_global_origin_encode(
@@ -62,6 +64,7 @@ def test_adsb_report_position_time_and_accuracy() -> None:
     )
     assert rep.v_ned_mps is None  # velocity not flagged valid
     [rep_p] = dec.decode(_adsb(ap, alt_type=0), 10.0)
+    assert isinstance(rep_p, NeighborReport)
     assert rep_p.accuracy_m == pytest.approx(15.0 + 30.0)  # pressure altitude: wider
 
 
@@ -109,5 +112,6 @@ def test_cooperative_neighbor_from_other_system() -> None:
         0,
     )
     [rep] = dec.decode(bytes(gpi.pack(other)), 5.0)
+    assert isinstance(rep, NeighborReport)
     assert rep.id == "sys:7" and rep.source == "mavlink" and rep.t_s == 5.0
     assert rep.v_ned_mps is not None and np.allclose(rep.v_ned_mps, [1.5, -0.5, 0.0])
