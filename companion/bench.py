@@ -291,12 +291,12 @@ def bench_loop(
     from companion.config import CompanionConfig, DaemonConfig, LinkConfig, TrafficConfig
     from companion.daemon import Daemon
     from companion.flightlog import read_ticks
-    from companion.sitl import _free_udp_port
+    from companion.sitl import free_udp_port
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp_path = Path(tmp)
         (tmp_path / "flood.toml").write_text(_flood_scenario(n_intruders, report_hz))
-        vport, cport = _free_udp_port(), _free_udp_port()
+        vport, cport = free_udp_port(), free_udp_port()
         sim = subprocess.Popen(
             [
                 sys.executable,

@@ -136,7 +136,7 @@ def run_lockstep(scenario: Scenario, cfg: CompanionConfig, out: Path) -> dict[st
     return Lockstep(scenario, cfg, out).run()
 
 
-def _free_udp_port() -> int:
+def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
@@ -166,7 +166,7 @@ def run_realtime(
     scenario: Scenario, scenario_path: Path, cfg: CompanionConfig, out: Path
 ) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
-    vport, cport = _free_udp_port(), _free_udp_port()
+    vport, cport = free_udp_port(), free_udp_port()
     cfg = sitl_config(scenario, cfg, f"udpin:127.0.0.1:{cport}", out)
     cfg_path = out / "companion.toml"
     write_toml(cfg, cfg_path)

@@ -122,7 +122,6 @@ class SimBridge:
             )
         ]
         self.truth = TruthWriter(truth_path) if truth_path is not None else None
-        self.on_statustext: Callable[[str], None] | None = None
 
     # -- identities -------------------------------------------------------------------------
     def _setup_signing(self, mav: Any, key: bytes) -> None:
@@ -317,8 +316,6 @@ class SimBridge:
     def statustext(self, severity: int, text: str) -> None:
         self._log.info("STATUSTEXT %s", text)
         self._send(self.mav.statustext_encode(severity, text.encode()[:50]))
-        if self.on_statustext is not None:
-            self.on_statustext(text)
 
     def _boot_ms(self) -> int:
         return int(self.t_s * 1000.0) & 0xFFFFFFFF

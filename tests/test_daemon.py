@@ -19,9 +19,9 @@ from pymavlink.dialects.v20 import common as M
 from companion.config import CompanionConfig, load_config
 from companion.flightlog import iter_log, read_ticks
 from companion.scenario import load_scenario, parse_scenario
-from companion.sitl import LinkFaults, Lockstep, run_lockstep, write_toml
+from companion.sitl import LinkFaults, Lockstep, free_udp_port, run_lockstep, write_toml
 from sim_bridge.px4 import Mode
-from tests.conftest import ROOT, SCENARIOS, free_udp_port, run_sitl_processes
+from tests.conftest import ROOT, SCENARIOS, run_sitl_processes
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 PAPER_CFG = load_config(ROOT / "configs" / "paper.toml")
