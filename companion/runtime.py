@@ -184,30 +184,33 @@ class CompanionCore:
     def _threats(
         self, ids: list[str], res: FilterResult, p: Arr, v: Arr, est_p: Arr, est_v: Arr
     ) -> Threat | None:
-        if not ids:
+        """The most urgent neighbor (highest threat level, then lowest h), vectorised."""
+        valid = np.flatnonzero(res.valid)
+        if valid.size == 0:
             return None
-        r = self.cfg.barrier.r_h_m
-        best: Threat | None = None
-        for i, ident in enumerate(ids):
-            if not res.valid[i]:
-                continue
-            d = est_p[i] - p
-            w = est_v[i] - v
-            ww = float(w @ w)
-            t_cpa = max(0.0, -float(d @ w) / ww) if ww > 1e-9 else 0.0
-            cpa = d + w * t_cpa
-            d_hor, d_alt = float(np.hypot(cpa[0], cpa[1])), abs(float(cpa[2]))
-            h = float(res.h[i])
-            if h <= 0.0 or res.active[i]:
-                level = THREAT_HIGH
-            elif t_cpa < _THREAT_HORIZON_S and d_hor < 2 * r and d_alt < 2 * self.cfg.barrier.r_v_m:
-                level = THREAT_LOW
-            else:
-                level = THREAT_NONE
-            cand = Threat(ident, level, h, t_cpa, d_hor, d_alt)
-            if best is None or (cand.level, -cand.h) > (best.level, -best.h):
-                best = cand
-        return best
+        d = est_p[valid] - p
+        w = est_v[valid] - v
+        ww = np.sum(w * w, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_cpa = np.where(ww > 1e-9, np.maximum(0.0, -np.sum(d * w, axis=1) / ww), 0.0)
+        cpa = d + w * t_cpa[:, None]
+        d_hor = np.hypot(cpa[:, 0], cpa[:, 1])
+        d_alt = np.abs(cpa[:, 2])
+        h = res.h[valid]
+        b = self.cfg.barrier
+        low = (t_cpa < _THREAT_HORIZON_S) & (d_hor < 2 * b.r_h_m) & (d_alt < 2 * b.r_v_m)
+        level = np.where(
+            (h <= 0.0) | res.active[valid], THREAT_HIGH, np.where(low, THREAT_LOW, THREAT_NONE)
+        )
+        k = int(np.lexsort((np.arange(valid.size), h, -level))[0])
+        return Threat(
+            ids[int(valid[k])],
+            int(level[k]),
+            float(h[k]),
+            float(t_cpa[k]),
+            float(d_hor[k]),
+            float(d_alt[k]),
+        )
 
     def tick(self, t_s: float) -> TickOutput:
         """One control step at time t_s: estimates → barrier rows → QP → setpoint."""

@@ -182,7 +182,7 @@ class SafetyFilter:
         active = np.zeros(n_all, dtype=bool)
         if sol.status is QpStatus.SOLVED:
             u = sol.x[:3]
-            active[idx] = coef @ u <= rhs + 1e-6 * (1 + np.abs(rhs))
+            active[idx] = _binding(coef, rhs, u)
             return FilterResult(
                 clip_setpoint(u, self.cfg.vehicle),
                 u_nom,
@@ -207,7 +207,7 @@ class SafetyFilter:
         total_us = sol.solve_time_us + soft.solve_time_us
         if soft.status is QpStatus.SOLVED:
             u = soft.x[:3]
-            active[idx] = coef @ u <= rhs + 1e-6 * (1 + np.abs(rhs))
+            active[idx] = _binding(coef, rhs, u)
             return FilterResult(
                 clip_setpoint(u, self.cfg.vehicle),
                 u_nom,
@@ -330,3 +330,9 @@ class SafetyFilter:
         x_l = np.concatenate([u_lo, [0.0]])
         x_u = np.concatenate([u_hi, [np.inf]])
         return self._soft.solve(QpProblem(P, c, G, lo, hi, x_l, x_u))
+
+
+def _binding(coef: Arr, rhs: Arr, u: Arr) -> NDArray[np.bool_]:
+    """Rows coef·u ≥ rhs (M, 3), (M,) that hold with equality at u (to solver tolerance)."""
+    out: NDArray[np.bool_] = coef @ u <= rhs + 1e-6 * (1 + np.abs(rhs))
+    return out
