@@ -366,3 +366,80 @@ def bench_loop(
             "commanding_share": commanding / max(len(ticks), 1),
         },
     ]
+
+
+def bench_analyze(
+    minutes: float = 60.0, n_neighbors: int = 20, tick_hz: float = 50.0
+) -> dict[str, Any]:
+    """Write a synthetic companion log (`minutes` at `tick_hz`, `n_neighbors` tracks) and time
+    `companion analyze` on it: wall time and peak memory of the analysis alone."""
+    import math
+    import resource
+    import tempfile
+    from pathlib import Path
+
+    from companion.flightlog import FlightLog
+    from tools.flightdata import read
+    from tools.report import analyse
+
+    rng = np.random.default_rng(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "long.mcap"
+        log = FlightLog(path)
+        log.meta(0, {"config": {"barrier": {"r_h_m": 10.0, "r_v_m": 10.0}}})
+        n_ticks = round(minutes * 60 * tick_hz)
+        t0 = time.perf_counter()
+        for k in range(n_ticks):
+            t = k / tick_hz
+            nbs = [
+                {
+                    "id": f"icao:{i:06X}",
+                    "source": "adsb",
+                    "p_est_ned_m": [500 * math.cos(t / 60 + i), 500 * math.sin(t / 60 + i), -50.0],
+                    "v_est_ned_mps": [1.0, 2.0, 0.0],
+                    "bound_m": 12.0,
+                    "h": 400.0 + i,
+                    "active": False,
+                }
+                for i in range(n_neighbors)
+            ]
+            log.tick(
+                int(t * 1e9),
+                {
+                    "t_s": t,
+                    "own_p_ned_m": [t, 0.0, -50.0],
+                    "own_v_ned_mps": [1.0, 0.0, 0.0],
+                    "commanding": True,
+                    "not_ready": "",
+                    "u_nom_ned_mps": [1.0, 0.0, 0.0],
+                    "u_cmd_ned_mps": [1.0, 0.0, 0.0],
+                    "action": "pass",
+                    "qp_status": "not_run",
+                    "soft_status": "not_run",
+                    "solve_time_us": 0.0,
+                    "compute_us": float(rng.uniform(300, 400)),
+                    "reason": "",
+                    "neighbors": nbs,
+                    "threat": None,
+                    "jitter_ms": float(rng.uniform()),
+                },
+            )
+        log.close()
+        write_s = time.perf_counter() - t0
+        size_mb = path.stat().st_size / 1e6
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        t1 = time.perf_counter()
+        analyse(read(path), Path(tmp) / "report")
+        analyse_s = time.perf_counter() - t1
+        rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return {
+        "minutes": minutes,
+        "tick_hz": tick_hz,
+        "neighbors": n_neighbors,
+        "ticks": n_ticks,
+        "log_mb": size_mb,
+        "write_s": write_s,
+        "analyse_s": analyse_s,
+        "peak_rss_mb": rss1 / 1024,
+        "rss_growth_mb": (rss1 - rss0) / 1024,
+    }

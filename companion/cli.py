@@ -127,6 +127,17 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_analyze(args: argparse.Namespace) -> int:
+    from companion.bench import bench_analyze, format_table
+
+    row = bench_analyze(args.minutes, args.neighbors)
+    if args.json:
+        print(json.dumps(row, indent=2))
+    else:
+        print(format_table([row], list(row)))
+    return 0
+
+
 def _cmd_bench_loop(args: argparse.Namespace) -> int:
     from companion.bench import bench_loop, format_table
 
@@ -248,6 +259,11 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--json", action="store_true")
     lp.add_argument("--duration", type=float, default=20.0, help="seconds of daemon run")
     lp.set_defaults(func=_cmd_bench_loop)
+    ba = bench_sub.add_parser("analyze", help="analysis time and memory on a long synthetic log")
+    ba.add_argument("--json", action="store_true")
+    ba.add_argument("--minutes", type=float, default=60.0)
+    ba.add_argument("--neighbors", type=int, default=20)
+    ba.set_defaults(func=_cmd_bench_analyze)
     return parser
 
 

@@ -53,3 +53,10 @@ def test_bench_loop_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert d["tracks"] == 20
     assert 0 < d["tick_compute_p50_us"] <= d["tick_compute_p99_us"]
     assert d["ticks"] > 150
+
+
+def test_bench_analyze_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "analyze", "--json", "--minutes", "0.5"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    assert row["ticks"] == 1500 and row["neighbors"] == 20
+    assert row["log_mb"] > 1.0 and row["analyse_s"] > 0.0
