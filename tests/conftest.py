@@ -70,45 +70,49 @@ def sim_process(tmp_path: Path) -> Iterator[SimProcess]:
     sim.stop()
 
 
-def run_sitl_processes(names: list[str], out: Path, backend: str = "pymavlink") -> dict[str, Any]:
-    """`companion sitl` (real time, two OS processes each) for several bundled scenarios at
-    once; returns each summary after asserting that every run exited cleanly."""
+def run_sitl_processes(
+    names: list[str], out: Path, backend: str = "pymavlink", parallel: int = 2
+) -> dict[str, Any]:
+    """`companion sitl` (real time, two OS processes each) for several bundled scenarios,
+    `parallel` at a time (more would starve 2 cores); returns each summary after asserting
+    that every run exited cleanly."""
     import json
 
-    procs = {}
-    for name in names:
-        cfg = ROOT / "configs" / ("paper.toml" if name == "paper" else "companion.toml")
-        procs[name] = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "companion",
-                "sitl",
-                "--scenario",
-                str(SCENARIOS / f"{name}.toml"),
-                "--config",
-                str(cfg),
-                "--backend",
-                backend,
-                "--out",
-                str(out / name),
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-        )
-    errors = {}
-    try:
-        for name, proc in procs.items():
-            errors[name] = proc.communicate(timeout=200)[1]
-    finally:
-        for proc in procs.values():
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(10)
     summaries = {}
-    for name, proc in procs.items():
-        assert proc.returncode == 0, errors[name].decode()[-2000:]
-        s = json.loads((out / name / "summary.json").read_text())
-        assert s["exit_codes"] == {"sim_bridge": 0, "companion": 0}, (name, s["exit_codes"])
-        summaries[name] = s
+    for start in range(0, len(names), parallel):
+        procs = {}
+        for name in names[start : start + parallel]:
+            cfg = ROOT / "configs" / ("paper.toml" if name == "paper" else "companion.toml")
+            procs[name] = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "companion",
+                    "sitl",
+                    "--scenario",
+                    str(SCENARIOS / f"{name}.toml"),
+                    "--config",
+                    str(cfg),
+                    "--backend",
+                    backend,
+                    "--out",
+                    str(out / name),
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+            )
+        errors = {}
+        try:
+            for name, proc in procs.items():
+                errors[name] = proc.communicate(timeout=200)[1]
+        finally:
+            for proc in procs.values():
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait(10)
+        for name, proc in procs.items():
+            assert proc.returncode == 0, errors[name].decode()[-2000:]
+            s = json.loads((out / name / "summary.json").read_text())
+            assert s["exit_codes"] == {"sim_bridge": 0, "companion": 0}, (name, s["exit_codes"])
+            summaries[name] = s
     return summaries

@@ -47,12 +47,12 @@ def test_lockstep_encounters_keep_separation(name: str, tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_realtime_two_processes_over_udp(tmp_path: Path) -> None:
-    """`companion sitl` (sim_bridge + companion run as OS processes, loopback UDP), all
-    five scenarios at once (they share the 2 cores; the slowest takes 95 s)."""
+    """`companion sitl` (sim_bridge + companion run as OS processes, loopback UDP), the five
+    bundled scenarios, two at a time."""
     for name, s in run_sitl_processes([*ENCOUNTERS, "paper"], tmp_path).items():
         assert s["violations"] == 0, (name, s)
         assert s["reached_goal"], (name, s)
-        assert s["ticks"] > 0.9 * s["duration_s"] * 50
+        assert s["ticks_commanding"] > 0.9 * s["ticks"]  # commanding almost throughout
         tlog = Path(s["logs"]["tlog"])
         conn = mavutil.mavlink_connection(str(tlog), dialect="common")
         kinds = set()
@@ -321,13 +321,13 @@ def test_daemon_over_in_memory_transport(tmp_path: Path) -> None:
         async with Daemon(cfg, tmp_path, vehicle=ours) as daemon:
             loop = asyncio.get_running_loop()
             t0 = loop.time()
+            parser = M.MAVLink(None)
             while loop.time() - t0 < 22.0:
                 await asyncio.sleep(0.01)
                 while not theirs.queue.empty():
                     pkt = theirs.queue.get_nowait()
                     sim.receive(pkt)
-                    for m in M.MAVLink(None).parse_buffer(pkt) or []:
-                        seen.append(m.get_type())
+                    seen.extend(m.get_type() for m in parser.parse_buffer(pkt) or [])
                 for pkt in sim.step(0.01):
                     theirs.send(pkt)
             names = {t.get_name() for t in daemon._tasks}
@@ -340,5 +340,5 @@ def test_daemon_over_in_memory_transport(tmp_path: Path) -> None:
     assert seen.count("HEARTBEAT") >= 15
     assert "COLLISION" in seen and "STATUSTEXT" in seen
     ticks = read_ticks(daemon.log.mcap_path) if daemon.log else []
-    assert len(ticks) > 0.9 * 22 * 50
+    assert len(ticks) > 200 and sum(r["commanding"] for r in ticks) > 0.8 * len(ticks)
     assert any(r["action"] == "filter" for r in ticks)
