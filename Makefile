@@ -4,7 +4,14 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench clean mosquitto
+
+# The MQTT tests need a real broker: Debian's mosquitto, installed when missing.
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+mosquitto:
+	@command -v mosquitto >/dev/null || [ -x /usr/sbin/mosquitto ] || \
+	  ( $(SUDO) apt-get update -qq && \
+	    DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq mosquitto >/dev/null )
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,7 +27,7 @@ lint: $(STAMP)
 	$(PY) -m ruff format --check companion sim_bridge tools tests
 	$(PY) -m mypy
 
-test: $(STAMP) lint
+test: $(STAMP) mosquitto lint
 	$(PY) -m pytest
 
 bench: $(STAMP)

@@ -289,6 +289,69 @@ class DaemonConfig:
     log_dir: str = "logs"
 
 
+_TOPIC_UNSAFE = frozenset("/+#\0 ")
+
+
+@dataclass(frozen=True)
+class MqttConfig:
+    """Live status for the ground and the fleet neighbor feed over MQTT (optional).
+
+    Topics (see docs/mqtt.md): `{topic_prefix}/{client_id}/status|events|availability` and
+    `{fleet_prefix}/{geohash cell}/{client_id}` for fleet position reports. `client_id`
+    ("" = "companion-{link.vehicle_sysid}") names this companion in every topic; brokers'
+    ACLs key on it. With `enabled = false`, or the broker unreachable, nothing about
+    flight changes.
+    """
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: int = field(default=1883, metadata=rng(1, 65535))
+    client_id: str = ""
+    username: str = ""
+    password: str = ""
+    tls: bool = False
+    ca_file: str = ""
+    cert_file: str = ""
+    key_file: str = ""
+    keepalive_s: int = field(default=10, metadata=rng(2, 3600))
+    topic_prefix: str = "companion"
+    status_hz: float = field(default=5.0, metadata=rng(0.1, 50.0))
+    events_queue: int = field(default=256, metadata=rng(1, 100_000))
+    reconnect_min_s: float = field(default=0.5, metadata=rng(0.05, 60.0))
+    reconnect_max_s: float = field(default=10.0, metadata=rng(0.1, 3600.0))
+    acl_check_s: float = field(default=3.0, metadata=rng(0.1, 60.0))
+    fleet: bool = False
+    fleet_prefix: str = "fleet"
+    fleet_publish_hz: float = field(default=2.0, metadata=rng(0.1, 50.0))
+    geohash_precision: int = field(default=6, metadata=rng(1, 9))
+    fleet_max_age_s: float = field(default=3.0, metadata=rng(0.0, 60.0, open_lo=True))
+    fleet_future_tolerance_s: float = field(default=0.5, metadata=rng(0.0, 60.0))
+    fleet_accuracy_m: float = field(default=5.0, metadata=rng(0.0, 1e4, open_lo=True))
+
+    def __post_init__(self) -> None:
+        for key in ("client_id", "topic_prefix", "fleet_prefix"):
+            value = getattr(self, key)
+            if any(c in _TOPIC_UNSAFE for c in value):
+                raise ConfigError(
+                    f"mqtt.{key} = {value!r} must not contain '/', '+', '#', NUL or spaces"
+                )
+        for key in ("topic_prefix", "fleet_prefix"):
+            if not getattr(self, key):
+                raise ConfigError(f"mqtt.{key} must not be empty")
+        if self.reconnect_max_s < self.reconnect_min_s:
+            raise ConfigError("mqtt.reconnect_max_s must be at least mqtt.reconnect_min_s")
+        if bool(self.cert_file) != bool(self.key_file):
+            raise ConfigError("mqtt.cert_file and mqtt.key_file go together")
+        if (self.ca_file or self.cert_file) and not self.tls:
+            raise ConfigError("mqtt.ca_file/cert_file are set but mqtt.tls = false")
+        if self.password and not self.username:
+            raise ConfigError("mqtt.password is set without mqtt.username")
+        for key in ("ca_file", "cert_file", "key_file"):
+            value = getattr(self, key)
+            if value and not Path(value).is_file():
+                raise ConfigError(f"mqtt.{key} = {value!r}: no such file")
+
+
 @dataclass(frozen=True)
 class CompanionConfig:
     """The whole companion configuration file (one TOML, every section optional)."""
@@ -301,6 +364,7 @@ class CompanionConfig:
     link: LinkConfig = field(default_factory=LinkConfig)
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    mqtt: MqttConfig = field(default_factory=MqttConfig)
 
     @property
     def filter(self) -> FilterConfig:
@@ -308,6 +372,11 @@ class CompanionConfig:
 
     def __post_init__(self) -> None:
         _ = self.filter
+
+    @property
+    def mqtt_id(self) -> str:
+        """This companion's name in MQTT topics."""
+        return self.mqtt.client_id or f"companion-{self.link.vehicle_sysid}"
 
 
 def load_config(path: Path) -> CompanionConfig:

@@ -23,7 +23,9 @@ from types import TracebackType
 from typing import Any
 
 from companion.config import CompanionConfig
+from companion.fleet import FleetReport
 from companion.flightlog import FlightLog
+from companion.mqtt import MqttLink, status_document
 from companion.runtime import CompanionCore
 from companion.transport import Transport, open_transport
 
@@ -52,6 +54,17 @@ class Daemon:
         self.overruns = 0
         self._t0 = 0.0
         self._unix0_us = 0  # .tlog stamps = this + companion clock, so replay recovers t_rx
+        self._last_record: dict[str, Any] | None = None
+        self.mqtt: MqttLink | None = None
+        if cfg.mqtt.enabled:
+            self.mqtt = MqttLink(
+                cfg.mqtt,
+                cfg.mqtt_id,
+                self._status_document,
+                self._own_report if cfg.mqtt.fleet else None,
+                self._fleet_report if cfg.mqtt.fleet else None,
+                logger=self._log.getChild("mqtt"),
+            )
 
     # -- lifecycle --------------------------------------------------------------------------
     async def __aenter__(self) -> Daemon:
@@ -96,6 +109,8 @@ class Daemon:
             tg.create_task(self._log_writer(), name="log-writer"),
             tg.create_task(self._status(), name="status"),
         ]
+        if self.mqtt is not None:
+            self._tasks.append(tg.create_task(self.mqtt.run(self._stop), name="mqtt"))
         if self._upstream is not None:
             self.core.upstream_decoder.stream = self._upstream.stream
             self._tasks.append(
@@ -129,12 +144,17 @@ class Daemon:
         if control is not None:
             with contextlib.suppress(asyncio.CancelledError):
                 await asyncio.wait_for(asyncio.shield(control), 1.0)
-        for task in self._tasks:
-            if task.get_name() != "log-writer":
-                task.cancel()
         t = self._now()
         for pkt in self.core.shutdown(t):
             self._send(pkt)
+        self._publish_events(self.core.take_events(), t)
+        mqtt = next((t for t in self._tasks if t.get_name() == "mqtt"), None)
+        if mqtt is not None:  # it sees the stop: sends queued events and "offline", disconnects
+            with contextlib.suppress(asyncio.CancelledError, TimeoutError):
+                await asyncio.wait_for(asyncio.shield(mqtt), 3.0)
+        for task in self._tasks:
+            if task.get_name() != "log-writer":
+                task.cancel()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
@@ -142,7 +162,11 @@ class Daemon:
         await self._stack.aclose()  # waits for tasks (log-writer drains and exits), closes links
         self._drain()
         if self.log is not None:
-            self.log.meta(time.time_ns(), self.core.counters() | {"tick_overruns": self.overruns})
+            counters = self.core.counters() | {"tick_overruns": self.overruns}
+            if self.mqtt is not None:
+                counters["mqtt"] = dict(self.mqtt.counters)
+                counters["rejected_mqtt"] = dict(self.mqtt.rejected)
+            self.log.meta(time.time_ns(), counters)
             self.log.close()
         self._log.info(
             "companion stopped after %d ticks (%d overruns)", self.core.ticks, self.overruns
@@ -186,11 +210,52 @@ class Daemon:
                 missed = int(late // period)
                 self.overruns += missed
                 k += missed
-            out = self.core.tick(self._now())
+            t = self._now()
+            out = self.core.tick(t)
             out.record["jitter_ms"] = late * 1e3
             for pkt in out.packets:
                 self._send(pkt)
             self._records.append((time.time_ns(), out.record))
+            self._last_record = out.record
+            self._publish_events(out.record["events"], t)
+
+    def _publish_events(self, events: list[dict[str, str]], t_s: float) -> None:
+        if self.mqtt is not None:
+            for ev in events:
+                self.mqtt.event(ev["kind"], ev["detail"], t_s)
+
+    # -- MQTT sources and sink (called on the event loop, outside the tick) ---------------------
+    def _status_document(self) -> dict[str, Any] | None:
+        rec = self._last_record
+        if rec is None:
+            return None
+        st = self.core.status
+        extra = {
+            "mode": self.cfg.daemon.mode,
+            "armed": None if st is None else st.armed,
+            "offboard": None if st is None else st.offboard,
+            "ticks": self.core.ticks,
+            "overruns": self.overruns,
+        }
+        return status_document(self.cfg.mqtt_id, 0, rec, extra)
+
+    def _own_report(self) -> FleetReport | None:
+        own = self.core.own_geodetic()
+        if own is None or self._now() - own[4] > self.cfg.daemon.own_state_timeout_s:
+            return None
+        lat, lon, alt, v, t_s = own
+        return FleetReport(
+            self.cfg.mqtt_id,
+            (self._unix0_us + t_s * 1e6) * 1e-6,
+            lat,
+            lon,
+            alt,
+            (float(v[0]), float(v[1]), float(v[2])),
+            self.cfg.mqtt.fleet_accuracy_m,
+        )
+
+    def _fleet_report(self, rep: FleetReport, age_s: float) -> None:
+        self.core.handle_fleet(rep, self._now(), age_s)
 
     def _drain(self) -> None:
         if self.log is None:

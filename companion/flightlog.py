@@ -53,7 +53,7 @@ TICK_SCHEMA: dict[str, Any] = {
             "items": {
                 "type": "object",
                 "properties": {
-                    "id": {"type": "string", "description": "icao:XXXXXX or sys:N"},
+                    "id": {"type": "string", "description": "icao:XXXXXX, sys:N or fleet:NAME"},
                     "source": {"type": "string"},
                     "p_est_ned_m": _VEC3,
                     "v_est_ned_mps": _VEC3,
@@ -65,6 +65,26 @@ TICK_SCHEMA: dict[str, Any] = {
         },
         "threat": {"type": ["object", "null"]},
         "jitter_ms": {"type": "number", "description": "tick start minus its schedule, ms"},
+        "events": {
+            "type": "array",
+            "description": "transitions this tick (also published on MQTT .../events)",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "kind": {
+                        "enum": [
+                            "commanding_start",
+                            "commanding_stop",
+                            "intervention_start",
+                            "intervention_end",
+                            "fallback_start",
+                            "fallback_end",
+                        ]
+                    },
+                    "detail": {"type": "string"},
+                },
+            },
+        },
     },
     "required": ["t_s", "commanding", "action", "neighbors"],
 }

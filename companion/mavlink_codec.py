@@ -92,6 +92,18 @@ class LocalFrame:
         )
         return np.array([float(n), float(e), float(d)])
 
+    def to_geodetic(self, p_ned_m: Arr) -> tuple[float, float, float]:
+        """(lat_deg, lon_deg, alt_m AMSL) of a local NED position."""
+        lat, lon, alt = pymap3d.ned2geodetic(
+            float(p_ned_m[0]),
+            float(p_ned_m[1]),
+            float(p_ned_m[2]),
+            self.origin.lat_deg,
+            self.origin.lon_deg,
+            self.origin.alt_m,
+        )
+        return float(lat), float(lon), float(alt)
+
 
 class Decoder:
     """Parses datagrams from one link; `counters` holds accepted kinds and refusals."""
@@ -191,30 +203,30 @@ class Decoder:
             return CommandAck(int(msg.command), int(msg.result))
         return None
 
-    def _gate(self, p: Arr) -> bool:
+    def locate(self, lat_deg: float, lon_deg: float, alt_m: float) -> Arr | str:
+        """A neighbor's geodetic position in local NED, or why it is not used (no origin,
+        out of range, outside the range and altitude gates about own position)."""
+        if self.frame is None:
+            return "no NED origin yet"
+        if not (-90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 180.0):
+            return "lat/lon out of range"
+        p = self.frame.to_ned(lat_deg, lon_deg, alt_m)
         if self.own_p_ned_m is None:
-            return True
+            return p
         d = p - self.own_p_ned_m
         if float(np.hypot(d[0], d[1])) > self.traffic.max_range_m:
-            self._reject("out of range")
-            return False
+            return "out of range"
         if abs(float(d[2])) > self.traffic.max_alt_diff_m:
-            self._reject("out of altitude band")
-            return False
-        return True
+            return "out of altitude band"
+        return p
 
     def _position(self, lat_e7: int, lon_e7: int, alt_mm: int) -> Arr | None:
-        """A neighbor's MAVLink position (1e-7 deg, mm AMSL) in local NED, or None (counted)
-        without an origin, out of range, or outside the range and altitude gates."""
-        if self.frame is None:
-            self._reject("no NED origin yet")
+        """`locate` for MAVLink units (1e-7 deg, mm AMSL); refusals counted."""
+        p = self.locate(lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3)
+        if isinstance(p, str):
+            self._reject(p)
             return None
-        lat, lon = lat_e7 * 1e-7, lon_e7 * 1e-7
-        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
-            self._reject("lat/lon out of range")
-            return None
-        p = self.frame.to_ned(lat, lon, alt_mm * 1e-3)
-        return p if self._gate(p) else None
+        return p
 
     def _adsb(self, msg: MavMessage, t: float) -> NeighborReport | None:
         icao = int(msg.ICAO_address)

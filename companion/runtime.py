@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,6 +27,7 @@ from companion.config import CompanionConfig
 from companion.core.filter import Action, FilterResult, SafetyFilter
 from companion.core.nominal import goal_velocity
 from companion.core.observer import EstimatorBank, NeighborReport
+from companion.fleet import FleetReport
 from companion.mavlink_codec import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
@@ -56,6 +58,9 @@ _THREAT_HORIZON_S = 30.0
 
 @dataclass
 class TickOutput:
+    """What one tick sends and records. `record["events"]` lists the tick's transitions
+    ({"kind", "detail"}): commanding_start/stop, intervention_start/end, fallback_start/end."""
+
     packets: list[bytes]
     record: dict[str, Any]
 
@@ -123,6 +128,9 @@ class CompanionCore:
         self.reports_used = 0
         self.last_result: FilterResult | None = None
         self.last_u_ned_mps: Arr | None = None
+        self.fallback = False
+        self.rejected_fleet: Counter[str] = Counter()
+        self._events: list[dict[str, str]] = []
 
     # -- input ------------------------------------------------------------------------------
     def handle_vehicle(self, data: bytes, t_rx_s: float) -> None:
@@ -141,6 +149,31 @@ class CompanionCore:
             elif isinstance(ev, CommandAck) and ev.result != 0:
                 self._log.warning("vehicle refused command %d (result %d)", ev.command, ev.result)
 
+    def handle_fleet(self, rep: FleetReport, t_rx_s: float, age_s: float) -> None:
+        """Use a fleet report (MQTT) received at `t_rx_s`, measured `age_s` before."""
+        p = self.decoder.locate(rep.lat_deg, rep.lon_deg, rep.alt_m)
+        if isinstance(p, str):
+            self.rejected_fleet[p] += 1
+            return
+        v = None if rep.v_ned_mps is None else np.asarray(rep.v_ned_mps, dtype=float)
+        acc = self.cfg.mqtt.fleet_accuracy_m if rep.accuracy_m is None else rep.accuracy_m
+        nr = NeighborReport(f"fleet:{rep.sender}", t_rx_s - age_s, p, v, acc, "mqtt")
+        res = self.bank.ingest(nr, t_rx_s)
+        if res.accepted:
+            self.reports_used += 1
+        else:
+            self.rejected_fleet[res.reason] += 1
+
+    def own_geodetic(self) -> tuple[float, float, float, Arr, float] | None:
+        """(lat_deg, lon_deg, alt_m, v_ned_mps, t_s) of the newest own state, if located."""
+        if self.own is None or self.decoder.frame is None:
+            return None
+        lat, lon, alt = self.decoder.frame.to_geodetic(self.own.p_ned_m)
+        return lat, lon, alt, self.own.v_ned_mps, self.own.t_s
+
+    def _event(self, kind: str, detail: str = "") -> None:
+        self._events.append({"kind": kind, "detail": detail})
+
     def handle_upstream(self, data: bytes, t_rx_s: float) -> None:
         for ev in self.upstream_decoder.decode(data, t_rx_s):
             if isinstance(ev, UpstreamSetpoint):
@@ -158,6 +191,7 @@ class CompanionCore:
             "rejected_mavlink": dict(self.decoder.rejected),
             "rejected_upstream": dict(self.upstream_decoder.rejected),
             "rejected_reports": dict(self.bank.rejected),
+            "rejected_fleet": dict(self.rejected_fleet),
             "received": dict(self.decoder.received),
         }
 
@@ -225,6 +259,8 @@ class CompanionCore:
         if reason:
             if self.commanding:
                 self.notices.push(SEVERITY_WARNING, f"Companion stops commanding: {reason}")
+                self._event("commanding_stop", reason)
+                self._end_episodes()
             self.commanding = False
             self.stream_since_s = None
         else:
@@ -244,6 +280,7 @@ class CompanionCore:
             self.last_u_ned_mps = res.u_ned_mps
             if not self.commanding:
                 self.notices.push(SEVERITY_INFO, "Companion commanding velocity")
+                self._event("commanding_start")
                 self.stream_since_s = t_s
             self.commanding = True
             packets += self._offboard(t_s)
@@ -253,7 +290,18 @@ class CompanionCore:
                     SEVERITY_WARNING if res.intervened else SEVERITY_INFO,
                     f"Avoidance active: {n_act} threat(s)" if res.intervened else "Avoidance clear",
                 )
+                self._event(
+                    "intervention_start" if res.intervened else "intervention_end",
+                    f"{n_act} active" if res.intervened else "",
+                )
                 self.intervening = res.intervened
+            fallback = res.action in (Action.SOFTENED, Action.BRAKE)
+            if fallback != self.fallback:
+                self._event(
+                    "fallback_start" if fallback else "fallback_end",
+                    f"{res.action.value}: {res.reason}" if fallback else "",
+                )
+                self.fallback = fallback
             if res.action is Action.BRAKE:
                 self.notices.push(SEVERITY_CRITICAL, f"Avoidance braking: {res.reason}"[:50])
             threat = self._threats(ids, res, p, v, est.p_ned_m, est.v_ned_mps)
@@ -263,9 +311,18 @@ class CompanionCore:
         if note is not None:
             packets.append(self.encoder.statustext(*note))
         compute_us = (time.perf_counter() - t0) * 1e6
-        return TickOutput(
-            packets, self._record(t_s, ids, est, res, u_nom, threat, reason, compute_us)
-        )
+        record = self._record(t_s, ids, est, res, u_nom, threat, reason, compute_us)
+        record["events"], self._events = self._events, []
+        return TickOutput(packets, record)
+
+    def _end_episodes(self) -> None:
+        """Close open intervention/fallback episodes when commanding stops."""
+        if self.intervening:
+            self._event("intervention_end", "not commanding")
+            self.intervening = False
+        if self.fallback:
+            self._event("fallback_end", "not commanding")
+            self.fallback = False
 
     def _offboard(self, t_s: float) -> list[bytes]:
         d = self.cfg.daemon
@@ -304,8 +361,15 @@ class CompanionCore:
             out.append(self.encoder.statustext(SEVERITY_WARNING, "Companion exiting: hold"))
             if self.cfg.daemon.hold_on_exit and self.we_requested_offboard:
                 out.append(self.encoder.set_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER))
+            self._event("commanding_stop", "exiting")
+            self._end_episodes()
         self.commanding = False
         return out
+
+    def take_events(self) -> list[dict[str, str]]:
+        """Events raised outside a tick (shutdown), once."""
+        events, self._events = self._events, []
+        return events
 
     # -- record -----------------------------------------------------------------------------
     def _record(
