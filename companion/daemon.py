@@ -47,6 +47,7 @@ class Daemon:
         self._upstream = upstream
         self._stack = contextlib.AsyncExitStack()
         self._stop = asyncio.Event()
+        self._mqtt_stop = asyncio.Event()  # set after the shutdown events are queued
         self._tasks: list[asyncio.Task[None]] = []
         self._records: deque[tuple[int, dict[str, Any]]] = deque()
         self._raw: deque[tuple[int, bytes]] = deque()
@@ -110,7 +111,7 @@ class Daemon:
             tg.create_task(self._status(), name="status"),
         ]
         if self.mqtt is not None:
-            self._tasks.append(tg.create_task(self.mqtt.run(self._stop), name="mqtt"))
+            self._tasks.append(tg.create_task(self.mqtt.run(self._mqtt_stop), name="mqtt"))
         if self._upstream is not None:
             self.core.upstream_decoder.stream = self._upstream.stream
             self._tasks.append(
@@ -148,6 +149,7 @@ class Daemon:
         for pkt in self.core.shutdown(t):
             self._send(pkt)
         self._publish_events(self.core.take_events(), t)
+        self._mqtt_stop.set()
         mqtt = next((t for t in self._tasks if t.get_name() == "mqtt"), None)
         if mqtt is not None:  # it sees the stop: sends queued events and "offline", disconnects
             with contextlib.suppress(asyncio.CancelledError, TimeoutError):

@@ -9,6 +9,7 @@ of other systems) and upstream velocity setpoints. Encoding builds what the comp
 from __future__ import annotations
 
 import math
+import zlib
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any
@@ -340,11 +341,21 @@ class Encoder:
         return bytes(msg.pack(self.mav))
 
     def collision(
-        self, icao: int, threat_level: int, t_cpa_s: float, d_hor_m: float, d_alt_m: float
+        self, track_id: str, threat_level: int, t_cpa_s: float, d_hor_m: float, d_alt_m: float
     ) -> bytes:
+        """COLLISION for a track: ADS-B tracks by ICAO address (src ADSB), cooperative ones
+        by system id, fleet (MQTT) ones by the CRC-32 of their name (src GLOBAL_POSITION_INT,
+        the nearest MAV_COLLISION_SRC there is)."""
+        kind, _, name = track_id.partition(":")
+        if kind == "icao":
+            src, ident = M.MAV_COLLISION_SRC_ADSB, int(name, 16)
+        elif kind == "sys":
+            src, ident = M.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT, int(name)
+        else:
+            src, ident = M.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT, zlib.crc32(name.encode())
         msg = self.mav.collision_encode(
-            M.MAV_COLLISION_SRC_ADSB,
-            icao,
+            src,
+            ident,
             M.MAV_COLLISION_ACTION_MOVE_HORIZONTALLY,
             threat_level,
             float(t_cpa_s),

@@ -111,6 +111,7 @@ class MqttLink:
         self._subscribed: set[str] = set()
         self._echo = asyncio.Event()
         self._online = b""
+        self._inflight: asyncio.Future[None] | None = None
         self.connected = False
         self.counters: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
@@ -321,8 +322,20 @@ class MqttLink:
             self.counters["status_published"] += 1
 
     async def _drain_events(self, client: aiomqtt.Client) -> None:
+        """Publish queued events in order, one in flight at a time. The in-flight publish is
+        shielded: a stop that cancels this loop lets it finish (and `_goodbye` waits for it)
+        instead of sending the same event twice."""
         while self._events:
-            await client.publish(self.events_topic, _json(self._events[0]), 1, timeout=5.0)
+            if self._inflight is None or self._inflight.done():
+                doc = self._events[0]
+                self._inflight = asyncio.ensure_future(
+                    client.publish(self.events_topic, _json(doc), 1, timeout=5.0)
+                )
+                self._inflight.add_done_callback(self._event_sent)
+            await asyncio.shield(self._inflight)
+
+    def _event_sent(self, fut: asyncio.Future[None]) -> None:
+        if not fut.cancelled() and fut.exception() is None:
             self._events.popleft()
             self.counters["events_published"] += 1
 

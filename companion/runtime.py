@@ -345,11 +345,9 @@ class CompanionCore:
         ):
             return []
         self.last_collision_s = t_s
-        kind, _, num = threat.id.partition(":")
-        ident = int(num, 16) if kind == "icao" else int(num)
         return [
             self.encoder.collision(
-                ident, threat.level, threat.t_cpa_s, threat.d_cpa_hor_m, threat.d_cpa_alt_m
+                threat.id, threat.level, threat.t_cpa_s, threat.d_cpa_hor_m, threat.d_cpa_alt_m
             )
         ]
 

@@ -493,3 +493,17 @@ def test_unreachable_broker_is_retried_with_backoff_never_raised() -> None:
     cfg = MqttConfig(enabled=True, port=1, reconnect_min_s=0.05, reconnect_max_s=0.2)
     counters = _collect(1.0, lambda: MqttLink(cfg, "companion-1", lambda: None))
     assert counters["connection lost"] >= 3 and counters.get("connects", 0) == 0
+
+
+def test_collision_message_names_fleet_tracks_by_crc32() -> None:
+    import zlib
+
+    from pymavlink.dialects.v20 import common as M
+
+    from companion.mavlink_codec import THREAT_HIGH, Encoder
+
+    pkt = Encoder(CFG.link).collision("fleet:companion-2", THREAT_HIGH, 3.0, 12.0, 1.0)
+    msg = M.MAVLink(None).parse_char(pkt)
+    assert msg.get_type() == "COLLISION"
+    assert msg.src == M.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT
+    assert msg.id == zlib.crc32(b"companion-2")
