@@ -138,6 +138,26 @@ def _cmd_bench_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_mqtt(args: argparse.Namespace) -> int:
+    from companion.bench import format_table
+    from companion.bench_mqtt import bench_mqtt
+
+    res = bench_mqtt(
+        publishers=args.publishers,
+        rate_hz=args.rate,
+        companions=args.companions,
+        duration_s=args.duration,
+        precision=args.precision,
+    )
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(json.dumps(res["setup"]))
+        cols = [c for c in res["rows"][0] if c != "rejected"]
+        print(format_table(res["rows"], cols))
+    return 0
+
+
 def _cmd_bench_loop(args: argparse.Namespace) -> int:
     from companion.bench import bench_loop, format_table
 
@@ -264,6 +284,14 @@ def build_parser() -> argparse.ArgumentParser:
     ba.add_argument("--minutes", type=float, default=60.0)
     ba.add_argument("--neighbors", type=int, default=20)
     ba.set_defaults(func=_cmd_bench_analyze)
+    bm = bench_sub.add_parser("mqtt", help="fleet feed through mosquitto: 500 publishers at 2 Hz")
+    bm.add_argument("--json", action="store_true")
+    bm.add_argument("--publishers", type=int, default=500)
+    bm.add_argument("--rate", type=float, default=2.0, help="reports per second per publisher")
+    bm.add_argument("--companions", type=int, default=10, help="receivers on spatial topics")
+    bm.add_argument("--duration", type=float, default=20.0, help="measured seconds")
+    bm.add_argument("--precision", type=int, default=6, help="geohash precision of the cells")
+    bm.set_defaults(func=_cmd_bench_mqtt)
     return parser
 
 
