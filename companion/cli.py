@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -138,6 +139,64 @@ def _cmd_bench_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    import dataclasses
+    import shlex
+    import time
+
+    from companion.campaign import load_spec, run_campaign, run_encounter, write_outputs
+
+    spec, cfg = load_spec(Path(args.spec))
+    if args.encounters is not None:
+        spec = dataclasses.replace(spec, encounters=args.encounters)
+    out = Path(args.out)
+    if args.replay is not None:
+        rows = run_encounter(spec, cfg, args.replay, out)
+        print(json.dumps(rows, indent=2, default=str))
+        return 0
+    from tqdm import tqdm  # type: ignore[import-untyped]
+
+    bar = tqdm(total=spec.encounters, unit="enc", file=sys.stderr, disable=args.quiet)
+
+    def progress(done: int, total: int) -> None:
+        bar.update(1)
+
+    t0 = time.monotonic()
+    rows = run_campaign(spec, cfg, args.workers, args.backend, args.address, progress)
+    bar.close()
+    command = "companion " + shlex.join(sys.argv[1:])
+    doc = write_outputs(out, spec, rows, time.monotonic() - t0, command)
+    for method, figures in doc["aggregate"]["methods"].items():
+        print(
+            f"{method:>11}: {figures['encounters']} in envelope, "
+            f"{figures['violations']} with a violation, goal rate {figures['goal_rate']:.3f}, "
+            f"min sep/r_min {figures['min_sep_ratio_min']:.2f}"
+        )
+    print(f"summary: {(out / 'index.html').resolve()}")
+    return 0
+
+
+def _cmd_fuzz(args: argparse.Namespace) -> int:
+    from companion.config import load_config
+    from companion.fuzz import run_fuzz
+
+    cfg = load_config(Path(args.config))
+    res = run_fuzz(cfg, args.cases, args.seed).as_dict()
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(
+            f"{res['cases']} cases in {res['elapsed_s']:.0f} s: {res['crashes']} crashes, "
+            f"{res['bad_setpoints']} bad setpoints of {res['setpoints_checked']} checked"
+        )
+        for source, reasons in res["rejected"].items():
+            for reason, n in sorted(reasons.items(), key=lambda kv: -kv[1]):
+                print(f"  {source}: {reason}: {n}")
+        if res["first_crash"]:
+            print(f"first crash: {res['first_crash']}")
+    return 1 if res["crashes"] or res["bad_setpoints"] else 0
+
+
 def _cmd_bench_mqtt(args: argparse.Namespace) -> int:
     from companion.bench import format_table
     from companion.bench_mqtt import bench_mqtt
@@ -263,6 +322,26 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--config", help="TOML with the parameters to change (others as recorded)")
     rp.add_argument("--out", required=True)
     rp.set_defaults(func=_cmd_replay)
+
+    cp = sub.add_parser("campaign", help="Monte Carlo encounters: ours vs baselines, faults")
+    cp.add_argument("--spec", required=True, help="campaign TOML (configs/campaigns/)")
+    cp.add_argument("--out", required=True)
+    cp.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    cp.add_argument("--backend", choices=["local", "ray"], default="local")
+    cp.add_argument("--address", default="local", help="Ray cluster address ('local': start one)")
+    cp.add_argument("--encounters", type=int, help="override the spec's number of encounters")
+    cp.add_argument("--replay", type=int, metavar="INDEX", help="fly one encounter, with logs")
+    cp.add_argument("--quiet", action="store_true", help="no progress bar")
+    cp.set_defaults(func=_cmd_campaign)
+
+    fz = sub.add_parser("fuzz", help="hostile MAVLink input against the decoder and the tick")
+    fz.add_argument("--cases", type=int, default=20_000)
+    fz.add_argument("--seed", type=int, default=0)
+    fz.add_argument(
+        "--config", default=str(Path(__file__).parent.parent / "configs" / "companion.toml")
+    )
+    fz.add_argument("--json", action="store_true")
+    fz.set_defaults(func=_cmd_fuzz)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")
     bench_sub = bench.add_subparsers(dest="bench", required=True)

@@ -215,8 +215,8 @@ class EstimatorConfig:
     barrier.neighbor_accel_max_mps2 (a_max), so barrier and bound assume the same envelope.
     """
 
-    kind: Literal["nn", "kalman"] = "nn"
-    bound: Literal["default", "paper"] = "default"
+    kind: Literal["nn", "kalman", "raw"] = "nn"  # raw: last report held (a baseline only)
+    bound: Literal["default", "paper", "none"] = "default"  # none: zero (a baseline only)
     gamma: float = field(default=1.5, metadata=rng(0.0, 1e6, open_lo=True))
     bound_sigmas: float = field(default=3.0, metadata=rng(0.0, 100.0))
     default_accuracy_m: float = field(default=10.0, metadata=rng(0.0, 1e5, open_lo=True))
@@ -232,6 +232,9 @@ class EstimatorConfig:
     retire_after_s: float = field(default=20.0, metadata=rng(0.0, 1e5, open_lo=True))
     max_speed_mps: float = field(default=300.0, metadata=rng(0.0, 1e4, open_lo=True))
     future_tolerance_s: float = field(default=0.5, metadata=rng(0.0, 60.0))
+    # Older at arrival (receive time minus measurement time) is refused: a stale report says
+    # little, and predicting it forward costs time in the receive path (found by fuzzing).
+    max_report_age_s: float = field(default=5.0, metadata=rng(0.0, 600.0, open_lo=True))
     max_tracks: int = field(default=1000, metadata=rng(1, 100_000))
     seed: int = 0
 
@@ -287,6 +290,11 @@ class DaemonConfig:
     heartbeat_hz: float = field(default=1.0, metadata=rng(0.1, 10.0))
     status_hz: float = field(default=1.0, metadata=rng(0.1, 50.0))
     log_dir: str = "logs"
+    # "cpa_switch": the AP_Avoidance-style baseline (companion.core.cpa), for comparisons only.
+    avoidance: Literal["cbf", "cpa_switch"] = "cbf"
+    cpa_horizon_s: float = field(default=20.0, metadata=rng(0.0, 600.0, open_lo=True))
+    cpa_distance_factor: float = field(default=2.0, metadata=rng(1.0, 100.0))
+    cpa_recover_s: float = field(default=2.0, metadata=rng(0.0, 600.0))
 
 
 _TOPIC_UNSAFE = frozenset("/+#\0 ")

@@ -347,6 +347,7 @@ class Encoder:
         by system id, fleet (MQTT) ones by the CRC-32 of their name (src GLOBAL_POSITION_INT,
         the nearest MAV_COLLISION_SRC there is)."""
         kind, _, name = track_id.partition(":")
+        name = name.split("~")[0]  # a split track (duplicated address) reports its address
         if kind == "icao":
             src, ident = M.MAV_COLLISION_SRC_ADSB, int(name, 16)
         elif kind == "sys":

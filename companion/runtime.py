@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import CompanionConfig
+from companion.core.cpa import CpaSwitch
 from companion.core.filter import Action, FilterResult, SafetyFilter
 from companion.core.nominal import goal_velocity
 from companion.core.observer import EstimatorBank, NeighborReport
@@ -108,7 +109,14 @@ class CompanionCore:
         self.bank = EstimatorBank(
             cfg.estimator, cfg.barrier.velocity_error_mps, cfg.barrier.neighbor_accel_max_mps2
         )
-        self.filter = SafetyFilter(cfg.filter, logger=self._log)
+        d = cfg.daemon
+        self.filter: SafetyFilter | CpaSwitch = (
+            CpaSwitch(
+                cfg.filter, d.cpa_horizon_s, d.cpa_distance_factor, d.cpa_recover_s, 1 / d.tick_hz
+            )
+            if d.avoidance == "cpa_switch"
+            else SafetyFilter(cfg.filter, logger=self._log)
+        )
         self.own: OwnState | None = None
         self.status: VehicleStatus | None = None
         self.landed: bool | None = None

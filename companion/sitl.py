@@ -70,40 +70,65 @@ class Lockstep:
         cfg: CompanionConfig,
         out: Path,
         faults: Callable[[float], LinkFaults] | None = None,
+        record: bool = True,
+        tamper: Callable[[float, bytes], list[bytes]] | None = None,
+        clock: Callable[[float], float] | None = None,
     ) -> None:
-        out.mkdir(parents=True, exist_ok=True)
+        """`record`: write the flight log and truth CSV (campaigns measure in memory instead).
+        `tamper(t, pkt)`: what the companion receives instead of a simulator packet (fault
+        injection: drop, alter, duplicate). `clock(t)`: the companion's clock at simulated
+        time t (a host clock jump)."""
         self.out = out
         self.scenario = scenario
         self.cfg = sitl_config(scenario, cfg, "lockstep", out)
-        self.sim = SimBridge(scenario, self.cfg.vehicle, out / "truth.csv")
+        self.sim = SimBridge(scenario, self.cfg.vehicle, out / "truth.csv" if record else None)
         self.core = CompanionCore(self.cfg)
-        self.log = FlightLog(out / "companion.mcap", out / "companion.tlog")
-        self.log.meta(
-            _EPOCH_US * 1000,
-            {"config": dataclasses.asdict(self.cfg), "lockstep": True, "clock_unix0_us": _EPOCH_US},
-        )
+        self.log: FlightLog | None = None
+        if record:
+            out.mkdir(parents=True, exist_ok=True)
+            self.log = FlightLog(out / "companion.mcap", out / "companion.tlog")
+            self.log.meta(
+                _EPOCH_US * 1000,
+                {
+                    "config": dataclasses.asdict(self.cfg),
+                    "lockstep": True,
+                    "clock_unix0_us": _EPOCH_US,
+                },
+            )
         self.faults = faults or (lambda t: LinkFaults())
+        self.tamper = tamper
+        self.clock = clock or (lambda t: t)
         self.dt = 1.0 / self.cfg.daemon.tick_hz
         self.upstream: Callable[[float], bytes | None] | None = None
         self.sent_setpoints: list[tuple[float, Any]] = []
+        self.last_record: dict[str, Any] = {}
         self._next_hb = 0.0
         self._last_flush = 0.0
 
     def _stamp_us(self) -> int:
         return _EPOCH_US + round(self.sim.t_s * 1e6)
 
+    def _raw(self, pkt: bytes) -> None:
+        if self.log is not None:
+            self.log.raw(self._stamp_us(), pkt)
+
     def step(self) -> None:
         f = self.faults(self.sim.t_s)
         for pkt in self.sim.step(self.dt):
-            if not f.drop_to_companion:
-                self.core.handle_vehicle(pkt, self.sim.t_s)
-                self.log.raw(self._stamp_us(), pkt)
+            if f.drop_to_companion:
+                continue
+            t_c = self.clock(self.sim.t_s)
+            for got in self.tamper(self.sim.t_s, pkt) if self.tamper else [pkt]:
+                self.core.handle_vehicle(got, t_c)
+                self._raw(got)
+        t_c = self.clock(self.sim.t_s)
         if self.upstream is not None:
             up = self.upstream(self.sim.t_s)
             if up is not None:
-                self.core.handle_upstream(up, self.sim.t_s)
-        outp = self.core.tick(self.sim.t_s)
+                self.core.handle_upstream(up, t_c)
+        outp = self.core.tick(t_c)
         outp.record["jitter_ms"] = 0.0
+        self.last_record = outp.record
         if self.sim.t_s >= self._next_hb:
             outp.packets.append(self.core.heartbeat())
             self._next_hb += 1.0 / self.cfg.daemon.heartbeat_hz
@@ -112,11 +137,12 @@ class Lockstep:
         for pkt in outp.packets:
             if not f.drop_to_vehicle:
                 self.sim.receive(pkt)
-                self.log.raw(self._stamp_us(), pkt)
-        self.log.tick(self._stamp_us() * 1000, outp.record)
-        if self.sim.t_s - self._last_flush >= 1.0:
-            self.log.flush()
-            self._last_flush = self.sim.t_s
+                self._raw(pkt)
+        if self.log is not None:
+            self.log.tick(self._stamp_us() * 1000, outp.record)
+            if self.sim.t_s - self._last_flush >= 1.0:
+                self.log.flush()
+                self._last_flush = self.sim.t_s
 
     def run(self, duration_s: float | None = None) -> dict[str, Any]:
         for _ in range(math.ceil((duration_s or self.scenario.duration_s) / self.dt)):
@@ -124,11 +150,14 @@ class Lockstep:
         return self.finish()
 
     def finish(self) -> dict[str, Any]:
+        """Shut the companion down, close logs; the summary (empty when not recording)."""
         for pkt in self.core.shutdown(self.sim.t_s):
             self.sim.receive(pkt)
+        self.sim.close()
+        if self.log is None:
+            return {}
         self.log.meta(self._stamp_us() * 1000, self.core.counters() | {"tick_overruns": 0})
         self.log.close()
-        self.sim.close()
         return summarise(self.scenario, self.cfg, self.out, self.out / "companion.mcap")
 
 

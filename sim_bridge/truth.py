@@ -2,8 +2,8 @@
 
 Columns: t_s, id ("own" or the intruder id), north_m, east_m, down_m, vn_mps, ve_mps,
 vd_mps, mode, armed, t_unix_s (wall clock at the row: aligns the truth of several
-simulators run side by side in real time). Flushed at least once per simulated second, so a killed simulator
-loses at most the last second.
+simulators run side by side in real time). Flushed at least once per simulated second, so
+a killed simulator loses at most the last second.
 """
 
 from __future__ import annotations

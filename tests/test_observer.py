@@ -114,7 +114,6 @@ def test_bad_reports_rejected_with_reasons() -> None:
         "non-finite position or time": NeighborReport("a", 11.0, np.array([np.nan, 0, 0])),
         "non-finite velocity": NeighborReport("a", 11.0, np.zeros(3), np.array([0, np.inf, 0])),
         "out of order or duplicate": NeighborReport("a", 9.0, np.array([1.0, 0, -50])),
-        "implausible jump": NeighborReport("a", 10.2, np.array([5000.0, 0.0, -50.0])),
         "future time stamp": NeighborReport("a", 20.0, np.array([100.0, 0.0, -50.0])),
         "invalid accuracy": NeighborReport("a", 11.0, np.zeros(3), None, -1.0),
     }
@@ -127,6 +126,33 @@ def test_bad_reports_rejected_with_reasons() -> None:
     ids, est = bank.step(11.0)
     assert ids == ["a"] and np.all(np.isfinite(est.p_ned_m))
     assert est.p_ned_m[0] == pytest.approx([10.0, 0.0, -50.0], abs=0.02)
+
+
+def test_duplicated_address_is_tracked_as_two_aircraft() -> None:
+    """Two aircraft under one ICAO address: both tracked (a, a~2); a third far position
+    is a third track; one more is refused; a split without a second report is dropped."""
+    bank = _bank(kind="nn", max_speed_mps=50.0)
+    for k in range(10):
+        t = float(k)
+        east = NeighborReport("a", t, np.array([10.0 * t, 0.0, -50.0]), np.array([10.0, 0, 0]), 3.0)
+        west = NeighborReport("a", t + 0.1, np.array([-10.0 * t, 300.0, -50.0]), None, 3.0)
+        assert bank.ingest(east, t + 0.2).accepted
+        assert bank.ingest(west, t + 0.2).accepted
+    ids, est = bank.step(9.2)
+    assert ids == ["a", "a~2"]
+    assert est.p_ned_m[0] == pytest.approx([92.0, 0.0, -50.0], abs=2.0)
+    assert est.p_ned_m[1] == pytest.approx([-91.0, 300.0, -50.0], abs=3.0)
+    assert bank.rejected["split track (duplicated address?)"] == 1
+    glitch = NeighborReport("a", 9.3, np.array([0.0, -900.0, -50.0]), None, 3.0)
+    assert bank.ingest(glitch, 9.3).accepted  # a~3
+    far = NeighborReport("a", 9.4, np.array([0.0, 900.0, 500.0]), None, 3.0)
+    assert bank.ingest(far, 9.4).reason == "implausible jump"
+    for k in range(10, 14):
+        t = float(k)
+        bank.ingest(NeighborReport("a", t, np.array([10.0 * t, 0.0, -50.0]), None, 3.0), t)
+        bank.ingest(NeighborReport("a", t + 0.1, np.array([-10.0 * t, 300.0, -50.0])), t + 0.1)
+    ids, _ = bank.step(13.2)
+    assert ids == ["a", "a~2"]  # the glitch had no second report within 3 s
 
 
 def test_tracks_created_and_retired() -> None:

@@ -19,6 +19,9 @@ One track per neighbor id. Two estimators share one interface (`EstimatorBank`):
 * `kalman` — the same filter without the network (Ŵ ≡ 0): a constant-velocity Kalman
   filter on the same reports, the yardstick; the difference between the two is exactly
   what learning buys.
+* `raw` — a baseline, not for flight: the last report's position and velocity, held
+  until the next report (no observer). With `bound = "none"` (b ≡ 0) it is the raw-report
+  CBF the paper improves on; `companion campaign` compares against it.
 
 Error bound b_i on the *position* error of the estimate (default, DESIGN 3.2):
 
@@ -29,10 +32,15 @@ Error bound b_i on the *position* error of the estimate (default, DESIGN 3.2):
 blocks after the last report) and k = bound_sigmas. The covariance terms are our addition
 to DESIGN 3.2: without them the bound missed 1.4 % of ticks on 1 Hz, 3 m, 0.5 s-late reports
 of a manoeuvring intruder, where the velocity error exceeds a fixed ε_v.
-`bound = "paper"` keeps (21): b = ‖ỹ‖/√γ, ḃ = 0.
+`bound = "paper"` keeps (21): b = ‖ỹ‖/√γ, ḃ = 0. `bound = "none"`: b = ḃ = 0 (baseline).
 
-Reports with non-finite fields, time going backwards (or repeated), a future time stamp, or
-a position jump no aircraft can fly are rejected with a counted reason; tracks silent for
+Reports with non-finite fields, time going backwards (or repeated), a future time stamp or
+older than `max_report_age_s` at arrival are rejected with a counted reason. A position no
+aircraft on the track could have flown to starts a second (then third) track under the
+same address, `id~2`, `id~3`: two aircraft
+sharing an ICAO address are both tracked (found by `companion campaign`'s duplicate-ICAO
+fault: with one track, one of them was invisible and separation was lost); a split track
+without a second report within 3 s is dropped as a glitch. Tracks silent for
 `retire_after_s` are retired.
 """
 
@@ -49,6 +57,9 @@ from companion.config import EstimatorConfig
 from companion.core.barrier import NeighborEstimates
 
 Arr = NDArray[np.float64]
+
+_SPLITS = 2  # extra tracks one address may carry (duplicated ICAO)
+_SPLIT_CONFIRM_S = 3.0  # a split track without a second report by then was a glitch
 
 
 @dataclass(frozen=True)
@@ -162,6 +173,8 @@ class EstimatorBank:
         dt_k = np.maximum(np.broadcast_to(np.asarray(dt, dtype=float), (z.shape[0],)), 0.0)
         if not np.any(dt_k > 0.0):
             return z
+        if self.cfg.kind == "raw":
+            return z  # baseline: the last report, held
         if self.cfg.kind == "kalman":
             out = z.copy()
             out[:, :3] += dt_k[:, None] * z[:, 3:]
@@ -193,28 +206,52 @@ class EstimatorBank:
             return self._reject("invalid accuracy")
         if not rep.t_s <= t_rx_s + self.cfg.future_tolerance_s:
             return self._reject("future time stamp")
+        if max(t_rx_s, self.t_now) - rep.t_s > self.cfg.max_report_age_s:
+            return self._reject("stale report")  # old at arrival, or behind the bank's clock
         tr = self._tr
-        slot = tr.ids.get(rep.id)
-        if slot is None:
-            return self._new_track(rep, p, v, acc)
-        dt = rep.t_s - tr.t_meas[slot]
-        if dt <= 0.0:
-            return self._reject("out of order or duplicate")
-        predicted = tr.z_meas[slot, :3] + tr.origin[slot] + dt * tr.z_meas[slot, 3:]
-        gate = self.cfg.max_speed_mps * dt + 3.0 * (acc + tr.accuracy[slot])
-        if float(np.linalg.norm(p - predicted)) > gate:
-            return self._reject("implausible jump")
-        self._correct(slot, rep.t_s, p, v, acc, dt)
+        if rep.id not in tr.ids:
+            return self._new_track(rep.id, rep, p, v, acc)
+        # One address may carry several aircraft (duplicated ICAO): each has its own track
+        # (id, id~2, id~3); a report goes to the one it fits, or starts the next.
+        names = [rep.id, *(f"{rep.id}~{k}" for k in range(2, _SPLITS + 2))]
+        best: tuple[float, int] | None = None
+        stale = False
+        for name in names:
+            slot = tr.ids.get(name)
+            if slot is None:
+                continue
+            dt = rep.t_s - tr.t_meas[slot]
+            predicted = tr.z_meas[slot, :3] + tr.origin[slot] + dt * tr.z_meas[slot, 3:]
+            gate = self.cfg.max_speed_mps * abs(dt) + 3.0 * (acc + tr.accuracy[slot])
+            miss = float(np.linalg.norm(p - predicted)) / gate
+            if miss > 1.0:
+                continue
+            if dt <= 0.0:
+                stale = True  # fits this aircraft's past: a late or repeated report
+            elif best is None or miss < best[0]:
+                best = (miss, slot)
+        if best is None:
+            if stale:
+                return self._reject("out of order or duplicate")
+            free = next((n for n in names if n not in tr.ids), None)
+            if free is None:
+                return self._reject("implausible jump")
+            self.rejected["split track (duplicated address?)"] += 1
+            return self._new_track(free, rep, p, v, acc)
+        slot = best[1]
+        self._correct(slot, rep.t_s, p, v, acc, rep.t_s - tr.t_meas[slot])
         tr.source[slot] = rep.source
         self.accepted += 1
         return IngestResult(True)
 
-    def _new_track(self, rep: NeighborReport, p: Arr, v: Arr | None, acc: float) -> IngestResult:
+    def _new_track(
+        self, name: str, rep: NeighborReport, p: Arr, v: Arr | None, acc: float
+    ) -> IngestResult:
         tr = self._tr
         if not tr.free:
             return self._reject("too many tracks")
         slot = tr.free.pop()
-        tr.ids[rep.id] = slot
+        tr.ids[name] = slot
         tr.source[slot] = rep.source
         tr.active[slot] = True
         tr.origin[slot] = p
@@ -244,7 +281,10 @@ class EstimatorBank:
         z_pred = self._propagate(z0[None, :], W[None], dt)[0]
         y = p - tr.origin[slot]
         innov_p = y - z_pred[:3]
-        z_new = self._kalman_update(slot, z_pred, y, v, acc, dt)
+        if self.cfg.kind == "raw":
+            z_new = np.concatenate([y, np.zeros(3) if v is None else v])
+        else:
+            z_new = self._kalman_update(slot, z_pred, y, v, acc, dt)
         if self.cfg.kind == "nn":
             self._learn(slot, z0, z_pred, innov_p, v, dt)
         tr.innov[slot] = innov_p
@@ -335,7 +375,10 @@ class EstimatorBank:
         if math.isfinite(self.t_now) and t_s < self.t_now:
             t_s = self.t_now  # the bank's clock never runs backwards
         for ident, slot in list(tr.ids.items()):
-            if t_s - tr.t_meas[slot] > self.cfg.retire_after_s:
+            age = t_s - tr.t_meas[slot]
+            if age > self.cfg.retire_after_s or (
+                "~" in ident and tr.n_reports[slot] <= 1 and age > _SPLIT_CONFIRM_S
+            ):
                 del tr.ids[ident]
                 tr.active[slot] = False
                 tr.free.append(slot)
@@ -358,7 +401,10 @@ class EstimatorBank:
         v = self._f(z, tr.W[slots])[:, :3] if self.cfg.kind == "nn" else z[:, 3:].copy()
         age = np.maximum(t_s - tr.t_meas[slots], 0.0)
         innov = np.linalg.norm(tr.innov[slots], axis=1) / math.sqrt(self.cfg.gamma)
-        if self.cfg.bound == "paper":
+        if self.cfg.bound == "none":
+            b = np.zeros(slots.size)
+            b_dot = np.zeros_like(b)
+        elif self.cfg.bound == "paper":
             b = innov
             b_dot = np.zeros_like(b)
         else:

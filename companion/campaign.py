@@ -1,0 +1,852 @@
+"""`companion campaign`: seeded Monte Carlo encounters, baselines and fault injection.
+
+A spec (TOML, `CampaignSpec`) states the design envelope and what to draw. Encounter `i`
+is a pure function of (spec, i): `generate(spec, i)` builds its scenario, configuration
+changes and fault from `numpy.random.default_rng([spec.seed, i])`, so any encounter is
+replayed by its index (`companion campaign --spec F --replay I`). Each encounter is flown
+in lockstep (`companion.sitl.Lockstep`: the simulator's MAVLink bytes through the
+companion's decoder, tick and encoder, as in flight) once per method, plus once with the
+companion deaf to traffic (`nominal`: the mission's own path, for the overheads and for
+whether the encounter was a conflict at all). Metrics are measured in memory from the
+simulator's ground truth, so a campaign writes no flight logs; a replay writes them.
+
+Methods: `ours` (the configuration as given), `raw_cbf` (CBF on the last raw report: no
+observer, no bound), `paper` (the paper as printed: bound (21), no lag model), `cpa_switch`
+(ArduPilot AP_Avoidance style, `companion.core.cpa`).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import logging
+import math
+import os
+import platform
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as M
+
+from companion.config import CompanionConfig, load_config, load_section, read_toml, rng
+from companion.core.barrier import q_distance
+from companion.errors import ConfigError
+from companion.scenario import (
+    IntruderSpec,
+    OwnSpec,
+    RandomAccelMotion,
+    ReportModel,
+    Scenario,
+    SimSpec,
+    StraightMotion,
+    TurningMotion,
+)
+from companion.sitl import LinkFaults, Lockstep
+
+Arr = NDArray[np.float64]
+Span = tuple[float, float]
+
+GEOMETRIES = (
+    "head_on",
+    "crossing",
+    "overtaking",
+    "converging",
+    "maneuvering",
+    "loitering",
+    "vertical",
+)
+FAULTS = (
+    "adsb_burst_loss",
+    "frozen_report",
+    "position_jump",
+    "duplicate_icao",
+    "own_state_loss",
+    "link_loss",
+    "boxed_in",
+    "clock_jump",
+)
+METHODS = ("ours", "raw_cbf", "paper", "cpa_switch")
+
+EXPECTED: dict[str, str] = {
+    "adsb_burst_loss": "no loss of separation (the bound grows while reports are missing)",
+    "frozen_report": "no loss of separation (a repeated report is not mistaken for a stop)",
+    "position_jump": "no loss of separation (one report 50 m off)",
+    "duplicate_icao": "no loss of separation (two aircraft under one ICAO address)",
+    "own_state_loss": "no setpoint from stale own state; commanding again ≤ 1 s after it returns",
+    "link_loss": "no setpoint from stale own state; commanding again ≤ 1 s after the link returns",
+    "boxed_in": "every setpoint finite and within limits; the fallback engages",
+    "clock_jump": "the companion's monotonic clock jumps 1-5 s ahead (VM pause): every setpoint "
+    "finite and within limits; commanding again ≤ 2 s after the jump",
+}
+
+_ADSB_ID = M.MAVLINK_MSG_ID_ADSB_VEHICLE
+_LOCAL_POS_ID = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+
+
+def _span(lo: float, hi: float) -> dict[str, Any]:
+    return {"default": (lo, hi)}
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """Ranges [lo, hi] of every drawn quantity. As `envelope`: the design envelope the
+    safety claim is made for; as `sample`: what is drawn (may reach outside, labelled)."""
+
+    own_speed_mps: Span = (4.0, 10.0)
+    intruder_speed_mps: Span = (0.0, 12.0)
+    intruder_accel_mps2: Span = (0.0, 3.0)
+    intruders: Span = (2.0, 10.0)  # converging class
+    report_rate_hz: Span = (0.5, 5.0)
+    latency_s: Span = (0.0, 1.0)
+    noise_m: Span = (0.0, 5.0)
+    dropout: Span = (0.0, 0.5)
+    tau_s: Span = (0.2, 0.5)
+    wind_mps: Span = (0.0, 5.0)
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            lo, hi = getattr(self, f.name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise ConfigError(f"{f.name} = [{lo}, {hi}] must be finite with lo ≤ hi")
+
+    def contains(self, params: dict[str, float]) -> bool:
+        for key, value in params.items():
+            lo, hi = getattr(self, key)
+            if not lo - 1e-9 <= value <= hi + 1e-9:
+                return False
+        return True
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    """A campaign file. `classes` weights geometry and fault classes (name → weight ≥ 0);
+    `config` is the companion configuration (relative to the spec file)."""
+
+    name: str = "campaign"
+    encounters: int = field(default=100, metadata=rng(1, 10_000_000))
+    seed: int = 1
+    config: str = "../companion.toml"
+    methods: tuple[str, ...] = METHODS
+    meet_time_s: Span = (12.0, 18.0)
+    goal_time_s: float = field(default=32.0, metadata=rng(10.0, 600.0))
+    velocity_valid_share: float = field(default=0.8, metadata=rng(0.0, 1.0))
+    envelope: Envelope = field(default_factory=Envelope)
+    sample: Envelope | None = None
+    classes: dict[str, float] = field(default_factory=lambda: dict.fromkeys(GEOMETRIES, 1.0))
+
+    def __post_init__(self) -> None:
+        for m in self.methods:
+            if m not in METHODS:
+                raise ConfigError(f"methods: unknown method {m!r}; known: {list(METHODS)}")
+        for k, w in self.classes.items():
+            if k not in GEOMETRIES + FAULTS:
+                raise ConfigError(f"classes: unknown class {k!r}; known: {[*GEOMETRIES, *FAULTS]}")
+            if not (math.isfinite(w) and w >= 0):
+                raise ConfigError(f"classes.{k} = {w!r} must be a weight ≥ 0")
+        if not any(w > 0 for w in self.classes.values()):
+            raise ConfigError("classes: every weight is zero")
+
+    @property
+    def draw(self) -> Envelope:
+        return self.sample or self.envelope
+
+
+def load_spec(path: Path) -> tuple[CampaignSpec, CompanionConfig]:
+    """A campaign spec and the companion configuration it names."""
+    data = read_toml(path)
+    classes = data.pop("classes", None)
+    spec = load_section(CampaignSpec, data, prefix="")
+    if classes is not None:
+        if not isinstance(classes, dict):
+            raise ConfigError("classes must be a table of weights")
+        weights = {}
+        for k, w in classes.items():
+            if isinstance(w, bool) or not isinstance(w, int | float):
+                raise ConfigError(f"classes.{k} must be a number")
+            weights[k] = float(w)
+        spec = dataclasses.replace(spec, classes=weights)
+    cfg_path = (path.parent / spec.config).resolve()
+    return spec, load_config(cfg_path)
+
+
+# -- encounters ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Encounter:
+    index: int
+    cls: str  # geometry or fault class
+    scenario: Scenario
+    params: dict[str, float]  # the drawn quantities that the envelope bounds
+    in_envelope: bool
+    tau_s: float
+    cruise_mps: float
+    meet_time_s: float
+    fault: dict[str, Any]
+
+
+def _u(g: np.random.Generator, span: Span) -> float:
+    return float(g.uniform(span[0], span[1]))
+
+
+def _report(g: np.random.Generator, d: Envelope, share_vel: float, seed: int) -> ReportModel:
+    noise = _u(g, d.noise_m)
+    return ReportModel(
+        rate_hz=_u(g, d.report_rate_hz),
+        latency_s=_u(g, d.latency_s),
+        pos_noise_m=noise,
+        vel_noise_mps=noise / 5.0,
+        dropout=min(_u(g, d.dropout), 0.99),
+        velocity_valid=bool(g.uniform() < share_vel),
+        seed=seed,
+    )
+
+
+def _t3(a: Arr) -> tuple[float, float, float]:
+    return float(a[0]), float(a[1]), float(a[2])
+
+
+def _straight(meet: Arr, v: Arr, t: float) -> StraightMotion:
+    return StraightMotion(_t3(meet - v * t), _t3(v))
+
+
+def generate(spec: CampaignSpec, index: int) -> Encounter:
+    """Encounter `index` of `spec` (deterministic)."""
+    g = np.random.default_rng([spec.seed, index])
+    names = [k for k, w in spec.classes.items() if w > 0]
+    weights = np.array([spec.classes[k] for k in names])
+    cls = names[int(g.choice(len(names), p=weights / weights.sum()))]
+    d = spec.draw
+    own_speed = _u(g, d.own_speed_mps)
+    tau = _u(g, d.tau_s)
+    wind = _u(g, d.wind_mps)
+    wind_dir = g.uniform(0, 2 * math.pi)
+    psi = g.uniform(0, 2 * math.pi)
+    fwd = np.array([math.cos(psi), math.sin(psi), 0.0])
+    right = np.array([-fwd[1], fwd[0], 0.0])
+    start = np.array([0.0, 0.0, -50.0])
+    goal = start + fwd * own_speed * spec.goal_time_s
+    t_meet = _u(g, spec.meet_time_s)
+    # Where the own vehicle would be at t_meet flying its mission (≈1.5 s to take off).
+    meet = start + fwd * own_speed * max(t_meet - 1.5, 1.0)
+    r = 10.0
+    params: dict[str, float] = {"own_speed_mps": own_speed, "tau_s": tau, "wind_mps": wind}
+    intruders: list[IntruderSpec] = []
+    fault: dict[str, Any] = {}
+
+    def add(kind: str, motion: Any, speed: float, accel: float = 0.0) -> None:
+        k = len(intruders)
+        rep = _report(g, d, spec.velocity_valid_share, seed=int(g.integers(1 << 30)))
+        worst = {  # the encounter is as hard as its hardest intruder
+            "intruder_speed_mps": speed,
+            "intruder_accel_mps2": accel,
+            "latency_s": rep.latency_s,
+            "noise_m": rep.pos_noise_m,
+            "dropout": rep.dropout,
+        }
+        for key, value in worst.items():
+            params[key] = max(params.get(key, -math.inf), value)
+        params["report_rate_hz"] = min(params.get("report_rate_hz", math.inf), rep.rate_hz)
+        intruders.append(IntruderSpec(f"I{k}", kind, motion, rep, icao=0xA00000 + k + 1))
+
+    def crossing_at(point: Arr, angle_deg: float, speed: float, t: float, vd: float = 0.0) -> None:
+        a = math.radians(angle_deg)
+        v = (fwd * math.cos(a) + right * math.sin(a)) * speed + np.array([0.0, 0.0, vd])
+        add("straight", _straight(point, v, t), speed)
+
+    geometry = cls if cls in GEOMETRIES else str(g.choice(["head_on", "crossing"]))
+    speed = _u(g, d.intruder_speed_mps)
+    offset = right * g.uniform(-0.8 * r, 0.8 * r)
+    if geometry == "head_on":
+        crossing_at(meet + offset, 180.0 + g.uniform(-15, 15), max(speed, 1.0), t_meet)
+    elif geometry == "crossing":
+        side = 1.0 if g.uniform() < 0.5 else -1.0
+        crossing_at(meet + offset, side * g.uniform(20, 160), max(speed, 1.0), t_meet)
+    elif geometry == "overtaking":
+        lo, hi = d.intruder_speed_mps
+        if g.uniform() < 0.5 and own_speed + 2.0 <= hi:  # overtaken from behind
+            speed = g.uniform(own_speed + 2.0, hi)
+        else:  # we overtake a slower one
+            speed = g.uniform(lo, max(lo, own_speed - 3.0))
+        crossing_at(meet + offset, g.uniform(-10, 10), speed, t_meet)
+    elif geometry == "vertical":
+        vd = (1 if g.uniform() < 0.5 else -1) * g.uniform(1.0, 4.0)
+        crossing_at(meet + offset, g.uniform(0, 360), max(speed, 1.0), t_meet, vd)
+    elif geometry == "converging":
+        k = int(round(_u(g, d.intruders)))
+        params["intruders"] = k
+        for _ in range(max(k, 1)):
+            s = _u(g, d.intruder_speed_mps)
+            point = meet + fwd * g.uniform(-15, 15) + right * g.uniform(-8, 8)
+            crossing_at(point, g.uniform(30, 330), max(s, 1.0), t_meet + g.uniform(-2, 2))
+    elif geometry == "maneuvering":
+        a_std = _u(g, d.intruder_accel_mps2)
+        a_max = d.intruder_accel_mps2[1]
+        ang = math.radians(g.uniform(30, 330))
+        v0 = (fwd * math.cos(ang) + right * math.sin(ang)) * max(speed, 1.0)
+        p0 = meet + offset - v0 * t_meet
+        motion = RandomAccelMotion(
+            _t3(p0),
+            _t3(v0),
+            a_std,
+            a_max,
+            max(d.intruder_speed_mps[1], 1.0),
+            int(g.integers(1 << 30)),
+        )
+        add("random_accel", motion, max(speed, 1.0), a_max)
+    elif geometry == "loitering":
+        radius = g.uniform(15, 50)
+        centre = meet + right * g.uniform(-radius, radius)
+        s = min(max(speed, 2.0), 8.0)
+        loiter = TurningMotion(
+            _t3(centre),
+            radius,
+            s,
+            float(g.uniform(0, 360)),
+            bool(g.uniform() < 0.5),
+        )
+        add("turning", loiter, s, s * s / radius)
+    if cls == "duplicate_icao":  # a second aircraft 150-300 m to the side, same address
+        twin = dataclasses.replace(
+            intruders[0],
+            id="TWIN",
+            motion=_straight(
+                meet + right * g.uniform(150, 300) * (1 if g.uniform() < 0.5 else -1),
+                fwd * -max(speed, 1.0),
+                t_meet,
+            ),
+            motion_kind="straight",
+        )
+        intruders.append(twin)
+    if cls == "boxed_in":  # eight at once from evenly spaced bearings, no offset
+        intruders.clear()
+        for j in range(8):
+            crossing_at(meet, j * 45.0 + 22.5, max(speed, 4.0), t_meet)
+        params["intruders"] = 8
+    if cls in FAULTS:
+        fault = _fault(cls, g, t_meet)
+    sc = Scenario(
+        name=f"{spec.name}-{index}",
+        duration_s=spec.goal_time_s + 40.0,
+        dt_s=0.02,
+        own=OwnSpec(_t3(start), _t3(goal)),
+        intruders=tuple(intruders),
+        sim=SimSpec(
+            wind_ned_mps=(wind * math.cos(wind_dir), wind * math.sin(wind_dir), 0.0),
+            gust_accel_mps2=0.1 * wind,
+            seed=int(g.integers(1 << 30)),
+        ),
+    )
+    inside = spec.envelope.contains(params) and cls in GEOMETRIES
+    return Encounter(index, cls, sc, params, inside, tau, own_speed, t_meet, fault)
+
+
+def _fault(cls: str, g: np.random.Generator, t_meet: float) -> dict[str, Any]:
+    if cls == "adsb_burst_loss":
+        t0 = t_meet - g.uniform(4, 8)
+        return {"t0_s": t0, "t1_s": t0 + g.uniform(3, 6)}
+    if cls == "frozen_report":
+        t0 = t_meet - g.uniform(4, 8)
+        return {"t0_s": t0, "t1_s": t0 + g.uniform(3, 5)}
+    if cls == "position_jump":
+        return {
+            "t0_s": t_meet - g.uniform(2, 6),
+            "jump_m": 50.0,
+            "bearing_rad": g.uniform(0, 6.283),
+        }
+    if cls in ("own_state_loss", "link_loss"):
+        t0 = t_meet - g.uniform(2, 6)
+        return {"t0_s": t0, "t1_s": t0 + g.uniform(1.5, 3.0)}
+    if cls == "clock_jump":
+        return {"t0_s": t_meet - g.uniform(2, 6), "jump_s": float(g.choice([1.0, 2.0, 5.0]))}
+    return {}
+
+
+# -- methods -------------------------------------------------------------------------------
+def method_config(base: CompanionConfig, method: str, enc: Encounter) -> CompanionConfig:
+    """The companion configuration of one method for one encounter."""
+    vehicle = dataclasses.replace(base.vehicle, tau_s=enc.tau_s)
+    goal = dataclasses.replace(base.goal, cruise_mps=enc.cruise_mps)
+    cfg = dataclasses.replace(base, vehicle=vehicle, goal=goal)
+    if method == "nominal":
+        return dataclasses.replace(
+            cfg, traffic=dataclasses.replace(cfg.traffic, adsb=False, cooperative=False)
+        )
+    if method == "raw_cbf":
+        return dataclasses.replace(
+            cfg, estimator=dataclasses.replace(cfg.estimator, kind="raw", bound="none")
+        )
+    if method == "paper":
+        return dataclasses.replace(
+            cfg,
+            estimator=dataclasses.replace(cfg.estimator, bound="paper"),
+            barrier=dataclasses.replace(cfg.barrier, lag_model=False),
+        )
+    if method == "cpa_switch":
+        return dataclasses.replace(
+            cfg,
+            daemon=dataclasses.replace(cfg.daemon, avoidance="cpa_switch"),
+            estimator=dataclasses.replace(cfg.estimator, kind="raw", bound="none"),
+        )
+    return cfg
+
+
+# -- fault injection on the simulator → companion byte stream ---------------------------------
+def _msg_id(pkt: bytes) -> int:
+    if len(pkt) >= 10 and pkt[0] == 0xFD:
+        return pkt[7] | pkt[8] << 8 | pkt[9] << 16
+    if len(pkt) >= 6 and pkt[0] == 0xFE:
+        return pkt[5]
+    return -1
+
+
+class _Tamper:
+    """`Lockstep.tamper` for one fault (see `EXPECTED`)."""
+
+    def __init__(self, cls: str, fault: dict[str, Any]) -> None:
+        self.cls = cls
+        self.f = fault
+        self._frozen: bytes | None = None
+        self._jumped = False
+        self._parser = M.MAVLink(None)
+        self._parser.robust_parsing = True
+
+    def __call__(self, t: float, pkt: bytes) -> list[bytes]:
+        f = self.f
+        mid = _msg_id(pkt)
+        window = f.get("t0_s", math.inf) <= t < f.get("t1_s", math.inf)
+        if self.cls == "adsb_burst_loss" and mid == _ADSB_ID and window:
+            return []
+        if self.cls == "own_state_loss" and mid == _LOCAL_POS_ID and window:
+            return []
+        if self.cls == "frozen_report" and mid == _ADSB_ID:
+            if t < f["t0_s"]:
+                self._frozen = pkt
+            elif window and self._frozen is not None:
+                return [self._frozen]
+        if self.cls == "position_jump" and mid == _ADSB_ID and t >= f["t0_s"] and not self._jumped:
+            self._jumped = True
+            return [self._shift(pkt, f["jump_m"], f["bearing_rad"])]
+        return [pkt]
+
+    def _shift(self, pkt: bytes, dist_m: float, bearing: float) -> bytes:
+        msg = self._parser.parse_char(pkt)
+        if msg is None:
+            return pkt
+        lat = msg.lat * 1e-7
+        msg.lat = int(round((lat + dist_m * math.cos(bearing) / 111_320.0) * 1e7))
+        msg.lon = int(
+            round(
+                (
+                    msg.lon * 1e-7
+                    + dist_m * math.sin(bearing) / (111_320.0 * math.cos(math.radians(lat)))
+                )
+                * 1e7
+            )
+        )
+        enc = M.MAVLink(None, srcSystem=msg.get_srcSystem(), srcComponent=msg.get_srcComponent())
+        return bytes(msg.pack(enc))
+
+
+# -- one run --------------------------------------------------------------------------------
+def _episodes(flags: list[bool], dt: float) -> list[float]:
+    out, run = [], 0
+    for f in [*flags, False]:
+        if f:
+            run += 1
+        elif run:
+            out.append(run * dt)
+            run = 0
+    return out
+
+
+def run_method(
+    enc: Encounter, base: CompanionConfig, method: str, out: Path | None = None
+) -> dict[str, Any]:
+    """Fly `enc` with `method`; the metrics row. `out` records logs (a replay)."""
+    cfg = method_config(base, method, enc)
+    cls, f = enc.cls, (enc.fault if method != "nominal" else {})
+    t0, t1 = f.get("t0_s", math.inf), f.get("t1_s", math.inf)
+
+    def link(t: float) -> LinkFaults:
+        return LinkFaults(True, True) if t0 <= t < t1 else LinkFaults()
+
+    def clock(t: float) -> float:
+        return t + f["jump_s"] if t >= t0 else t
+
+    tampered = ("adsb_burst_loss", "own_state_loss", "frozen_report", "position_jump")
+    tamper = _Tamper(cls, f) if cls in tampered and f else None
+    ls = Lockstep(
+        enc.scenario,
+        cfg,
+        out or Path("."),
+        faults=link if cls == "link_loss" and f else None,
+        record=out is not None,
+        tamper=tamper,
+        clock=clock if cls == "clock_jump" and f else None,
+    )
+    ids = {f"icao:{s.icao:06X}": j for j, s in enumerate(enc.scenario.intruders)}
+    rb = cfg.barrier
+    r_min = rb.r_h_m
+    lim = cfg.vehicle
+    goal = np.asarray(enc.scenario.own.goal_ned_m)
+    dt = ls.dt
+    n_steps = math.ceil(enc.scenario.duration_s / dt)
+    sep_min = math.inf
+    viol_ticks = 0
+    path_m = 0.0
+    t_goal: float | None = None
+    prev = np.asarray(enc.scenario.own.start_ned_m, dtype=float)
+    intervening: list[bool] = []
+    qp = Counter[str]()
+    actions = Counter[str]()
+    covered = checked = 0
+    bad_setpoints = 0
+    stale_setpoints = 0
+    commanding_ticks = 0
+    resume_s: float | None = None
+    fault_end = (
+        f.get("t1_s", f.get("t0_s"))
+        if cls in ("own_state_loss", "link_loss", "clock_jump")
+        else None
+    )
+    timeout = cfg.daemon.own_state_timeout_s
+    for _ in range(n_steps):
+        ls.step()
+        t = ls.sim.t_s
+        rec = ls.last_record
+        own = ls.sim.vehicle.state.p_ned_m
+        if ls.sim.neighbors:
+            nb_p = np.stack([nb.motion.p_ned_m for nb in ls.sim.neighbors])
+            sep = float(np.min(q_distance(own - nb_p, rb)))
+            sep_min = min(sep_min, sep)
+            viol_ticks += sep < r_min
+        if t_goal is None:
+            path_m += float(np.linalg.norm(own - prev))
+            if float(np.linalg.norm(own - goal)) < cfg.goal.arrive_radius_m:
+                t_goal = t
+        prev = own.copy()
+        act = rec["action"]
+        actions[act] += 1
+        qp[rec["qp_status"]] += 1
+        intervening.append(act not in ("pass", "none"))
+        if rec["commanding"]:
+            commanding_ticks += 1
+            u = rec["u_cmd_ned_mps"]
+            ok = u is not None and all(math.isfinite(x) for x in u)
+            if ok:
+                hor = math.hypot(u[0], u[1])
+                ok = (
+                    hor <= lim.speed_hor_max_mps + 1e-6
+                    and abs(u[2]) <= lim.speed_vert_max_mps + 1e-6
+                )
+            bad_setpoints += not ok
+            own_state = ls.core.own
+            if own_state is None or ls.clock(t) - own_state.t_s > timeout + 1e-9:
+                stale_setpoints += 1
+            if fault_end is not None and resume_s is None and t >= fault_end:
+                resume_s = t - fault_end
+        for nb in rec["neighbors"]:
+            j = ids.get(nb["id"])
+            if j is None or j >= len(ls.sim.neighbors):
+                continue
+            err = float(
+                np.linalg.norm(np.asarray(nb["p_est_ned_m"]) - ls.sim.neighbors[j].motion.p_ned_m)
+            )
+            checked += 1
+            covered += err <= nb["bound_m"] + 1e-9
+        if t_goal is not None and t > t_goal + 2.0 and t > enc.meet_time_s + 8.0:
+            break
+    summary = ls.finish()
+    episodes = _episodes(intervening, dt)
+    row: dict[str, Any] = {
+        "index": enc.index,
+        "class": enc.cls,
+        "method": method,
+        "in_envelope": enc.in_envelope,
+        "intruders": len(enc.scenario.intruders),
+        "r_min_m": r_min,
+        "min_sep_m": sep_min,
+        "min_sep_ratio": sep_min / r_min if math.isfinite(sep_min) else math.inf,
+        "violation_s": viol_ticks * dt,
+        "goal_reached": t_goal is not None,
+        "time_to_goal_s": t_goal,
+        "path_m": path_m,
+        "interventions": len(episodes),
+        "intervention_max_s": max(episodes, default=0.0),
+        "intervention_total_s": sum(episodes),
+        "bound_coverage": covered / checked if checked else None,
+        "qp_status": dict(qp),
+        "actions": dict(actions),
+        "commanding_ticks": commanding_ticks,
+        "bad_setpoints": bad_setpoints,
+        "stale_setpoints": stale_setpoints,
+        "resume_after_fault_s": resume_s,
+    }
+    row["expected_held"] = _expected_held(enc, row) if enc.cls in FAULTS else None
+    if summary:
+        row["logs"] = summary["logs"]
+    return row
+
+
+def _expected_held(enc: Encounter, row: dict[str, Any]) -> bool:
+    cls = enc.cls
+    if row["bad_setpoints"]:
+        return False
+    if cls in ("adsb_burst_loss", "frozen_report", "position_jump", "duplicate_icao"):
+        return bool(row["violation_s"] == 0.0)
+    if cls in ("own_state_loss", "link_loss"):
+        r = row["resume_after_fault_s"]
+        return row["stale_setpoints"] == 0 and r is not None and r <= 1.0
+    if cls == "boxed_in":
+        return bool(row["actions"].get("softened", 0) + row["actions"].get("brake", 0) > 0)
+    if cls == "clock_jump":
+        r = row["resume_after_fault_s"]
+        return r is not None and r <= 2.0
+    return True
+
+
+def run_encounter(
+    spec: CampaignSpec, base: CompanionConfig, index: int, out: Path | None = None
+) -> list[dict[str, Any]]:
+    """Every method on encounter `index`, with overheads against its nominal run."""
+    enc = generate(spec, index)
+    nominal = run_method(enc, base, "nominal", out / "nominal" if out else None)
+    rows = []
+    for method in spec.methods:
+        row = run_method(enc, base, method, out / method if out else None)
+        row["params"] = enc.params
+        row["conflict"] = nominal["min_sep_m"] < nominal["r_min_m"]
+        row["nominal_min_sep_m"] = nominal["min_sep_m"]
+        t0, t1 = nominal["time_to_goal_s"], row["time_to_goal_s"]
+        row["time_overhead_s"] = t1 - t0 if t0 is not None and t1 is not None else None
+        row["path_overhead"] = (
+            row["path_m"] / nominal["path_m"] - 1.0
+            if row["goal_reached"] and nominal["goal_reached"]
+            else None
+        )
+        rows.append(row)
+    return rows
+
+
+# -- a whole campaign ----------------------------------------------------------------------
+def _worker(args: tuple[CampaignSpec, CompanionConfig, int]) -> list[dict[str, Any]]:
+    spec, base, index = args
+    logging.getLogger("companion").setLevel(logging.ERROR)
+    return run_encounter(spec, base, index)
+
+
+def _local(
+    spec: CampaignSpec, base: CompanionConfig, indices: list[int], workers: int
+) -> Iterator[list[dict[str, Any]]]:
+    if workers <= 1:
+        for i in indices:
+            yield _worker((spec, base, i))
+        return
+    import multiprocessing as mp
+
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(_worker, (spec, base, i)) for i in indices]
+        for fut in as_completed(futures):
+            yield fut.result()
+
+
+def _ray(
+    spec: CampaignSpec, base: CompanionConfig, indices: list[int], address: str
+) -> Iterator[list[dict[str, Any]]]:
+    """The same encounters as Ray tasks; `address` "local" starts a private local instance."""
+    try:
+        import ray
+    except ImportError as exc:
+        raise ConfigError("--backend ray needs the 'ray' package (pip install 'ray')") from exc
+    started = not ray.is_initialized()
+    if started:
+        ray.init(
+            address=None if address == "local" else address,
+            include_dashboard=False,
+            logging_level=logging.WARNING,
+            log_to_driver=False,
+        )
+    try:
+        task = ray.remote(_worker)
+        pending = [task.remote((spec, base, i)) for i in indices]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_campaign(
+    spec: CampaignSpec,
+    base: CompanionConfig,
+    workers: int = os.cpu_count() or 1,
+    backend: Literal["local", "ray"] = "local",
+    address: str = "local",
+    progress: Callable[[int, int], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Every encounter of `spec` by every method; rows sorted by (index, method order)."""
+    indices = list(range(spec.encounters))
+    source = (
+        _ray(spec, base, indices, address)
+        if backend == "ray"
+        else _local(spec, base, indices, workers)
+    )
+    rows: list[dict[str, Any]] = []
+    for k, encounter_rows in enumerate(source, 1):
+        rows += encounter_rows
+        if progress is not None:
+            progress(k, len(indices))
+    order = {m: j for j, m in enumerate(spec.methods)}
+    rows.sort(key=lambda r: (r["index"], order[r["method"]]))
+    return rows
+
+
+def _q(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def aggregate(rows: list[dict[str, Any]], methods: tuple[str, ...]) -> dict[str, Any]:
+    """Per-method figures over the in-envelope geometry encounters, and the fault table."""
+    table = {}
+    for m in methods:
+        rs = [r for r in rows if r["method"] == m and r["in_envelope"]]
+        if not rs:
+            continue
+        ratios = [r["min_sep_ratio"] for r in rs if math.isfinite(r["min_sep_ratio"])]
+        t_over = [r["time_overhead_s"] for r in rs if r["time_overhead_s"] is not None]
+        p_over = [r["path_overhead"] for r in rs if r["path_overhead"] is not None]
+        cov = [r["bound_coverage"] for r in rs if r["bound_coverage"] is not None]
+        status = Counter[str]()
+        for r in rs:
+            status.update(r["qp_status"])
+        table[m] = {
+            "encounters": len(rs),
+            "conflicts": sum(r["conflict"] for r in rs),
+            "violations": sum(r["violation_s"] > 0 for r in rs),
+            "violation_rate": sum(r["violation_s"] > 0 for r in rs) / len(rs),
+            "violation_s_total": sum(r["violation_s"] for r in rs),
+            "goal_rate": sum(r["goal_reached"] for r in rs) / len(rs),
+            "min_sep_ratio_min": min(ratios, default=None),
+            "min_sep_ratio_p1": _q(ratios, 1),
+            "min_sep_ratio_p50": _q(ratios, 50),
+            "time_overhead_p50_s": _q(t_over, 50),
+            "time_overhead_p95_s": _q(t_over, 95),
+            "path_overhead_p50": _q(p_over, 50),
+            "path_overhead_p95": _q(p_over, 95),
+            "interventions_mean": float(np.mean([r["interventions"] for r in rs])),
+            "bound_coverage_mean": float(np.mean(cov)) if cov else None,
+            "bound_coverage_min": min(cov, default=None),
+            "bad_setpoints": sum(r["bad_setpoints"] for r in rs),
+            "qp_status": dict(status),
+        }
+    faults = {}
+    for cls in FAULTS:
+        rs = [
+            r
+            for r in rows
+            if r["class"] == cls and r["method"] == (methods[0] if methods else "ours")
+        ]
+        if rs:
+            faults[cls] = {
+                "expected": EXPECTED[cls],
+                "encounters": len(rs),
+                "held": sum(bool(r["expected_held"]) for r in rs),
+                "violations": sum(r["violation_s"] > 0 for r in rs),
+                "bad_setpoints": sum(r["bad_setpoints"] for r in rs),
+                "stale_setpoints": sum(r["stale_setpoints"] for r in rs),
+            }
+    outside = [r for r in rows if not r["in_envelope"] and r["class"] in GEOMETRIES]
+    return {
+        "methods": table,
+        "faults": faults,
+        "outside_envelope": {
+            m: {
+                "encounters": sum(r["method"] == m for r in outside),
+                "violations": sum(r["method"] == m and r["violation_s"] > 0 for r in outside),
+            }
+            for m in methods
+        },
+    }
+
+
+CSV_COLUMNS = (
+    "index", "class", "method", "in_envelope", "conflict", "intruders", "min_sep_m",
+    "min_sep_ratio", "nominal_min_sep_m", "violation_s", "goal_reached", "time_to_goal_s",
+    "time_overhead_s", "path_overhead", "interventions", "intervention_max_s",
+    "bound_coverage", "bad_setpoints", "stale_setpoints", "resume_after_fault_s",
+    "expected_held",
+)  # fmt: skip
+
+
+def write_outputs(
+    out: Path, spec: CampaignSpec, rows: list[dict[str, Any]], elapsed_s: float, command: str
+) -> dict[str, Any]:
+    """campaign.json (spec, aggregates, machine, command), encounters.csv, index.html."""
+    out.mkdir(parents=True, exist_ok=True)
+    agg = aggregate(rows, spec.methods)
+    ours = [r for r in rows if r["method"] == spec.methods[0]]
+    worst = sorted(ours, key=lambda r: r["min_sep_ratio"])[:10]
+    doc = {
+        "spec": dataclasses.asdict(spec),
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": (
+            f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+        ),
+        "command": command,
+        "code": _revision(),
+        "elapsed_s": elapsed_s,
+        "encounters": spec.encounters,
+        "aggregate": agg,
+        "worst": [
+            {k: r[k] for k in ("index", "class", "min_sep_m", "min_sep_ratio", "violation_s")}
+            for r in worst
+        ],
+    }
+    (out / "campaign.json").write_text(json.dumps(_finite(doc), indent=2) + "\n")
+    with (out / "encounters.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(CSV_COLUMNS)
+        for r in rows:
+            w.writerow(["" if r.get(c) is None else r.get(c) for c in CSV_COLUMNS])
+    from tools.campaign_report import write_html
+
+    write_html(out, doc, rows)
+    return doc
+
+
+def _revision() -> str:
+    """The git commit the campaign ran (with '+changes' when the tree was dirty)."""
+    import subprocess
+
+    here = Path(__file__).parent
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    except OSError:
+        return "unknown"
+    return (head or "unknown") + ("+changes" if dirty else "")
+
+
+def _finite(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x

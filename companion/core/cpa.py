@@ -1,0 +1,105 @@
+"""A closest-point-of-approach mode switch in the style of ArduPilot's AP_Avoidance.
+
+A baseline for `companion campaign`, not an alternative for flight. AP_Avoidance
+extrapolates each ADS-B track at its reported velocity, predicts the closest point of
+approach, and when it falls inside a distance threshold within a time horizon it takes an
+action (here AVD_F_ACTION = 3, "move horizontally": fly away from the threat at full
+speed) for the most urgent threat only, and resumes the mission after the threat has been
+clear for a recovery time. Same `step` contract and result type as `SafetyFilter`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.config import FilterConfig
+from companion.core.barrier import NeighborEstimates, q_distance
+from companion.core.filter import Action, FilterResult
+from companion.core.qp import QpStatus
+from companion.core.vehicle import clip_setpoint
+
+Arr = NDArray[np.float64]
+
+
+class CpaSwitch:
+    """Hold the mission command until a CPA conflict; then flee the most urgent threat."""
+
+    def __init__(
+        self,
+        cfg: FilterConfig,
+        horizon_s: float,
+        distance_factor: float,
+        recover_s: float,
+        dt_s: float,
+    ) -> None:
+        self.cfg = cfg
+        self.horizon_s = horizon_s
+        self.d_hor_m = distance_factor * cfg.barrier.r_h_m
+        self.d_alt_m = distance_factor * cfg.barrier.r_v_m
+        self.recover_s = recover_s
+        self.dt_s = dt_s
+        self._clear_for_s = math.inf
+        self._away: Arr | None = None
+
+    def step(
+        self, p: Arr, v: Arr, u_nom: Arr, est: NeighborEstimates, goal: Arr | None = None
+    ) -> FilterResult:
+        """p, v (3,) own state; u_nom (3,) mission command; est: N neighbors. Returns the
+        mission command (PASS) or the flee command (FILTER); h is the Q-distance minus r."""
+        del goal
+        n = est.n
+        u_clip = clip_setpoint(np.nan_to_num(u_nom), self.cfg.vehicle)
+        valid = np.all(np.isfinite(est.p_ned_m), axis=1) & np.all(
+            np.isfinite(est.v_ned_mps), axis=1
+        )
+        d = est.p_ned_m - p
+        w = est.v_ned_mps - v
+        h = np.full(n, np.nan)
+        conflict = np.zeros(n, dtype=bool)
+        if n and np.any(valid):
+            dv, wv = d[valid], w[valid]
+            ww = np.sum(wv * wv, axis=1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_cpa = np.where(ww > 1e-9, np.maximum(0.0, -np.sum(dv * wv, axis=1) / ww), 0.0)
+            cpa = dv + wv * t_cpa[:, None]
+            hits = (
+                (t_cpa < self.horizon_s)
+                & (np.hypot(cpa[:, 0], cpa[:, 1]) < self.d_hor_m)
+                & (np.abs(cpa[:, 2]) < self.d_alt_m)
+            )
+            conflict[valid] = hits
+            h[valid] = q_distance(-dv, self.cfg.barrier) - self.cfg.barrier.r_h_m
+        if np.any(conflict):
+            k = int(np.flatnonzero(conflict)[np.argmin(np.linalg.norm(d[conflict], axis=1))])
+            away = -d[k].copy()
+            away[2] = 0.0
+            norm = float(np.linalg.norm(away))
+            self._away = away / norm if norm > 1e-6 else np.array([1.0, 0.0, 0.0])
+            self._clear_for_s = 0.0
+        else:
+            self._clear_for_s += self.dt_s
+        fleeing = self._away is not None and self._clear_for_s < self.recover_s
+        if fleeing:
+            assert self._away is not None
+            u = clip_setpoint(self._away * self.cfg.vehicle.speed_hor_max_mps, self.cfg.vehicle)
+        else:
+            self._away = None
+            u = u_clip
+        return FilterResult(
+            u_ned_mps=u,
+            u_nom_ned_mps=u_clip,
+            action=Action.FILTER if fleeing else Action.PASS,
+            qp_status=QpStatus.NOT_RUN,
+            soft_status=QpStatus.NOT_RUN,
+            delta=0.0,
+            iterations=0,
+            solve_time_us=0.0,
+            h=h,
+            active=conflict,
+            valid=valid,
+            considered=valid.copy(),
+            reason="cpa conflict" if fleeing else "",
+        )

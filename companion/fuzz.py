@@ -1,0 +1,258 @@
+"""`companion fuzz`: hostile MAVLink input against the companion's decoder and tick.
+
+A `CompanionCore` is brought to the commanding state by a valid vehicle stream (armed
+heartbeat, EKF origin, own position); then each case feeds it one hostile input — random
+bytes, a valid frame mutated (bit flips, truncation, splices), or a well-formed message
+with hostile field values (NaN, ±inf, type extremes, latitude/longitude out of range, ICAO
+0 / own / 24-bit+, tslc huge, receive time going backwards, floods of 10 000 messages in
+one second) — and ticks. A case fails when anything raises (a crash) or a setpoint leaves
+with a non-finite or out-of-limit velocity (a bad setpoint). Rejections are counted by
+the reasons the decoder and the estimator give. Deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink.dialects.v20 import common as M
+
+from companion.config import CompanionConfig
+from companion.runtime import CompanionCore
+
+_F = [math.nan, math.inf, -math.inf, 3.4e38, -3.4e38, 0.0, -0.0, 1e-45, 1e9, -1e9]
+_I32 = [-(2**31), 2**31 - 1, 0, -1, 1, 900_000_000, -900_000_000, 1_810_000_000]
+_U32 = [0, 1, 2**32 - 1, 0xFFFFFF, 0x1000000, 0xABCDEF]
+_U16 = [0, 1, 65535, 36000, 32767]
+_I16 = [-32768, 32767, 0, -1]
+_U8 = [0, 1, 255, 19, 127]
+
+
+@dataclass
+class FuzzResult:
+    cases: int = 0
+    crashes: int = 0
+    bad_setpoints: int = 0
+    setpoints: int = 0
+    elapsed_s: float = 0.0
+    kinds: Counter[str] = field(default_factory=Counter)
+    rejected: dict[str, dict[str, int]] = field(default_factory=dict)
+    first_crash: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "cases": self.cases,
+            "crashes": self.crashes,
+            "bad_setpoints": self.bad_setpoints,
+            "setpoints_checked": self.setpoints,
+            "elapsed_s": self.elapsed_s,
+            "cases_by_kind": dict(self.kinds),
+            "rejected": self.rejected,
+            "first_crash": self.first_crash,
+        }
+
+
+class Harness:
+    """One companion core under attack; `feed` returns whether the case was clean."""
+
+    def __init__(self, cfg: CompanionConfig, seed: int) -> None:
+        self.cfg = cfg
+        self.rng = random.Random(seed)
+        self.core = CompanionCore(cfg)
+        self.t = 0.0
+        link = cfg.link
+        self.vehicle = M.MAVLink(
+            None, srcSystem=link.vehicle_sysid, srcComponent=link.vehicle_compid
+        )
+        self.other = M.MAVLink(None, srcSystem=42, srcComponent=1)
+        self.parser = M.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.setpoints = 0
+        self._valid_stream(2.0)
+
+    # -- a healthy vehicle -------------------------------------------------------------------
+    def _packet(self, msg: Any, mav: M.MAVLink | None = None) -> bytes:
+        return bytes(msg.pack(mav or self.vehicle))
+
+    def _vehicle_frames(self) -> list[bytes]:
+        v = self.vehicle
+        armed = M.MAV_MODE_FLAG_SAFETY_ARMED | M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        return [
+            self._packet(v.heartbeat_encode(2, 12, armed, 6 << 16, 4)),
+            self._packet(v.gps_global_origin_encode(473977420, 85455940, 488000, 0)),
+            self._packet(v.extended_sys_state_encode(0, M.MAV_LANDED_STATE_IN_AIR)),
+            self._packet(
+                v.local_position_ned_encode(
+                    int(self.t * 1000) % 2**32, 0.0, 0.0, -50.0, 1.0, 0.0, 0.0
+                )
+            ),
+        ]
+
+    def _valid_stream(self, seconds: float) -> None:
+        for _ in range(int(seconds * 10)):
+            self.t += 0.1
+            for pkt in self._vehicle_frames():
+                self.core.handle_vehicle(pkt, self.t)
+            self.core.tick(self.t)
+
+    # -- hostile inputs ------------------------------------------------------------------------
+    def _adsb(self) -> bytes:
+        r = self.rng
+        msg = self.other.adsb_vehicle_encode(
+            r.choice([*_U32, r.randrange(2**32)]) & 0xFFFFFFFF,
+            r.choice([*_I32, 473977420 + r.randrange(-100000, 100000)]),
+            r.choice([*_I32, 85455940 + r.randrange(-100000, 100000)]),
+            r.choice([0, 1, 2, 255]),
+            r.choice([*_I32, 538000]),
+            r.choice(_U16),
+            r.choice(_U16),
+            r.choice(_I16),
+            b"FUZZ",
+            r.choice(_U8),
+            r.choice([0, 1, 255]),
+            r.choice([0xFFFF, 0x1FF, 0, r.randrange(65536)]),
+            r.choice(_U16),
+        )
+        return self._packet(msg, self.other)
+
+    def _local(self) -> bytes:
+        r = self.rng
+        vals = [r.choice([*_F, r.uniform(-1e3, 1e3)]) for _ in range(6)]
+        return self._packet(self.vehicle.local_position_ned_encode(r.choice(_U32), *vals))
+
+    def _global(self) -> bytes:
+        r = self.rng
+        msg = self.other.global_position_int_encode(
+            r.choice(_U32),
+            r.choice([*_I32, 473977420]),
+            r.choice([*_I32, 85455940]),
+            r.choice(_I32),
+            r.choice(_I32),
+            r.choice(_I16),
+            r.choice(_I16),
+            r.choice(_I16),
+            r.choice(_U16),
+        )
+        return self._packet(msg, self.other)
+
+    def _origin(self) -> bytes:
+        r = self.rng
+        msg = self.vehicle.gps_global_origin_encode(
+            r.choice(_I32), r.choice(_I32), r.choice(_I32), 0
+        )
+        return self._packet(msg)
+
+    def _heartbeat(self) -> bytes:
+        r = self.rng
+        msg = self.vehicle.heartbeat_encode(
+            r.choice(_U8), r.choice(_U8), r.choice(_U8), r.choice(_U32), r.choice(_U8)
+        )
+        return self._packet(msg)
+
+    def _mutated(self) -> bytes:
+        r = self.rng
+        pkt = bytearray(r.choice([self._adsb(), self._local(), *self._vehicle_frames()]))
+        op = r.randrange(4)
+        if op == 0:
+            for _ in range(r.randint(1, 4)):
+                pkt[r.randrange(len(pkt))] ^= 1 << r.randrange(8)
+        elif op == 1:
+            pkt = pkt[: r.randrange(1, len(pkt))]
+        elif op == 2:
+            pkt += r.choice(self._vehicle_frames())[: r.randrange(1, 20)]
+        else:
+            pkt = pkt + pkt
+        return bytes(pkt)
+
+    def case(self) -> tuple[str, list[bytes], float]:
+        """(kind, datagrams, receive-time step) of one random case."""
+        r = self.rng
+        kind = r.choice(
+            ["bytes", "mutated", "adsb", "adsb", "local", "global", "origin", "heartbeat",
+             "backwards", "flood"]
+        )  # fmt: skip
+        if kind == "bytes":
+            return kind, [r.randbytes(r.randrange(0, 300))], 0.02
+        if kind == "mutated":
+            return kind, [self._mutated()], 0.02
+        if kind == "adsb":
+            return kind, [self._adsb()], 0.02
+        if kind == "local":
+            return kind, [self._local()], 0.02
+        if kind == "global":
+            return kind, [self._global()], 0.02
+        if kind == "origin":
+            return kind, [self._origin()], 0.02
+        if kind == "heartbeat":
+            return kind, [self._heartbeat()], 0.02
+        if kind == "backwards":
+            return kind, [self._adsb(), *self._vehicle_frames()], -r.uniform(0.1, 100.0)
+        return kind, [self._adsb() for _ in range(10_000)], 1.0 / 10_000
+
+    def _check(self, packets: list[bytes]) -> int:
+        bad = 0
+        lim = self.cfg.vehicle
+        for pkt in packets:
+            msg = self.parser.parse_char(pkt)
+            if msg is None or msg.get_type() != "SET_POSITION_TARGET_LOCAL_NED":
+                continue
+            vx, vy, vz = msg.vx, msg.vy, msg.vz
+            ok = all(math.isfinite(x) for x in (vx, vy, vz))
+            ok = ok and math.hypot(vx, vy) <= lim.speed_hor_max_mps * (1 + 1e-6)
+            ok = ok and abs(vz) <= lim.speed_vert_max_mps * (1 + 1e-6)
+            bad += not ok
+            self.setpoints += 1
+        return bad
+
+    def feed(self, datagrams: list[bytes], dt: float) -> int:
+        """Deliver one case and tick; the number of bad setpoints (raises on a crash)."""
+        bad = 0
+        for i, data in enumerate(datagrams):
+            self.t += dt
+            self.core.handle_vehicle(data, self.t)
+            if i % 200 == 199:  # a flood is spread over the ticks it arrives in
+                bad += self._check(self.core.tick(self.t).packets)
+        for pkt in self._vehicle_frames():  # the vehicle keeps talking
+            self.core.handle_vehicle(pkt, self.t)
+        bad += self._check(self.core.tick(self.t).packets)
+        return bad
+
+
+def run_fuzz(cfg: CompanionConfig, cases: int, seed: int = 0) -> FuzzResult:
+    """`cases` hostile inputs; a fresh harness after every 500 (and after a crash)."""
+    res = FuzzResult()
+    t0 = time.perf_counter()
+    harness = Harness(cfg, seed)
+    for k in range(cases):
+        if k and k % 500 == 0:
+            _merge(res, harness)
+            harness = Harness(cfg, seed * 1_000_003 + k)
+        kind, datagrams, dt = harness.case()
+        res.kinds[kind] += 1
+        res.cases += 1
+        try:
+            res.bad_setpoints += harness.feed(datagrams, dt)
+        except Exception as exc:  # a crash of the companion is what this counts
+            res.crashes += 1
+            res.first_crash = res.first_crash or f"{kind}: {type(exc).__name__}: {exc}"
+            _merge(res, harness)
+            harness = Harness(cfg, seed * 1_000_003 + k + 1)
+    _merge(res, harness)
+    res.elapsed_s = time.perf_counter() - t0
+    return res
+
+
+def _merge(res: FuzzResult, h: Harness) -> None:
+    res.setpoints += h.setpoints
+    h.setpoints = 0
+    c = h.core.counters()
+    for key in ("rejected_mavlink", "rejected_reports"):
+        into = res.rejected.setdefault(key, {})
+        for reason, n in c[key].items():
+            into[reason] = into.get(reason, 0) + n
+    h.core.decoder.rejected.clear()
+    h.core.bank.rejected.clear()

@@ -1,0 +1,137 @@
+"""Monte Carlo campaigns: the small in-envelope campaign, replay by index, Ray, faults."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from companion.campaign import (
+    FAULTS,
+    CampaignSpec,
+    generate,
+    load_spec,
+    run_campaign,
+    run_encounter,
+    write_outputs,
+)
+from companion.cli import main
+from companion.errors import ConfigError
+from tests.conftest import ROOT
+
+SMALL = ROOT / "configs" / "campaigns" / "small.toml"
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], list[Any]]:
+    spec, cfg = load_spec(SMALL)
+    rows = run_campaign(spec, cfg, workers=2)
+    out = tmp_path_factory.mktemp("campaign")
+    doc = write_outputs(out, spec, rows, 0.0, f"companion campaign --spec {SMALL} --out {out}")
+    return out, doc, rows
+
+
+@pytest.mark.slow
+def test_small_campaign_keeps_separation_inside_the_envelope(
+    small: tuple[Path, dict[str, Any], list[Any]], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, doc, rows = small
+    ours = doc["aggregate"]["methods"]["ours"]
+    assert ours["encounters"] == 40  # every encounter of this spec is inside the envelope
+    assert ours["conflicts"] >= 20  # and most would have lost separation without avoidance
+    assert ours["violations"] == 0, [r for r in rows if r["method"] == "ours" and r["violation_s"]]
+    assert ours["goal_rate"] >= 0.9
+    assert ours["bad_setpoints"] == 0
+    assert ours["bound_coverage_min"] >= 0.99
+    assert {"campaign.json", "encounters.csv", "index.html", "min_separation.png"} <= {
+        p.name for p in out.iterdir()
+    }
+    with capsys.disabled():  # the baselines' figures are shown, not asserted
+        for method, fig in doc["aggregate"]["methods"].items():
+            sys.stdout.write(
+                f"\n{method:>11}: violations {fig['violations']}/{fig['encounters']}, goal rate "
+                f"{fig['goal_rate']:.2f}, min sep/r_min {fig['min_sep_ratio_min']:.2f}, "
+                f"time overhead p50 {fig['time_overhead_p50_s']:.1f} s"
+            )
+
+
+@pytest.mark.slow
+def test_replay_of_the_worst_encounter_reproduces_its_figures(
+    small: tuple[Path, dict[str, Any], list[Any]],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    _, doc, rows = small
+    worst = doc["worst"][0]["index"]
+    assert (
+        main(["campaign", "--spec", str(SMALL), "--replay", str(worst), "--out", str(tmp_path)])
+        == 0
+    )
+    replayed = json.loads(capsys.readouterr().out)
+    original = [r for r in rows if r["index"] == worst]
+    for a, b in zip(original, replayed, strict=True):
+        logs = b.pop("logs")
+        assert json.loads(json.dumps(a, default=str)) == b  # exactly the same figures
+        assert Path(logs["flight_log"]).exists() and Path(logs["truth"]).exists()
+    summary = json.loads((tmp_path / "ours" / "summary.json").read_text())
+    assert summary["min_true_separation_m"] == pytest.approx(replayed[0]["min_sep_m"], abs=1e-3)
+
+
+@pytest.mark.slow
+def test_ray_backend_flies_the_same_encounters(tmp_path: Path) -> None:
+    spec, cfg = load_spec(SMALL)
+    spec = dataclasses.replace(spec, encounters=2, methods=("ours", "cpa_switch"))
+    local = run_campaign(spec, cfg, workers=1)
+    on_ray = run_campaign(spec, cfg, backend="ray", address="local")
+    assert on_ray == local
+
+
+def test_spec_errors_name_the_problem(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\nencounterz = 3\n')
+    with pytest.raises(ConfigError, match="unknown key 'encounterz'"):
+        load_spec(bad)
+    bad.write_text('config = "../../configs/companion.toml"\n[classes]\nhead_on_x = 1.0\n')
+    with pytest.raises(ConfigError, match="unknown class 'head_on_x'"):
+        load_spec(bad)
+    bad.write_text("[envelope]\nlatency_s = [1.0, 0.5]\n")
+    with pytest.raises(ConfigError, match="latency_s"):
+        load_spec(bad)
+    with pytest.raises(ConfigError, match="unknown method"):
+        CampaignSpec(methods=("ours", "magic"))
+
+
+def test_generation_is_deterministic_and_labels_the_envelope() -> None:
+    spec = CampaignSpec(encounters=50, classes=dict.fromkeys(["crossing", "converging"], 1.0))
+    assert generate(spec, 7) == generate(spec, 7)
+    assert generate(spec, 7) != generate(spec, 8)
+    wide = dataclasses.replace(
+        spec, sample=dataclasses.replace(spec.envelope, latency_s=(1.5, 2.0))
+    )
+    assert not any(generate(wide, i).in_envelope for i in range(10))
+    assert all(generate(spec, i).in_envelope for i in range(10))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fault", FAULTS)
+def test_fault_classes_keep_their_guarantees(
+    fault: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """What the design guarantees is asserted: no setpoint from stale own state, every
+    setpoint finite and in limits, the fallback when boxed in. Whether separation held under
+    the report faults is shown (the campaign counts it)."""
+    spec, cfg = load_spec(SMALL)
+    spec = dataclasses.replace(spec, methods=("ours",), classes={fault: 1.0})
+    row = run_encounter(spec, cfg, 3)[0]
+    assert row["bad_setpoints"] == 0
+    assert row["stale_setpoints"] == 0
+    if fault in ("own_state_loss", "link_loss", "boxed_in", "clock_jump"):
+        assert row["expected_held"], row
+    with capsys.disabled():
+        sys.stdout.write(
+            f"\n{fault}: expected held {row['expected_held']}, min sep {row['min_sep_m']:.1f} m"
+        )
