@@ -303,7 +303,8 @@ def generate(spec: CampaignSpec, index: int) -> Encounter:
     elif geometry == "loitering":
         radius = g.uniform(15, 50)
         centre = meet + right * g.uniform(-radius, radius)
-        s = min(max(speed, 2.0), 8.0)
+        turn = max(_u(g, d.intruder_accel_mps2), 0.05)  # centripetal: within the drawn range
+        s = min(max(speed, 1.0), 8.0, math.sqrt(turn * radius))
         loiter = TurningMotion(
             _t3(centre),
             radius,
