@@ -91,8 +91,10 @@ def _publishers_main(
     ready: Any,
     stop: Any,
     positions: Any,
+    sent: Any,
 ) -> None:
-    """Child process: `count` MQTT clients publishing fleet reports until `stop`."""
+    """Child process: `count` MQTT clients publishing fleet reports until `stop`; `sent`
+    counts what they published."""
 
     async def one(i: int, fl: _Flyer, connected: list[int]) -> None:
         name = f"pub-{i:04d}"
@@ -111,6 +113,7 @@ def _publishers_main(
                 await c.publish(
                     report_topic("fleet", lat, lon, precision, name), encode_report(rep)
                 )
+                sent.value += 1
                 await asyncio.sleep(period)
 
     async def main() -> None:
@@ -186,6 +189,7 @@ def bench_mqtt(
         ctx = mp.get_context("spawn")
         ready, stop = ctx.Event(), ctx.Event()
         positions = ctx.Array("d", 2 * publishers, lock=False)
+        sent = ctx.Value("q", 0, lock=False)
         proc = ctx.Process(
             target=_publishers_main,
             args=(
@@ -199,6 +203,7 @@ def bench_mqtt(
                 ready,
                 stop,
                 positions,
+                sent,
             ),
             name="bench-publishers",
         )
@@ -216,6 +221,7 @@ def bench_mqtt(
                     seed,
                     ready,
                     positions,
+                    sent,
                 )
             )
         finally:
@@ -253,6 +259,7 @@ async def _measure(
     seed: int,
     ready: Any,
     positions: Any,
+    sent: Any,
 ) -> list[dict[str, Any]]:
     rng = random.Random(seed + 1)
     receivers = [
@@ -307,10 +314,11 @@ async def _measure(
             await asyncio.sleep(0.1)
         await asyncio.sleep(2.0)  # subscriptions settle
         measuring.set()
-        t0 = time.monotonic()
+        t0, sent0 = time.monotonic(), sent.value
         await asyncio.sleep(duration_s)
         measuring.clear()
         seconds = time.monotonic() - t0
+        sent_per_s = (sent.value - sent0) / seconds
         stop.set()
         hose.cancel()
         with contextlib.suppress(asyncio.CancelledError):
@@ -330,4 +338,6 @@ async def _measure(
         _row("fleet/# (no partition)", [everything], seconds, relevant_m, nearby[-1:]),
     ]
     rows[0]["rejected"] = dict(by_rx)
+    for row in rows:
+        row["sent_msgs_per_s"] = sent_per_s
     return rows
