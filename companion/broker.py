@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 from companion.errors import CompanionError
 
@@ -28,6 +29,18 @@ pattern read companion/#
 pattern write fleet/+/%u
 pattern read fleet/#
 """
+
+
+def terminate(proc: subprocess.Popen[Any], timeout_s: float = 5.0) -> int:
+    """SIGTERM, then SIGKILL if it has not exited within `timeout_s`; its exit code."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout_s)
+    return int(proc.returncode)
 
 
 class BrokerError(CompanionError):
@@ -141,15 +154,10 @@ class Mosquitto:
             self.proc.stderr.close()
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        if self.proc is not None and self.proc.stderr is not None:
-            self.proc.stderr.close()
+        if self.proc is not None:
+            terminate(self.proc)
+            if self.proc.stderr is not None:
+                self.proc.stderr.close()
 
     def log_text(self) -> str:
         return self.log_path.read_text() if self.log_path.exists() else ""

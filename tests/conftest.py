@@ -11,6 +11,7 @@ from typing import Any
 
 import pytest
 
+from companion.broker import terminate
 from companion.sitl import free_udp_port
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -50,17 +51,9 @@ class SimProcess:
         time.sleep(0.3)
 
     def stop(self) -> int:
-        if self._log_fh.closed:
-            return int(self.proc.returncode)
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        code = terminate(self.proc)
         self._log_fh.close()
-        return int(self.proc.returncode)
+        return code
 
 
 @pytest.fixture
