@@ -236,7 +236,8 @@ def test_status_and_events_during_sitl(broker: Mosquitto, tmp_path: Path) -> Non
     logged = _log_events(s)
     kinds = [e["kind"] for e in events]
     assert kinds[: len(logged)] == [e["kind"] for e in logged]
-    assert kinds[len(logged) :] == ["commanding_stop"]  # the shutdown, after the last tick
+    tail = kinds[len(logged) :]  # the shutdown, after the last tick, closes open episodes
+    assert tail[0] == "commanding_stop" and set(tail[1:]) <= {"intervention_end", "fallback_end"}
     assert "intervention_start" in kinds and kinds[0] == "commanding_start"
     # Availability: online on connect, offline (retained) on exit.
     avail = [d for _, d in obs.of("/companion-1/availability")]
