@@ -788,9 +788,15 @@ CSV_COLUMNS = (
 
 
 def write_outputs(
-    out: Path, spec: CampaignSpec, rows: list[dict[str, Any]], elapsed_s: float, command: str
+    out: Path,
+    spec: CampaignSpec,
+    rows: list[dict[str, Any]],
+    elapsed_s: float,
+    command: str,
+    code: str | None = None,
 ) -> dict[str, Any]:
-    """campaign.json (spec, aggregates, machine, command), encounters.csv, index.html."""
+    """campaign.json (spec, aggregates, machine, code revision, command), encounters.csv,
+    index.html. `code`: the revision the campaign started from (default: read now)."""
     out.mkdir(parents=True, exist_ok=True)
     agg = aggregate(rows, spec.methods)
     ours = [r for r in rows if r["method"] == spec.methods[0]]
@@ -802,7 +808,7 @@ def write_outputs(
             f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
         ),
         "command": command,
-        "code": _revision(),
+        "code": code or revision(),
         "elapsed_s": elapsed_s,
         "encounters": spec.encounters,
         "aggregate": agg,
@@ -823,7 +829,7 @@ def write_outputs(
     return doc
 
 
-def _revision() -> str:
+def revision() -> str:
     """The git commit the campaign ran (with '+changes' when the tree was dirty)."""
     import subprocess
 

@@ -144,7 +144,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     import shlex
     import time
 
-    from companion.campaign import load_spec, run_campaign, run_encounter, write_outputs
+    from companion.campaign import load_spec, revision, run_campaign, run_encounter, write_outputs
 
     spec, cfg = load_spec(Path(args.spec))
     if args.encounters is not None:
@@ -162,10 +162,11 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         bar.update(1)
 
     t0 = time.monotonic()
+    code = revision()
     rows = run_campaign(spec, cfg, args.workers, args.backend, args.address, progress)
     bar.close()
     command = "companion " + shlex.join(sys.argv[1:])
-    doc = write_outputs(out, spec, rows, time.monotonic() - t0, command)
+    doc = write_outputs(out, spec, rows, time.monotonic() - t0, command, code)
     for method, figures in doc["aggregate"]["methods"].items():
         print(
             f"{method:>11}: {figures['encounters']} in envelope, "
