@@ -91,10 +91,6 @@ _ADSB_ID = M.MAVLINK_MSG_ID_ADSB_VEHICLE
 _LOCAL_POS_ID = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 
 
-def _span(lo: float, hi: float) -> dict[str, Any]:
-    return {"default": (lo, hi)}
-
-
 @dataclass(frozen=True)
 class Envelope:
     """Ranges [lo, hi] of every drawn quantity. As `envelope`: the design envelope the

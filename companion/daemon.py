@@ -239,13 +239,15 @@ class Daemon:
             "ticks": self.core.ticks,
             "overruns": self.overruns,
         }
-        return status_document(self.cfg.mqtt_id, 0, rec, extra)
+        return status_document(self.cfg.mqtt_id, rec, extra)
 
     def _own_report(self) -> FleetReport | None:
         own = self.core.own_geodetic()
-        if own is None or self._now() - own[4] > self.cfg.daemon.own_state_timeout_s:
+        if own is None:
             return None
         lat, lon, alt, v, t_s = own
+        if self._now() - t_s > self.cfg.daemon.own_state_timeout_s:
+            return None
         return FleetReport(
             self.cfg.mqtt_id,
             (self._unix0_us + t_s * 1e6) * 1e-6,

@@ -51,14 +51,12 @@ def _json(doc: dict[str, Any]) -> bytes:
     return json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
 
 
-def status_document(
-    ident: str, seq: int, record: dict[str, Any], extra: dict[str, Any]
-) -> dict[str, Any]:
-    """A `companion.status/1` message from a tick record (flightlog.TICK_SCHEMA)."""
+def status_document(ident: str, record: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """A `companion.status/1` message from a tick record (flightlog.TICK_SCHEMA); the link
+    adds its `seq` when it publishes."""
     return {
         "schema": STATUS_SCHEMA,
         "id": ident,
-        "seq": seq,
         "t_unix_s": time.time(),
         "t_s": record["t_s"],
         "commanding": record["commanding"],
