@@ -35,7 +35,7 @@ def _neighbor_sets(n: int, ticks: int, rng: np.random.Generator) -> list[Neighbo
         p[0] = [rng.uniform(95.0, 105.0), rng.uniform(-3, 3), 0.0]
         v[0] = [-10.0, 0.0, 0.0]
         b = rng.uniform(0.0, 5.0, n)
-        sets.append(NeighborEstimates(p, v, b, np.full(n, 0.5)))
+        sets.append(NeighborEstimates.constant_velocity(p, v, b, np.full(n, 0.5), np.zeros(n)))
     return sets
 
 

@@ -98,7 +98,7 @@ class Envelope:
 
     own_speed_mps: Span = (4.0, 10.0)
     intruder_speed_mps: Span = (0.0, 12.0)
-    intruder_accel_mps2: Span = (0.0, 3.0)
+    intruder_accel_mps2: Span = (0.0, 1.5)  # the bundled barrier.neighbor_accel_max_mps2
     intruders: Span = (2.0, 10.0)  # converging class
     report_rate_hz: Span = (0.5, 5.0)
     latency_s: Span = (0.0, 1.0)

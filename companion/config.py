@@ -166,6 +166,11 @@ class BarrierConfig:
         if self.form == "paper" and self.lag_model:
             raise ConfigError("barrier.lag_model = true needs barrier.form = 'distance'")
 
+    @property
+    def bound_scale(self) -> float:
+        """s = max(1, r_h/r_v): a Euclidean length b is at most s·b in Q-distance."""
+        return max(1.0, self.r_h_m / self.r_v_m)
+
 
 @dataclass(frozen=True)
 class QpConfig:
@@ -196,13 +201,31 @@ class FilterConfig:
     qp: QpConfig = field(default_factory=QpConfig)
     goal: GoalConfig = field(default_factory=GoalConfig)
 
+    @property
+    def deliverable_accel_mps2(self) -> float:
+        """A_min: the acceleration the filter's limit rows deliver along any barrier normal,
+        min(A_h cos 22.5°, A_v r_h/r_v) (companion.core.barrier, assumption A5)."""
+        veh, bar = self.vehicle, self.barrier
+        return min(
+            veh.accel_hor_max_mps2 * math.cos(math.pi / 8),
+            veh.accel_vert_max_mps2 * bar.r_h_m / bar.r_v_m,
+        )
+
     def __post_init__(self) -> None:
-        box_accel = self.vehicle.accel_hor_max_mps2 * math.cos(math.pi / 8)
-        if self.barrier.lag_model and self.barrier.brake_accel_mps2 > box_accel:
+        bar = self.barrier
+        if not bar.lag_model:
+            return
+        need = bar.brake_accel_mps2 + bar.bound_scale * bar.neighbor_accel_max_mps2
+        have = self.deliverable_accel_mps2
+        if need > have + 1e-9:
             raise ConfigError(
-                f"barrier.brake_accel_mps2 = {self.barrier.brake_accel_mps2} exceeds what the "
-                f"vehicle can always deliver ({box_accel:.3f} m/s², "
-                "from vehicle.accel_hor_max_mps2)"
+                "the barrier is not a valid CBF with this configuration: "
+                f"barrier.brake_accel_mps2 ({bar.brake_accel_mps2}) + "
+                f"max(1, r_h/r_v) × barrier.neighbor_accel_max_mps2 "
+                f"({bar.bound_scale:.3g} × {bar.neighbor_accel_max_mps2}) = {need:.3f} m/s² "
+                f"exceeds what the vehicle always delivers, {have:.3f} m/s² = "
+                "min(vehicle.accel_hor_max_mps2 × cos 22.5°, "
+                "vehicle.accel_vert_max_mps2 × barrier.r_h_m / barrier.r_v_m)"
             )
 
 

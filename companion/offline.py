@@ -42,10 +42,14 @@ class NeighborSource(Protocol):
 
 
 class PerfectKnowledge:
-    """The filter sees the true neighbor states, with a zero error bound."""
+    """The filter sees the true neighbor positions and velocities (zero error now); their
+    acceleration is known only to be at most `accel_max_mps2` (b̈ = a_max)."""
+
+    def __init__(self, accel_max_mps2: float) -> None:
+        self.accel_max_mps2 = accel_max_mps2
 
     def observe(self, t_s: float, p_true_ned_m: Arr, v_true_ned_mps: Arr) -> NeighborEstimates:
-        return NeighborEstimates.exact(p_true_ned_m, v_true_ned_mps)
+        return NeighborEstimates.exact(p_true_ned_m, v_true_ned_mps, self.accel_max_mps2)
 
 
 @dataclass
@@ -134,7 +138,7 @@ def run_closed_loop(
 ) -> RunRecord:
     """Fly `scenario` with the safety filter in the loop; returns the per-step record."""
     log = logger or logging.getLogger(__name__)
-    source = source or PerfectKnowledge()
+    source = source or PerfectKnowledge(cfg.barrier.neighbor_accel_max_mps2)
     filt = SafetyFilter(cfg, logger=log)
     motions = scenario.build_motions()
     n = len(motions)

@@ -91,16 +91,14 @@ class ObservedNeighbors:
         n = len(self.ids)
         p = np.full((n, 3), np.nan)
         v = np.full((n, 3), np.nan)
+        a = np.full((n, 3), np.nan)
         b = np.full(n, np.nan)
         bd = np.full(n, np.nan)
+        bdd = np.full(n, np.nan)
         index = {k: j for j, k in enumerate(ids)}
         for i, ident in enumerate(self.ids):
             j = index.get(ident)
             if j is not None:
-                p[i], v[i], b[i], bd[i] = (
-                    est.p_ned_m[j],
-                    est.v_ned_mps[j],
-                    est.bound_m[j],
-                    est.bound_rate_mps[j],
-                )
-        return NeighborEstimates(p, v, b, bd)
+                p[i], v[i], a[i] = est.p_ned_m[j], est.v_ned_mps[j], est.a_ned_mps2[j]
+                b[i], bd[i], bdd[i] = est.bound_m[j], est.bound_rate_mps[j], est.bound_accel_mps2[j]
+        return NeighborEstimates(p, v, b, bd, bdd, a)

@@ -1,4 +1,4 @@
-"""Barrier rows against finite differences of h along the modelled dynamics."""
+"""Barrier rows against finite differences of h along the modelled (worst-case) motion."""
 
 import numpy as np
 import pytest
@@ -15,82 +15,132 @@ Arr = NDArray[np.float64]
 
 def _h_along(
     s: float,
-    x: tuple[Arr, Arr, Arr, Arr, float],
-    x_dot: tuple[Arr, Arr, Arr, float],
+    own: tuple[Arr, Arr, Arr],
+    nb: tuple[Arr, Arr, Arr],
+    bound: tuple[float, float, float],
     cfg: BarrierConfig,
 ) -> float:
-    """h at state x + s·ẋ; x = (p, v, p̂, v̂, b), ẋ = (ṗ, v̇, v̂, ḃ) (neighbor at constant v̂)."""
-    p, v, p_hat, v_hat, b = x
-    p_dot, v_dot, p_hat_dot, b_dot = x_dot
+    """h after s seconds: own (p, v, v̇) at constant v̇; the estimate (p̂, v̂, â) at constant
+    â; the bound b(s) = b + ḃ s + ½ b̈ s² (the worst-case neighbor sits on its surface)."""
+    p, v, v_dot = own
+    p_hat, v_hat, a_hat = nb
+    b, b_dot, b_ddot = bound
     est = NeighborEstimates(
-        (p_hat + s * p_hat_dot)[None, :], v_hat[None, :], np.array([b + s * b_dot]), np.array([0.0])
+        (p_hat + s * v_hat + 0.5 * s * s * a_hat)[None, :],
+        (v_hat + s * a_hat)[None, :],
+        np.array([b + s * b_dot + 0.5 * b_ddot * s * s]),
+        np.array([b_dot + s * b_ddot]),
+        np.array([b_ddot]),
+        a_hat[None, :],
     )
-    return float(barrier_rows(p + s * p_dot, v + s * v_dot, est, cfg, VEH).h[0])
+    p_s = p + s * v + 0.5 * s * s * v_dot
+    return float(barrier_rows(p_s, v + s * v_dot, est, cfg, VEH).h[0])
 
 
-@pytest.mark.parametrize("form,lag", [("distance", False), ("distance", True), ("paper", False)])
-def test_row_is_hdot_plus_alpha_h(form: str, lag: bool) -> None:
-    """coef·u − rhs = λ (ḣ + α h) with one λ > 0 for every u (ε_v = a_nb = 0, ḃ given)."""
+@pytest.mark.parametrize("r_v", [5.0, 2.5, 12.0])
+@pytest.mark.parametrize("lag", [False, True])
+def test_row_is_exact_hdot_along_worst_case_motion(lag: bool, r_v: float) -> None:
+    """coef·u − rhs = λ (ḣ + α h) with one λ > 0 for every u, where ḣ is the finite
+    difference along the estimate's motion with the bound growing at ḃ, b̈ (a neighbor on
+    the surface, accelerating towards us). ε_v and a_max in the configuration must change
+    nothing: they are counted in b once. Q ≠ I (r_v ≠ r_h) included."""
     cfg = BarrierConfig(
-        form=form,  # type: ignore[arg-type]
         lag_model=lag,
         r_h_m=5.0,
-        r_v_m=2.5,
+        r_v_m=r_v,
         alpha_per_s=0.7,
-        velocity_error_mps=0.0,
-        neighbor_accel_max_mps2=0.0,
+        velocity_error_mps=1.0,
+        neighbor_accel_max_mps2=3.0,
     )
     rng = np.random.default_rng(3)
-    for _ in range(20):
+    checked = 0
+    while checked < 40:
         p = rng.normal(0, 20, 3)
         v = rng.normal(0, 4, 3)
         p_hat = p + rng.normal(0, 30, 3)
         v_hat = rng.normal(0, 4, 3)
-        b, b_dot = 1.5, 0.3
-        est = NeighborEstimates(p_hat[None, :], v_hat[None, :], np.array([b]), np.array([b_dot]))
+        a_hat = rng.normal(0, 1, 3)
+        bound = (1.5, float(rng.uniform(0, 2)), float(rng.uniform(0, 3)))
+        est = NeighborEstimates(
+            p_hat[None, :],
+            v_hat[None, :],
+            np.array([bound[0]]),
+            np.array([bound[1]]),
+            np.array([bound[2]]),
+            a_hat[None, :],
+        )
         rows = barrier_rows(p, v, est, cfg, VEH)
+        if q_distance(p - p_hat, cfg) < cfg.r_h_m or not np.any(rows.coef[0]):
+            continue  # inside the volume the turn term is bounded; opening rows are empty
         ratios: list[float] = []
         for _ in range(4):
             u = rng.normal(0, 5, 3)
             eps = 1e-5
-            v_dot = (u - v) / VEH.tau_s if lag else np.zeros(3)
-            p_dot = v if lag else u
-
-            x = (p, v, p_hat, v_hat, b)
-            x_dot = (p_dot, v_dot, v_hat, b_dot)
-            h0 = _h_along(0.0, x, x_dot, cfg)
-            hdot = (_h_along(eps, x, x_dot, cfg) - _h_along(-eps, x, x_dot, cfg)) / (2 * eps)
+            own = (p, v, (u - v) / VEH.tau_s) if lag else (p, u, np.zeros(3))
+            nb = (p_hat, v_hat, a_hat)
+            h0 = _h_along(0.0, own, nb, bound, cfg)
+            h_dot = (_h_along(eps, own, nb, bound, cfg) - _h_along(-eps, own, nb, bound, cfg)) / (
+                2 * eps
+            )
             assert rows.h[0] == pytest.approx(h0)
             lhs = float(rows.coef[0] @ u - rows.rhs[0])
-            ratios.append(lhs / (hdot + cfg.alpha_per_s * h0))
+            ratios.append(lhs / (h_dot + cfg.alpha_per_s * h0))
         assert min(ratios) > 0
         assert float(np.ptp(ratios)) < 1e-4 * max(1.0, abs(float(np.mean(ratios))))
+        if not lag:
+            assert ratios[0] == pytest.approx(1.0, rel=1e-4)
+        checked += 1
+
+
+def test_opening_rows_are_empty_and_h_cannot_fall() -> None:
+    """c ≤ 0: h does not depend on u to first order and ḣ = −c ≥ 0, so the row is 0 ≥ 0."""
+    cfg = BarrierConfig(r_h_m=10.0)
+    p, v = np.zeros(3), np.array([-5.0, 0.0, 0.0])
+    est = NeighborEstimates.exact(np.array([[40.0, 0.0, 0.0]]), np.array([[3.0, 0.0, 0.0]]))
+    rows = barrier_rows(p, v, est, cfg, VEH)
+    assert np.all(rows.coef == 0.0) and rows.rhs[0] == 0.0
+    assert rows.h[0] == pytest.approx(30.0)  # no credit for opening: β(c ≤ 0) = 0
 
 
 def test_distance_form_values_and_ellipsoid() -> None:
     cfg = BarrierConfig(r_h_m=10.0, r_v_m=5.0, lag_model=False)
     d = np.array([[6.0, 8.0, 0.0], [0.0, 0.0, 5.0]])
     assert q_distance(d, cfg) == pytest.approx([10.0, 10.0])  # both on the ellipsoid surface
-    est = NeighborEstimates(-d, np.zeros((2, 3)), np.array([1.0, 0.0]), np.zeros(2))
+    est = NeighborEstimates.constant_velocity(
+        -d, np.zeros((2, 3)), np.array([1.0, 0.0]), np.zeros(2), np.zeros(2)
+    )
     rows = barrier_rows(np.zeros(3), np.zeros(3), est, cfg, VEH)
-    assert rows.h == pytest.approx([-1.0, 0.0])
+    # A Euclidean bound of 1 m is up to 2 m in Q-distance when r_h/r_v = 2.
+    assert rows.h == pytest.approx([-2.0, 0.0])
 
 
 def test_lag_form_is_more_conservative_when_closing() -> None:
     p, v = np.zeros(3), np.array([10.0, 0.0, 0.0])
-    est = NeighborEstimates(
-        np.array([[60.0, 0.0, 0.0]]), np.array([[-10.0, 0.0, 0.0]]), np.zeros(1), np.zeros(1)
+    est = NeighborEstimates.constant_velocity(
+        np.array([[60.0, 0.0, 0.0]]), np.array([[-10.0, 0.0, 0.0]]), [0.0], [0.5], [0.0]
     )
     kin = barrier_rows(p, v, est, BarrierConfig(lag_model=False), VEH)
     lag = barrier_rows(p, v, est, BarrierConfig(lag_model=True, brake_accel_mps2=2.0), VEH)
-    # closing 20 m/s + ε_v 0.5: τ c + c²/(2 a) = 0.3·20.5 + 20.5²/4
+    # closing 20 m/s on the estimate + ḃ 0.5 on its surface: τ c + c²/(2 a) at c = 20.5
     assert kin.h[0] - lag.h[0] == pytest.approx(0.3 * 20.5 + 20.5**2 / 4.0)
+
+
+def test_coincidence_with_lateral_velocity_keeps_the_row_meaningful() -> None:
+    """ρ = 1e-4 m with 5 m/s lateral relative velocity: the turn term ∝ 1/ρ made the rhs
+    −7.5e4 (any command passed at h = −25); bounded by 1/r_h it asks for an escape."""
+    cfg = BarrierConfig(r_h_m=10.0, brake_accel_mps2=2.0)
+    est = NeighborEstimates.exact(np.array([[-1e-4, 0.0, 0.0]]), np.array([[3.0, -5.0, 0.0]]))
+    rows = barrier_rows(np.zeros(3), np.zeros(3), est, cfg, VEH)
+    assert rows.h[0] < -9.0
+    assert rows.rhs[0] > 0.0  # the row needs a positive escape speed along n
 
 
 def test_invalid_and_coincident_inputs_stay_finite() -> None:
     p_hat = np.array([[np.nan, 0, 0], [0.0, 0.0, 0.0], [1e308, 1e308, 0.0]])
-    est = NeighborEstimates(p_hat, np.zeros((3, 3)), np.array([0.0, 0.0, np.inf]), np.zeros(3))
-    rows = barrier_rows(np.zeros(3), np.zeros(3), est, BarrierConfig(), VEH)
+    est = NeighborEstimates.constant_velocity(
+        p_hat, np.zeros((3, 3)), np.array([0.0, 0.0, np.inf]), np.zeros(3), np.zeros(3)
+    )
+    rows = barrier_rows(np.zeros(3), np.zeros(3), est, BarrierConfig(lag_model=False), VEH)
     assert rows.valid.tolist() == [False, True, False]
     assert np.all(np.isfinite(rows.coef)) and np.all(np.isfinite(rows.rhs))
     assert np.isfinite(rows.h[1]) and rows.h[1] < 0

@@ -40,7 +40,9 @@ def _random_neighbors(rng: np.random.Generator, n: int) -> NeighborEstimates:
     v = np.concatenate(
         [rng.uniform(-10, 2, (n, 1)), rng.uniform(-3, 3, (n, 1)), np.zeros((n, 1))], 1
     )
-    return NeighborEstimates(p, v, rng.uniform(0, 3, n), rng.uniform(0, 0.5, n))
+    return NeighborEstimates.constant_velocity(
+        p, v, rng.uniform(0, 3, n), rng.uniform(0, 0.5, n), np.full(n, 0.5)
+    )
 
 
 @pytest.mark.parametrize("backend", ["piqp", "daqp"])
@@ -56,7 +58,8 @@ def test_qp_matches_independent_solver(backend: str) -> None:
         if res.action is not Action.FILTER:
             continue
         rows = barrier_rows(P0, V0, est, cfg.barrier, cfg.vehicle)
-        qp = filt.main_problem(P0, V0, res.u_nom_ned_mps, rows.coef, rows.rhs, goal)
+        assert res.u_target_ned_mps is not None
+        qp = filt.main_problem(P0, V0, res.u_target_ned_mps, rows.coef, rows.rhs, goal)
         x_ref = _scipy_solve(qp)
         assert res.u_ned_mps == pytest.approx(x_ref[:3], abs=2e-3)
         assert res.delta == pytest.approx(x_ref[3], abs=2e-3)

@@ -4,20 +4,50 @@ Each neighbor i gives one linear constraint on the velocity setpoint u (NED, m/s
 
     coef_i · u ≥ rhs_i
 
-Shapes: own p, v (3,); neighbor estimates p̂, v̂ (N, 3); bounds b, ḃ (N,). Results (N, 3)
-and (N,). Sign convention: d = p − p̂ points from the neighbor to us; the closing speed
-c = −n·(v − v̂) is positive while the two approach.
+Inputs: own p, v (3,); per neighbor the *estimate's* position p̂, velocity v̂ = dp̂/dt and
+acceleration â = dv̂/dt between reports (N, 3), and the bound b on the Euclidean position
+error of the estimate with its time derivatives ḃ, b̈ (N,). Sign convention: d = p − p̂
+points from the neighbor to us, w = v − v̂.
 
-Distance form (default), with Q = diag(1, 1, (r_h/r_v)²), ρ = ‖d‖_Q, n = ∇ρ = Q d / ρ:
+Distance form (default). Q = diag(1, 1, q), q = (r_h/r_v)², ρ = ‖d‖_Q, n = Q d / ρ, so that
+ρ̇ = n·w and nᵀQ⁻¹n = 1. A Euclidean error ‖e‖ ≤ b is at most s·b in Q-distance with
+s = max(1, √q), so the uncertainty ellipsoid has Q-radius b_Q = s b (ḃ_Q, b̈_Q likewise).
 
-* kinematic (lag_model = false, ṗ = u):   h = ρ − (r_h + b)
-* lagged vehicle (v̇ = (u − v)/τ):          h = ρ − (r_h + b) − τ c − c₊² / (2 a_brake)
+* kinematic (lag_model = false, ṗ = u):  h = ρ − r_h − b_Q
+* lagged vehicle (v̇ = (u − v)/τ):        h = ρ − r_h − b_Q − β(c),  β(c) = τ c₊ + c₊²/(2 a_b)
 
-The lag form subtracts the distance the vehicle still covers while its velocity loop
-responds (τ c) and the braking distance at a_brake; u enters ḣ through v̇, so the row keeps
-relative degree one. The closing speed is taken pessimistically (c + ‖n‖ ε_v) and the
-neighbor's unknown acceleration at its bound, so rows are robust to the velocity-estimate
-error ε_v and to a manoeuvring neighbor. Paper form: h = ρ² − b − r_h (as printed).
+c = −n·w + ḃ_Q is the speed at which we close on the *surface* of the uncertainty
+ellipsoid (the neighbor's velocity error and acceleration make it grow: that is ḃ), β the
+distance the lagged vehicle needs to null it at the planned deceleration a_b. The row is
+ḣ + α h ≥ 0 with ḣ exact along the modelled motion (nothing added for robustness: each
+uncertainty is counted once, in b, ḃ, b̈ as the estimator reports them):
+
+    ḣ = −c − β'(c) ċ,   ċ = −ṅ·w − n·(v̇ − â) + b̈_Q,   ṅ·w = (wᵀQw − (n·w)²)/ρ ≥ 0
+    c > 0:  n·u ≥ n·v + (τ/β')(c − α h) − τ ṅ·w + τ (n·â + b̈_Q),   β' = τ + c/a_b
+    c ≤ 0:  β' = 0 and ḣ = −c ≥ 0: h cannot decrease, the row is empty (0·u ≥ 0).
+
+Near coincidence ṅ·w ∝ 1/ρ would make the row vacuous; the turn term uses max(ρ, r_h)
+in its denominator (it only relieves the row, so a smaller value is conservative).
+
+Validity (the certificate). Assume between reports
+  (A1) the true neighbor lies within b of p̂ (the estimator's bound is honest);
+  (A2) n·â + b̈_Q ≤ s·a_max (true for the constant-velocity estimate: â = 0, b̈ = a_max);
+  (A3) the vehicle follows v̇ = (u − v)/τ for u in the filter's admissible set U(v): the
+       speed octagon (apothem v_max cos 22.5°) ∩ the acceleration octagon about v (apothem
+       τ A_h cos 22.5°), vertical boxes alike;
+  (A4) the own speed leaves room along n: some u ∈ U(v) has n·(u − v) ≥ τ(a_b + s a_max)
+       (a neighbor that outruns us at our speed limit cannot be certified against);
+  (A5) a_b + s·a_max ≤ A_min = min(A_h cos 22.5°, A_v √q) (`FilterConfig` refuses others),
+       so that the acceleration part of (A4) always holds: the acceleration octagon and
+       box deliver ‖n_h‖ A_h cos 22.5° + |n_z| A_v ≥ A_min along any n with nᵀQ⁻¹n = 1.
+Then at h = 0 some u ∈ U(v) satisfies the row. Sketch: for c > 0, (τ/β')c < τ a_b and
+ṅ·w ≥ 0, so the row asks at most n·(u − v) ≥ τ(a_b + s a_max), which (A4) provides. For
+c ≤ 0 the row is empty. So h ≥ 0 is forward invariant
+between reports, and h ≥ 0 ⇒ ‖p − p_true‖_Q ≥ ρ − b_Q ≥ r_h + β(c) ≥ r_h: the true
+separation of the lagged vehicle holds. At a report p̂ and b jump; (A1) still gives the
+true separation wherever h ≥ 0, and a jump below 0 is recovered at rate α (the filter
+never passes the nominal command while any h < 0). Paper form: h = ρ² − b − r_h (as
+printed, no lag model, kept as a baseline).
 """
 
 from __future__ import annotations
@@ -25,7 +55,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from companion.config import BarrierConfig, VehicleConfig
 
@@ -39,9 +69,11 @@ class NeighborEstimates:
     """Estimated neighbor states and position-error bounds, N rows (local NED)."""
 
     p_ned_m: Arr  # (N, 3)
-    v_ned_mps: Arr  # (N, 3)
-    bound_m: Arr  # (N,)  b_i, bound on the position error of the estimate
+    v_ned_mps: Arr  # (N, 3)  dp̂/dt
+    bound_m: Arr  # (N,)  b_i, bound on the Euclidean position error of the estimate
     bound_rate_mps: Arr  # (N,)  ḃ_i
+    bound_accel_mps2: Arr  # (N,)  b̈_i
+    a_ned_mps2: Arr  # (N, 3)  dv̂/dt, the estimate's own acceleration between reports
 
     @property
     def n(self) -> int:
@@ -49,18 +81,51 @@ class NeighborEstimates:
 
     @staticmethod
     def empty() -> NeighborEstimates:
-        return NeighborEstimates(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+        return NeighborEstimates(
+            np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0),
+            np.zeros((0, 3)),
+        )  # fmt: skip
 
     @staticmethod
-    def exact(p_ned_m: Arr, v_ned_mps: Arr) -> NeighborEstimates:
-        """Perfect knowledge: zero bound."""
+    def exact(p_ned_m: Arr, v_ned_mps: Arr, accel_max_mps2: float = 0.0) -> NeighborEstimates:
+        """Position and velocity known now, acceleration unknown within `accel_max_mps2`.
+
+        The error is zero now and can grow as ½ a_max t²: b = ḃ = 0, b̈ = a_max.
+        """
         p = np.atleast_2d(np.asarray(p_ned_m, dtype=float))
         v = np.atleast_2d(np.asarray(v_ned_mps, dtype=float))
-        return NeighborEstimates(p, v, np.zeros(len(p)), np.zeros(len(p)))
+        z = np.zeros(len(p))
+        return NeighborEstimates(
+            p, v, z, z.copy(), np.full(len(p), float(accel_max_mps2)), np.zeros_like(p)
+        )
+
+    @staticmethod
+    def constant_velocity(
+        p_ned_m: ArrayLike,
+        v_ned_mps: ArrayLike,
+        bound_m: ArrayLike,
+        bound_rate_mps: ArrayLike,
+        bound_accel_mps2: ArrayLike,
+    ) -> NeighborEstimates:
+        """Estimates that move at constant velocity between reports (â = 0)."""
+        p = np.atleast_2d(np.asarray(p_ned_m, dtype=float))
+        return NeighborEstimates(
+            p,
+            np.atleast_2d(np.asarray(v_ned_mps, dtype=float)),
+            np.asarray(bound_m, dtype=float),
+            np.asarray(bound_rate_mps, dtype=float),
+            np.asarray(bound_accel_mps2, dtype=float),
+            np.zeros_like(p),
+        )
 
     def select(self, idx: NDArray[np.intp]) -> NeighborEstimates:
         return NeighborEstimates(
-            self.p_ned_m[idx], self.v_ned_mps[idx], self.bound_m[idx], self.bound_rate_mps[idx]
+            self.p_ned_m[idx],
+            self.v_ned_mps[idx],
+            self.bound_m[idx],
+            self.bound_rate_mps[idx],
+            self.bound_accel_mps2[idx],
+            self.a_ned_mps2[idx],
         )
 
 
@@ -104,14 +169,19 @@ def barrier_rows(
         valid = (
             np.all(np.isfinite(est.p_ned_m), axis=1)
             & np.all(np.isfinite(est.v_ned_mps), axis=1)
+            & np.all(np.isfinite(est.a_ned_mps2), axis=1)
             & np.isfinite(est.bound_m)
             & np.isfinite(est.bound_rate_mps)
+            & np.isfinite(est.bound_accel_mps2)
             & (est.bound_m >= 0.0)
         )
     p_hat = np.where(valid[:, None], est.p_ned_m, 0.0)
     v_hat = np.where(valid[:, None], est.v_ned_mps, 0.0)
-    b = np.where(valid, est.bound_m, 0.0)
-    b_dot = np.where(valid, est.bound_rate_mps, 0.0)
+    a_hat = np.where(valid[:, None], est.a_ned_mps2, 0.0)
+    s = cfg.bound_scale
+    b = s * np.where(valid, est.bound_m, 0.0)
+    b_dot = s * np.where(valid, est.bound_rate_mps, 0.0)
+    b_ddot = s * np.where(valid, est.bound_accel_mps2, 0.0)
 
     qw = q_weights(cfg)
     d = p_ned_m[None, :] - p_hat
@@ -122,39 +192,38 @@ def barrier_rows(
     rho = np.maximum(rho, _EPS_DIST_M)
     qd = qw * d
     n_vec = qd / rho[:, None]
-    n_norm = np.linalg.norm(n_vec, axis=1)
     k = cfg.alpha_per_s
-    eps_v = cfg.velocity_error_mps
 
     if cfg.form == "paper":
         grad = 2.0 * qd
         g_norm = np.linalg.norm(grad, axis=1)
         h = rho**2 - b - cfg.r_h_m
         coef = grad
-        rhs = np.sum(grad * v_hat, axis=1) + g_norm * eps_v + b_dot - k * h
+        rhs = np.sum(grad * v_hat, axis=1) + g_norm * cfg.velocity_error_mps + b_dot - k * h
     elif not cfg.lag_model:
         h = rho - (cfg.r_h_m + b)
         coef = n_vec
-        rhs = np.sum(n_vec * v_hat, axis=1) + n_norm * eps_v + b_dot - k * h
+        rhs = np.sum(n_vec * v_hat, axis=1) + b_dot - k * h
     else:
         tau = vehicle.tau_s
         a_b = cfg.brake_accel_mps2
         w = v_ned_mps[None, :] - v_hat
         n_w = np.sum(n_vec * w, axis=1)
-        closing = -n_w + n_norm * eps_v
-        closing_pos = np.maximum(closing, 0.0)
-        brake = tau * closing + closing_pos**2 / (2.0 * a_b)
-        brake_slope = tau + closing_pos / a_b  # dβ/dc > 0
-        h = rho - (cfg.r_h_m + b) - brake
-        # ṅ·w = (wᵀQw − (n·w)²)/ρ ≥ 0: turning away lowers the closing speed.
-        turn = np.maximum(np.sum(qw * w * w, axis=1) - n_w**2, 0.0) / rho
-        # ḣ = n·w − ‖n‖ε_v − ḃ + β'(turn + n·(u − v)/τ − ‖n‖ a_nb) ≥ −k h, divided by β'/τ.
-        scale = tau / brake_slope
-        coef = n_vec
-        rhs = (
+        closing = -n_w + b_dot
+        c_pos = np.maximum(closing, 0.0)
+        h = rho - (cfg.r_h_m + b) - (tau * c_pos + c_pos**2 / (2.0 * a_b))
+        # ṅ·w ≥ 0: turning the relative velocity away lowers the closing speed. Its 1/ρ is
+        # bounded by 1/r_h so that the row stays meaningful near coincidence.
+        turn = np.maximum(np.sum(qw * w * w, axis=1) - n_w**2, 0.0) / np.maximum(rho, cfg.r_h_m)
+        scale = tau / (tau + c_pos / a_b)  # τ/β'
+        closing_row = closing > 0.0
+        coef = np.where(closing_row[:, None], n_vec, 0.0)
+        rhs = np.where(
+            closing_row,
             np.sum(n_vec * v_ned_mps[None, :], axis=1)
-            + scale * (-n_w + n_norm * eps_v + b_dot - k * h)
-            + tau * (n_norm * cfg.neighbor_accel_max_mps2 - turn)
+            + scale * (closing - k * h)
+            + tau * (np.sum(n_vec * a_hat, axis=1) + b_ddot - turn),
+            0.0,
         )
     return BarrierRows(
         coef=np.where(valid[:, None], coef, 0.0),

@@ -7,10 +7,23 @@
 
 Limits are inscribed octagons (horizontal) and boxes (vertical), so a solved u is always
 inside the vehicle's norm limits and its response is exactly the unsaturated lag the rows
-assume. `step` returns the nominal command (clipped to the speed limits) whenever its true
-response satisfies every row; otherwise the QP; if that is not solved, a softened problem
-that minimises barrier violation; if that fails too, a zero-velocity (braking) setpoint.
-Whatever goes in, the command that comes out is finite and within the speed limits.
+assume. Above the speed limit (wind, gusts) the speed rows are widened to what one lag can
+shed, so the limit set is never empty (DESIGN 3.4).
+
+`step` returns the nominal command (clipped to the speed limits) when every neighbor
+estimate is finite, every h ≥ 0 and its true response satisfies every row (PASS);
+otherwise the QP (FILTER); if that is not solved or its command fails verification, a
+softened problem that minimises barrier violation (SOFTENED); if that fails too, a
+zero-velocity (braking) setpoint (BRAKE). Every command that leaves, whichever path made
+it, is checked against every row at the vehicle's saturated response, with tolerance
+1e-6·(1 + |rhs|) m/s; the worst violation is in the result.
+
+A non-finite neighbor estimate gets no row (its position is unknown): the nominal is
+replaced by a stop, filtered against the other rows. Symmetric conflicts (a neighbor on
+the path, a zero-offset head-on, a symmetric pinch) are equilibria of the CLF-CBF QP: when
+the neighbors whose rows the nominal violates lie ahead within ±15°, the QP's target is
+the nominal turned 35° to the right (pass to the right, as the rules of the air). Only the
+objective changes, never a row, so the certificate is untouched.
 """
 
 from __future__ import annotations
@@ -34,21 +47,30 @@ Arr = NDArray[np.float64]
 _OCT_ANGLES = np.array([0.0, math.pi / 4, math.pi / 2, 3 * math.pi / 4])
 _OCT_DIRS = np.stack([np.cos(_OCT_ANGLES), np.sin(_OCT_ANGLES)], axis=1)  # (4, 2)
 _OCT_APOTHEM = math.cos(math.pi / 8)
-_ROW_TOL = 1e-7
+_ROW_TOL = 1e-7  # pass-through check (relative to 1 + |rhs|)
+VERIFY_TOL = 1e-6  # verification of the command that leaves (relative to 1 + |rhs|), m/s
+_TIE_CONE_COS = math.cos(math.radians(15.0))
+_TIE_TURN_RAD = math.radians(35.0)
 
 
 class Action(enum.Enum):
     """What the filter did this tick."""
 
     PASS = "pass"  # nominal command was safe and is returned (clipped to speed limits)
-    FILTER = "filter"  # QP solved: closest safe command
-    SOFTENED = "softened"  # QP not solved: command minimising barrier violation
+    FILTER = "filter"  # QP solved and verified: closest safe command
+    SOFTENED = "softened"  # QP not solved or not verified: command minimising violation
     BRAKE = "brake"  # nothing solvable or own state invalid: zero-velocity setpoint
 
 
 @dataclass(frozen=True)
 class FilterResult:
-    """One tick's outcome. Arrays are per input neighbor (N,) in input order."""
+    """One tick's outcome. Arrays are per input neighbor (N,) in input order.
+
+    `violation_mps` is the worst row violation max_i(rhs_i − coef_i·u_eff)₊ of the command
+    at the vehicle's saturated response u_eff (0 when every row holds; NaN when the own
+    state is unknown and nothing can be checked). `delta` is the CLF slack for FILTER and
+    the softened problem's barrier slack for SOFTENED.
+    """
 
     u_ned_mps: Arr  # (3,) command to send; always finite
     u_nom_ned_mps: Arr  # (3,) nominal command, clipped to the speed limits (zeros if invalid)
@@ -63,6 +85,8 @@ class FilterResult:
     valid: NDArray[np.bool_]  # estimate finite and used
     considered: NDArray[np.bool_]  # within max_neighbors most urgent
     reason: str = ""
+    violation_mps: float = 0.0
+    u_target_ned_mps: Arr | None = None  # (3,) what the QP aimed at; None when it did not run
 
     @property
     def intervened(self) -> bool:
@@ -72,6 +96,10 @@ class FilterResult:
     def min_h(self) -> float:
         used = self.h[self.valid & self.considered]
         return float(np.min(used)) if used.size else math.inf
+
+
+def _join(*parts: str) -> str:
+    return "; ".join(p for p in parts if p)
 
 
 class SafetyFilter:
@@ -93,30 +121,74 @@ class SafetyFilter:
         return self._qp.name
 
     # -- limit rows -----------------------------------------------------------------------
-    def _limit_rows(self, v: Arr, n_var: int) -> tuple[Arr, Arr, Arr, Arr, Arr]:
-        """Speed/acceleration rows (G, h_l, h_u) and bounds on u (x_l, x_u), 3 columns used."""
+    def limit_rows(self, v: Arr, n_var: int) -> tuple[Arr, Arr, Arr, Arr, Arr]:
+        """Speed/acceleration rows (G, h_l, h_u) and bounds on u (x_l, x_u), 3 columns used.
+
+        With the lag model the speed octagon is widened to max(v_max, ‖v‖_oct − τA)·cos 22.5°
+        and the vertical speed box to what one lag can shed, so that speed and acceleration
+        sets always intersect (u = v shrunk by τA towards zero lies in both).
+        """
         veh = self.cfg.vehicle
         r_speed = veh.speed_hor_max_mps * _OCT_APOTHEM
-        G = np.zeros((4, n_var))
-        G[:, :2] = _OCT_DIRS
-        lo = np.full(4, -r_speed)
-        hi = np.full(4, r_speed)
         u_lo = np.array([-veh.speed_hor_max_mps, -veh.speed_hor_max_mps, -veh.speed_vert_max_mps])
         u_hi = -u_lo
-        if self.cfg.barrier.lag_model:
-            r_acc = veh.tau_s * veh.accel_hor_max_mps2 * _OCT_APOTHEM
-            mid = _OCT_DIRS @ v[:2]
-            G = np.vstack([G, G])
-            lo = np.concatenate([lo, mid - r_acc])
-            hi = np.concatenate([hi, mid + r_acc])
-            dv = veh.tau_s * veh.accel_vert_max_mps2
-            u_lo[2] = max(u_lo[2], v[2] - dv)
-            u_hi[2] = min(u_hi[2], v[2] + dv)
-            if u_lo[2] > u_hi[2]:
-                u_lo[2] = u_hi[2] = float(
-                    np.clip(v[2], -veh.speed_vert_max_mps, veh.speed_vert_max_mps)
-                )
+        G = np.zeros((4, n_var))
+        G[:, :2] = _OCT_DIRS
+        if not self.cfg.barrier.lag_model:
+            return G, np.full(4, -r_speed), np.full(4, r_speed), u_lo, u_hi
+        r_acc = veh.tau_s * veh.accel_hor_max_mps2 * _OCT_APOTHEM
+        mid = _OCT_DIRS @ v[:2]
+        r_speed = max(r_speed, float(np.max(np.abs(mid))) - r_acc)
+        u_hi[:2] = r_speed / _OCT_APOTHEM  # the octagon's circumradius: the box is implied
+        u_lo[:2] = -u_hi[:2]
+        G = np.vstack([G, G])
+        lo = np.concatenate([np.full(4, -r_speed), mid - r_acc])
+        hi = np.concatenate([np.full(4, r_speed), mid + r_acc])
+        dv = veh.tau_s * veh.accel_vert_max_mps2
+        vz_max = max(veh.speed_vert_max_mps, abs(float(v[2])) - dv)
+        u_lo[2] = max(-vz_max, v[2] - dv)
+        u_hi[2] = min(vz_max, v[2] + dv)
         return G, lo, hi, u_lo, u_hi
+
+    # -- verification ---------------------------------------------------------------------
+    def violation(self, u_ned_mps: Arr, v_ned_mps: Arr, coef: Arr, rhs: Arr) -> tuple[float, bool]:
+        """(worst violation in m/s, within tolerance) of command u against rows coef·u ≥ rhs,
+        evaluated at the vehicle's saturated response to u (the command PX4 would follow)."""
+        if not bool(np.all(np.isfinite(u_ned_mps))):
+            return math.inf, False
+        if coef.shape[0] == 0:
+            return 0.0, True
+        u_eff = (
+            effective_setpoint(u_ned_mps, v_ned_mps, self.cfg.vehicle)
+            if self.cfg.barrier.lag_model
+            else clip_setpoint(u_ned_mps, self.cfg.vehicle)
+        )
+        gap = rhs - coef @ u_eff
+        worst = max(float(np.max(gap)), 0.0)
+        return worst, bool(np.all(gap <= VERIFY_TOL * (1.0 + np.abs(rhs))))
+
+    # -- tie-break ------------------------------------------------------------------------
+    def _pass_right(self, u: Arr, coef: Arr, violated: NDArray[np.bool_]) -> Arr:
+        """The nominal turned right by 35° when the neighbors whose rows it violates lie
+        ahead within ±15° (each, or their mean bearing); otherwise u itself."""
+        hor = float(np.hypot(u[0], u[1]))
+        toward = -coef[violated, :2]
+        norms = np.linalg.norm(toward, axis=1)
+        toward = toward[norms > 1e-9] / norms[norms > 1e-9, None]
+        if hor < 1e-3 or toward.shape[0] == 0:
+            return u
+        t = u[:2] / hor
+        mean = toward.sum(axis=0)
+        m_norm = float(np.linalg.norm(mean))
+        ahead = float(np.max(toward @ t)) >= _TIE_CONE_COS or (
+            m_norm > 1e-9 and float(mean @ t) / m_norm >= _TIE_CONE_COS
+        )
+        if not ahead:
+            return u
+        right = np.array([-t[1], t[0]])  # NED: right of north is east
+        out = u.copy()
+        out[:2] = hor * (math.cos(_TIE_TURN_RAD) * t + math.sin(_TIE_TURN_RAD) * right)
+        return out
 
     # -- main entry -----------------------------------------------------------------------
     def step(
@@ -136,7 +208,24 @@ class SafetyFilter:
         goal_ok = goal_ned_m is None or bool(np.all(np.isfinite(goal_ned_m)))
         if not (own_ok and nom_ok and goal_ok):
             what = "own state" if not own_ok else ("nominal command" if not nom_ok else "goal")
-            return self._brake(n_all, nan_h, empty_b, empty_b, empty_b, f"non-finite {what}")
+            self._log.warning("safety filter braking: non-finite %s", what)
+            zero = np.zeros(3)
+            return FilterResult(
+                zero,
+                zero.copy(),
+                Action.BRAKE,
+                QpStatus.NOT_RUN,
+                QpStatus.NOT_RUN,
+                0.0,
+                0,
+                0.0,
+                nan_h,
+                empty_b,
+                empty_b.copy(),
+                empty_b.copy(),
+                f"non-finite {what}",
+                math.nan if not own_ok else 0.0,
+            )
 
         p = np.asarray(p_ned_m, dtype=float)
         v = np.asarray(v_ned_mps, dtype=float)
@@ -150,14 +239,21 @@ class SafetyFilter:
             considered[keep] = True
         idx = np.flatnonzero(considered)
         coef, rhs = rows_all.coef[idx], rows_all.rhs[idx]
+        n_invalid = int((~rows_all.valid).sum())
+        target = u_nom
         reason = ""
-        if n_all and not rows_all.valid.all():
-            reason = f"{int((~rows_all.valid).sum())} neighbor estimate(s) non-finite, ignored"
+        if n_invalid:
+            target = np.zeros(3)
+            reason = f"{n_invalid} neighbor estimate(s) non-finite: stopping"
+        inside = bool(np.any(rows_all.h[idx] < 0.0))
 
         u_eff = (
-            effective_setpoint(u_nom, v, self.cfg.vehicle) if self.cfg.barrier.lag_model else u_nom
+            effective_setpoint(target, v, self.cfg.vehicle)
+            if self.cfg.barrier.lag_model
+            else target
         )
-        if coef.shape[0] == 0 or bool(np.all(coef @ u_eff >= rhs - _ROW_TOL * (1 + np.abs(rhs)))):
+        violated = coef @ u_eff < rhs - _ROW_TOL * (1 + np.abs(rhs))
+        if not (n_invalid or inside or violated.any()):
             return FilterResult(
                 u_nom,
                 u_nom,
@@ -173,105 +269,87 @@ class SafetyFilter:
                 considered,
                 reason,
             )
+        target = self._pass_right(target, coef, violated)
 
         try:
-            sol = self._solve_main(p, v, u_nom, coef, rhs, goal_ned_m)
+            sol = self._solve_main(p, v, target, coef, rhs, goal_ned_m)
         except SolverError as exc:
             self._log.error("QP backend error: %s", exc)
             sol = QpSolution(np.zeros(4), QpStatus.NUMERICS, 0, 0.0)
         active = np.zeros(n_all, dtype=bool)
+        main_note = f"QP {sol.status.value}"
         if sol.status is QpStatus.SOLVED:
-            u = sol.x[:3]
-            active[idx] = _binding(coef, rhs, u)
-            return FilterResult(
-                clip_setpoint(u, self.cfg.vehicle),
-                u_nom,
-                Action.FILTER,
-                sol.status,
-                QpStatus.NOT_RUN,
-                float(sol.x[3]),
-                sol.iterations,
-                sol.solve_time_us,
-                rows_all.h,
-                active,
-                rows_all.valid,
-                considered,
-                reason,
-            )
+            u = clip_setpoint(sol.x[:3], self.cfg.vehicle)
+            worst, ok = self.violation(u, v, coef, rhs)
+            if ok:
+                active[idx] = _binding(coef, rhs, u)
+                return FilterResult(
+                    u,
+                    u_nom,
+                    Action.FILTER,
+                    sol.status,
+                    QpStatus.NOT_RUN,
+                    float(sol.x[3]),
+                    sol.iterations,
+                    sol.solve_time_us,
+                    rows_all.h,
+                    active,
+                    rows_all.valid,
+                    considered,
+                    reason,
+                    worst,
+                    target,
+                )
+            main_note = f"QP solved but its command violates a row by {worst:.3g} m/s"
 
         try:
-            soft = self._solve_soft(v, u_nom, coef, rhs)
+            soft = self._solve_soft(v, target, coef, rhs)
         except SolverError as exc:
             self._log.error("softened QP backend error: %s", exc)
             soft = QpSolution(np.zeros(4), QpStatus.NUMERICS, 0, 0.0)
         total_us = sol.solve_time_us + soft.solve_time_us
+        iterations = sol.iterations + soft.iterations
         if soft.status is QpStatus.SOLVED:
-            u = soft.x[:3]
+            u = clip_setpoint(soft.x[:3], self.cfg.vehicle)
+            worst, _ = self.violation(u, v, coef, rhs)
             active[idx] = _binding(coef, rhs, u)
             return FilterResult(
-                clip_setpoint(u, self.cfg.vehicle),
+                u,
                 u_nom,
                 Action.SOFTENED,
                 sol.status,
                 soft.status,
-                0.0,
-                sol.iterations + soft.iterations,
+                float(soft.x[3]),
+                iterations,
                 total_us,
                 rows_all.h,
                 active,
                 rows_all.valid,
                 considered,
-                (reason + "; " if reason else "") + f"QP {sol.status.value}, softened",
+                _join(reason, main_note, f"softened, worst violation {worst:.3g} m/s"),
+                worst,
+                target,
             )
-        res = self._brake(
-            n_all,
+        note = _join(reason, main_note, f"softened QP {soft.status.value}")
+        self._log.warning("safety filter braking: %s", note)
+        zero = np.zeros(3)
+        worst, _ = self.violation(zero, v, coef, rhs)
+        return FilterResult(
+            zero,
+            u_nom,
+            Action.BRAKE,
+            sol.status,
+            soft.status,
+            0.0,
+            iterations,
+            total_us,
             rows_all.h,
             active,
             rows_all.valid,
             considered,
-            f"QP {sol.status.value}, softened QP {soft.status.value}",
-        )
-        return FilterResult(
-            res.u_ned_mps,
-            u_nom,
-            res.action,
-            sol.status,
-            soft.status,
-            0.0,
-            sol.iterations + soft.iterations,
-            total_us,
-            res.h,
-            res.active,
-            res.valid,
-            res.considered,
-            res.reason,
-        )
-
-    def _brake(
-        self,
-        n_all: int,
-        h: Arr,
-        active: NDArray[np.bool_],
-        valid: NDArray[np.bool_],
-        considered: NDArray[np.bool_],
-        reason: str,
-    ) -> FilterResult:
-        self._log.warning("safety filter braking: %s", reason)
-        zero = np.zeros(3)
-        return FilterResult(
-            zero,
-            zero.copy(),
-            Action.BRAKE,
-            QpStatus.NOT_RUN,
-            QpStatus.NOT_RUN,
-            0.0,
-            0,
-            0.0,
-            h,
-            active,
-            valid,
-            considered,
-            reason,
+            note,
+            worst,
+            target,
         )
 
     def _solve_main(
@@ -286,7 +364,7 @@ class SafetyFilter:
         n_var = 4
         P = np.diag([1.0, 1.0, 1.0, 2.0 * self.cfg.qp.slack_weight])
         c = np.concatenate([-u_nom, [0.0]])
-        G_lim, lo_lim, hi_lim, u_lo, u_hi = self._limit_rows(v, n_var)
+        G_lim, lo_lim, hi_lim, u_lo, u_hi = self.limit_rows(v, n_var)
         G_bar = np.zeros((coef.shape[0], n_var))
         G_bar[:, :3] = -coef
         blocks_G = [G_bar, G_lim]
@@ -322,7 +400,7 @@ class SafetyFilter:
         n_var = 4
         P = np.diag([1.0, 1.0, 1.0, self.cfg.qp.soft_violation_weight])
         c = np.concatenate([-u_nom, [0.0]])
-        G_lim, lo_lim, hi_lim, u_lo, u_hi = self._limit_rows(v, n_var)
+        G_lim, lo_lim, hi_lim, u_lo, u_hi = self.limit_rows(v, n_var)
         G_bar = np.hstack([-coef, -np.ones((m, 1))])
         G = np.vstack([G_bar, G_lim])
         lo = np.concatenate([np.full(m, -np.inf), lo_lim])

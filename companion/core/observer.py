@@ -25,14 +25,17 @@ One track per neighbor id. Two estimators share one interface (`EstimatorBank`):
 
 Error bound b_i on the *position* error of the estimate (default, DESIGN 3.2):
 
-    b = max(σ, ‖ỹ‖/√γ, k σ_P) + max(ε_v, k σ_V) a + ½ a_max a²,   ḃ = max(ε_v, k σ_V) + a_max a
+    b = max(σ, ‖ỹ‖/√γ, k σ_P) + max(ε_v, k σ_V) a + ½ a_max a²,   ḃ = max(ε_v, k σ_V) + a_max a,
+    b̈ = a_max
 
 σ the report's accuracy, ỹ the last innovation, a the age of the newest used report, σ_P and
 σ_V the filter's own position and velocity standard deviations (√trace of its covariance
 blocks after the last report) and k = bound_sigmas. The covariance terms are our addition
 to DESIGN 3.2: without them the bound missed 1.4 % of ticks on 1 Hz, 3 m, 0.5 s-late reports
 of a manoeuvring intruder, where the velocity error exceeds a fixed ε_v.
-`bound = "paper"` keeps (21): b = ‖ỹ‖/√γ, ḃ = 0. `bound = "none"`: b = ḃ = 0 (baseline).
+This is where the neighbor's velocity error ε_v and acceleration a_max are counted, once:
+the barrier rows add nothing for them (companion.core.barrier). `bound = "paper"` keeps
+(21): b = ‖ỹ‖/√γ, ḃ = b̈ = 0. `bound = "none"`: b = ḃ = b̈ = 0 (baseline).
 
 Reports with non-finite fields, time going backwards (or repeated), a future time stamp or
 older than `max_report_age_s` at arrival are rejected with a counted reason. A position no
@@ -397,10 +400,20 @@ class EstimatorBank:
             return NeighborEstimates.empty()
         z = tr.z_now[slots]
         p = z[:, :3] + tr.origin[slots]
-        # Velocity estimate: ṗ̂ of the model (the network corrects the position rows too).
-        v = self._f(z, tr.W[slots])[:, :3] if self.cfg.kind == "nn" else z[:, 3:].copy()
+        # Velocity estimate: ṗ̂ of the model (the network corrects the position rows too), and
+        # its rate v̂̇ (zero for the constant-velocity filter and the held report).
+        if self.cfg.kind == "nn":
+            W = tr.W[slots]
+            dz = self._f(z, W)
+            v = dz[:, :3]
+            step = 1e-3
+            a = (self._f(z + step * dz, W)[:, :3] - v) / step
+        else:
+            v = z[:, 3:].copy()
+            a = np.zeros_like(v)
         age = np.maximum(t_s - tr.t_meas[slots], 0.0)
         innov = np.linalg.norm(tr.innov[slots], axis=1) / math.sqrt(self.cfg.gamma)
+        b_ddot = np.zeros(slots.size)
         if self.cfg.bound == "none":
             b = np.zeros(slots.size)
             b_dot = np.zeros_like(b)
@@ -416,4 +429,5 @@ class EstimatorBank:
             b0 = np.maximum(np.maximum(tr.accuracy[slots], innov), k * pos_sd)
             b = b0 + eps_v * age + 0.5 * self.a_max * age**2
             b_dot = eps_v + self.a_max * age
-        return NeighborEstimates(p, v, b, b_dot)
+            b_ddot = np.full(slots.size, self.a_max)
+        return NeighborEstimates(p, v, b, b_dot, b_ddot, a)

@@ -1,0 +1,324 @@
+"""The barrier as a certificate (DESIGN 3.3-3.4, companion.core.barrier): satisfiable at
+h = 0 under the stated assumptions, every command verified, no fallback that ignores the
+rows, and no deadlock in symmetric conflicts (ground-truth separation in the closed loop)."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+from numpy.typing import NDArray
+from scipy.optimize import linprog
+
+from companion.config import FilterConfig, load_config
+from companion.core.barrier import NeighborEstimates, barrier_rows, q_weights
+from companion.core.filter import VERIFY_TOL, Action, FilterResult, SafetyFilter
+from companion.core.qp import QpProblem, QpSolution, QpStatus
+from companion.core.vehicle import effective_setpoint
+from companion.errors import ConfigError
+from companion.offline import run_closed_loop
+from companion.scenario import parse_scenario
+
+Arr = NDArray[np.float64]
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+BUNDLED = {"default": FilterConfig(), **{
+    p.stem: load_config(p).filter for p in sorted(CONFIGS.glob("*.toml"))
+}}  # fmt: skip
+FLIGHT = BUNDLED["companion"]
+
+
+def _lp_max(filt: SafetyFilter, v: Arr, c: Arr) -> float:
+    """max c·u over the filter's admissible set U(v) (speed ∩ acceleration limits)."""
+    G, lo, hi, u_lo, u_hi = filt.limit_rows(v, 3)
+    res = linprog(
+        -c,
+        A_ub=np.vstack([G, -G]),
+        b_ub=np.concatenate([hi, -lo]),
+        bounds=list(zip(u_lo, u_hi, strict=True)),
+        method="highs",
+    )
+    assert res.status == 0, res.message
+    return float(-res.fun)
+
+
+def _at_h_zero(
+    cfg: FilterConfig, v: Arr, direction: Arr, v_hat: Arr, b_m: float, b_dot_mps: float
+) -> tuple[Arr, NeighborEstimates]:
+    """Own p = 0 and a constant-velocity estimate placed so that h = 0 exactly."""
+    bar = cfg.barrier
+    qw = q_weights(bar)
+    unit = direction / math.sqrt(float(np.sum(qw * direction**2)))  # ‖unit‖_Q = 1
+    n = qw * unit
+    s = bar.bound_scale
+    closing = -float(n @ (v - v_hat)) + s * b_dot_mps
+    c_pos = max(closing, 0.0)
+    beta = cfg.vehicle.tau_s * c_pos + c_pos**2 / (2 * bar.brake_accel_mps2)
+    rho = bar.r_h_m + s * b_m + beta
+    p_hat = -rho * unit
+    est = NeighborEstimates.constant_velocity(
+        p_hat[None, :], v_hat[None, :], [b_m], [b_dot_mps], [bar.neighbor_accel_max_mps2]
+    )
+    return n, est
+
+
+def _unit(az: float, el: float) -> Arr:
+    return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
+@pytest.mark.parametrize("name", sorted(BUNDLED))
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(
+    az=st.floats(-math.pi, math.pi),
+    el=st.floats(-math.pi / 2, math.pi / 2),
+    v_az=st.floats(-math.pi, math.pi),
+    v_frac=st.floats(0.0, 1.0),
+    vz_frac=st.floats(-1.0, 1.0),
+    nb_az=st.floats(-math.pi, math.pi),
+    nb_el=st.floats(-0.3, 0.3),
+    nb_frac=st.floats(0.0, 1.5),
+    b_frac=st.floats(0.0, 3.0),
+    b_dot_frac=st.floats(0.0, 3.0),
+)
+def test_some_admissible_command_satisfies_the_row_at_h_zero(
+    name: str,
+    az: float,
+    el: float,
+    v_az: float,
+    v_frac: float,
+    vz_frac: float,
+    nb_az: float,
+    nb_el: float,
+    nb_frac: float,
+    b_frac: float,
+    b_dot_frac: float,
+) -> None:
+    """Satisfiability (finding 1): for random states and neighbor motions placed on h = 0,
+    max over u ∈ U(v) of (coef·u − rhs) ≥ 0 under assumption (A4); the configuration
+    check guarantees (A5)."""
+    cfg = BUNDLED[name]
+    veh, bar = cfg.vehicle, cfg.barrier
+    filt = SafetyFilter(cfg)
+    v_max = veh.speed_hor_max_mps * math.cos(math.pi / 8)
+    v = np.array(
+        [v_frac * v_max * math.cos(v_az), v_frac * v_max * math.sin(v_az), 0.0]
+    ) + np.array([0.0, 0.0, vz_frac * veh.speed_vert_max_mps])
+    v_hat = nb_frac * veh.speed_hor_max_mps * _unit(nb_az, nb_el)
+    b = b_frac * bar.r_h_m
+    b_dot = bar.velocity_error_mps + b_dot_frac * bar.neighbor_accel_max_mps2
+    n, est = _at_h_zero(cfg, v, _unit(az, el), v_hat, b, b_dot)
+    rows = barrier_rows(np.zeros(3), v, est, bar, veh)
+    assert rows.h[0] == pytest.approx(0.0, abs=1e-9 * (1 + bar.r_h_m))
+    need = veh.tau_s * (bar.brake_accel_mps2 + bar.bound_scale * bar.neighbor_accel_max_mps2)
+    assume(_lp_max(filt, v, n) - float(n @ v) >= need)  # (A4): speed leaves room along n
+    margin = _lp_max(filt, v, rows.coef[0]) - float(rows.rhs[0])
+    assert margin >= -1e-9
+
+
+@pytest.mark.parametrize("closing", [2.0, 6.0, 10.0, 14.0, 18.0, 22.0])
+def test_head_on_on_the_boundary_is_filtered_not_softened(closing: float) -> None:
+    """Finding 1 as a flight: the flight configuration, a head-on at h = 0 with the bound an
+    estimator reports (15 m, growing at ε_v + a_max·age): a verified FILTER, not SOFTENED."""
+    v = np.array([8.0, 0.0, 0.0])
+    b_dot = FLIGHT.barrier.velocity_error_mps + FLIGHT.barrier.neighbor_accel_max_mps2 * 0.4
+    v_hat = np.array([8.0 + b_dot - closing, 0.0, 0.0])
+    _, est = _at_h_zero(FLIGHT, v, np.array([-1.0, 0.0, 0.0]), v_hat, 15.0, b_dot)
+    res = SafetyFilter(FLIGHT).step(np.zeros(3), v, v, est, np.array([500.0, 0.0, 0.0]))
+    assert res.action is Action.FILTER, res.reason
+    assert res.violation_mps <= VERIFY_TOL * 10
+
+
+def test_config_refuses_an_invalid_barrier_and_names_the_keys() -> None:
+    """brake 3 + a_max 3 (the old flight configuration) exceed the 3 m/s² the vehicle always
+    delivers (vertical limit): refused, naming every key involved."""
+    with pytest.raises(ConfigError) as err:
+        FilterConfig(
+            barrier=FLIGHT.barrier.__class__(brake_accel_mps2=3.0, neighbor_accel_max_mps2=3.0),
+            vehicle=FLIGHT.vehicle,
+        )
+    for key in (
+        "barrier.brake_accel_mps2",
+        "barrier.neighbor_accel_max_mps2",
+        "vehicle.accel_hor_max_mps2",
+        "vehicle.accel_vert_max_mps2",
+    ):
+        assert key in str(err.value)
+
+
+def _independent_violation(
+    cfg: FilterConfig, p: Arr, v: Arr, u: Arr, est: NeighborEstimates
+) -> float:
+    rows = barrier_rows(p, v, est, cfg.barrier, cfg.vehicle)
+    u_eff = effective_setpoint(u, v, cfg.vehicle)
+    gap = rows.rhs[rows.valid] - rows.coef[rows.valid] @ u_eff
+    return max(float(np.max(gap)), 0.0) if gap.size else 0.0
+
+
+def _check_leaving_command(
+    cfg: FilterConfig, p: Arr, v: Arr, est: NeighborEstimates, res: FilterResult
+) -> None:
+    u = res.u_ned_mps
+    assert np.all(np.isfinite(u))
+    assert math.hypot(u[0], u[1]) <= cfg.vehicle.speed_hor_max_mps + 1e-9
+    assert abs(u[2]) <= cfg.vehicle.speed_vert_max_mps + 1e-9
+    assert res.violation_mps == pytest.approx(_independent_violation(cfg, p, v, u, est), abs=1e-9)
+    if res.action in (Action.PASS, Action.FILTER):
+        rows = barrier_rows(p, v, est, cfg.barrier, cfg.vehicle)
+        assert res.violation_mps <= VERIFY_TOL * (1 + float(np.max(np.abs(rows.rhs), initial=0)))
+    if res.action is Action.PASS:
+        assert np.all(res.h[res.valid] >= 0.0) and res.valid.all()
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    n=st.integers(1, 6),
+    seed=st.integers(0, 2**31 - 1),
+    speed=st.floats(0.0, 20.0),
+)
+def test_every_command_that_leaves_is_verified(n: int, seed: int, speed: float) -> None:
+    """Random states, some above the speed limit and inside the volume: whatever the action,
+    the command is finite, within limits, and its recorded violation is the true one; PASS
+    and FILTER violate nothing."""
+    rng = np.random.default_rng(seed)
+    p = np.zeros(3)
+    v = np.array([speed, rng.uniform(-3, 3), rng.uniform(-2, 2)])
+    r = rng.uniform(0.0, 120.0, n)
+    th = rng.uniform(-1.0, 1.0, n)
+    est = NeighborEstimates.constant_velocity(
+        np.stack([r * np.cos(th), r * np.sin(th), rng.uniform(-5, 5, n)], axis=1),
+        rng.uniform(-12, 12, (n, 3)) * np.array([1.0, 1.0, 0.1]),
+        rng.uniform(0, 20, n),
+        rng.uniform(0, 3, n),
+        np.full(n, FLIGHT.barrier.neighbor_accel_max_mps2),
+    )
+    res = SafetyFilter(FLIGHT).step(p, v, np.array([8.0, 0.0, 0.0]), est, np.array([500.0, 0, 0]))
+    _check_leaving_command(FLIGHT, p, v, est, res)
+
+
+def test_coincidence_never_passes_with_h_below_zero() -> None:
+    """Finding 4: our own transponder's echo (ρ = 1e-4 m, 5 m/s lateral relative velocity)
+    gave PASS at h = −25; now the filter acts and says how much it cannot meet."""
+    p, v = np.zeros(3), np.array([3.0, 5.0, 0.0])
+    est = NeighborEstimates.exact(np.array([[1e-4, 0.0, 0.0]]), np.zeros((1, 3)), 1.5)
+    res = SafetyFilter(FLIGHT).step(p, v, v, est)
+    assert res.h[0] < 0 and res.action is not Action.PASS
+    _check_leaving_command(FLIGHT, p, v, est, res)
+
+
+class _MaxIter:
+    """A backend that never converges (piqp's MAX_ITER_REACHED with a garbage x)."""
+
+    name = "piqp"
+
+    def solve(self, qp: QpProblem) -> QpSolution:
+        return QpSolution(np.full(qp.c.shape, 1e6), QpStatus.MAX_ITER, 60, 1.0)
+
+
+def test_forced_max_iter_falls_back_to_a_verified_softened_command() -> None:
+    v = np.array([8.0, 0.0, 0.0])
+    _, est = _at_h_zero(FLIGHT, v, np.array([-1.0, 0.0, 0.0]), np.array([-6.0, 0, 0]), 15.0, 1.6)
+    res = SafetyFilter(FLIGHT, backend=_MaxIter()).step(np.zeros(3), v, v, est)
+    assert res.action is Action.SOFTENED and res.qp_status is QpStatus.MAX_ITER
+    assert res.soft_status is QpStatus.SOLVED
+    _check_leaving_command(FLIGHT, np.zeros(3), v, est, res)
+    assert res.violation_mps < 1e-3  # a solvable row: the softened command meets it
+
+
+def test_above_the_speed_limit_the_softened_problem_stays_feasible() -> None:
+    """Finding 5: at 20 m/s (wind) the speed and acceleration octagons were disjoint, both
+    QPs infeasible and the vehicle braked with u = 0, ignoring every row."""
+    filt = SafetyFilter(FLIGHT)
+    v = np.array([20.0, 0.0, 4.5])
+    _, lo, hi, u_lo, u_hi = filt.limit_rows(v, 3)
+    assert np.all(lo <= hi) and np.all(u_lo <= u_hi)
+    est = NeighborEstimates.exact(np.array([[150.0, 30.0, 0.0]]), np.array([[-5.0, 0.0, 0.0]]), 1.5)
+    res = filt.step(np.zeros(3), v, v, est, np.array([500.0, 0.0, 0.0]))
+    assert res.action in (Action.FILTER, Action.SOFTENED), res.reason
+    assert res.qp_status is QpStatus.SOLVED or res.soft_status is QpStatus.SOLVED
+    _check_leaving_command(FLIGHT, np.zeros(3), v, est, res)
+
+
+def test_a_non_finite_estimate_is_never_passed_over() -> None:
+    """Finding 6: a NaN estimate was dropped and the tick could PASS; now the nominal becomes
+    a stop, filtered against the neighbors that are known."""
+    v = np.array([8.0, 0.0, 0.0])
+    est = NeighborEstimates.exact(
+        np.array([[np.nan, 0.0, 0.0], [3000.0, 0.0, 0.0]]), np.zeros((2, 3)), 1.5
+    )
+    res = SafetyFilter(FLIGHT).step(np.zeros(3), v, v, est)
+    assert res.action is not Action.PASS and "non-finite" in res.reason
+    assert res.valid.tolist() == [False, True]
+    # The stop as fast as the modelled vehicle delivers it: v − τ A cos 22.5° along v.
+    decel = FLIGHT.vehicle.tau_s * FLIGHT.vehicle.accel_hor_max_mps2 * math.cos(math.pi / 8)
+    assert res.u_ned_mps == pytest.approx([8.0 - decel, 0.0, 0.0], abs=1e-5)
+    _check_leaving_command(FLIGHT, np.zeros(3), v, est.select(np.array([1])), res)
+
+
+def test_a_solved_command_that_fails_verification_is_not_sent_as_filter() -> None:
+    """A backend that reports SOLVED with an x violating the rows: the filter catches it."""
+
+    class _Liar:
+        name = "piqp"
+
+        def solve(self, qp: QpProblem) -> QpSolution:
+            x = np.zeros(qp.c.shape)
+            x[0] = 12.0 * math.cos(math.pi / 8)  # full speed into the neighbor
+            return QpSolution(x, QpStatus.SOLVED, 1, 1.0)
+
+    v = np.array([8.0, 0.0, 0.0])
+    _, est = _at_h_zero(FLIGHT, v, np.array([-1.0, 0.0, 0.0]), np.array([-6.0, 0, 0]), 15.0, 1.6)
+    res = SafetyFilter(FLIGHT, backend=_Liar()).step(np.zeros(3), v, v, est)
+    assert res.action is Action.SOFTENED and "violates" in res.reason
+    _check_leaving_command(FLIGHT, np.zeros(3), v, est, res)
+
+
+def _scenario(name: str, intruders: list[dict[str, object]]) -> object:
+    return parse_scenario(
+        {
+            "name": name,
+            "duration_s": 120.0,
+            "own": {"start_ned_m": [0, 0, -50], "goal_ned_m": [400, 0, -50]},
+            "intruder": intruders,
+        }
+    )
+
+
+def _static(ident: str, north: float, east: float) -> dict[str, object]:
+    return {
+        "id": ident,
+        "icao": 0xABC000 + len(ident) + int(east + 100),
+        "motion": {"kind": "straight", "p0_ned_m": [north, east, -50], "v_ned_mps": [0, 0, 0]},
+    }
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        [_static("hover", 200.0, 0.0)],
+        [
+            {
+                "id": "X",
+                "icao": 0xABC123,
+                "motion": {
+                    "kind": "head_on",
+                    "speed_mps": 6.0,
+                    "meet_time_s": 20.0,
+                    "own_speed_mps": 8.0,
+                    "lateral_offset_m": 0.0,
+                },
+            }
+        ],
+        [_static("left", 200.0, -9.0), _static("right", 200.0, 9.0)],
+    ],
+    ids=["static-on-path", "head-on-zero-offset", "symmetric-pinch"],
+)
+def test_symmetric_conflicts_reach_the_goal_clear(case: list[dict[str, object]]) -> None:
+    """Finding 7: a neighbor hovering exactly on the path stopped the vehicle for ever. With
+    the pass-to-the-right tie-break the vehicle reaches the goal, ground truth ≥ r_min."""
+    s = run_closed_loop(_scenario("deadlock", case), FLIGHT).summary()  # type: ignore[arg-type]
+    assert s["reached_goal"], s["actions"]
+    # 400 m at 8 m/s is 50 s; without the tie-break: 105 s, 96 s and never (measured).
+    assert s["time_to_goal_s"] <= 60.0
+    assert s["violations"] == 0
+    assert s["min_true_separation_m"] >= FLIGHT.barrier.r_h_m
