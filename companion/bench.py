@@ -64,6 +64,7 @@ def bench_tick(
             tick_us: list[float] = []
             qp_us: list[float] = []
             qp_ran = 0
+            softened = 0
             for est in sets[:20]:  # warm-up
                 filt.step(p, v, u_nom, est)
             for est in sets:
@@ -73,8 +74,10 @@ def bench_tick(
                 if res.action is Action.PASS:
                     continue
                 qp_ran += 1
+                softened += res.action is not Action.FILTER
                 rows = barrier_rows(p, v, est, cfg.barrier, cfg.vehicle)
-                problem = filt.main_problem(p, v, u_nom, rows.coef, rows.rhs, None)
+                target = u_nom if res.u_target_ned_mps is None else res.u_target_ned_mps
+                problem = filt.main_problem(p, v, target, rows.coef, rows.rhs, None)
                 t1 = time.perf_counter_ns()
                 bare.solve(problem)
                 qp_us.append((time.perf_counter_ns() - t1) / 1e3)
@@ -83,6 +86,7 @@ def bench_tick(
                 "n": n,
                 "ticks": ticks,
                 "qp_share": qp_ran / ticks,
+                "softened": softened,
                 "tick_p50_us": _pct(tick_us, 50),
                 "tick_p99_us": _pct(tick_us, 99),
                 "qp_p50_us": _pct(qp_us, 50),

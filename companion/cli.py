@@ -46,6 +46,7 @@ def _cmd_bench_tick(args: argparse.Namespace) -> int:
                     "n",
                     "ticks",
                     "qp_share",
+                    "softened",
                     "tick_p50_us",
                     "tick_p99_us",
                     "qp_p50_us",

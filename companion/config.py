@@ -238,11 +238,13 @@ class EstimatorConfig:
     barrier.neighbor_accel_max_mps2 (a_max), so barrier and bound assume the same envelope.
     """
 
-    kind: Literal["nn", "kalman", "raw"] = "nn"  # raw: last report held (a baseline only)
+    kind: Literal["nn", "kalman", "raw"] = "kalman"  # raw: last report held (a baseline only)
     bound: Literal["default", "paper", "none"] = "default"  # none: zero (a baseline only)
     gamma: float = field(default=1.5, metadata=rng(0.0, 1e6, open_lo=True))
-    bound_sigmas: float = field(default=3.0, metadata=rng(0.0, 100.0))
+    bound_sigmas: float = field(default=4.0, metadata=rng(0.0, 100.0))
+    # 95 % horizontal radii (DESIGN 3.2) for reports that state none.
     default_accuracy_m: float = field(default=10.0, metadata=rng(0.0, 1e5, open_lo=True))
+    default_velocity_accuracy_mps: float = field(default=2.5, metadata=rng(0.0, 1e4, open_lo=True))
     cv_damping_per_s: float = field(default=0.001, metadata=rng(0.0, 10.0, open_lo=True))
     hidden: int = field(default=24, metadata=rng(1, 1024))
     learning_rate: float = field(default=0.5, metadata=rng(0.0, 1e6))
@@ -287,9 +289,16 @@ class TrafficConfig:
     max_range_m: float = field(default=10_000.0, metadata=rng(0.0, 1e6, open_lo=True))
     max_alt_diff_m: float = field(default=1_000.0, metadata=rng(0.0, 1e5, open_lo=True))
     adsb_accuracy_m: float = field(default=15.0, metadata=rng(0.0, 1e4, open_lo=True))
+    adsb_velocity_accuracy_mps: float = field(default=2.5, metadata=rng(0.0, 1e3, open_lo=True))
     adsb_latency_s: float = field(default=0.0, metadata=rng(0.0, 10.0))
+    # The latency `tslc` cannot show (its whole-second resolution): reports are dated at
+    # its middle and the bound covers ± half of it (‖v̂‖ × half).
+    adsb_hidden_latency_s: float = field(default=1.0, metadata=rng(0.0, 10.0))
     pressure_altitude_extra_m: float = field(default=30.0, metadata=rng(0.0, 1e4))
     cooperative_accuracy_m: float = field(default=5.0, metadata=rng(0.0, 1e4, open_lo=True))
+    cooperative_velocity_accuracy_mps: float = field(
+        default=1.0, metadata=rng(0.0, 1e3, open_lo=True)
+    )
     adsb: bool = True
     cooperative: bool = True
 

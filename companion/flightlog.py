@@ -48,6 +48,11 @@ TICK_SCHEMA: dict[str, Any] = {
         "solve_time_us": {"type": "number"},
         "compute_us": {"type": "number", "description": "whole tick compute time, µs"},
         "reason": {"type": "string"},
+        "violation_mps": {
+            "type": ["number", "null"],
+            "description": "worst barrier-row violation of the command sent, at the vehicle's "
+            "saturated response (0: every row holds), m/s",
+        },
         "neighbors": {
             "type": "array",
             "items": {

@@ -257,9 +257,20 @@ class Decoder:
         accuracy = self.traffic.adsb_accuracy_m
         if msg.altitude_type == M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH:
             accuracy += self.traffic.pressure_altitude_extra_m
-        # tslc counts whole seconds; the receiver's known sub-second latency is configured.
-        t_meas = t - float(msg.tslc) - self.traffic.adsb_latency_s
-        return NeighborReport(f"icao:{icao:06X}", t_meas, p, v, accuracy, "adsb")
+        # tslc counts whole seconds: up to adsb_hidden_latency_s more is invisible. Date the
+        # report in the middle of that and let the bound cover the other half.
+        half = 0.5 * self.traffic.adsb_hidden_latency_s
+        t_meas = t - float(msg.tslc) - self.traffic.adsb_latency_s - half
+        return NeighborReport(
+            f"icao:{icao:06X}",
+            t_meas,
+            p,
+            v,
+            accuracy,
+            "adsb",
+            self.traffic.adsb_velocity_accuracy_mps,
+            half,
+        )
 
     def _cooperative(self, msg: MavMessage, t: float) -> NeighborReport | None:
         p = self._position(msg.lat, msg.lon, msg.alt)
@@ -267,7 +278,13 @@ class Decoder:
             return None
         v = np.array([msg.vx, msg.vy, msg.vz], dtype=float) / 100.0
         return NeighborReport(
-            f"sys:{msg.get_srcSystem()}", t, p, v, self.traffic.cooperative_accuracy_m, "mavlink"
+            f"sys:{msg.get_srcSystem()}",
+            t,
+            p,
+            v,
+            self.traffic.cooperative_accuracy_m,
+            "mavlink",
+            self.traffic.cooperative_velocity_accuracy_mps,
         )
 
     def _upstream(self, kind: str, msg: MavMessage, t: float) -> Event | None:

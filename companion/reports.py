@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.barrier import NeighborEstimates
-from companion.core.observer import EstimatorBank, NeighborReport
+from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
 from companion.scenario import ReportModel, Scenario
 
 Arr = NDArray[np.float64]
@@ -21,8 +21,6 @@ Arr = NDArray[np.float64]
 # ADS-B carries lat/lon in 1e-7 deg (≈ 1.1 cm), altitude in mm, velocity in cm/s.
 QUANT_POS_M = np.array([0.0111, 0.0111, 0.001])
 QUANT_VEL_MPS = 0.01
-# A report claims a 95 % position bound; 3.5 σ per axis covers the 3-D error norm (≈ 99 %).
-ACCURACY_PER_SIGMA = 3.5
 ACCURACY_FLOOR_M = 0.05
 
 
@@ -36,7 +34,9 @@ class ReportGenerator:
         self._period = 1.0 / model.rate_hz
         self._next_t = float(self._rng.uniform(0.0, self._period))
         self._in_flight: deque[tuple[float, NeighborReport]] = deque()
-        self.accuracy_m = max(ACCURACY_PER_SIGMA * model.pos_noise_m, ACCURACY_FLOOR_M)
+        # The estimator's semantic: 95 % horizontal radii of the white noise drawn here.
+        self.accuracy_m = max(SIGMAS_PER_ACCURACY * model.pos_noise_m, ACCURACY_FLOOR_M)
+        self.velocity_accuracy_mps = max(SIGMAS_PER_ACCURACY * model.vel_noise_mps, 0.01)
         self.sent = 0
         self.dropped = 0
 
@@ -60,7 +60,9 @@ class ReportGenerator:
                     self._rng.normal(0.0, m.vel_noise_mps, 3) if m.vel_noise_mps else 0.0
                 )
                 v = np.round(v / QUANT_VEL_MPS) * QUANT_VEL_MPS
-            rep = NeighborReport(self.ident, t_meas, p, v, self.accuracy_m, "sim")
+            rep = NeighborReport(
+                self.ident, t_meas, p, v, self.accuracy_m, "sim", self.velocity_accuracy_mps
+            )
             self._in_flight.append((t_meas + m.latency_s, rep))
             self.sent += 1
         out = []
@@ -88,17 +90,5 @@ class ObservedNeighbors:
             for rep in gen.poll(t_s, p_true_ned_m[i], v_true_ned_mps[i]):
                 self.bank.ingest(rep, t_s)
         ids, est = self.bank.step(t_s)
-        n = len(self.ids)
-        p = np.full((n, 3), np.nan)
-        v = np.full((n, 3), np.nan)
-        a = np.full((n, 3), np.nan)
-        b = np.full(n, np.nan)
-        bd = np.full(n, np.nan)
-        bdd = np.full(n, np.nan)
         index = {k: j for j, k in enumerate(ids)}
-        for i, ident in enumerate(self.ids):
-            j = index.get(ident)
-            if j is not None:
-                p[i], v[i], a[i] = est.p_ned_m[j], est.v_ned_mps[j], est.a_ned_mps2[j]
-                b[i], bd[i], bdd[i] = est.bound_m[j], est.bound_rate_mps[j], est.bound_accel_mps2[j]
-        return NeighborEstimates(p, v, b, bd, bdd, a)
+        return est.select(np.array([index.get(ident, -1) for ident in self.ids], dtype=np.intp))

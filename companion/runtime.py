@@ -421,6 +421,9 @@ class CompanionCore:
             "solve_time_us": res.solve_time_us if res is not None else 0.0,
             "compute_us": compute_us,
             "reason": res.reason if res is not None else "",
+            "violation_mps": res.violation_mps
+            if res is not None and math.isfinite(res.violation_mps)
+            else None,
             "neighbors": neighbors,
             "threat": None
             if threat is None

@@ -9,7 +9,7 @@ import pytest
 from companion.bench import estimation_case, estimation_grid
 from companion.config import EstimatorConfig, load_config
 from companion.core import intruders as im
-from companion.core.observer import EstimatorBank, NeighborReport
+from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
 from companion.demo import DEFAULT_CONFIG, DEFAULT_SCENARIO, run_observed
 from companion.reports import ReportGenerator
 from companion.scenario import ReportModel, load_scenario
@@ -70,12 +70,50 @@ def test_weights_stay_bounded_under_noise_for_10000_s() -> None:
 
 
 def test_default_bound_coverage_floor_on_seeded_set() -> None:
-    """≥ 99 % of ticks have true error ≤ b on the benchmark's seeded set (NN observer)."""
+    """≥ 99.5 % of ticks have true error ≤ b in every case of the benchmark's seeded set
+    (default estimator; true error from the simulated truth)."""
     worst = 1.0
     for motion, model, seed in estimation_grid():
-        row = estimation_case(EstimatorConfig(kind="nn"), motion, model, 1.0, 3.0, 60.0, seed=seed)
+        row = estimation_case(EstimatorConfig(), motion, model, 1.0, 3.0, 60.0, seed=seed)
         worst = min(worst, row["coverage"])
-    assert worst >= 0.99
+    assert worst >= 0.995
+
+
+@pytest.mark.parametrize("speed", [30.0, 60.0])
+def test_bound_covers_latency_that_tslc_hides(speed: float) -> None:
+    """ADS-B `tslc` has whole-second resolution: 0.9 s of latency reads as 0. Dated as the
+    decoder dates it (the middle of the hidden second, ± 0.5 s in the bound) the bound
+    covers the true error; dated at arrival with no such term it did not (0.36 at 30 m/s,
+    0.00 at 60 m/s before)."""
+    truth = im.Straight(np.array([0.0, 0.0, -300.0]), np.array([speed, 0.0, 0.0]))
+    gen = ReportGenerator("X", ReportModel(rate_hz=1.0, latency_s=0.9, pos_noise_m=3.0, seed=4))
+
+    def coverage(hidden_term: bool) -> float:
+        bank = _bank(kind="kalman")
+        t0 = truth.p_ned_m.copy()
+        motion = im.Straight(t0, truth.v_ned_mps.copy())
+        gen_k = ReportGenerator("X", gen.model, 0)
+        hits: list[bool] = []
+        for k in range(601):
+            t = k * 0.1
+            for rep in gen_k.poll(t, motion.p_ned_m, motion.v_ned_mps):
+                tslc = math.floor(t - rep.t_s)
+                dated = dataclasses.replace(
+                    rep,
+                    t_s=t - tslc - (0.5 if hidden_term else 0.0),
+                    time_uncertainty_s=0.5 if hidden_term else 0.0,
+                )
+                bank.ingest(dated, t)
+            ids, est = bank.step(t)
+            if ids and t > 5.0:
+                hits.append(
+                    float(np.linalg.norm(est.p_ned_m[0] - motion.p_ned_m)) <= est.bound_m[0]
+                )
+            motion.step(0.1)
+        return float(np.mean(hits))
+
+    assert coverage(hidden_term=True) >= 0.999
+    assert coverage(hidden_term=False) < 0.5
 
 
 def test_paper_bound_is_innovation_over_sqrt_gamma() -> None:
@@ -91,18 +129,58 @@ def test_paper_bound_is_innovation_over_sqrt_gamma() -> None:
 
 
 def test_default_bound_grows_with_age() -> None:
-    bank = _bank(kind="nn", bound_sigmas=0.0)
+    bank = _bank(kind="kalman", bound_sigmas=0.0)
     bank.ingest(NeighborReport("a", 0.0, np.zeros(3), np.zeros(3), 2.0), 0.0)
     _, e0 = bank.step(0.0)
     _, e2 = bank.step(2.0)
-    assert e0.bound_m[0] == pytest.approx(2.0)
-    assert e2.bound_m[0] == pytest.approx(2.0 + 1.0 * 2.0 + 0.5 * 3.0 * 4.0)
+    assert e0.bound_m[0] == pytest.approx(0.0)
+    assert e2.bound_m[0] == pytest.approx(1.0 * 2.0 + 0.5 * 3.0 * 4.0)
     assert e2.bound_rate_mps[0] == pytest.approx(1.0 + 3.0 * 2.0)
-    with_cov = _bank(kind="nn", bound_sigmas=3.0)
+    assert e2.bound_accel_mps2[0] == pytest.approx(3.0)
+    with_cov = _bank(kind="kalman", bound_sigmas=3.0)
     with_cov.ingest(NeighborReport("a", 0.0, np.zeros(3), np.zeros(3), 2.0), 0.0)
     _, e = with_cov.step(0.0)
-    # initial covariance: position variance accuracy² per axis → 3·√(3·4)
-    assert e.bound_m[0] == pytest.approx(3.0 * math.sqrt(12.0))
+    # initial covariance: σ = accuracy / 2.448 per axis (95 % horizontal radius) → 3 σ
+    assert e.bound_m[0] == pytest.approx(3.0 * 2.0 / SIGMAS_PER_ACCURACY)
+
+
+def test_kalman_noise_is_the_generators_noise() -> None:
+    """The baseline's R is the simulator's noise: a report of σ = 3 m per axis and 0.5 m/s
+    states 95 % radii that the filter turns back into exactly those σ."""
+    gen = ReportGenerator("X", ReportModel(rate_hz=1.0, pos_noise_m=3.0, vel_noise_mps=0.5))
+    reps = gen.poll(1.0, np.zeros(3), np.array([10.0, 0.0, 0.0]))
+    bank = _bank(kind="kalman")
+    assert bank.ingest(reps[0], 1.0).accepted
+    cov = bank.covariance("X")
+    assert np.diag(cov)[:3] == pytest.approx([9.0] * 3)
+    assert np.diag(cov)[3:] == pytest.approx([0.25] * 3)
+
+
+@pytest.mark.parametrize(
+    "motion,expect_on",
+    [
+        (im.Straight(np.zeros(3), np.array([20.0, 5.0, 0.0])), False),
+        (im.Turning(np.zeros(3), 150.0, 20.0), True),
+    ],
+    ids=["white-noise", "biased-model"],
+)
+def test_learning_gate(motion: im.IntruderMotion, expect_on: bool) -> None:
+    """Learning is switched on by a bias in the innovations, not by noise: a straight
+    flight under 3 m white noise never opens the gate; a 2.7 m/s² turn, which the constant
+    velocity model gets consistently wrong, keeps it open."""
+    gen = ReportGenerator("X", ReportModel(rate_hz=1.0, pos_noise_m=3.0, velocity_valid=False))
+    bank = _bank(kind="kalman")
+    on: list[bool] = []
+    for k in range(1200):
+        t = k * 0.1
+        for rep in gen.poll(t, motion.p_ned_m, motion.v_ned_mps):
+            assert bank.ingest(rep, t).accepted
+            if t > 10.0:
+                on.append(bank.learning("X"))
+        bank.step(t)
+        motion.step(0.1)
+    share = float(np.mean(on))
+    assert share > 0.9 if expect_on else share == 0.0
 
 
 def test_bad_reports_rejected_with_reasons() -> None:

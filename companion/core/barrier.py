@@ -74,6 +74,9 @@ class NeighborEstimates:
     bound_rate_mps: Arr  # (N,)  ḃ_i
     bound_accel_mps2: Arr  # (N,)  b̈_i
     a_ned_mps2: Arr  # (N, 3)  dv̂/dt, the estimate's own acceleration between reports
+    # The same neighbors as estimated before their last report (NaN rows: none): the row
+    # uses whichever of the two uncertainty balls gives the larger h.
+    previous: NeighborEstimates | None = None
 
     @property
     def n(self) -> int:
@@ -119,13 +122,24 @@ class NeighborEstimates:
         )
 
     def select(self, idx: NDArray[np.intp]) -> NeighborEstimates:
+        """Rows `idx` in that order; an index of −1 gives a NaN row (no estimate)."""
+        idx = np.asarray(idx, dtype=np.intp)
+        missing = idx < 0
+
+        def pick(a: Arr) -> Arr:
+            out = a[np.where(missing, 0, idx)] if a.shape[0] else np.zeros((idx.size, *a.shape[1:]))
+            out = np.array(out, dtype=float)
+            out[missing] = np.nan
+            return out
+
         return NeighborEstimates(
-            self.p_ned_m[idx],
-            self.v_ned_mps[idx],
-            self.bound_m[idx],
-            self.bound_rate_mps[idx],
-            self.bound_accel_mps2[idx],
-            self.a_ned_mps2[idx],
+            pick(self.p_ned_m),
+            pick(self.v_ned_mps),
+            pick(self.bound_m),
+            pick(self.bound_rate_mps),
+            pick(self.bound_accel_mps2),
+            pick(self.a_ned_mps2),
+            None if self.previous is None else self.previous.select(idx),
         )
 
 
@@ -161,7 +175,32 @@ def barrier_rows(
     cfg: BarrierConfig,
     vehicle: VehicleConfig,
 ) -> BarrierRows:
-    """One AI-CBF row per neighbor for own position p, velocity v (both (3,))."""
+    """One AI-CBF row per neighbor for own position p, velocity v (both (3,)).
+
+    With `est.previous`, each neighbor's row is that of the ball with the larger h: the
+    neighbor lies in both, so either certifies, and h no longer drops at a report whose
+    correction moves the estimate towards us (h after ≥ h of the ball before).
+    """
+    rows = _rows(p_ned_m, v_ned_mps, est, cfg, vehicle)
+    if est.previous is None or rows.n == 0:
+        return rows
+    alt = _rows(p_ned_m, v_ned_mps, est.previous, cfg, vehicle)
+    use = rows.valid & alt.valid & (alt.h > rows.h)
+    return BarrierRows(
+        coef=np.where(use[:, None], alt.coef, rows.coef),
+        rhs=np.where(use, alt.rhs, rows.rhs),
+        h=np.where(use, alt.h, rows.h),
+        valid=rows.valid,
+    )
+
+
+def _rows(
+    p_ned_m: Arr,
+    v_ned_mps: Arr,
+    est: NeighborEstimates,
+    cfg: BarrierConfig,
+    vehicle: VehicleConfig,
+) -> BarrierRows:
     n_nb = est.n
     if n_nb == 0:
         return BarrierRows(np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))

@@ -22,8 +22,9 @@ A non-finite neighbor estimate gets no row (its position is unknown): the nomina
 replaced by a stop, filtered against the other rows. Symmetric conflicts (a neighbor on
 the path, a zero-offset head-on, a symmetric pinch) are equilibria of the CLF-CBF QP: when
 the neighbors whose rows the nominal violates lie ahead within ±15°, the QP's target is
-the nominal turned 35° to the right (pass to the right, as the rules of the air). Only the
-objective changes, never a row, so the certificate is untouched.
+the nominal turned 35° to the right (pass to the right, as the rules of the air), once such
+a neighbor is within h < r_h of its boundary, where the equilibrium is. Only the objective
+changes, never a row, so the certificate is untouched.
 """
 
 from __future__ import annotations
@@ -169,8 +170,8 @@ class SafetyFilter:
 
     # -- tie-break ------------------------------------------------------------------------
     def _pass_right(self, u: Arr, coef: Arr, violated: NDArray[np.bool_]) -> Arr:
-        """The nominal turned right by 35° when the neighbors whose rows it violates lie
-        ahead within ±15° (each, or their mean bearing); otherwise u itself."""
+        """The nominal turned right by 35° when the neighbors marked (rows violated near
+        their boundary) lie ahead within ±15° (each, or their mean bearing); otherwise u."""
         hor = float(np.hypot(u[0], u[1]))
         toward = -coef[violated, :2]
         norms = np.linalg.norm(toward, axis=1)
@@ -269,7 +270,8 @@ class SafetyFilter:
                 considered,
                 reason,
             )
-        target = self._pass_right(target, coef, violated)
+        near = violated & (rows_all.h[idx] < self.cfg.barrier.r_h_m)
+        target = self._pass_right(target, coef, near)
 
         try:
             sol = self._solve_main(p, v, target, coef, rhs, goal_ned_m)

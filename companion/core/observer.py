@@ -23,17 +23,25 @@ One track per neighbor id. Two estimators share one interface (`EstimatorBank`):
   until the next report (no observer). With `bound = "none"` (b ≡ 0) it is the raw-report
   CBF the paper improves on; `companion campaign` compares against it.
 
+Accuracy (DESIGN 3.2), one semantic everywhere: `accuracy_m` is the 95 % horizontal radius
+of the position error (ADS-B NACp's EPU), √(−2 ln 0.05) ≈ 2.448 σ for a Gaussian error of σ
+per axis (`SIGMAS_PER_ACCURACY`); velocity accuracies alike. The Kalman gain uses exactly
+that σ as its measurement noise.
+
 Error bound b_i on the *position* error of the estimate (default, DESIGN 3.2):
 
-    b = max(σ, ‖ỹ‖/√γ, k σ_P) + max(ε_v, k σ_V) a + ½ a_max a²,   ḃ = max(ε_v, k σ_V) + a_max a,
-    b̈ = a_max
+    b = max(k σ_P, ‖ỹ‖/√γ) + ‖v̂‖ δt + e_v a + ½ a a²,   e_v = max(ε_v, k σ_V) + ‖F̂_p‖
+    ḃ = e_v + a·age,   b̈ = a = a_max + ‖F̂_v‖
 
-σ the report's accuracy, ỹ the last innovation, a the age of the newest used report, σ_P and
-σ_V the filter's own position and velocity standard deviations (√trace of its covariance
-blocks after the last report) and k = bound_sigmas. The covariance terms are our addition
-to DESIGN 3.2: without them the bound missed 1.4 % of ticks on 1 Hz, 3 m, 0.5 s-late reports
-of a manoeuvring intruder, where the velocity error exceeds a fixed ε_v.
-This is where the neighbor's velocity error ε_v and acceleration a_max are counted, once:
+ỹ the last innovation, a the age of the newest used report, σ_P and σ_V the largest
+standard deviations (√λ_max) of the filter's position and velocity covariance blocks after
+that report, k = bound_sigmas (4: 99.9 % of a 3-D Gaussian error norm), and δt the report
+time's uncertainty (half the whole-second `tslc` resolution for ADS-B: the latency it
+hides), F̂ = Ŵᵀφ the network's learned term (rate and acceleration parts; zero for the
+Kalman filter: the learned drift is inside the bound, and the barrier's assumption A2
+holds for the NN only while ‖F̂_v‖ is small). The estimator keeps the track as it was before its last report too
+(`NeighborEstimates.previous`), so the barrier can use the better of the two balls.
+This is where the neighbor's velocity error and acceleration a_max are counted, once:
 the barrier rows add nothing for them (companion.core.barrier). `bound = "paper"` keeps
 (21): b = ‖ỹ‖/√γ, ḃ = b̈ = 0. `bound = "none"`: b = ḃ = b̈ = 0 (baseline).
 
@@ -61,6 +69,9 @@ from companion.core.barrier import NeighborEstimates
 
 Arr = NDArray[np.float64]
 
+SIGMAS_PER_ACCURACY = math.sqrt(-2.0 * math.log(0.05))  # 95 % horizontal radius / σ per axis
+_GATE_FORGET = 0.1  # EWMA weight of the innovation-bias test (≈ 19 reports)
+_GATE_CHI2 = 16.27  # χ²(3) at 0.999: a bias this significant switches learning on
 _SPLITS = 2  # extra tracks one address may carry (duplicated ICAO)
 _SPLIT_CONFIRM_S = 3.0  # a split track without a second report by then was a glitch
 
@@ -71,7 +82,10 @@ class NeighborReport:
 
     `t_s` is the measurement time on the companion's clock (receive time minus the latency
     the source states, e.g. ADS-B `tslc`). `v_ned_mps` is None when the source does not flag
-    velocity valid. `accuracy_m` bounds the position error (NACp's EPU for ADS-B).
+    velocity valid. `accuracy_m` and `velocity_accuracy_mps` are 95 % horizontal radii of
+    the position and velocity errors (NACp's EPU for ADS-B); None: the configured default.
+    `time_uncertainty_s` is the half-width of what `t_s` may be off by (a latency the source
+    cannot state, e.g. below `tslc`'s whole second).
     """
 
     id: str
@@ -80,6 +94,25 @@ class NeighborReport:
     v_ned_mps: Arr | None = None
     accuracy_m: float | None = None
     source: str = "adsb"
+    velocity_accuracy_mps: float | None = None
+    time_uncertainty_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class _Noise:
+    """A report's stated uncertainty: 95 % radii (m, m/s) and time half-width (s)."""
+
+    accuracy_m: float
+    velocity_accuracy_mps: float
+    time_uncertainty_s: float
+
+    @property
+    def sigma_m(self) -> float:
+        return self.accuracy_m / SIGMAS_PER_ACCURACY
+
+    @property
+    def sigma_v_mps(self) -> float:
+        return self.velocity_accuracy_mps / SIGMAS_PER_ACCURACY
 
 
 @dataclass(frozen=True)
@@ -103,12 +136,25 @@ class _Tracks:
         self.innov = np.zeros((cap, 3))  # last position innovation
         self.innov_post = np.zeros((cap, 3))  # output error right after the last correction
         self.accuracy = np.zeros(cap)
+        self.hidden_m = np.zeros(cap)  # ‖v̂‖·δt at the last report: hidden-latency term
+        self.nu_mean = np.zeros((cap, 3))  # EWMA of whitened position innovations
+        self.innov_sd = np.ones(cap)  # √λ_max of the last position innovation covariance
         self.has_vel = np.zeros(cap, dtype=bool)
         self.n_reports = np.zeros(cap, dtype=np.int64)
         self.cov = np.zeros((cap, 6, 6))
         self.W = np.zeros((cap, hidden, 6))
         self.active = np.zeros(cap, dtype=bool)
         self.source: dict[int, str] = {}
+        # The track as it was before its last report (predicted on), for the barrier's
+        # max over the two uncertainty balls (companion.core.barrier).
+        self.prev_ok = np.zeros(cap, dtype=bool)
+        self.prev_origin = np.zeros((cap, 3))
+        self.prev_z_now = np.zeros((cap, 6))
+        self.prev_t_state = np.zeros(cap)
+        self.prev_t_meas = np.zeros(cap)
+        self.prev_innov = np.zeros((cap, 3))
+        self.prev_hidden_m = np.zeros(cap)
+        self.prev_cov = np.zeros((cap, 6, 6))
 
 
 class EstimatorBank:
@@ -207,13 +253,22 @@ class EstimatorBank:
         acc = self.cfg.default_accuracy_m if rep.accuracy_m is None else float(rep.accuracy_m)
         if not (math.isfinite(acc) and acc > 0.0):
             return self._reject("invalid accuracy")
+        v_acc = (
+            self.cfg.default_velocity_accuracy_mps
+            if rep.velocity_accuracy_mps is None
+            else float(rep.velocity_accuracy_mps)
+        )
+        dt_unc = float(rep.time_uncertainty_s)
+        if not (math.isfinite(v_acc) and v_acc > 0.0 and math.isfinite(dt_unc) and dt_unc >= 0.0):
+            return self._reject("invalid accuracy")
+        noise = _Noise(acc, v_acc, dt_unc)
         if not rep.t_s <= t_rx_s + self.cfg.future_tolerance_s:
             return self._reject("future time stamp")
         if max(t_rx_s, self.t_now) - rep.t_s > self.cfg.max_report_age_s:
             return self._reject("stale report")  # old at arrival, or behind the bank's clock
         tr = self._tr
         if rep.id not in tr.ids:
-            return self._new_track(rep.id, rep, p, v, acc)
+            return self._new_track(rep.id, rep, p, v, noise)
         # One address may carry several aircraft (duplicated ICAO): each has its own track
         # (id, id~2, id~3); a report goes to the one it fits, or starts the next.
         names = [rep.id, *(f"{rep.id}~{k}" for k in range(2, _SPLITS + 2))]
@@ -240,15 +295,15 @@ class EstimatorBank:
             if free is None:
                 return self._reject("implausible jump")
             self.rejected["split track (duplicated address?)"] += 1
-            return self._new_track(free, rep, p, v, acc)
+            return self._new_track(free, rep, p, v, noise)
         slot = best[1]
-        self._correct(slot, rep.t_s, p, v, acc, rep.t_s - tr.t_meas[slot])
+        self._correct(slot, rep.t_s, p, v, noise, rep.t_s - tr.t_meas[slot])
         tr.source[slot] = rep.source
         self.accepted += 1
         return IngestResult(True)
 
     def _new_track(
-        self, name: str, rep: NeighborReport, p: Arr, v: Arr | None, acc: float
+        self, name: str, rep: NeighborReport, p: Arr, v: Arr | None, noise: _Noise
     ) -> IngestResult:
         tr = self._tr
         if not tr.free:
@@ -265,20 +320,34 @@ class EstimatorBank:
         tr.t_meas[slot] = rep.t_s
         tr.innov[slot] = 0.0
         tr.innov_post[slot] = 0.0
-        tr.accuracy[slot] = acc
+        tr.accuracy[slot] = noise.accuracy_m
         tr.has_vel[slot] = v is not None
         tr.n_reports[slot] = 1
         tr.W[slot] = 0.0
-        v_var = (self.cfg.speed_scale_mps if v is None else max(acc, 1.0)) ** 2
-        tr.cov[slot] = np.diag([acc**2] * 3 + [v_var] * 3)
+        tr.nu_mean[slot] = 0.0
+        tr.prev_ok[slot] = False
+        # Unknown velocity: one speed scale per axis; else the report's own velocity noise.
+        v_sd = self.cfg.speed_scale_mps if v is None else noise.sigma_v_mps
+        tr.cov[slot] = np.diag([noise.sigma_m**2] * 3 + [v_sd**2] * 3)
+        tr.hidden_m[slot] = self._hidden_m(noise, z[3:], tr.cov[slot])
         now = max(self.t_now, rep.t_s)
         tr.z_now[slot] = self._propagate(z[None, :], tr.W[slot][None], now - rep.t_s)[0]
         tr.t_state[slot] = now
         self.accepted += 1
         return IngestResult(True)
 
-    def _correct(self, slot: int, t_m: float, p: Arr, v: Arr | None, acc: float, dt: float) -> None:
+    def _correct(
+        self, slot: int, t_m: float, p: Arr, v: Arr | None, noise: _Noise, dt: float
+    ) -> None:
         tr = self._tr
+        tr.prev_ok[slot] = True
+        tr.prev_origin[slot] = tr.origin[slot]
+        tr.prev_z_now[slot] = tr.z_now[slot]
+        tr.prev_t_state[slot] = tr.t_state[slot]
+        tr.prev_t_meas[slot] = tr.t_meas[slot]
+        tr.prev_innov[slot] = tr.innov[slot]
+        tr.prev_hidden_m[slot] = tr.hidden_m[slot]
+        tr.prev_cov[slot] = tr.cov[slot]
         W = tr.W[slot]
         z0 = tr.z_meas[slot]
         z_pred = self._propagate(z0[None, :], W[None], dt)[0]
@@ -287,7 +356,7 @@ class EstimatorBank:
         if self.cfg.kind == "raw":
             z_new = np.concatenate([y, np.zeros(3) if v is None else v])
         else:
-            z_new = self._kalman_update(slot, z_pred, y, v, acc, dt)
+            z_new = self._kalman_update(slot, z_pred, y, v, noise, dt)
         if self.cfg.kind == "nn":
             self._learn(slot, z0, z_pred, innov_p, v, dt)
         tr.innov[slot] = innov_p
@@ -297,19 +366,44 @@ class EstimatorBank:
         z_new[:3] -= y
         tr.z_meas[slot] = z_new
         tr.t_meas[slot] = t_m
-        tr.accuracy[slot] = acc
+        tr.accuracy[slot] = noise.accuracy_m
+        tr.hidden_m[slot] = self._hidden_m(noise, z_new[3:], tr.cov[slot])
         tr.has_vel[slot] = v is not None
         tr.n_reports[slot] += 1
         now = max(self.t_now, t_m)
         tr.z_now[slot] = self._propagate(z_new[None, :], tr.W[slot][None], now - t_m)[0]
         tr.t_state[slot] = now
 
+    def _hidden_m(self, noise: _Noise, v_ned_mps: Arr, cov: Arr) -> float:
+        """Position error from the report's time uncertainty: δt (‖v̂‖ + k σ_V)."""
+        vel_sd = math.sqrt(max(float(np.linalg.eigvalsh(cov[3:, 3:])[-1]), 0.0))
+        speed = float(np.linalg.norm(v_ned_mps)) + self.cfg.bound_sigmas * vel_sd
+        return noise.time_uncertainty_s * speed
+
+    def learning_on(self, slot: int) -> bool:
+        """The innovation-bias test: EWMA m of whitened innovations has variance
+        λ/(2−λ) per axis under a right model; learn when ‖m‖²(2−λ)/λ > χ²(3, 0.999)."""
+        m = self._tr.nu_mean[slot]
+        return float(m @ m) * (2.0 - _GATE_FORGET) / _GATE_FORGET > _GATE_CHI2
+
+    def covariance(self, ident: str) -> Arr:
+        """Copy of track `ident`'s covariance (6, 6) after its last report (centred state)."""
+        out: Arr = self._tr.cov[self._tr.ids[ident]].copy()
+        return out
+
+    def learning(self, ident: str) -> bool:
+        """Whether track `ident`'s innovation test currently lets the network learn."""
+        return self.learning_on(self._tr.ids[ident])
+
     def _learn(
         self, slot: int, z0: Arr, z_pred: Arr, innov_p: Arr, v: Arr | None, dt: float
     ) -> None:
         """Sampled (18): Ŵ += min(αΔ/(1+‖φ‖²), 1) d φ eᵀC − ασΔŴ, ‖Ŵ‖_F ≤ W_M.
 
-        d = max(0, 1 − dead_zone·accuracy/‖ỹ‖) switches learning off inside the noise.
+        Learning is gated by a test of the innovations: only when the windowed mean of the
+        whitened innovations is biased beyond χ²(3) at 0.999 (the model is consistently
+        wrong, not noisy) does it learn, and then with the dead zone
+        d = max(0, 1 − dead_zone·σ_S/‖ỹ‖), σ_S the innovation standard deviation.
         """
         tr = self._tr
         cfg = self.cfg
@@ -324,9 +418,11 @@ class EstimatorBank:
         y_err_rate = (y_err - y_err_prev) / dt
         e = y_err_rate - self._CACp[with_vel] @ y_err_prev
         # Dead zone: innovations within the report noise carry no model information.
-        noise = tr.accuracy[slot] * cfg.dead_zone
+        noise = tr.innov_sd[slot] * cfg.dead_zone
         mag = float(np.linalg.norm(innov_p))
         shrink = max(0.0, 1.0 - noise / mag) if mag > 0.0 else 0.0
+        if not self.learning_on(slot):
+            shrink = 0.0
         phi = self._features(z0)
         step = min(cfg.learning_rate * dt / (1.0 + float(phi @ phi)), 1.0)
         W = tr.W[slot]
@@ -337,8 +433,10 @@ class EstimatorBank:
         tr.W[slot] = W
 
     def _kalman_update(
-        self, slot: int, z_pred: Arr, y: Arr, v: Arr | None, acc: float, dt: float
+        self, slot: int, z_pred: Arr, y: Arr, v: Arr | None, noise: _Noise, dt: float
     ) -> Arr:
+        """Constant-velocity Kalman update with the report's true R (its stated 95 % radii
+        as σ per axis) and white-noise-acceleration Q of PSD `kalman_accel_psd`."""
         tr = self._tr
         F = np.eye(6)
         F[:3, 3:] = dt * np.eye(3)
@@ -346,7 +444,7 @@ class EstimatorBank:
         Q1 = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]) * q
         Q = np.kron(Q1, np.eye(3))
         P = F @ tr.cov[slot] @ F.T + Q
-        sigma = acc / 2.0  # accuracy is a ~95 % bound
+        sigma = noise.sigma_m
         if v is None:
             Hm = np.hstack([np.eye(3), np.zeros((3, 3))])
             meas = y
@@ -354,8 +452,13 @@ class EstimatorBank:
         else:
             Hm = np.eye(6)
             meas = np.concatenate([y, v])
-            R = np.diag([sigma**2] * 3 + [max(sigma / 2.0, 0.05) ** 2] * 3)
+            R = np.diag([sigma**2] * 3 + [noise.sigma_v_mps**2] * 3)
         S = Hm @ P @ Hm.T + R
+        # Whitened position innovation, for the learning gate's bias test.
+        S_pos = S[:3, :3]
+        nu = np.linalg.solve(np.linalg.cholesky(S_pos), y - z_pred[:3])
+        tr.nu_mean[slot] = (1.0 - _GATE_FORGET) * tr.nu_mean[slot] + _GATE_FORGET * nu
+        tr.innov_sd[slot] = math.sqrt(float(np.linalg.eigvalsh(S_pos)[-1]))
         K = np.linalg.solve(S, Hm @ P).T
         z_new: Arr = z_pred + K @ (meas - Hm @ z_pred)
         tr.cov[slot] = (np.eye(6) - K @ Hm) @ P
@@ -391,6 +494,11 @@ class EstimatorBank:
         if slots.size:
             tr.z_now[slots] = self._propagate(tr.z_now[slots], tr.W[slots], t_s - tr.t_state[slots])
             tr.t_state[slots] = np.maximum(tr.t_state[slots], t_s)
+            prev = slots[tr.prev_ok[slots]]
+            tr.prev_z_now[prev] = self._propagate(
+                tr.prev_z_now[prev], tr.W[prev], t_s - tr.prev_t_state[prev]
+            )
+            tr.prev_t_state[prev] = np.maximum(tr.prev_t_state[prev], t_s)
         self.t_now = t_s
         return ids, self._estimates(slots, t_s)
 
@@ -398,8 +506,47 @@ class EstimatorBank:
         tr = self._tr
         if slots.size == 0:
             return NeighborEstimates.empty()
-        z = tr.z_now[slots]
-        p = z[:, :3] + tr.origin[slots]
+        current = self._ball(
+            slots, t_s, tr.z_now, tr.origin, tr.t_meas, tr.innov, tr.hidden_m, tr.cov
+        )
+        if self.cfg.bound != "default":
+            return current
+        prev = self._ball(
+            slots,
+            t_s,
+            tr.prev_z_now,
+            tr.prev_origin,
+            tr.prev_t_meas,
+            tr.prev_innov,
+            tr.prev_hidden_m,
+            tr.prev_cov,
+        )
+        missing = ~tr.prev_ok[slots]
+        return NeighborEstimates(
+            current.p_ned_m,
+            current.v_ned_mps,
+            current.bound_m,
+            current.bound_rate_mps,
+            current.bound_accel_mps2,
+            current.a_ned_mps2,
+            previous=prev.select(np.where(missing, -1, np.arange(slots.size))),
+        )
+
+    def _ball(
+        self,
+        slots: NDArray[np.intp],
+        t_s: float,
+        z_now: Arr,
+        origin: Arr,
+        t_meas: Arr,
+        innov_p: Arr,
+        hidden_m: Arr,
+        cov_all: Arr,
+    ) -> NeighborEstimates:
+        """Estimates and bounds at t_s of one set of track states (current or previous)."""
+        tr = self._tr
+        z = z_now[slots]
+        p = z[:, :3] + origin[slots]
         # Velocity estimate: ṗ̂ of the model (the network corrects the position rows too), and
         # its rate v̂̇ (zero for the constant-velocity filter and the held report).
         if self.cfg.kind == "nn":
@@ -408,11 +555,17 @@ class EstimatorBank:
             v = dz[:, :3]
             step = 1e-3
             a = (self._f(z + step * dz, W)[:, :3] - v) / step
+            # What the network adds to the CV model may be wrong: its rate and acceleration
+            # parts widen the bound (DESIGN 3.2: the learned drift inside the bound).
+            learned = np.einsum("kl,kln->kn", self._features(z), W)
+            drift_v = np.linalg.norm(learned[:, :3], axis=1)
+            drift_a = np.linalg.norm(learned[:, 3:], axis=1)
         else:
             v = z[:, 3:].copy()
             a = np.zeros_like(v)
-        age = np.maximum(t_s - tr.t_meas[slots], 0.0)
-        innov = np.linalg.norm(tr.innov[slots], axis=1) / math.sqrt(self.cfg.gamma)
+            drift_v = drift_a = np.zeros(slots.size)
+        age = np.maximum(t_s - t_meas[slots], 0.0)
+        innov = np.linalg.norm(innov_p[slots], axis=1) / math.sqrt(self.cfg.gamma)
         b_ddot = np.zeros(slots.size)
         if self.cfg.bound == "none":
             b = np.zeros(slots.size)
@@ -421,13 +574,15 @@ class EstimatorBank:
             b = innov
             b_dot = np.zeros_like(b)
         else:
-            cov = tr.cov[slots]
-            pos_sd = np.sqrt(np.trace(cov[:, :3, :3], axis1=1, axis2=2))
-            vel_sd = np.sqrt(np.trace(cov[:, 3:, 3:], axis1=1, axis2=2))
+            cov = cov_all[slots]
+            # √λ_max of each (symmetric) block: the worst direction, not a 3-D RMS.
+            pos_sd = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[:, :3, :3])[:, -1], 0.0))
+            vel_sd = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[:, 3:, 3:])[:, -1], 0.0))
             k = self.cfg.bound_sigmas
-            eps_v = np.maximum(self.eps_v, k * vel_sd)
-            b0 = np.maximum(np.maximum(tr.accuracy[slots], innov), k * pos_sd)
-            b = b0 + eps_v * age + 0.5 * self.a_max * age**2
-            b_dot = eps_v + self.a_max * age
-            b_ddot = np.full(slots.size, self.a_max)
+            eps_v = np.maximum(self.eps_v, k * vel_sd) + drift_v
+            acc = self.a_max + drift_a
+            b0 = np.maximum(innov, k * pos_sd) + hidden_m[slots]
+            b = b0 + eps_v * age + 0.5 * acc * age**2
+            b_dot = eps_v + acc * age
+            b_ddot = acc
         return NeighborEstimates(p, v, b, b_dot, b_ddot, a)
