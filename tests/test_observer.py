@@ -86,13 +86,13 @@ def test_bound_covers_latency_that_tslc_hides(speed: float) -> None:
     covers the true error; dated at arrival with no such term it did not (0.36 at 30 m/s,
     0.00 at 60 m/s before)."""
     truth = im.Straight(np.array([0.0, 0.0, -300.0]), np.array([speed, 0.0, 0.0]))
-    gen = ReportGenerator("X", ReportModel(rate_hz=1.0, latency_s=0.9, pos_noise_m=3.0, seed=4))
+    model = ReportModel(rate_hz=1.0, latency_s=0.9, pos_noise_m=3.0, seed=4)
 
     def coverage(hidden_term: bool) -> float:
         bank = _bank(kind="kalman")
         t0 = truth.p_ned_m.copy()
         motion = im.Straight(t0, truth.v_ned_mps.copy())
-        gen_k = ReportGenerator("X", gen.model, 0)
+        gen_k = ReportGenerator("X", model, 0)
         hits: list[bool] = []
         for k in range(601):
             t = k * 0.1

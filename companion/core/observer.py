@@ -39,8 +39,10 @@ that report, k = bound_sigmas (4: 99.9 % of a 3-D Gaussian error norm), and δt 
 time's uncertainty (half the whole-second `tslc` resolution for ADS-B: the latency it
 hides), F̂ = Ŵᵀφ the network's learned term (rate and acceleration parts; zero for the
 Kalman filter: the learned drift is inside the bound, and the barrier's assumption A2
-holds for the NN only while ‖F̂_v‖ is small). The estimator keeps the track as it was before its last report too
-(`NeighborEstimates.previous`), so the barrier can use the better of the two balls.
+holds for the NN only while ‖F̂_v‖ is small). The estimator keeps the track as it was
+before its last report too (`NeighborEstimates.previous`), so the barrier can use the
+better of the two balls.
+
 This is where the neighbor's velocity error and acceleration a_max are counted, once:
 the barrier rows add nothing for them (companion.core.barrier). `bound = "paper"` keeps
 (21): b = ‖ỹ‖/√γ, ḃ = b̈ = 0. `bound = "none"`: b = ḃ = b̈ = 0 (baseline).
