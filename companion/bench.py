@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import itertools
+import math
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -16,7 +18,7 @@ from companion.core import intruders as im
 from companion.core.barrier import NeighborEstimates, barrier_rows
 from companion.core.filter import Action, SafetyFilter
 from companion.core.intruders import IntruderMotion
-from companion.core.observer import EstimatorBank
+from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
 from companion.core.qp import make_backend
 from companion.reports import ReportGenerator
 from companion.scenario import ReportModel
@@ -112,7 +114,10 @@ def format_table(rows: list[dict[str, Any]], columns: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
-ESTIMATION_MOTIONS = ("straight", "turning", "random_accel")
+ESTIMATION_MOTIONS = ("straight", "turning", "figure_eight", "random_accel", "switching")
+ESTIMATORS = ("nn", "kalman", "imm")
+# ADS-B dating as the decoder does it: whole-second tslc, the hidden second's middle.
+_HIDDEN_S = 1.0
 
 
 def _bench_motion(kind: str, seed: int) -> IntruderMotion:
@@ -120,13 +125,125 @@ def _bench_motion(kind: str, seed: int) -> IntruderMotion:
         return im.Straight(np.array([0.0, 0.0, -100.0]), np.array([20.0, 5.0, 0.0]))
     if kind == "turning":
         return im.Turning(np.array([0.0, 0.0, -100.0]), 300.0, 20.0, phase_deg=float(seed * 37))
+    if kind == "figure_eight":  # the paper's kind of motion: 15 m/s, up to 1.5 m/s²
+        return im.Lissajous(
+            np.array([0.0, 0.0, -100.0]),
+            np.array([300.0, 150.0, 0.0]),
+            np.array([0.05, 0.1, 0.0]),
+            np.array([0.0, float(seed), 0.0]),
+        )
+    if kind == "switching":  # straight, a 90° turn at 2 m/s², straight
+        pts = np.array([[0.0, 0.0, -100.0], [1200.0, 0.0, -100.0], [1200.0, 1200.0, -100.0]])
+        return im.Waypoints(pts, 20.0, accel_max_mps2=2.0, loop=False)
     return im.RandomAccel(
         np.array([0.0, 0.0, -100.0]), np.array([15.0, 0.0, 0.0]), 1.5, 3.0, 30.0, seed
     )
 
 
+class _BankTracker:
+    """The companion's own estimator bank (NN observer or Kalman filter) on one intruder."""
+
+    def __init__(self, cfg: EstimatorConfig, eps_v: float, a_max: float) -> None:
+        self.bank = EstimatorBank(cfg, eps_v, a_max)
+
+    def ingest(self, rep: NeighborReport, t_s: float) -> bool:
+        return self.bank.ingest(rep, t_s).accepted
+
+    def estimate(self, t_s: float) -> tuple[Arr, float] | None:
+        ids, est = self.bank.step(t_s)
+        return (est.p_ned_m[0], float(est.bound_m[0])) if ids else None
+
+    def predict(self, t_s: float) -> Arr | None:
+        return self.bank.predict_position("X", t_s)
+
+
+class _ImmTracker:
+    """filterpy's IMM: constant velocity + coordinated turns at ±4°/s (fixed rates, so
+    every model is linear), the strongest maintained baseline that fits. Measurement noise
+    is the report's true R; Q is white-noise acceleration of PSD `q` per model. It reports
+    no error bound: coverage and bound columns are NaN for it."""
+
+    _OMEGA = math.radians(4.0)
+
+    def __init__(self, q_cv: float = 1.0, q_ct: float = 0.3) -> None:
+        from filterpy.common import Q_discrete_white_noise
+        from filterpy.kalman import IMMEstimator, KalmanFilter
+
+        self._white_noise = Q_discrete_white_noise
+        self._kf = KalmanFilter
+        self._imm_cls = IMMEstimator
+        self._q = (q_cv, q_ct, q_ct)
+        self._omegas = (0.0, self._OMEGA, -self._OMEGA)
+        self.imm: Any = None
+        self.t_last = 0.0
+        self.origin = np.zeros(3)
+
+    @staticmethod
+    def _transition(omega: float, dt: float) -> Arr:
+        F = np.eye(6)
+        F[2, 5] = dt
+        if abs(omega) < 1e-9:
+            F[0, 3] = F[1, 4] = dt
+            return F
+        s, c = math.sin(omega * dt), math.cos(omega * dt)
+        F[0, 3], F[0, 4] = s / omega, -(1 - c) / omega
+        F[1, 3], F[1, 4] = (1 - c) / omega, s / omega
+        F[3, 3], F[3, 4], F[4, 3], F[4, 4] = c, -s, s, c
+        return F
+
+    def ingest(self, rep: NeighborReport, t_s: float) -> bool:
+        sigma = (rep.accuracy_m or 1.0) / SIGMAS_PER_ACCURACY
+        z = rep.p_ned_m - self.origin
+        H = np.hstack([np.eye(3), np.zeros((3, 3))])
+        R = np.eye(3) * sigma**2
+        if rep.v_ned_mps is not None:
+            sv = (rep.velocity_accuracy_mps or 1.0) / SIGMAS_PER_ACCURACY
+            z = np.concatenate([z, rep.v_ned_mps])
+            H, R = np.eye(6), np.diag([sigma**2] * 3 + [sv**2] * 3)
+        if self.imm is None:
+            self.origin = rep.p_ned_m.copy()
+            filters = []
+            for _ in self._omegas:
+                kf = self._kf(dim_x=6, dim_z=3)
+                kf.x = np.zeros(6)
+                if rep.v_ned_mps is not None:
+                    kf.x[3:] = rep.v_ned_mps
+                v_sd = 10.0 if rep.v_ned_mps is None else R[3, 3] ** 0.5
+                kf.P = np.diag([sigma**2] * 3 + [v_sd**2] * 3)
+                filters.append(kf)
+            trans = np.full((3, 3), 0.025) + np.eye(3) * (0.95 - 0.025)
+            self.imm = self._imm_cls(filters, np.array([0.8, 0.1, 0.1]), trans)
+            self.t_last = rep.t_s
+            return True
+        dt = rep.t_s - self.t_last
+        if dt <= 0.0:
+            return False
+        for kf, w, q in zip(self.imm.filters, self._omegas, self._q, strict=True):
+            kf.F = self._transition(w, dt)
+            kf.Q = self._white_noise(dim=2, dt=dt, var=q, block_size=3, order_by_dim=False)
+            kf.H, kf.R, kf.dim_z = H, R, H.shape[0]
+        self.imm.predict()
+        self.imm.update(z)
+        self.t_last = rep.t_s
+        return True
+
+    def predict(self, t_s: float) -> Arr | None:
+        if self.imm is None:
+            return None
+        dt = max(t_s - self.t_last, 0.0)
+        out = sum(
+            mu * (self._transition(w, dt) @ kf.x)[:3]
+            for mu, kf, w in zip(self.imm.mu, self.imm.filters, self._omegas, strict=True)
+        )
+        return np.asarray(out) + self.origin
+
+    def estimate(self, t_s: float) -> tuple[Arr, float] | None:
+        p = self.predict(t_s)
+        return None if p is None else (p, math.nan)
+
+
 def estimation_case(
-    estimator: EstimatorConfig,
+    estimator: EstimatorConfig | str,
     motion: str,
     report: ReportModel,
     velocity_error_mps: float,
@@ -135,10 +252,23 @@ def estimation_case(
     dt_s: float = 0.1,
     seed: int = 0,
 ) -> dict[str, Any]:
-    """One intruder, one report model: error, one-interval prediction error, bound coverage."""
+    """One intruder, one report model: error, one-interval prediction error, bound coverage.
+
+    `estimator` is a bank configuration or "imm" (the filterpy baseline). Reports are dated
+    as the ADS-B decoder dates them: whole-second `tslc`, the hidden second's middle, so
+    the report model's latency is partly hidden, as in flight."""
     truth = _bench_motion(motion, seed)
     gen = ReportGenerator("X", report, seed)
-    bank = EstimatorBank(estimator, velocity_error_mps, neighbor_accel_max_mps2)
+    tracker: _BankTracker | _ImmTracker = (
+        _ImmTracker()
+        if estimator == "imm"
+        else _BankTracker(
+            estimator if isinstance(estimator, EstimatorConfig) else EstimatorConfig(),
+            velocity_error_mps,
+            neighbor_accel_max_mps2,
+        )
+    )
+    name = estimator if isinstance(estimator, str) else estimator.kind
     steps = round(duration_s / dt_s) + 1
     p_true = np.zeros((steps, 3))
     errs: list[float] = []
@@ -150,53 +280,66 @@ def estimation_case(
         t = k * dt_s
         p_true[k] = truth.p_ned_m
         for rep in gen.poll(t, truth.p_ned_m, truth.v_ned_mps):
-            if bank.ingest(rep, t).accepted:
+            tslc = math.floor(t - rep.t_s + 1e-9)
+            half = 0.5 * _HIDDEN_S
+            dated = dataclasses.replace(rep, t_s=t - tslc - half, time_uncertainty_s=half)
+            if tracker.ingest(dated, t):
                 k_meas = round(rep.t_s / dt_s)
-                pred = bank.predict_position("X", rep.t_s + horizon * dt_s)
+                pred = tracker.predict(dated.t_s + horizon * dt_s)
                 if pred is not None:
                     predictions.append((k_meas + horizon, pred))
-        ids, est = bank.step(t)
-        if ids:
-            err = float(np.linalg.norm(est.p_ned_m[0] - truth.p_ned_m))
+        est = tracker.estimate(t)
+        if est is not None:
+            err = float(np.linalg.norm(est[0] - truth.p_ned_m))
             errs.append(err)
-            bounds.append(float(est.bound_m[0]))
-            covered.append(err <= float(est.bound_m[0]))
+            bounds.append(est[1])
+            covered.append(err <= est[1])
         truth.step(dt_s)
     pred_err = [float(np.linalg.norm(p - p_true[k])) for k, p in predictions if k < steps]
     e = np.asarray(errs)
+    has_bound = name != "imm" and bool(bounds)
     return {
-        "estimator": estimator.kind,
+        "estimator": name,
         "motion": motion,
         "rate_hz": report.rate_hz,
         "latency_s": report.latency_s,
         "noise_m": report.pos_noise_m,
+        "velocity_valid": report.velocity_valid,
         "dropout": report.dropout,
         "rmse_m": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
         "pred_err_m": float(np.mean(pred_err)) if pred_err else float("nan"),
-        "coverage": float(np.mean(covered)) if covered else float("nan"),
-        "bound_mean_m": float(np.mean(bounds)) if bounds else float("nan"),
-        "rejected": int(sum(bank.rejected.values())),
+        "coverage": float(np.mean(covered)) if has_bound else float("nan"),
+        "bound_mean_m": float(np.mean(bounds)) if has_bound else float("nan"),
+        # mean bound over the p99 true error: 1 would be a bound exactly as wide as needed
+        "tightness": float(np.mean(bounds) / np.percentile(e, 99)) if has_bound else float("nan"),
+        "baseline": {
+            "nn": "the paper's observer (on the CV Kalman gain)",
+            "kalman": "CV Kalman, true R, q = 1 (ours)",
+            "imm": "filterpy IMM: CV + CT ±4°/s, true R",
+        }[name],
     }
 
 
 def estimation_grid(
     rates: Sequence[float] = (1.0, 5.0),
-    latencies: Sequence[float] = (0.0, 0.5),
+    latencies: Sequence[float] = (0.0, 0.9),
     noises: Sequence[float] = (0.0, 3.0),
-    dropouts: Sequence[float] = (0.0, 0.3),
+    velocity: Sequence[bool] = (False, True),
     motions: Sequence[str] = ESTIMATION_MOTIONS,
+    dropout: float = 0.2,
 ) -> list[tuple[str, ReportModel, int]]:
     """The seeded set of (motion, report model, seed) cases."""
     cases = []
-    for i, (motion, rate, lat, noise, drop) in enumerate(
-        itertools.product(motions, rates, latencies, noises, dropouts)
+    for i, (motion, rate, lat, noise, vel) in enumerate(
+        itertools.product(motions, rates, latencies, noises, velocity)
     ):
         model = ReportModel(
             rate_hz=rate,
             latency_s=lat,
             pos_noise_m=noise,
             vel_noise_mps=noise / 6.0,
-            dropout=drop,
+            dropout=dropout,
+            velocity_valid=vel,
             seed=100 + i,
         )
         cases.append((motion, model, i))
@@ -204,20 +347,22 @@ def estimation_grid(
 
 
 def bench_estimation(
-    estimators: Sequence[str] = ("nn", "kalman"),
+    estimators: Sequence[str] = ESTIMATORS,
     velocity_error_mps: float = 1.0,
     neighbor_accel_max_mps2: float = 3.0,
     duration_s: float = 120.0,
     cases: Sequence[tuple[str, ReportModel, int]] | None = None,
 ) -> list[dict[str, Any]]:
-    """NN observer and Kalman baseline side by side on the same seeded cases."""
+    """NN observer, Kalman filter and the IMM baseline side by side on the same cases."""
     rows = []
     for motion, model, seed in cases if cases is not None else estimation_grid():
         for kind in estimators:
-            cfg = EstimatorConfig(kind=kind)  # type: ignore[arg-type]
+            est: EstimatorConfig | str = (
+                "imm" if kind == "imm" else EstimatorConfig(kind=kind)  # type: ignore[arg-type]
+            )
             rows.append(
                 estimation_case(
-                    cfg,
+                    est,
                     motion,
                     model,
                     velocity_error_mps,
@@ -248,6 +393,7 @@ def summarise_estimation(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "pred_err_m": float(np.mean([r["pred_err_m"] for r in rs])),
                 "coverage": float(np.min([r["coverage"] for r in rs])),
                 "bound_mean_m": float(np.mean([r["bound_mean_m"] for r in rs])),
+                "tightness": float(np.mean([r["tightness"] for r in rs])),
             }
         )
     return out

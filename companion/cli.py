@@ -77,6 +77,7 @@ def _cmd_bench_estimation(args: argparse.Namespace) -> int:
                 "pred_err_m",
                 "coverage",
                 "bound_mean_m",
+                "tightness",
             ],
         )
     )

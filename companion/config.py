@@ -161,6 +161,9 @@ class BarrierConfig:
     neighbor_accel_max_mps2: float = field(default=0.5, metadata=rng(0.0, 30.0))
     velocity_error_mps: float = field(default=0.5, metadata=rng(0.0, 50.0))
     max_neighbors: int = field(default=200, metadata=rng(1, 5000))
+    # The floor: a barrier keeps the vehicle this far above the local origin (m, up
+    # positive); None: no floor (filter mode programs that land through the companion).
+    floor_alt_m: float | None = field(default=None, metadata=rng(-1e4, 1e5))
 
     def __post_init__(self) -> None:
         if self.form == "paper" and self.lag_model:

@@ -270,3 +270,24 @@ def _rows(
         h=np.where(valid, h, np.nan),
         valid=valid,
     )
+
+
+def floor_row(
+    p_ned_m: Arr, v_ned_mps: Arr, cfg: BarrierConfig, vehicle: VehicleConfig
+) -> tuple[Arr, float, float]:
+    """The floor as one more barrier: (coef (3,), rhs, h) for coef·u ≥ rhs.
+
+    A horizontal plane `cfg.floor_alt_m` above the local origin, static and exactly known:
+    ρ = −p_d − floor (height above it), n = (0, 0, −1) (up), closing speed c = v_d (the
+    descent rate), h = ρ − τ c₊ − c₊²/(2 a_b) and the row as for a neighbor with b ≡ 0.
+    Valid at h = 0 because a_b ≤ A_min ≤ accel_vert_max (A5).
+    """
+    tau, a_b = vehicle.tau_s, cfg.brake_accel_mps2
+    n = np.array([0.0, 0.0, -1.0])
+    closing = float(v_ned_mps[2])
+    c_pos = max(closing, 0.0)
+    h = float(-p_ned_m[2] - cfg.floor_alt_m) - (tau * c_pos + c_pos**2 / (2.0 * a_b))
+    if closing <= 0.0:
+        return np.zeros(3), 0.0, h
+    rhs = float(n @ v_ned_mps) + tau / (tau + c_pos / a_b) * (closing - cfg.alpha_per_s * h)
+    return n, rhs, h

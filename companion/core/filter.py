@@ -18,13 +18,14 @@ zero-velocity (braking) setpoint (BRAKE). Every command that leaves, whichever p
 it, is checked against every row at the vehicle's saturated response, with tolerance
 1e-6·(1 + |rhs|) m/s; the worst violation is in the result.
 
-A non-finite neighbor estimate gets no row (its position is unknown): the nominal is
-replaced by a stop, filtered against the other rows. Symmetric conflicts (a neighbor on
-the path, a zero-offset head-on, a symmetric pinch) are equilibria of the CLF-CBF QP: when
-the neighbors whose rows the nominal violates lie ahead within ±15°, the QP's target is
-the nominal turned 35° to the right (pass to the right, as the rules of the air), once such
-a neighbor is within h < r_h of its boundary, where the equilibrium is. Only the objective
-changes, never a row, so the certificate is untouched.
+With `barrier.floor_alt_m` the floor is one more row (`floor_row`): escaping a neighbor
+never drives the vehicle into the ground. A non-finite neighbor estimate gets no row (its
+position is unknown): the nominal is replaced by a stop, filtered against the other rows.
+Symmetric conflicts (a neighbor on the path, a zero-offset head-on, a symmetric pinch) are
+equilibria of the CLF-CBF QP: when the neighbors whose rows the nominal violates lie ahead
+within ±15°, the QP's target is the nominal turned 35° to the right (pass to the right, as
+the rules of the air), once such a neighbor is within h < r_h of its boundary, where the
+equilibrium is. Only the objective changes, never a row, so the certificate is untouched.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import FilterConfig
-from companion.core.barrier import NeighborEstimates, barrier_rows
+from companion.core.barrier import NeighborEstimates, barrier_rows, floor_row
 from companion.core.qp import QpBackend, QpProblem, QpSolution, QpStatus, make_backend
 from companion.core.vehicle import clip_setpoint, effective_setpoint
 from companion.errors import SolverError
@@ -240,13 +241,17 @@ class SafetyFilter:
             considered[keep] = True
         idx = np.flatnonzero(considered)
         coef, rhs = rows_all.coef[idx], rows_all.rhs[idx]
+        inside = bool(np.any(rows_all.h[idx] < 0.0))
+        if self.cfg.barrier.floor_alt_m is not None:
+            f_coef, f_rhs, f_h = floor_row(p, v, self.cfg.barrier, self.cfg.vehicle)
+            coef, rhs = np.vstack([coef, f_coef]), np.append(rhs, f_rhs)
+            inside = inside or f_h < 0.0
         n_invalid = int((~rows_all.valid).sum())
         target = u_nom
         reason = ""
         if n_invalid:
             target = np.zeros(3)
             reason = f"{n_invalid} neighbor estimate(s) non-finite: stopping"
-        inside = bool(np.any(rows_all.h[idx] < 0.0))
 
         u_eff = (
             effective_setpoint(target, v, self.cfg.vehicle)
@@ -270,8 +275,8 @@ class SafetyFilter:
                 considered,
                 reason,
             )
-        near = violated & (rows_all.h[idx] < self.cfg.barrier.r_h_m)
-        target = self._pass_right(target, coef, near)
+        near = violated[: idx.size]
+        target = self._pass_right(target, coef[: idx.size], near)
 
         try:
             sol = self._solve_main(p, v, target, coef, rhs, goal_ned_m)
@@ -284,7 +289,7 @@ class SafetyFilter:
             u = clip_setpoint(sol.x[:3], self.cfg.vehicle)
             worst, ok = self.violation(u, v, coef, rhs)
             if ok:
-                active[idx] = _binding(coef, rhs, u)
+                active[idx] = _binding(coef, rhs, u)[: idx.size]
                 return FilterResult(
                     u,
                     u_nom,
@@ -314,7 +319,7 @@ class SafetyFilter:
         if soft.status is QpStatus.SOLVED:
             u = clip_setpoint(soft.x[:3], self.cfg.vehicle)
             worst, _ = self.violation(u, v, coef, rhs)
-            active[idx] = _binding(coef, rhs, u)
+            active[idx] = _binding(coef, rhs, u)[: idx.size]
             return FilterResult(
                 u,
                 u_nom,
