@@ -186,7 +186,8 @@ def write_toml(cfg: CompanionConfig, path: Path) -> None:
     lines: list[str] = []
     for section, body in dataclasses.asdict(cfg).items():
         lines.append(f"[{section}]")
-        lines += [f"{k} = {value(v)}" for k, v in body.items()]
+        # TOML has no null: an unset optional key is left out (it reads back as None).
+        lines += [f"{k} = {value(v)}" for k, v in body.items() if v is not None]
         lines.append("")
     path.write_text("\n".join(lines))
 

@@ -169,7 +169,7 @@ def test_replay_reproduces_recorded_commands(sitl_run: Path, tmp_path: Path) -> 
     assert r["commanding_mismatches"] == 0 and r["commands_compared"] > 3900
     assert r["max_command_difference_mps"] < 1e-6
     what_if = tmp_path / "what_if.toml"
-    what_if.write_text("[barrier]\nr_h_m = 25.0\n")
+    what_if.write_text("[barrier]\nr_h_m = 25.0\nr_v_m = 25.0\n")  # r_h/r_v stays 1 (A5)
     assert (
         main(
             [

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linprog
 
 from companion.config import FilterConfig, load_config
-from companion.core.barrier import NeighborEstimates, barrier_rows, q_weights
+from companion.core.barrier import NeighborEstimates, barrier_rows, floor_row, q_weights
 from companion.core.filter import VERIFY_TOL, Action, FilterResult, SafetyFilter
 from companion.core.qp import QpProblem, QpSolution, QpStatus
 from companion.core.vehicle import effective_setpoint
@@ -149,9 +149,13 @@ def test_config_refuses_an_invalid_barrier_and_names_the_keys() -> None:
 def _independent_violation(
     cfg: FilterConfig, p: Arr, v: Arr, u: Arr, est: NeighborEstimates
 ) -> float:
+    """max(rhs − coef·u_eff)₊ over every valid neighbor row and the floor row, if any."""
     rows = barrier_rows(p, v, est, cfg.barrier, cfg.vehicle)
-    u_eff = effective_setpoint(u, v, cfg.vehicle)
-    gap = rows.rhs[rows.valid] - rows.coef[rows.valid] @ u_eff
+    coef, rhs = rows.coef[rows.valid], rows.rhs[rows.valid]
+    if cfg.barrier.floor_alt_m is not None:
+        f_coef, f_rhs, _ = floor_row(p, v, cfg.barrier, cfg.vehicle)
+        coef, rhs = np.vstack([coef, f_coef]), np.append(rhs, f_rhs)
+    gap = rhs - coef @ effective_setpoint(u, v, cfg.vehicle)
     return max(float(np.max(gap)), 0.0) if gap.size else 0.0
 
 
@@ -322,3 +326,49 @@ def test_symmetric_conflicts_reach_the_goal_clear(case: list[dict[str, object]])
     assert s["time_to_goal_s"] <= 60.0
     assert s["violations"] == 0
     assert s["min_true_separation_m"] >= FLIGHT.barrier.r_h_m
+
+
+@settings(max_examples=100, deadline=None)
+@given(descent=st.floats(0.01, 3.0), vn=st.floats(-10.0, 10.0))
+def test_floor_row_is_satisfiable_at_h_zero(descent: float, vn: float) -> None:
+    """The floor barrier is a valid CBF too: at h = 0, descending at any speed the vehicle
+    can fly, some admissible command satisfies it (a_b ≤ accel_vert_max)."""
+    bar, veh = FLIGHT.barrier, FLIGHT.vehicle
+    assert bar.floor_alt_m is not None
+    beta = veh.tau_s * descent + descent**2 / (2 * bar.brake_accel_mps2)
+    p = np.array([0.0, 0.0, -(bar.floor_alt_m + beta)])
+    v = np.array([vn, 0.0, descent])
+    coef, rhs, h = floor_row(p, v, bar, veh)
+    assert h == pytest.approx(0.0, abs=1e-9)
+    assert _lp_max(SafetyFilter(FLIGHT), v, coef) - rhs >= -1e-9
+
+
+def test_escaping_a_descending_neighbor_never_goes_through_the_floor() -> None:
+    """Found by the campaign: a neighbor descending through our altitude pushed the vehicle
+    down until it landed. With the floor row it escapes sideways and stays above the floor
+    (ground truth), clear of the neighbor."""
+    bar = FLIGHT.barrier
+    assert bar.floor_alt_m is not None
+    sc = parse_scenario(
+        {
+            "name": "descending",
+            "duration_s": 90.0,
+            "own": {"start_ned_m": [0, 0, -14], "goal_ned_m": [400, 0, -14]},
+            "intruder": [
+                {
+                    "id": "D",
+                    "icao": 0xABCDEF,
+                    "motion": {
+                        "kind": "straight",
+                        "p0_ned_m": [250.0, 0.0, -60.0],
+                        "v_ned_mps": [-6.0, 0.0, 2.0],
+                    },
+                }
+            ],
+        }
+    )
+    rec = run_closed_loop(sc, FLIGHT)
+    s = rec.summary()
+    assert s["violations"] == 0 and s["min_true_separation_m"] >= bar.r_h_m
+    assert float(np.max(rec.p_own_ned_m[:, 2])) <= -bar.floor_alt_m + 1e-6
+    assert s["reached_goal"]

@@ -58,7 +58,10 @@ def test_adsb_report_position_time_and_accuracy() -> None:
     [rep] = dec.decode(_adsb(ap), 10.0)
     assert isinstance(rep, NeighborReport)
     assert rep.id == "icao:ABCDEF" and rep.source == "adsb"
-    assert rep.t_s == pytest.approx(10.0 - 2 - 0.4)
+    # tslc 2 s, known latency 0.4 s, and the middle of the second tslc cannot show
+    assert rep.t_s == pytest.approx(10.0 - 2 - 0.4 - 0.5)
+    assert rep.time_uncertainty_s == pytest.approx(0.5)
+    assert rep.velocity_accuracy_mps == pytest.approx(2.5)
     assert rep.p_ned_m[0] == pytest.approx(111.2, abs=0.5) and rep.p_ned_m[2] == pytest.approx(
         -50.0, abs=0.1
     )
