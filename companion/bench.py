@@ -79,7 +79,8 @@ def bench_tick(
                 softened += res.action is not Action.FILTER
                 rows = barrier_rows(p, v, est, cfg.barrier, cfg.vehicle)
                 target = u_nom if res.u_target_ned_mps is None else res.u_target_ned_mps
-                problem = filt.main_problem(p, v, target, rows.coef, rows.rhs, None)
+                live = np.any(rows.coef != 0.0, axis=1) | (rows.rhs > 0.0)
+                problem = filt.main_problem(p, v, target, rows.coef[live], rows.rhs[live], None)
                 t1 = time.perf_counter_ns()
                 bare.solve(problem)
                 qp_us.append((time.perf_counter_ns() - t1) / 1e3)

@@ -277,9 +277,12 @@ class SafetyFilter:
             )
         near = violated[: idx.size]
         target = self._pass_right(target, coef[: idx.size], near)
+        # Empty rows (0·u ≥ 0: opening neighbors) stay out of the solver: an interior-point
+        # method reads a zero row with a tight bound as infeasible (piqp did, measured).
+        live = np.any(coef != 0.0, axis=1) | (rhs > 0.0)
 
         try:
-            sol = self._solve_main(p, v, target, coef, rhs, goal_ned_m)
+            sol = self._solve_main(p, v, target, coef[live], rhs[live], goal_ned_m)
         except SolverError as exc:
             self._log.error("QP backend error: %s", exc)
             sol = QpSolution(np.zeros(4), QpStatus.NUMERICS, 0, 0.0)
@@ -310,7 +313,7 @@ class SafetyFilter:
             main_note = f"QP solved but its command violates a row by {worst:.3g} m/s"
 
         try:
-            soft = self._solve_soft(v, target, coef, rhs)
+            soft = self._solve_soft(v, target, coef[live], rhs[live])
         except SolverError as exc:
             self._log.error("softened QP backend error: %s", exc)
             soft = QpSolution(np.zeros(4), QpStatus.NUMERICS, 0, 0.0)
@@ -418,6 +421,9 @@ class SafetyFilter:
 
 
 def _binding(coef: Arr, rhs: Arr, u: Arr) -> NDArray[np.bool_]:
-    """Rows coef·u ≥ rhs (M, 3), (M,) that hold with equality at u (to solver tolerance)."""
-    out: NDArray[np.bool_] = coef @ u <= rhs + 1e-6 * (1 + np.abs(rhs))
+    """Rows coef·u ≥ rhs (M, 3), (M,) that hold with equality at u (to solver tolerance);
+    an empty row (0·u ≥ 0) never binds."""
+    out: NDArray[np.bool_] = (coef @ u <= rhs + 1e-6 * (1 + np.abs(rhs))) & np.any(
+        coef != 0.0, axis=1
+    )
     return out
