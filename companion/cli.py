@@ -81,7 +81,11 @@ def _cmd_bench_estimation(args: argparse.Namespace) -> int:
             ],
         )
     )
-    print("(means over latency 0/0.5 s, noise 0/3 m, dropout 0/30 %; coverage is the worst case)")
+    print(
+        "(means over latency 0/0.9 s dated as the ADS-B decoder dates it, noise 0/3 m, "
+        "position-only and with velocity, dropout 20 %; coverage is the worst case; "
+        "imm states no bound)"
+    )
     return 0
 
 
