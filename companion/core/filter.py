@@ -287,29 +287,39 @@ class SafetyFilter:
             self._log.error("QP backend error: %s", exc)
             sol = QpSolution(np.zeros(4), QpStatus.NUMERICS, 0, 0.0)
         active = np.zeros(n_all, dtype=bool)
+
+        def result(
+            u: Arr, action: Action, soft_status: QpStatus, delta: float, note: str
+        ) -> FilterResult:
+            """The outcome of a QP tick, with command u verified against every row."""
+            worst, _ = self.violation(u, v, coef, rhs)
+            if action is not Action.BRAKE:
+                active[idx] = _binding(coef, rhs, u)[: idx.size]
+            return FilterResult(
+                u,
+                u_nom,
+                action,
+                sol.status,
+                soft_status,
+                delta,
+                sol.iterations + soft.iterations,
+                sol.solve_time_us + soft.solve_time_us,
+                rows_all.h,
+                active,
+                rows_all.valid,
+                considered,
+                note,
+                worst,
+                target,
+            )
+
+        soft = QpSolution(np.zeros(4), QpStatus.NOT_RUN, 0, 0.0)
         main_note = f"QP {sol.status.value}"
         if sol.status is QpStatus.SOLVED:
             u = clip_setpoint(sol.x[:3], self.cfg.vehicle)
             worst, ok = self.violation(u, v, coef, rhs)
             if ok:
-                active[idx] = _binding(coef, rhs, u)[: idx.size]
-                return FilterResult(
-                    u,
-                    u_nom,
-                    Action.FILTER,
-                    sol.status,
-                    QpStatus.NOT_RUN,
-                    float(sol.x[3]),
-                    sol.iterations,
-                    sol.solve_time_us,
-                    rows_all.h,
-                    active,
-                    rows_all.valid,
-                    considered,
-                    reason,
-                    worst,
-                    target,
-                )
+                return result(u, Action.FILTER, QpStatus.NOT_RUN, float(sol.x[3]), reason)
             main_note = f"QP solved but its command violates a row by {worst:.3g} m/s"
 
         try:
@@ -317,50 +327,14 @@ class SafetyFilter:
         except SolverError as exc:
             self._log.error("softened QP backend error: %s", exc)
             soft = QpSolution(np.zeros(4), QpStatus.NUMERICS, 0, 0.0)
-        total_us = sol.solve_time_us + soft.solve_time_us
-        iterations = sol.iterations + soft.iterations
         if soft.status is QpStatus.SOLVED:
             u = clip_setpoint(soft.x[:3], self.cfg.vehicle)
             worst, _ = self.violation(u, v, coef, rhs)
-            active[idx] = _binding(coef, rhs, u)[: idx.size]
-            return FilterResult(
-                u,
-                u_nom,
-                Action.SOFTENED,
-                sol.status,
-                soft.status,
-                float(soft.x[3]),
-                iterations,
-                total_us,
-                rows_all.h,
-                active,
-                rows_all.valid,
-                considered,
-                _join(reason, main_note, f"softened, worst violation {worst:.3g} m/s"),
-                worst,
-                target,
-            )
+            note = _join(reason, main_note, f"softened, worst violation {worst:.3g} m/s")
+            return result(u, Action.SOFTENED, soft.status, float(soft.x[3]), note)
         note = _join(reason, main_note, f"softened QP {soft.status.value}")
         self._log.warning("safety filter braking: %s", note)
-        zero = np.zeros(3)
-        worst, _ = self.violation(zero, v, coef, rhs)
-        return FilterResult(
-            zero,
-            u_nom,
-            Action.BRAKE,
-            sol.status,
-            soft.status,
-            0.0,
-            iterations,
-            total_us,
-            rows_all.h,
-            active,
-            rows_all.valid,
-            considered,
-            note,
-            worst,
-            target,
-        )
+        return result(np.zeros(3), Action.BRAKE, soft.status, 0.0, note)
 
     def _solve_main(
         self, p: Arr, v: Arr, u_nom: Arr, coef: Arr, rhs: Arr, goal: Arr | None
