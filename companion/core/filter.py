@@ -24,8 +24,8 @@ position is unknown): the nominal is replaced by a stop, filtered against the ot
 Symmetric conflicts (a neighbor on the path, a zero-offset head-on, a symmetric pinch) are
 equilibria of the CLF-CBF QP: when the neighbors whose rows the nominal violates lie ahead
 within ±15°, the QP's target is the nominal turned 35° to the right (pass to the right, as
-the rules of the air), once such a neighbor is within h < r_h of its boundary, where the
-equilibrium is. Only the objective changes, never a row, so the certificate is untouched.
+the rules of the air). Only the objective changes, never a row, so the certificate is
+untouched.
 """
 
 from __future__ import annotations
@@ -69,8 +69,8 @@ class FilterResult:
     """One tick's outcome. Arrays are per input neighbor (N,) in input order.
 
     `violation_mps` is the worst row violation max_i(rhs_i − coef_i·u_eff)₊ of the command
-    at the vehicle's saturated response u_eff (0 when every row holds; NaN when the own
-    state is unknown and nothing can be checked). `delta` is the CLF slack for FILTER and
+    at the vehicle's saturated response u_eff (0 when every row holds; NaN when an input
+    was non-finite, the stop was sent unchecked and nothing could be checked). `delta` is the CLF slack for FILTER and
     the softened problem's barrier slack for SOFTENED.
     """
 
@@ -171,8 +171,8 @@ class SafetyFilter:
 
     # -- tie-break ------------------------------------------------------------------------
     def _pass_right(self, u: Arr, coef: Arr, violated: NDArray[np.bool_]) -> Arr:
-        """The nominal turned right by 35° when the neighbors marked (rows violated near
-        their boundary) lie ahead within ±15° (each, or their mean bearing); otherwise u."""
+        """The nominal turned right by 35° when the neighbors marked (rows the nominal
+        violates) lie ahead within ±15° (each, or their mean bearing); otherwise u."""
         hor = float(np.hypot(u[0], u[1]))
         toward = -coef[violated, :2]
         norms = np.linalg.norm(toward, axis=1)
@@ -226,7 +226,7 @@ class SafetyFilter:
                 empty_b.copy(),
                 empty_b.copy(),
                 f"non-finite {what}",
-                math.nan if not own_ok else 0.0,
+                math.nan,
             )
 
         p = np.asarray(p_ned_m, dtype=float)
@@ -275,8 +275,7 @@ class SafetyFilter:
                 considered,
                 reason,
             )
-        near = violated[: idx.size]
-        target = self._pass_right(target, coef[: idx.size], near)
+        target = self._pass_right(target, coef[: idx.size], violated[: idx.size])
         # Empty rows (0·u ≥ 0: opening neighbors) stay out of the solver: an interior-point
         # method reads a zero row with a tight bound as infeasible (piqp did, measured).
         live = np.any(coef != 0.0, axis=1) | (rhs > 0.0)
