@@ -70,8 +70,8 @@ class FilterResult:
 
     `violation_mps` is the worst row violation max_i(rhs_i − coef_i·u_eff)₊ of the command
     at the vehicle's saturated response u_eff (0 when every row holds; NaN when an input
-    was non-finite, the stop was sent unchecked and nothing could be checked). `delta` is the CLF slack for FILTER and
-    the softened problem's barrier slack for SOFTENED.
+    was non-finite and the stop went out unchecked). `delta` is the CLF slack for FILTER
+    and the softened problem's barrier slack for SOFTENED.
     """
 
     u_ned_mps: Arr  # (3,) command to send; always finite
