@@ -460,6 +460,12 @@ class EstimatorBank:
         S_pos = S[:3, :3]
         nu = np.linalg.solve(np.linalg.cholesky(S_pos), y - z_pred[:3])
         tr.nu_mean[slot] = (1.0 - _GATE_FORGET) * tr.nu_mean[slot] + _GATE_FORGET * nu
+        if float(nu @ nu) > _GATE_CHI2:
+            # The report falsifies the prior (a manoeuvre beyond the model, or a second
+            # aircraft under the same address): the ball from before it no longer holds
+            # the neighbor, so the barrier must not use it (found by the duplicate-ICAO
+            # fault campaign: the max picked the ball of the farther aircraft).
+            tr.prev_ok[slot] = False
         tr.innov_sd[slot] = math.sqrt(float(np.linalg.eigvalsh(S_pos)[-1]))
         K = np.linalg.solve(S, Hm @ P).T
         z_new: Arr = z_pred + K @ (meas - Hm @ z_pred)
