@@ -265,3 +265,20 @@ def test_paper_scenario_full_method() -> None:
     kalman = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, kind="kalman"))
     rec_k, _ = run_observed(sc, kalman)
     assert rec_k.summary()["violations"] == 0
+
+
+def test_a_report_that_falsifies_the_prior_drops_the_previous_ball() -> None:
+    """The barrier may use the ball from before the last report only if that report was
+    consistent with it; a report far outside it (a second aircraft under the same address,
+    150 m away but inside the association gate) drops it."""
+    bank = _bank(kind="kalman")
+    for k in range(5):
+        t = float(k)
+        rep = NeighborReport("a", t, np.array([10.0 * t, 0.0, -50.0]), np.array([10.0, 0, 0]), 3.0)
+        assert bank.ingest(rep, t).accepted
+        _, est = bank.step(t)
+    assert est.previous is not None and np.isfinite(est.previous.bound_m[0])  # consistent
+    twin = NeighborReport("a", 5.0, np.array([50.0, 150.0, -50.0]), np.array([0, 10.0, 0]), 3.0)
+    assert bank.ingest(twin, 5.0).accepted
+    _, est = bank.step(5.0)
+    assert est.previous is not None and np.isnan(est.previous.bound_m[0])
