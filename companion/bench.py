@@ -20,6 +20,7 @@ from companion.core.filter import Action, SafetyFilter
 from companion.core.intruders import IntruderMotion
 from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
 from companion.core.qp import make_backend
+from companion.errors import CompanionError
 from companion.reports import ReportGenerator
 from companion.scenario import ReportModel
 
@@ -167,8 +168,13 @@ class _ImmTracker:
     _OMEGA = math.radians(4.0)
 
     def __init__(self, q_cv: float = 1.0, q_ct: float = 0.3) -> None:
-        from filterpy.common import Q_discrete_white_noise
-        from filterpy.kalman import IMMEstimator, KalmanFilter
+        try:
+            from filterpy.common import Q_discrete_white_noise
+            from filterpy.kalman import IMMEstimator, KalmanFilter
+        except ImportError as exc:
+            raise CompanionError(
+                "the IMM baseline needs filterpy: pip install 'drone-safety-companion[bench]'"
+            ) from exc
 
         self._white_noise = Q_discrete_white_noise
         self._kf = KalmanFilter
