@@ -288,10 +288,9 @@ class SafetyFilter:
         active = np.zeros(n_all, dtype=bool)
 
         def result(
-            u: Arr, action: Action, soft_status: QpStatus, delta: float, note: str
+            u: Arr, worst: float, action: Action, soft_status: QpStatus, delta: float, note: str
         ) -> FilterResult:
-            """The outcome of a QP tick, with command u verified against every row."""
-            worst, _ = self.violation(u, v, coef, rhs)
+            """The outcome of a QP tick; `worst` is u's verified violation."""
             if action is not Action.BRAKE:
                 active[idx] = _binding(coef, rhs, u)[: idx.size]
             return FilterResult(
@@ -318,7 +317,7 @@ class SafetyFilter:
             u = clip_setpoint(sol.x[:3], self.cfg.vehicle)
             worst, ok = self.violation(u, v, coef, rhs)
             if ok:
-                return result(u, Action.FILTER, QpStatus.NOT_RUN, float(sol.x[3]), reason)
+                return result(u, worst, Action.FILTER, QpStatus.NOT_RUN, float(sol.x[3]), reason)
             main_note = f"QP solved but its command violates a row by {worst:.3g} m/s"
 
         try:
@@ -330,10 +329,12 @@ class SafetyFilter:
             u = clip_setpoint(soft.x[:3], self.cfg.vehicle)
             worst, _ = self.violation(u, v, coef, rhs)
             note = _join(reason, main_note, f"softened, worst violation {worst:.3g} m/s")
-            return result(u, Action.SOFTENED, soft.status, float(soft.x[3]), note)
+            return result(u, worst, Action.SOFTENED, soft.status, float(soft.x[3]), note)
         note = _join(reason, main_note, f"softened QP {soft.status.value}")
         self._log.warning("safety filter braking: %s", note)
-        return result(np.zeros(3), Action.BRAKE, soft.status, 0.0, note)
+        stop = np.zeros(3)
+        worst, _ = self.violation(stop, v, coef, rhs)
+        return result(stop, worst, Action.BRAKE, soft.status, 0.0, note)
 
     def _solve_main(
         self, p: Arr, v: Arr, u_nom: Arr, coef: Arr, rhs: Arr, goal: Arr | None

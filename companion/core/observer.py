@@ -144,6 +144,9 @@ class _Tracks:
         self.has_vel = np.zeros(cap, dtype=bool)
         self.n_reports = np.zeros(cap, dtype=np.int64)
         self.cov = np.zeros((cap, 6, 6))
+        # √λ_max of the position and velocity blocks of `cov`, for the bound: they change
+        # only at a report, so they are computed there and not every tick.
+        self.sd = np.zeros((cap, 2))
         self.W = np.zeros((cap, hidden, 6))
         self.active = np.zeros(cap, dtype=bool)
         self.source: dict[int, str] = {}
@@ -156,7 +159,7 @@ class _Tracks:
         self.prev_t_meas = np.zeros(cap)
         self.prev_innov = np.zeros((cap, 3))
         self.prev_hidden_m = np.zeros(cap)
-        self.prev_cov = np.zeros((cap, 6, 6))
+        self.prev_sd = np.zeros((cap, 2))
 
 
 class EstimatorBank:
@@ -331,7 +334,8 @@ class EstimatorBank:
         # Unknown velocity: one speed scale per axis; else the report's own velocity noise.
         v_sd = self.cfg.speed_scale_mps if v is None else noise.sigma_v_mps
         tr.cov[slot] = np.diag([noise.sigma_m**2] * 3 + [v_sd**2] * 3)
-        tr.hidden_m[slot] = self._hidden_m(noise, z[3:], tr.cov[slot])
+        tr.sd[slot] = _block_sd(tr.cov[slot])
+        tr.hidden_m[slot] = self._hidden_m(noise, z[3:], float(tr.sd[slot, 1]))
         now = max(self.t_now, rep.t_s)
         tr.z_now[slot] = self._propagate(z[None, :], tr.W[slot][None], now - rep.t_s)[0]
         tr.t_state[slot] = now
@@ -349,7 +353,7 @@ class EstimatorBank:
         tr.prev_t_meas[slot] = tr.t_meas[slot]
         tr.prev_innov[slot] = tr.innov[slot]
         tr.prev_hidden_m[slot] = tr.hidden_m[slot]
-        tr.prev_cov[slot] = tr.cov[slot]
+        tr.prev_sd[slot] = tr.sd[slot]
         W = tr.W[slot]
         z0 = tr.z_meas[slot]
         z_pred = self._propagate(z0[None, :], W[None], dt)[0]
@@ -369,16 +373,15 @@ class EstimatorBank:
         tr.z_meas[slot] = z_new
         tr.t_meas[slot] = t_m
         tr.accuracy[slot] = noise.accuracy_m
-        tr.hidden_m[slot] = self._hidden_m(noise, z_new[3:], tr.cov[slot])
+        tr.hidden_m[slot] = self._hidden_m(noise, z_new[3:], float(tr.sd[slot, 1]))
         tr.has_vel[slot] = v is not None
         tr.n_reports[slot] += 1
         now = max(self.t_now, t_m)
         tr.z_now[slot] = self._propagate(z_new[None, :], tr.W[slot][None], now - t_m)[0]
         tr.t_state[slot] = now
 
-    def _hidden_m(self, noise: _Noise, v_ned_mps: Arr, cov: Arr) -> float:
+    def _hidden_m(self, noise: _Noise, v_ned_mps: Arr, vel_sd: float) -> float:
         """Position error from the report's time uncertainty: δt (‖v̂‖ + k σ_V)."""
-        vel_sd = math.sqrt(max(float(np.linalg.eigvalsh(cov[3:, 3:])[-1]), 0.0))
         speed = float(np.linalg.norm(v_ned_mps)) + self.cfg.bound_sigmas * vel_sd
         return noise.time_uncertainty_s * speed
 
@@ -470,6 +473,7 @@ class EstimatorBank:
         K = np.linalg.solve(S, Hm @ P).T
         z_new: Arr = z_pred + K @ (meas - Hm @ z_pred)
         tr.cov[slot] = (np.eye(6) - K @ Hm) @ P
+        tr.sd[slot] = _block_sd(tr.cov[slot])
         return z_new
 
     def predict_position(self, ident: str, t_s: float) -> Arr | None:
@@ -515,7 +519,7 @@ class EstimatorBank:
         if slots.size == 0:
             return NeighborEstimates.empty()
         current = self._ball(
-            slots, t_s, tr.z_now, tr.origin, tr.t_meas, tr.innov, tr.hidden_m, tr.cov
+            slots, t_s, tr.z_now, tr.origin, tr.t_meas, tr.innov, tr.hidden_m, tr.sd
         )
         if self.cfg.bound != "default":
             return current
@@ -527,7 +531,7 @@ class EstimatorBank:
             tr.prev_t_meas,
             tr.prev_innov,
             tr.prev_hidden_m,
-            tr.prev_cov,
+            tr.prev_sd,
         )
         missing = ~tr.prev_ok[slots]
         return NeighborEstimates(
@@ -549,7 +553,7 @@ class EstimatorBank:
         t_meas: Arr,
         innov_p: Arr,
         hidden_m: Arr,
-        cov_all: Arr,
+        sd_all: Arr,
     ) -> NeighborEstimates:
         """Estimates and bounds at t_s of one set of track states (current or previous)."""
         tr = self._tr
@@ -582,10 +586,7 @@ class EstimatorBank:
             b = innov
             b_dot = np.zeros_like(b)
         else:
-            cov = cov_all[slots]
-            # √λ_max of each (symmetric) block: the worst direction, not a 3-D RMS.
-            pos_sd = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[:, :3, :3])[:, -1], 0.0))
-            vel_sd = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[:, 3:, 3:])[:, -1], 0.0))
+            pos_sd, vel_sd = sd_all[slots, 0], sd_all[slots, 1]
             k = self.cfg.bound_sigmas
             eps_v = np.maximum(self.eps_v, k * vel_sd) + drift_v
             acc = self.a_max + drift_a
@@ -594,3 +595,12 @@ class EstimatorBank:
             b_dot = eps_v + acc * age
             b_ddot = acc
         return NeighborEstimates(p, v, b, b_dot, b_ddot, a)
+
+
+def _block_sd(cov: Arr) -> Arr:
+    """√λ_max of the position and velocity blocks of a (6, 6) covariance, (2,): the worst
+    direction's standard deviation, not a 3-D RMS."""
+    pos = float(np.linalg.eigvalsh(cov[:3, :3])[-1])
+    vel = float(np.linalg.eigvalsh(cov[3:, 3:])[-1])
+    out: Arr = np.sqrt(np.maximum(np.array([pos, vel]), 0.0))
+    return out
