@@ -92,10 +92,13 @@ def _cmd_bench_estimation(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     import asyncio
 
-    from companion.config import load_config
+    from companion.config import MQTT_PASSWORD_ENV, load_config
     from companion.daemon import run_daemon
 
     cfg = load_config(Path(args.config))
+    password = os.environ.get(MQTT_PASSWORD_ENV, "")
+    if password and not cfg.mqtt.password:  # how `sitl` hands the password over unwritten
+        cfg = dataclasses.replace(cfg, mqtt=dataclasses.replace(cfg.mqtt, password=password))
     daemon = asyncio.run(run_daemon(cfg, Path(args.out) if args.out else None, args.duration))
     print(
         f"companion: {daemon.core.ticks} ticks, {daemon.overruns} overruns, "

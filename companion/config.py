@@ -12,13 +12,22 @@ import tomllib
 import types
 import typing
 from collections.abc import Mapping
-from dataclasses import MISSING, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
 from companion.errors import ConfigError
 
 T = TypeVar("T")
+
+REDACTED = "<redacted>"
+MQTT_PASSWORD_ENV = "COMPANION_MQTT_PASSWORD"  # `companion run` reads the password from here
+# Values never written anywhere (logs, records, configurations the tools write, messages).
+SECRET_KEYS = ("mqtt.password",)
+_REFUSED_KEYS = {
+    "link.signing_key": "a signing key is never put in the configuration, where logs and "
+    "copies would carry it; put it in a file and set link.signing_key_file",
+}
 
 
 def rng(
@@ -102,11 +111,18 @@ def load_section(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
     for key in data:
         if key not in known:
             dotted = f"{prefix}.{key}" if prefix else key
+            if dotted in _REFUSED_KEYS:
+                raise ConfigError(f"{dotted}: {_REFUSED_KEYS[dotted]}")
             raise ConfigError(f"unknown key {dotted!r}; known keys: {sorted(known)}")
     kwargs: dict[str, Any] = {}
     for name, f in known.items():
         dotted = f"{prefix}.{name}" if prefix else name
-        if name in data:
+        if name in data and dotted in SECRET_KEYS:
+            try:
+                kwargs[name] = _convert(dotted, hints[name], data[name], f.metadata)
+            except ConfigError as exc:  # the message names the key, never the secret
+                raise ConfigError(str(exc).replace(repr(data[name]), REDACTED)) from None
+        elif name in data:
             kwargs[name] = _convert(dotted, hints[name], data[name], f.metadata)
         elif f.default is MISSING and f.default_factory is MISSING:
             raise ConfigError(f"missing required key {dotted!r}")
@@ -273,6 +289,15 @@ class LinkConfig:
 
     `vehicle`: the autopilot (PX4 SITL default: listen on 14540, where PX4 sends).
     `upstream`: in filter mode, where an offboard program sends its setpoints ("" = none).
+    On `udpin` links the reply address is pinned to the sender of the first frame that
+    parses (good CRC), comes from the expected system (`vehicle_sysid`/`vehicle_compid`, or
+    `upstream_sysid`) and, with signing, is correctly signed; datagrams from any other
+    address are refused until the pinned peer has been silent `peer_timeout_s`.
+    `signing_key_file`: MAVLink 2 signing on both links (32 raw bytes or 64 hex characters,
+    as `sim-bridge --signing-key` reads): outgoing frames signed with `signing_link_id`,
+    unsigned or badly signed frames refused (no message is allowed unsigned: every one the
+    companion reads feeds the control). `signing_timestamp_file` keeps the signing
+    timestamp monotonic across restarts ("" = `{daemon.log_dir}/signing-timestamp`).
     """
 
     vehicle: str = "udpin:127.0.0.1:14540"
@@ -282,6 +307,17 @@ class LinkConfig:
     vehicle_sysid: int = field(default=1, metadata=rng(1, 255))
     vehicle_compid: int = field(default=1, metadata=rng(0, 255))
     own_compid: int = field(default=191, metadata=rng(1, 255))
+    peer_timeout_s: float = field(default=2.0, metadata=rng(0.0, 3600.0, open_lo=True))
+    signing_key_file: str = ""
+    signing_link_id: int = field(default=1, metadata=rng(0, 255))
+    signing_timestamp_file: str = ""
+
+    def __post_init__(self) -> None:
+        if self.signing_key_file and self.backend == "mavsdk":
+            raise ConfigError(
+                "link.signing_key_file is set but link.backend = 'mavsdk': MAVSDK has no "
+                "MAVLink signing (mavsdk_server owns the link); use backend = 'pymavlink'"
+            )
 
 
 @dataclass(frozen=True)
@@ -420,6 +456,17 @@ class CompanionConfig:
     def mqtt_id(self) -> str:
         """This companion's name in MQTT topics."""
         return self.mqtt.client_id or f"companion-{self.link.vehicle_sysid}"
+
+
+def redacted(cfg: CompanionConfig) -> dict[str, Any]:
+    """The configuration as plain data with every secret (`SECRET_KEYS`) replaced by
+    `REDACTED`: what flight logs, status and the tools' written configurations carry."""
+    data = asdict(cfg)
+    for dotted in SECRET_KEYS:
+        section, key = dotted.split(".")
+        if data[section][key]:
+            data[section][key] = REDACTED
+    return data
 
 
 def load_config(path: Path) -> CompanionConfig:

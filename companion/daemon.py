@@ -17,17 +17,21 @@ import logging
 import signal
 import time
 from collections import deque
-from dataclasses import asdict
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from companion.config import CompanionConfig
+from companion.config import CompanionConfig, redacted
 from companion.fleet import FleetReport
 from companion.flightlog import FlightLog
+from companion.mavlink_codec import Decoder
 from companion.mqtt import MqttLink, status_document
 from companion.runtime import CompanionCore
+from companion.signing import SigningClock, read_signing_key, wall_timestamp
 from companion.transport import Transport, open_transport
+
+_UNPINNED = "datagram from an address other than the pinned peer"
 
 
 class Daemon:
@@ -42,7 +46,12 @@ class Daemon:
         self.cfg = cfg
         self.out_dir = out_dir or Path(cfg.daemon.log_dir)
         self._log = logger or logging.getLogger(__name__)
-        self.core = CompanionCore(cfg, self._log)
+        link = cfg.link
+        key = read_signing_key(Path(link.signing_key_file)) if link.signing_key_file else None
+        store = link.signing_timestamp_file or str(Path(cfg.daemon.log_dir) / "signing-timestamp")
+        self._signing_clock = SigningClock(Path(store)) if key is not None else None
+        start_ts = self._signing_clock.start() if self._signing_clock is not None else 0
+        self.core = CompanionCore(cfg, self._log, key, start_ts)
         self._vehicle = vehicle
         self._upstream = upstream
         self._stack = contextlib.AsyncExitStack()
@@ -78,7 +87,7 @@ class Daemon:
                 self._vehicle = await self._stack.enter_async_context(open_mavsdk(self.cfg.link))
             elif self._vehicle is None:
                 self._vehicle = await self._stack.enter_async_context(
-                    open_transport(self.cfg.link.vehicle)
+                    open_transport(self.cfg.link.vehicle, self.cfg.link.peer_timeout_s)
                 )
             if (
                 self._upstream is None
@@ -86,7 +95,7 @@ class Daemon:
                 and self.cfg.link.upstream
             ):
                 self._upstream = await self._stack.enter_async_context(
-                    open_transport(self.cfg.link.upstream)
+                    open_transport(self.cfg.link.upstream, self.cfg.link.peer_timeout_s)
                 )
             self.core.decoder.stream = self._vehicle.stream
             stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -95,7 +104,7 @@ class Daemon:
             )
             self._unix0_us = time.time_ns() // 1000 - round(self._now() * 1e6)
             self.log.meta(
-                time.time_ns(), {"config": asdict(self.cfg), "clock_unix0_us": self._unix0_us}
+                time.time_ns(), {"config": redacted(self.cfg), "clock_unix0_us": self._unix0_us}
             )
             tg = await self._stack.enter_async_context(asyncio.TaskGroup())
         except BaseException:
@@ -103,7 +112,8 @@ class Daemon:
             raise
         self._tasks = [
             tg.create_task(
-                self._receive(self._vehicle, self.core.handle_vehicle), name="receive-vehicle"
+                self._receive(self._vehicle, self.core.handle_vehicle, self.core.decoder),
+                name="receive-vehicle",
             ),
             tg.create_task(self._heartbeat(), name="heartbeat"),
             tg.create_task(self._control(), name="control-tick"),
@@ -116,7 +126,9 @@ class Daemon:
             self.core.upstream_decoder.stream = self._upstream.stream
             self._tasks.append(
                 tg.create_task(
-                    self._receive(self._upstream, self.core.handle_upstream),
+                    self._receive(
+                        self._upstream, self.core.handle_upstream, self.core.upstream_decoder
+                    ),
                     name="receive-upstream",
                 )
             )
@@ -124,10 +136,11 @@ class Daemon:
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, self._stop.set)
         self._log.info(
-            "companion running: vehicle %s, mode %s, %.0f Hz",
+            "companion running: vehicle %s, mode %s, %.0f Hz, MAVLink signing %s",
             self.cfg.link.vehicle,
             self.cfg.daemon.mode,
             self.cfg.daemon.tick_hz,
+            f"on (link id {self.cfg.link.signing_link_id})" if self.core.signing else "off",
         )
         return self
 
@@ -183,16 +196,38 @@ class Daemon:
         self._vehicle.send(pkt)
         self._raw.append((self._unix0_us + round(self._now() * 1e6), pkt))
 
-    async def _receive(self, tr: Transport, handler: Any) -> None:
+    async def _receive(
+        self, tr: Transport, handler: Callable[[bytes, float], bool], decoder: Decoder
+    ) -> None:
+        """Admit, decode, pin. The flight log keeps the frames the decoder accepted (what a
+        replay must see), not datagrams refused by address, CRC or signature."""
         while True:
-            data = await tr.recv()
+            data, source = await tr.recv()
             now = self._now()
-            handler(data, now)
-            self._raw.append((self._unix0_us + round(now * 1e6), data))
+            if not tr.admits(source, now):
+                decoder.rejected[_UNPINNED] += 1
+                continue
+            if handler(data, now):
+                tr.pin(source, now)
+            if decoder.frames:
+                self._raw.append((self._unix0_us + round(now * 1e6), b"".join(decoder.frames)))
 
     async def _heartbeat(self) -> None:
+        """Heartbeats; with signing, the signing timestamp follows the wall clock and its
+        reservation is kept ahead (see `companion.signing`), outside the tick."""
         period = 1.0 / self.cfg.daemon.heartbeat_hz
+        clock, st = self._signing_clock, self.core.signing
+        warned = False
         while not self._stop.is_set():
+            if clock is not None and st is not None:
+                st.timestamp = max(st.timestamp, wall_timestamp())
+                if not clock.reserve(st.timestamp) and not warned:
+                    warned = True
+                    self._log.warning(
+                        "cannot write the signing timestamp to %s: a restart may reuse "
+                        "timestamps until the wall clock passes them",
+                        clock.store,
+                    )
             self._send(self.core.heartbeat())
             await asyncio.sleep(period)
 
@@ -277,6 +312,7 @@ class Daemon:
 
     async def _status(self) -> None:
         period = 1.0 / self.cfg.daemon.status_hz
+        refused = {"unsigned or badly signed frame": 0, _UNPINNED: 0}
         while not self._stop.is_set():
             await asyncio.sleep(period)
             c = self.core
@@ -288,6 +324,12 @@ class Daemon:
                 c.bank.n_tracks(),
                 self.overruns,
             )
+            for reason, before in refused.items():
+                now = c.decoder.rejected[reason] + c.upstream_decoder.rejected[reason]
+                if now > before:
+                    hint = " (wrong signing key?)" if "signed" in reason else ""
+                    self._log.warning("refused %d frames: %s%s", now - before, reason, hint)
+                refused[reason] = now
 
 
 async def run_daemon(

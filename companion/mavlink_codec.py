@@ -8,7 +8,10 @@ of other systems) and upstream velocity setpoints. Encoding builds what the comp
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import math
+import struct
 import zlib
 from collections import Counter
 from dataclasses import dataclass
@@ -30,6 +33,7 @@ _IGNORE_VEL = 0b111000
 PX4_MAIN_OFFBOARD = 6
 PX4_MAIN_AUTO = 4
 PX4_SUB_LOITER = 3
+_NEW_STREAM_MAX_LAG = 6_000_000  # one minute in signing-timestamp units (10 µs)
 
 
 @dataclass(frozen=True)
@@ -106,22 +110,83 @@ class LocalFrame:
         return float(lat), float(lon), float(alt)
 
 
+def signing_state(key: bytes, link_id: int, timestamp: int) -> Any:
+    """pymavlink's signing state for one link: signs what is sent with `link_id`, refuses
+    every received frame that is unsigned, badly signed or replayed (no unsigned message is
+    allowed: every one the companion reads feeds the control)."""
+    st = M.MAVLinkSigning()
+    st.secret_key = key
+    st.link_id = link_id
+    st.timestamp = timestamp
+    st.sign_outgoing = True
+    return st
+
+
+class VerifyingMAVLink(M.MAVLink):  # type: ignore[misc]
+    """pymavlink's parser with a signature check that verifies the HMAC first.
+
+    pymavlink's own `check_signature` records a stream's timestamp before it compares the
+    signature, so a single forged frame with a far-future timestamp locks that stream out
+    for good; here nothing about a frame is believed until its signature is right.
+    """
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        st = self.signing
+        tlow, thigh = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
+        ts = tlow + (thigh << 32)
+        digest = hashlib.sha256(st.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            return False
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        last = st.stream_timestamps.get(stream)
+        if last is not None and ts <= last:
+            return False  # replayed or reordered
+        if last is None and ts + _NEW_STREAM_MAX_LAG < st.timestamp:
+            return False  # a new stream more than a minute behind us (MAVLink signing rule)
+        st.stream_timestamps[stream] = ts
+        st.timestamp = max(st.timestamp, ts)
+        return True
+
+
 class Decoder:
-    """Parses datagrams from one link; `counters` holds accepted kinds and refusals."""
+    """Parses datagrams from one link; `counters` holds accepted kinds and refusals.
+
+    After each `decode`: `frames` holds the bytes of the frames that were accepted (good
+    CRC and, with `signing`, a good signature) — what the flight log keeps — and
+    `from_peer` whether one of them came from the link's expected system (the vehicle's
+    system and component, or the upstream system): only such a frame may pin a reply address.
+    """
 
     def __init__(
-        self, link: LinkConfig, traffic: TrafficConfig, upstream: bool = False, stream: bool = False
+        self,
+        link: LinkConfig,
+        traffic: TrafficConfig,
+        upstream: bool = False,
+        stream: bool = False,
+        signing: Any = None,
     ) -> None:
         self.link = link
         self.stream = stream  # byte stream (TCP, serial): keep partial frames between reads
         self.traffic = traffic
         self.upstream = upstream
-        self.mav = M.MAVLink(None)
+        self.mav = M.MAVLink(None) if signing is None else VerifyingMAVLink(None)
         self.mav.robust_parsing = True
+        if signing is not None:
+            self.mav.signing = signing
         self.rejected: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.frame: LocalFrame | None = None
         self.own_p_ned_m: Arr | None = None
+        self.frames: list[bytes] = []
+        self.from_peer = False
+
+    def _is_peer(self, msg: MavMessage) -> bool:
+        if self.upstream:
+            return bool(msg.get_srcSystem() == self.link.upstream_sysid)
+        return bool(
+            msg.get_srcSystem() == self.link.vehicle_sysid
+            and msg.get_srcComponent() == self.link.vehicle_compid
+        )
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] += 1
@@ -141,11 +206,16 @@ class Decoder:
             self.mav.buf_index = 0
             self.mav.expected_length = M.HEADER_LEN_V1 + 2
         events: list[Event] = []
+        self.frames = []
+        self.from_peer = False
         for msg in msgs:
             kind = msg.get_type()
             if kind == "BAD_DATA":
-                self._reject("malformed frame")
+                sig = "signature" in str(getattr(msg, "reason", ""))
+                self._reject("unsigned or badly signed frame" if sig else "malformed frame")
                 continue
+            self.frames.append(bytes(msg.get_msgbuf()))
+            self.from_peer = self.from_peer or self._is_peer(msg)
             self.received[kind] += 1
             try:
                 ev = self._event(kind, msg, t_rx_s)
@@ -306,9 +376,11 @@ class Decoder:
 class Encoder:
     """Messages the companion sends, as the onboard computer of the vehicle's system."""
 
-    def __init__(self, link: LinkConfig) -> None:
+    def __init__(self, link: LinkConfig, signing: Any = None) -> None:
         self.link = link
         self.mav = M.MAVLink(None, srcSystem=link.vehicle_sysid, srcComponent=link.own_compid)
+        if signing is not None:
+            self.mav.signing = signing
 
     def heartbeat(self) -> bytes:
         return bytes(

@@ -47,6 +47,7 @@ from companion.mavlink_codec import (
     OwnState,
     UpstreamSetpoint,
     VehicleStatus,
+    signing_state,
 )
 
 Arr = NDArray[np.float64]
@@ -100,12 +101,29 @@ class _Notices:
 class CompanionCore:
     """State and decisions of one companion; see the module docstring for the contract."""
 
-    def __init__(self, cfg: CompanionConfig, logger: logging.Logger | None = None) -> None:
+    def __init__(
+        self,
+        cfg: CompanionConfig,
+        logger: logging.Logger | None = None,
+        signing_key: bytes | None = None,
+        signing_timestamp: int = 0,
+    ) -> None:
+        """`signing_key`: MAVLink 2 signing on both links (the key file's content, read by
+        the caller), starting at `signing_timestamp` (see `companion.signing`)."""
         self.cfg = cfg
         self._log = logger or logging.getLogger(__name__)
-        self.decoder = Decoder(cfg.link, cfg.traffic)
-        self.upstream_decoder = Decoder(cfg.link, cfg.traffic, upstream=True)
-        self.encoder = Encoder(cfg.link)
+        link = cfg.link
+
+        def state() -> Any:
+            if signing_key is None:
+                return None
+            return signing_state(signing_key, link.signing_link_id, signing_timestamp)
+
+        sign, up_sign = state(), state()  # one per link: each keeps its streams' timestamps
+        self.signing = sign  # shared by the vehicle link's decoder and encoder
+        self.decoder = Decoder(link, cfg.traffic, signing=sign)
+        self.upstream_decoder = Decoder(link, cfg.traffic, upstream=True, signing=up_sign)
+        self.encoder = Encoder(link, sign)
         self.bank = EstimatorBank(
             cfg.estimator, cfg.barrier.velocity_error_mps, cfg.barrier.neighbor_accel_max_mps2
         )
@@ -141,7 +159,8 @@ class CompanionCore:
         self._events: list[dict[str, str]] = []
 
     # -- input ------------------------------------------------------------------------------
-    def handle_vehicle(self, data: bytes, t_rx_s: float) -> None:
+    def handle_vehicle(self, data: bytes, t_rx_s: float) -> bool:
+        """Use received bytes; True if they held an accepted frame from the vehicle."""
         for ev in self.decoder.decode(data, t_rx_s):
             if isinstance(ev, OwnState):
                 self.own = ev
@@ -156,6 +175,7 @@ class CompanionCore:
                 self.origin = ev
             elif isinstance(ev, CommandAck) and ev.result != 0:
                 self._log.warning("vehicle refused command %d (result %d)", ev.command, ev.result)
+        return self.decoder.from_peer
 
     def handle_fleet(self, rep: FleetReport, t_rx_s: float, age_s: float) -> None:
         """Use a fleet report (MQTT) received at `t_rx_s`, measured `age_s` before."""
@@ -182,10 +202,12 @@ class CompanionCore:
     def _event(self, kind: str, detail: str = "") -> None:
         self._events.append({"kind": kind, "detail": detail})
 
-    def handle_upstream(self, data: bytes, t_rx_s: float) -> None:
+    def handle_upstream(self, data: bytes, t_rx_s: float) -> bool:
+        """Use received upstream bytes; True if they held a frame from `upstream_sysid`."""
         for ev in self.upstream_decoder.decode(data, t_rx_s):
             if isinstance(ev, UpstreamSetpoint):
                 self.upstream = ev
+        return self.upstream_decoder.from_peer
 
     def heartbeat(self) -> bytes:
         return self.encoder.heartbeat()

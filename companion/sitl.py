@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.config import CompanionConfig
+from companion.config import MQTT_PASSWORD_ENV, REDACTED, CompanionConfig, redacted
 from companion.core.barrier import q_distance
 from companion.demo import json_safe
 from companion.flightlog import FlightLog, iter_log
@@ -90,7 +90,7 @@ class Lockstep:
             self.log.meta(
                 _EPOCH_US * 1000,
                 {
-                    "config": dataclasses.asdict(self.cfg),
+                    "config": redacted(self.cfg),
                     "lockstep": True,
                     "clock_unix0_us": _EPOCH_US,
                 },
@@ -172,7 +172,8 @@ def free_udp_port() -> int:
 
 
 def write_toml(cfg: CompanionConfig, path: Path) -> None:
-    """Serialise a configuration (all sections) so `companion run --config` reads it back."""
+    """Serialise a configuration (all sections) so `companion run --config` reads it back;
+    secrets are left out (a password reaches `companion run` through `MQTT_PASSWORD_ENV`)."""
 
     def value(v: Any) -> str:
         if isinstance(v, bool):
@@ -184,10 +185,10 @@ def write_toml(cfg: CompanionConfig, path: Path) -> None:
         return repr(v)
 
     lines: list[str] = []
-    for section, body in dataclasses.asdict(cfg).items():
+    for section, body in redacted(cfg).items():
         lines.append(f"[{section}]")
         # TOML has no null: an unset optional key is left out (it reads back as None).
-        lines += [f"{k} = {value(v)}" for k, v in body.items() if v is not None]
+        lines += [f"{k} = {value(v)}" for k, v in body.items() if v not in (None, REDACTED)]
         lines.append("")
     path.write_text("\n".join(lines))
 
@@ -200,7 +201,7 @@ def run_realtime(
     cfg = sitl_config(scenario, cfg, f"udpin:127.0.0.1:{cport}", out)
     cfg_path = out / "companion.toml"
     write_toml(cfg, cfg_path)
-    env = os.environ | {"PYTHONUNBUFFERED": "1"}
+    env = os.environ | {"PYTHONUNBUFFERED": "1", MQTT_PASSWORD_ENV: cfg.mqtt.password}
     sim_log = (out / "sim.log").open("w")
     comp_log = (out / "companion.log").open("w")
     sim = subprocess.Popen(

@@ -1,9 +1,15 @@
 """The one transport seam: send and receive MAVLink bytes (DESIGN 2).
 
-Connection strings follow pymavlink: `udpin:HOST:PORT` (listen; reply to whoever sent
-last), `udpout:HOST:PORT` (send there, receive the answers), `tcp:HOST:PORT` (client), a
-serial device `/dev/ttyACM0,921600`. `MemoryTransport.pair()` gives two connected ends for
-tests. Every implementation is an async context manager; `send` never blocks.
+Connection strings follow pymavlink: `udpin:HOST:PORT` (listen; reply to the pinned peer),
+`udpout:HOST:PORT` (send there, receive the answers), `tcp:HOST:PORT` (client), a serial
+device `/dev/ttyACM0,921600`. `MemoryTransport.pair()` gives two connected ends for tests.
+Every implementation is an async context manager; `send` never blocks; `recv` gives the
+bytes and the address they came from (None where the link has no addresses).
+
+Peer pinning (`admits`, `pin`): a listening UDP link replies only to the address its owner
+pinned after a frame from there proved good (the owner decides what is good: a CRC, the
+expected system, a signature); datagrams from other addresses are not admitted while the
+pinned peer is alive. The other links have one peer by construction and admit everything.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from typing import Protocol
 from companion.errors import CompanionError
 
 _QUEUE_MAX = 10_000
+Address = tuple[str, int]
 
 
 class TransportError(CompanionError):
@@ -28,24 +35,35 @@ class Transport(Protocol):
 
     def send(self, data: bytes) -> None: ...
 
-    async def recv(self) -> bytes: ...
+    async def recv(self) -> tuple[bytes, Address | None]: ...
+
+    def admits(self, source: Address | None, t_s: float) -> bool: ...
+
+    def pin(self, source: Address | None, t_s: float) -> None: ...
 
 
 class _Queued:
-    """Received chunks in a bounded queue; overflow drops the oldest and counts it."""
+    """Received chunks in a bounded queue; overflow drops the oldest and counts it. One
+    peer by construction: every source is admitted, pinning is a no-op."""
 
     def __init__(self) -> None:
-        self.queue: asyncio.Queue[bytes] = asyncio.Queue(_QUEUE_MAX)
+        self.queue: asyncio.Queue[tuple[bytes, Address | None]] = asyncio.Queue(_QUEUE_MAX)
         self.dropped = 0
 
-    def _put(self, data: bytes) -> None:
+    def _put(self, data: bytes, source: Address | None = None) -> None:
         if self.queue.full():
             self.queue.get_nowait()
             self.dropped += 1
-        self.queue.put_nowait(data)
+        self.queue.put_nowait((data, source))
 
-    async def recv(self) -> bytes:
+    async def recv(self) -> tuple[bytes, Address | None]:
         return await self.queue.get()
+
+    def admits(self, source: Address | None, t_s: float) -> bool:
+        return True
+
+    def pin(self, source: Address | None, t_s: float) -> None:
+        return None
 
 
 class _UdpProtocol(asyncio.DatagramProtocol):
@@ -53,21 +71,34 @@ class _UdpProtocol(asyncio.DatagramProtocol):
         self.owner = owner
 
     def datagram_received(self, data: bytes, addr: tuple[str | object, int]) -> None:
-        if self.owner.listen:
-            self.owner.peer = (str(addr[0]), int(addr[1]))
-        self.owner._put(data)
+        self.owner._put(data, (str(addr[0]), int(addr[1])))
 
 
 class UdpTransport(_Queued):
+    """`listen`: bind `host:port` and reply to the pinned peer; else send to `host:port`.
+    A pinned peer is replaced only after `peer_timeout_s` without a `pin` from it."""
+
     stream = False
 
-    def __init__(self, host: str, port: int, listen: bool) -> None:
+    def __init__(self, host: str, port: int, listen: bool, peer_timeout_s: float = 2.0) -> None:
         super().__init__()
         self.listen = listen
         self.addr = (host, port)
-        self.peer: tuple[str, int] | None = None if listen else (host, port)
+        self.peer: Address | None = None if listen else (host, port)
+        self.peer_timeout_s = peer_timeout_s
+        self._peer_seen_s = -float("inf")
         self._tr: asyncio.DatagramTransport | None = None
         self.sent = 0
+
+    def admits(self, source: Address | None, t_s: float) -> bool:
+        if not self.listen or self.peer is None or source == self.peer:
+            return True
+        return t_s - self._peer_seen_s > self.peer_timeout_s  # the pinned peer went silent
+
+    def pin(self, source: Address | None, t_s: float) -> None:
+        if self.listen and source is not None:
+            self.peer = source
+            self._peer_seen_s = t_s
 
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
@@ -189,7 +220,9 @@ class MemoryTransport(_Queued):
             self.other._put(data)
 
 
-def parse_url(url: str) -> UdpTransport | TcpTransport | SerialTransport:
+def parse_url(
+    url: str, peer_timeout_s: float = 2.0
+) -> UdpTransport | TcpTransport | SerialTransport:
     """Transport for a pymavlink-style connection string (not yet opened)."""
     kind, _, rest = url.partition(":")
     if kind in ("udpin", "udpout", "udp", "tcp"):
@@ -198,7 +231,7 @@ def parse_url(url: str) -> UdpTransport | TcpTransport | SerialTransport:
             raise TransportError(f"connection string {url!r}: expected {kind}:HOST:PORT")
         if kind == "tcp":
             return TcpTransport(host, int(port))
-        return UdpTransport(host, int(port), listen=kind in ("udpin", "udp"))
+        return UdpTransport(host, int(port), kind in ("udpin", "udp"), peer_timeout_s)
     if url.startswith("/dev/") or url.upper().startswith("COM"):
         device, _, baud = url.partition(",")
         if baud and not baud.isdigit():
@@ -208,8 +241,10 @@ def parse_url(url: str) -> UdpTransport | TcpTransport | SerialTransport:
 
 
 @contextlib.asynccontextmanager
-async def open_transport(url: str) -> AsyncIterator[UdpTransport | TcpTransport | SerialTransport]:
-    tr = parse_url(url)
+async def open_transport(
+    url: str, peer_timeout_s: float = 2.0
+) -> AsyncIterator[UdpTransport | TcpTransport | SerialTransport]:
+    tr = parse_url(url, peer_timeout_s)
     await tr.open()
     try:
         yield tr

@@ -4,33 +4,18 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from companion.config import VehicleConfig, load_config
-from companion.errors import CompanionError, ConfigError
+from companion.errors import CompanionError
 from companion.scenario import load_scenario
+from companion.signing import read_signing_key
 from sim_bridge.core import SimBridge
 from sim_bridge.server import parse_addr, run_realtime
-
-
-def read_signing_key(path: Path) -> bytes:
-    """A 32-byte MAVLink 2 signing key: raw bytes or 64 hex characters."""
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ConfigError(f"cannot read signing key {path}: {exc.strerror}") from exc
-    text = raw.strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text.decode())
-        except (UnicodeDecodeError, ValueError):
-            pass
-    if len(raw) == 32:
-        return raw
-    raise ConfigError(f"signing key {path} must be 32 raw bytes or 64 hex characters")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="where to send (the offboard program); 'none' to only answer peers",
     )
     p.add_argument("--truth", help="write ground truth CSV here")
+    p.add_argument("--counters", help="write what was received and refused here (JSON) at exit")
     p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
     p.add_argument("--config", help="companion TOML whose [vehicle] is the truth model")
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
@@ -72,6 +58,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         print(f"sim-bridge: error: cannot use {args.bind}: {exc.strerror}", file=sys.stderr)
         return 2
+    finally:
+        if args.counters:
+            Path(args.counters).write_text(json.dumps(sim.counters.as_dict(), indent=2) + "\n")
     return 0
 
 

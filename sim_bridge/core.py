@@ -24,8 +24,10 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.config import VehicleConfig
 from companion.core.intruders import IntruderMotion
 from companion.core.vehicle import PointMassVehicle, clip_setpoint
+from companion.mavlink_codec import VerifyingMAVLink, signing_state
 from companion.reports import ReportGenerator
 from companion.scenario import IntruderSpec, Scenario
+from companion.signing import wall_timestamp
 from sim_bridge.px4 import Mode
 from sim_bridge.truth import TruthWriter
 
@@ -67,6 +69,15 @@ class SimCounters:
     adsb_sent: int = 0
     offboard_losses: int = 0
 
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "rejected": dict(self.rejected),
+            "received": dict(self.received),
+            "setpoints": self.setpoints,
+            "adsb_sent": self.adsb_sent,
+            "offboard_losses": self.offboard_losses,
+        }
+
 
 @dataclass
 class _Neighbor:
@@ -105,7 +116,7 @@ class SimBridge:
         self._landed_since_s: float | None = None
         self._rng = np.random.default_rng(self.sim.seed)
         self._gust = np.zeros(3)
-        self.mav = M.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
+        self.mav = VerifyingMAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
         self.mav.robust_parsing = True
         self._signing_key = signing_key
         if signing_key is not None:
@@ -125,10 +136,9 @@ class SimBridge:
 
     # -- identities -------------------------------------------------------------------------
     def _setup_signing(self, mav: Any, key: bytes) -> None:
-        mav.signing.secret_key = key
-        mav.signing.sign_outgoing = True
-        mav.signing.link_id = 0
-        mav.signing.timestamp = 0
+        """Sign what this identity sends, from the wall clock's signing timestamp (as an
+        autopilot with GPS time does); refuse unsigned, badly signed and replayed frames."""
+        mav.signing = signing_state(key, 0, wall_timestamp())
 
     def _neighbor_mav(self, spec: IntruderSpec) -> Any:
         if spec.announce != "mavlink":
@@ -172,7 +182,10 @@ class SimBridge:
         for msg in msgs:
             kind = msg.get_type()
             if kind == "BAD_DATA":
-                self.counters.rejected["malformed frame"] += 1
+                sig = "signature" in str(getattr(msg, "reason", ""))
+                self.counters.rejected[
+                    "unsigned or badly signed frame" if sig else "malformed frame"
+                ] += 1
                 continue
             self.counters.received[kind] += 1
             handler = _HANDLERS.get(kind)

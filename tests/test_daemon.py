@@ -325,7 +325,7 @@ def test_daemon_over_in_memory_transport(tmp_path: Path) -> None:
             while loop.time() - t0 < 22.0:
                 await asyncio.sleep(0.01)
                 while not theirs.queue.empty():
-                    pkt = theirs.queue.get_nowait()
+                    pkt, _ = theirs.queue.get_nowait()
                     sim.receive(pkt)
                     seen.extend(m.get_type() for m in parser.parse_buffer(pkt) or [])
                 for pkt in sim.step(0.01):

@@ -16,6 +16,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
 from companion.scenario import Scenario, parse_scenario
+from companion.signing import wall_timestamp
 from sim_bridge.core import SimBridge
 from sim_bridge.px4 import Mode
 from tests.conftest import SimProcess
@@ -273,6 +274,12 @@ def test_signing_rejects_unsigned_clients() -> None:
     c.mav.signing.secret_key = key
     c.mav.signing.sign_outgoing = True
     c.rx.signing.secret_key = key
+    c.run(0.3, setpoint=(1.0, 0.0, 0.0))
+    # signed, but with timestamps from 0: a new stream over a minute behind the vehicle's
+    # wall-clock timestamp is refused (MAVLink signing rule)
+    assert sim.counters.setpoints == 0
+    c.mav.signing.timestamp = wall_timestamp()
+    c.rx.signing.timestamp = wall_timestamp()
     c.run(0.3, setpoint=(1.0, 0.0, 0.0))
     assert sim.counters.setpoints > 0
     assert c.of("HEARTBEAT")

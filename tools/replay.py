@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from pymavlink.dialects.v20 import common as M
 
-from companion.config import CompanionConfig, load_section
+from companion.config import CompanionConfig, load_section, redacted
 from companion.demo import json_safe
 from companion.flightlog import FlightLog, LogError, iter_log
 from companion.runtime import CompanionCore
@@ -91,7 +91,7 @@ def replay(log_path: Path, out: Path, overrides: dict[str, Any] | None = None) -
     log = FlightLog(out / "replay.mcap")
     log.meta(
         unix0 * 1000,
-        {"config": dataclasses.asdict(cfg), "clock_unix0_us": unix0, "replay_of": str(log_path)},
+        {"config": redacted(cfg), "clock_unix0_us": unix0, "replay_of": str(log_path)},
     )
     k = 0
     diffs: list[float] = []
