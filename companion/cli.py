@@ -191,6 +191,29 @@ def _cmd_fuzz(args: argparse.Namespace) -> int:
     from companion.fuzz import run_fuzz
 
     cfg = load_config(Path(args.config))
+    if args.udp:
+        from companion.fuzz import run_udp_fuzz
+
+        if not args.out:
+            raise ConfigError("fuzz --udp needs --out (flight logs and truth go there)")
+        u = run_udp_fuzz(
+            cfg, Path(args.scenario), Path(args.out), args.cases, args.rate_hz, args.seed
+        )
+        if args.json:
+            print(json.dumps(u, indent=2))
+            return 0
+        print(
+            f"{u['cases']} hostile cases ({u['datagrams']} datagrams) at {u['rate_hz']:.0f} Hz "
+            f"over {u['attack_s']:.0f} s, signing {'on' if u['signing'] else 'off'}: vehicle in "
+            f"OFFBOARD {u['offboard_share_during_attack']:.1%} of the attack, "
+            f"{u['offboard_losses']} offboard losses; setpoints sent {u['setpoints_sent']}, "
+            f"received by the vehicle {u['setpoints_received_by_vehicle']}; violations "
+            f"{u['violations']}, min true separation {u['min_true_separation_m']:.1f} m "
+            f"(r_min {u['r_min_m']:.0f} m), goal reached {u['reached_goal']}"
+        )
+        for reason, n in sorted(u["rejected_mavlink"].items(), key=lambda kv: -kv[1]):
+            print(f"  refused {n:>7}  {reason}")
+        return 0
     res = run_fuzz(cfg, args.cases, args.seed).as_dict()
     if args.json:
         print(json.dumps(res, indent=2))
@@ -351,6 +374,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--config", default=str(Path(__file__).parent.parent / "configs" / "companion.toml")
     )
     fz.add_argument("--json", action="store_true")
+    fz.add_argument(
+        "--udp",
+        action="store_true",
+        help="attack a running daemon over UDP from a second address while sim-bridge flies it",
+    )
+    fz.add_argument(
+        "--scenario",
+        default=str(Path(__file__).parent.parent / "configs" / "scenarios" / "head_on.toml"),
+        help="with --udp: the flight under attack",
+    )
+    fz.add_argument("--rate-hz", type=float, default=1000.0, help="with --udp: cases per second")
+    fz.add_argument("--out", help="with --udp: where the flight's logs go")
     fz.set_defaults(func=_cmd_fuzz)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures")

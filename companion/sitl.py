@@ -8,6 +8,7 @@ The summary is computed from the simulator's ground truth and the companion's fl
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -194,9 +195,20 @@ def write_toml(cfg: CompanionConfig, path: Path) -> None:
 
 
 def run_realtime(
-    scenario: Scenario, scenario_path: Path, cfg: CompanionConfig, out: Path
+    scenario: Scenario,
+    scenario_path: Path,
+    cfg: CompanionConfig,
+    out: Path,
+    *,
+    sim_signing_key_file: str | None = None,
+    attack: Callable[[tuple[str, int]], contextlib.AbstractContextManager[Any]] | None = None,
 ) -> dict[str, Any]:
+    """`sim-bridge` and `companion run` as two processes over UDP for the scenario's
+    duration. The simulator signs with `sim_signing_key_file` (default: the companion's
+    `link.signing_key_file`, if any). `attack(address)`: a context that runs while they fly,
+    given the companion's vehicle-link address (hostile traffic from a second address)."""
     out.mkdir(parents=True, exist_ok=True)
+    sim_key = cfg.link.signing_key_file if sim_signing_key_file is None else sim_signing_key_file
     vport, cport = free_udp_port(), free_udp_port()
     cfg = sitl_config(scenario, cfg, f"udpin:127.0.0.1:{cport}", out)
     cfg_path = out / "companion.toml"
@@ -221,6 +233,9 @@ def run_realtime(
             str(cfg_path),
             "--duration",
             str(scenario.duration_s + 2.0),
+            "--counters",
+            str(out / "sim_counters.json"),
+            *(["--signing-key", sim_key] if sim_key else []),
         ],
         stdout=sim_log,
         stderr=subprocess.STDOUT,
@@ -243,9 +258,10 @@ def run_realtime(
         env=env,
     )
     try:
-        deadline = time.monotonic() + scenario.duration_s + 1.0
-        while time.monotonic() < deadline and sim.poll() is None and comp.poll() is None:
-            time.sleep(0.1)
+        with attack(("127.0.0.1", cport)) if attack else contextlib.nullcontext():
+            deadline = time.monotonic() + scenario.duration_s + 1.0
+            while time.monotonic() < deadline and sim.poll() is None and comp.poll() is None:
+                time.sleep(0.1)
     finally:
         for proc in (comp, sim):
             if proc.poll() is None:
@@ -336,6 +352,8 @@ def summarise(
     }
     if exit_codes is not None:
         summary["exit_codes"] = exit_codes
+    if (out / "sim_counters.json").exists():
+        summary["sim_counters"] = json.loads((out / "sim_counters.json").read_text())
     (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2) + "\n")
     return summary
 
