@@ -275,8 +275,10 @@ def test_wrong_signing_key_is_refused_both_ways(tmp_path: Path) -> None:
         out,
         sim_signing_key_file=str(sim_key),
     )
+    # Nothing of the vehicle's proved itself, so no reply address was pinned: the companion
+    # sent nothing at all, and the vehicle accepted no setpoint.
     assert summary["sim_counters"]["setpoints"] == 0
-    assert summary["sim_counters"]["rejected"]["unsigned or badly signed frame"] > 0
+    assert summary["sim_counters"]["received"] == {}
     assert summary["counters"]["rejected_mavlink"]["unsigned or badly signed frame"] > 0
     assert summary["ticks_commanding"] == 0
     assert (
