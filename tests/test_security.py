@@ -190,6 +190,22 @@ def test_secrets_never_written_by_lockstep_sitl_replay_or_analyze(tmp_path: Path
     Lockstep(sc, cfg, out).run(6.0)
     write_toml(cfg, out / "companion.toml")
     assert load_config(out / "companion.toml").mqtt.password == ""
+    # a campaign whose companion configuration carries the password and the key file
+    secret_toml = tmp_path / "keys" / "secret.toml"
+    secret_toml.write_text(
+        (ROOT / "configs" / "companion.toml")
+        .read_text()
+        .replace('password = ""', f'password = "{CANARY_PASSWORD}"')
+        .replace('username = ""', 'username = "companion-1"')
+    )
+    spec = tmp_path / "keys" / "spec.toml"
+    spec.write_text(
+        (ROOT / "configs" / "campaigns" / "certificate.toml")
+        .read_text()
+        .replace('config = "../companion.toml"', 'config = "secret.toml"')
+        .replace("encounters = 300", "encounters = 1")
+    )
+    assert load_config(secret_toml).mqtt.password == CANARY_PASSWORD
     procs = [
         subprocess.run(
             [sys.executable, "-m", "companion", *args],
@@ -200,6 +216,7 @@ def test_secrets_never_written_by_lockstep_sitl_replay_or_analyze(tmp_path: Path
         for args in (
             ["analyze", str(out / "companion.mcap"), "--out", str(out / "analysis")],
             ["replay", str(out / "companion.mcap"), "--out", str(out / "replay")],
+            ["campaign", "--spec", str(spec), "--replay", "0", "--out", str(out / "campaign")],
         )
     ]
     for p in procs:
