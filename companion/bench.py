@@ -6,14 +6,16 @@ import asyncio
 import dataclasses
 import itertools
 import math
+import os
 import time
+from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.config import EstimatorConfig, FilterConfig, QpConfig
+from companion.config import CompanionConfig, EstimatorConfig, FilterConfig, QpConfig
 from companion.core import intruders as im
 from companion.core.barrier import NeighborEstimates, barrier_rows
 from companion.core.filter import Action, SafetyFilter
@@ -22,7 +24,7 @@ from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, Neighbor
 from companion.core.qp import make_backend
 from companion.errors import CompanionError
 from companion.reports import ReportGenerator
-from companion.scenario import ReportModel
+from companion.scenario import ReportModel, Scenario
 
 Arr = NDArray[np.float64]
 
@@ -600,3 +602,101 @@ def bench_analyze(
         "peak_rss_mb": rss1 / 1024,
         "rss_growth_mb": (rss1 - rss0) / 1024,
     }
+
+
+def _soak_scenario(hours: float, neighbors: int, seed: int) -> Scenario:
+    """Own vehicle holding a station at 30 m; `neighbors` straight ADS-B intruders, each
+    passing it once (offset 30-500 m, 15-40 m/s, ±40 m in altitude) at evenly spread times,
+    so they arrive inside the range gate, pass, and leave it: tracks come and go."""
+    from companion.scenario import IntruderSpec, OwnSpec, StraightMotion
+
+    rng = np.random.default_rng(seed)
+    duration = hours * 3600.0
+    station = (0.0, 0.0, -30.0)
+    intruders = []
+    for i in range(neighbors):
+        t_pass = 120.0 + (duration - 240.0) * (i + 0.5) / neighbors
+        heading = rng.uniform(0.0, 2 * np.pi)
+        speed = rng.uniform(15.0, 40.0)
+        v = np.array([np.cos(heading), np.sin(heading), 0.0]) * speed
+        offset = rng.uniform(30.0, 500.0) * np.array([-np.sin(heading), np.cos(heading), 0.0])
+        p_pass = np.array(station) + offset + np.array([0.0, 0.0, rng.uniform(-40.0, 40.0)])
+        p0 = p_pass - v * t_pass
+        intruders.append(
+            IntruderSpec(
+                id=f"S{i:02d}",
+                motion_kind="straight",
+                motion=StraightMotion(
+                    (float(p0[0]), float(p0[1]), float(p0[2])),
+                    (float(v[0]), float(v[1]), 0.0),
+                ),
+                report=ReportModel(rate_hz=2.0, pos_noise_m=3.0, vel_noise_mps=0.5, seed=i),
+                icao=0xC20000 + i,
+                callsign=f"SOAK{i:02d}",
+            )
+        )
+    return Scenario("soak", duration, 0.02, OwnSpec(station, station), tuple(intruders))
+
+
+def _containers(obj: Any, depth: int = 3, seen: set[int] | None = None) -> int:
+    """The largest container (list, dict, deque, set) reachable from `obj`'s attributes
+    within `depth` levels: what would grow if something were unbounded."""
+    seen = seen if seen is not None else set()
+    if id(obj) in seen or depth < 0:
+        return 0
+    seen.add(id(obj))
+    biggest = 0
+    if isinstance(obj, dict | list | set | deque):
+        biggest = len(obj)
+        items = obj.values() if isinstance(obj, dict) else obj
+        for item in itertools.islice(items, 200):
+            biggest = max(biggest, _containers(item, depth - 1, seen))
+    elif hasattr(obj, "__dict__") and not isinstance(obj, type):
+        for value in vars(obj).values():
+            biggest = max(biggest, _containers(value, depth - 1, seen))
+    return biggest
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+def bench_soak(
+    cfg: CompanionConfig, hours: float = 2.0, neighbors: int = 50, window_min: float = 10.0
+) -> list[dict[str, Any]]:
+    """A long lockstep flight (full MAVLink byte path) with traffic coming and going; per
+    `window_min` of simulated time: RSS, tracks, the largest container, tick compute."""
+    import tempfile
+    from pathlib import Path
+
+    from companion.sitl import Lockstep
+
+    scenario = _soak_scenario(hours, neighbors, seed=7)
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        run = Lockstep(scenario, cfg, Path(tmp), record=False)
+        steps = int(window_min * 60.0 / run.dt)
+        wall0 = time.perf_counter()
+        for w in range(math.ceil(scenario.duration_s / (window_min * 60.0))):
+            compute: list[float] = []
+            tracks: list[int] = []
+            for _ in range(steps):
+                run.step()
+                compute.append(float(run.last_record.get("compute_us", 0.0)))
+                tracks.append(run.core.bank.n_tracks())
+            rows.append(
+                {
+                    "sim_min": round((w + 1) * window_min, 1),
+                    "rss_mb": round(_rss_mb(), 1),
+                    "tracks_max": max(tracks),
+                    "tracks_mean": round(float(np.mean(tracks)), 2),
+                    "largest_container": _containers(run.core),
+                    "tick_p50_us": round(_pct(compute, 50), 1),
+                    "tick_p99_us": round(_pct(compute, 99), 1),
+                    "setpoints_sent": run.core.setpoints_sent,
+                    "wall_s": round(time.perf_counter() - wall0, 1),
+                }
+            )
+        run.finish()
+    return rows

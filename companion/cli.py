@@ -250,6 +250,18 @@ def _cmd_bench_mqtt(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_soak(args: argparse.Namespace) -> int:
+    from companion.bench import bench_soak, format_table
+    from companion.config import load_config
+
+    rows = bench_soak(load_config(Path(args.config)), args.hours, args.neighbors)
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        print(format_table(rows, list(rows[0])))
+    return 0
+
+
 def _cmd_bench_loop(args: argparse.Namespace) -> int:
     from companion.bench import bench_loop, format_table
 
@@ -403,6 +415,14 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--json", action="store_true")
     lp.add_argument("--duration", type=float, default=20.0, help="seconds of daemon run")
     lp.set_defaults(func=_cmd_bench_loop)
+    sk = bench_sub.add_parser("soak", help="hours of lockstep flight, traffic coming and going")
+    sk.add_argument("--json", action="store_true")
+    sk.add_argument("--hours", type=float, default=2.0, help="simulated hours")
+    sk.add_argument("--neighbors", type=int, default=50, help="intruders, each passing once")
+    sk.add_argument(
+        "--config", default=str(Path(__file__).parent.parent / "configs" / "companion.toml")
+    )
+    sk.set_defaults(func=_cmd_bench_soak)
     ba = bench_sub.add_parser("analyze", help="analysis time and memory on a long synthetic log")
     ba.add_argument("--json", action="store_true")
     ba.add_argument("--minutes", type=float, default=60.0)

@@ -361,6 +361,14 @@ class DaemonConfig:
     heartbeat_hz: float = field(default=1.0, metadata=rng(0.1, 10.0))
     status_hz: float = field(default=1.0, metadata=rng(0.1, 50.0))
     log_dir: str = "logs"
+    # Bounded logs (companion.flightlog.FlightRecorder): parts rotated at `log_max_mb`, the
+    # newest `log_keep` parts in log_dir kept, logging paused below `log_min_free_mb` of free
+    # space and after any write error, retried every `log_retry_s`; closed parts zstd-compressed.
+    log_max_mb: float = field(default=100.0, metadata=rng(0.01, 1e6))
+    log_keep: int = field(default=50, metadata=rng(1, 100_000))
+    log_min_free_mb: float = field(default=64.0, metadata=rng(0.0, 1e6))
+    log_retry_s: float = field(default=10.0, metadata=rng(0.1, 3600.0))
+    log_compress: bool = True
     # "cpa_switch": the AP_Avoidance-style baseline (companion.core.cpa), for comparisons only.
     avoidance: Literal["cbf", "cpa_switch"] = "cbf"
     cpa_horizon_s: float = field(default=20.0, metadata=rng(0.0, 600.0, open_lo=True))

@@ -1,10 +1,12 @@
 """`companion run`: the asyncio daemon around `CompanionCore` (DESIGN 2).
 
 `Daemon` is an async context manager owning a TaskGroup of named loops: `receive-vehicle`,
-`receive-upstream` (filter mode), `heartbeat`, `control-tick`, `log-writer`, `status`. The
+`receive-upstream` (filter mode), `heartbeat`, `control-tick`, `status` (and `mqtt`). The
 tick runs on the loop's monotonic clock at `daemon.tick_hz`; a late tick skips the slots it
 missed (counted as overruns, never run in a burst). The tick never waits on I/O: sends are
-non-blocking datagram writes and log records go to a queue the `log-writer` task drains.
+non-blocking datagram writes and log records go to the bounded queues of a
+`FlightRecorder`, whose own thread writes them (a full disk suspends the log, never the
+flight). Under systemd (`$NOTIFY_SOCKET`) the control tick itself feeds the watchdog.
 On exit (or SIGINT/SIGTERM) the last tick finishes, a zero-velocity setpoint is sent if the
 companion was commanding (and HOLD requested if it had asked for offboard), logs close.
 """
@@ -16,7 +18,6 @@ import contextlib
 import logging
 import signal
 import time
-from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
@@ -24,10 +25,11 @@ from typing import Any
 
 from companion.config import CompanionConfig, redacted
 from companion.fleet import FleetReport
-from companion.flightlog import FlightLog
-from companion.mavlink_codec import Decoder
+from companion.flightlog import FlightRecorder, RecorderSettings
+from companion.mavlink_codec import SEVERITY_WARNING, Decoder
 from companion.mqtt import MqttLink, status_document
 from companion.runtime import CompanionCore
+from companion.service import SystemdNotifier
 from companion.signing import SigningClock, read_signing_key, wall_timestamp
 from companion.transport import Transport, open_transport
 
@@ -58,9 +60,8 @@ class Daemon:
         self._stop = asyncio.Event()
         self._mqtt_stop = asyncio.Event()  # set after the shutdown events are queued
         self._tasks: list[asyncio.Task[None]] = []
-        self._records: deque[tuple[int, dict[str, Any]]] = deque()
-        self._raw: deque[tuple[int, bytes]] = deque()
-        self.log: FlightLog | None = None
+        self.log: FlightRecorder | None = None
+        self.watchdog = SystemdNotifier.from_environment(self._log)
         self.overruns = 0
         self._t0 = 0.0
         self._unix0_us = 0  # .tlog stamps = this + companion clock, so replay recovers t_rx
@@ -99,13 +100,22 @@ class Daemon:
                 )
             self.core.decoder.stream = self._vehicle.stream
             stamp = time.strftime("%Y%m%d-%H%M%S")
-            self.log = FlightLog(
-                self.out_dir / f"companion-{stamp}.mcap", self.out_dir / f"companion-{stamp}.tlog"
-            )
             self._unix0_us = time.time_ns() // 1000 - round(self._now() * 1e6)
-            self.log.meta(
-                time.time_ns(), {"config": redacted(self.cfg), "clock_unix0_us": self._unix0_us}
+            d = self.cfg.daemon
+            self.log = FlightRecorder(
+                self.out_dir,
+                f"companion-{stamp}",
+                {"config": redacted(self.cfg), "clock_unix0_us": self._unix0_us},
+                RecorderSettings(
+                    max_part_bytes=int(d.log_max_mb * 1e6),
+                    keep_parts=d.log_keep,
+                    min_free_bytes=int(d.log_min_free_mb * 1e6),
+                    retry_s=d.log_retry_s,
+                    compress=d.log_compress,
+                ),
+                logger=self._log.getChild("log"),
             )
+            self.log.start()
             tg = await self._stack.enter_async_context(asyncio.TaskGroup())
         except BaseException:
             await self._stack.aclose()
@@ -117,7 +127,6 @@ class Daemon:
             ),
             tg.create_task(self._heartbeat(), name="heartbeat"),
             tg.create_task(self._control(), name="control-tick"),
-            tg.create_task(self._log_writer(), name="log-writer"),
             tg.create_task(self._status(), name="status"),
         ]
         if self.mqtt is not None:
@@ -168,21 +177,19 @@ class Daemon:
             with contextlib.suppress(asyncio.CancelledError, TimeoutError):
                 await asyncio.wait_for(asyncio.shield(mqtt), 3.0)
         for task in self._tasks:
-            if task.get_name() != "log-writer":
-                task.cancel()
+            task.cancel()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.remove_signal_handler(sig)
-        await self._stack.aclose()  # waits for tasks (log-writer drains and exits), closes links
-        self._drain()
+        await self._stack.aclose()  # waits for the tasks, closes the links
+        self.watchdog.notify("STOPPING=1")
         if self.log is not None:
             counters = self.core.counters() | {"tick_overruns": self.overruns}
             if self.mqtt is not None:
                 counters["mqtt"] = dict(self.mqtt.counters)
                 counters["rejected_mqtt"] = dict(self.mqtt.rejected)
-            self.log.meta(time.time_ns(), counters)
-            self.log.close()
+            self.log.close(counters)
         self._log.info(
             "companion stopped after %d ticks (%d overruns)", self.core.ticks, self.overruns
         )
@@ -194,7 +201,8 @@ class Daemon:
     def _send(self, pkt: bytes) -> None:
         assert self._vehicle is not None
         self._vehicle.send(pkt)
-        self._raw.append((self._unix0_us + round(self._now() * 1e6), pkt))
+        if self.log is not None:
+            self.log.raw(self._unix0_us + round(self._now() * 1e6), pkt)
 
     async def _receive(
         self, tr: Transport, handler: Callable[[bytes, float], bool], decoder: Decoder
@@ -209,8 +217,8 @@ class Daemon:
                 continue
             if handler(data, now):
                 tr.pin(source, now)
-            if decoder.frames:
-                self._raw.append((self._unix0_us + round(now * 1e6), b"".join(decoder.frames)))
+            if decoder.frames and self.log is not None:
+                self.log.raw(self._unix0_us + round(now * 1e6), b"".join(decoder.frames))
 
     async def _heartbeat(self) -> None:
         """Heartbeats; with signing, the signing timestamp follows the wall clock and its
@@ -252,7 +260,9 @@ class Daemon:
             out.record["jitter_ms"] = late * 1e3
             for pkt in out.packets:
                 self._send(pkt)
-            self._records.append((time.time_ns(), out.record))
+            if self.log is not None:
+                self.log.tick(time.time_ns(), out.record)
+            self.watchdog.tick_done(loop.time())
             self._last_record = out.record
             self._publish_events(out.record["events"], t)
 
@@ -296,20 +306,6 @@ class Daemon:
     def _fleet_report(self, rep: FleetReport, age_s: float) -> None:
         self.core.handle_fleet(rep, self._now(), age_s)
 
-    def _drain(self) -> None:
-        if self.log is None:
-            return
-        while self._records:
-            self.log.tick(*self._records.popleft())
-        while self._raw:
-            self.log.raw(*self._raw.popleft())
-        self.log.flush()
-
-    async def _log_writer(self) -> None:
-        while not self._stop.is_set():
-            await asyncio.sleep(0.25)
-            self._drain()
-
     async def _status(self) -> None:
         period = 1.0 / self.cfg.daemon.status_hz
         refused = {"unsigned or badly signed frame": 0, _UNPINNED: 0}
@@ -324,6 +320,9 @@ class Daemon:
                 c.bank.n_tracks(),
                 self.overruns,
             )
+            note = self.log.notice() if self.log is not None else None
+            if note is not None:
+                self.core.notices.push(SEVERITY_WARNING, note)
             for reason, before in refused.items():
                 now = c.decoder.rejected[reason] + c.upstream_decoder.rejected[reason]
                 if now > before:

@@ -109,6 +109,8 @@ def _progress(n: int, label: str) -> None:
 
 
 def detect(path: Path) -> str:
+    if path.is_dir():
+        return "companion"  # a folder of one flight's rotated parts
     try:
         with path.open("rb") as fh:
             head = fh.read(16)

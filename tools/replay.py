@@ -24,7 +24,7 @@ from pymavlink.dialects.v20 import common as M
 
 from companion.config import CompanionConfig, load_section, redacted
 from companion.demo import json_safe
-from companion.flightlog import FlightLog, LogError, iter_log
+from companion.flightlog import FlightLog, LogError, flight_parts, iter_log
 from companion.runtime import CompanionCore
 from tools.flightdata import read
 from tools.report import analyse
@@ -80,8 +80,9 @@ def replay(log_path: Path, out: Path, overrides: dict[str, Any] | None = None) -
         raise LogError(f"{log_path}: no recorded configuration and clock in its meta channel")
     recorded_cfg = load_section(CompanionConfig, meta["config"])
     cfg = load_section(CompanionConfig, _merge(meta["config"], overrides or {}))
-    tlog = log_path.with_suffix(".tlog")
-    msgs = _tlog_messages(tlog)
+    parts = flight_parts(log_path)
+    tlog = parts[0].with_suffix(".tlog")
+    msgs = [m for part in parts for m in _tlog_messages(part.with_suffix(".tlog"))]
     if not msgs:
         raise LogError(f"{tlog}: no recorded MAVLink input to replay")
     unix0 = int(meta["clock_unix0_us"])
