@@ -184,6 +184,7 @@ class Daemon:
                 loop.remove_signal_handler(sig)
         await self._stack.aclose()  # waits for the tasks, closes the links
         self.watchdog.notify("STOPPING=1")
+        self.watchdog.close()
         if self.log is not None:
             counters = self.core.counters() | {"tick_overruns": self.overruns}
             if self.mqtt is not None:

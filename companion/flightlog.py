@@ -270,6 +270,11 @@ class RecorderSettings:
 
 @dataclass
 class RecorderCounters:
+    """Each field is written by one thread only: the `*_queue_full` ones by the flight's
+    (records refused because the writer fell behind), the others by the writer."""
+
+    ticks_queue_full: int = 0
+    raw_queue_full: int = 0
     ticks_written: int = 0
     ticks_dropped: int = 0
     raw_dropped: int = 0
@@ -320,17 +325,15 @@ class FlightRecorder:
         self._thread.start()
 
     def tick(self, t_ns: int, record: dict[str, Any]) -> None:
-        if len(self._ticks) >= self.settings.queue_max:
-            with contextlib.suppress(IndexError):
-                self._ticks.popleft()
-            self.counters.ticks_dropped += 1
+        if len(self._ticks) >= self.settings.queue_max:  # the writer is stalled: keep the
+            self.counters.ticks_queue_full += 1  # oldest (only the writer thread pops)
+            return
         self._ticks.append((t_ns, record))
 
     def raw(self, t_unix_us: int, data: bytes) -> None:
         if len(self._raw) >= 4 * self.settings.queue_max:
-            with contextlib.suppress(IndexError):
-                self._raw.popleft()
-            self.counters.raw_dropped += 1
+            self.counters.raw_queue_full += 1
+            return
         self._raw.append((t_unix_us, data))
 
     def notice(self) -> str | None:
@@ -359,12 +362,12 @@ class FlightRecorder:
         c = self.counters
         return {
             "ticks_written": c.ticks_written,
-            "ticks_dropped": c.ticks_dropped,
-            "raw_dropped": c.raw_dropped,
+            "ticks_dropped": c.ticks_dropped + c.ticks_queue_full,
+            "raw_dropped": c.raw_dropped + c.raw_queue_full,
             "write_errors": c.write_errors,
             "parts": c.parts,
             "parts_deleted": c.parts_deleted,
-            "suspended_by_reason": dict(c.reasons),
+            "failures_by_kind": dict(c.reasons),
             "state": self.state,
         }
 
@@ -373,7 +376,8 @@ class FlightRecorder:
 
     def _fail(self, kind: str, detail: str) -> None:
         """Suspend logging: one line per new kind of failure, the part abandoned, retry
-        after `retry_s` (what arrives meanwhile is counted as dropped)."""
+        after `retry_s` (what arrives meanwhile is counted as dropped). Every failure,
+        failed retries too, is counted by kind."""
         self.counters.write_errors += 1
         self.counters.reasons[kind] = self.counters.reasons.get(kind, 0) + 1
         if self.state != kind:
@@ -454,11 +458,13 @@ class FlightRecorder:
             return
         assert self._part is not None
         try:
-            while self._ticks:
-                self._part.tick(*self._ticks.popleft())
+            while self._ticks:  # a record leaves the queue once written (or counted dropped)
+                self._part.tick(*self._ticks[0])
+                self._ticks.popleft()
                 self.counters.ticks_written += 1
             while self._raw:
-                self._part.raw(*self._raw.popleft())
+                self._part.raw(*self._raw[0])
+                self._raw.popleft()
             self._part.flush()
             free = self._free(self.folder)
             if free < self.settings.min_free_bytes:

@@ -59,6 +59,11 @@ class SystemdNotifier:
         key = state.split("=")[0]
         self.sent[key] = self.sent.get(key, 0) + 1
 
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
     def tick_done(self, now_s: float) -> None:
         """Called by the control tick after each tick (monotonic time)."""
         if self._sock is None:

@@ -70,8 +70,20 @@ def test_rotation_parts_each_read_back_and_together_hold_every_tick(tmp_path: Pa
         seen += [r["i"] for topic, r in records if topic == "/companion/tick"]
     assert seen == list(range(3000))
     assert [r["i"] for r in read_ticks(parts[2])] == seen  # any part names the whole flight
-    first, last = parts[0].stat().st_size, parts[-1].stat().st_size
-    assert first < 60_000 / 3, (first, last)  # closed parts are zstd chunks, the last is not
+    assert _compressions(parts[0]) == {"zstd"}  # closed parts are zstd chunks ...
+    assert _compressions(parts[-1]) == set()  # ... the last one stays unchunked
+
+
+def _compressions(path: Path) -> set[str]:
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    with path.open("rb") as fh:
+        return {
+            r.compression
+            for r in StreamReader(fh, emit_chunks=True).records
+            if isinstance(r, Chunk)
+        }
 
 
 def test_keep_bounds_the_folder(tmp_path: Path) -> None:
@@ -124,7 +136,7 @@ def test_full_disk_suspends_logging_and_resumes(tmp_path: Path) -> None:
     assert c.ticks_written + c.ticks_dropped == 600
     final = [r for topic, r in iter_log(rec.parts[-1]) if topic == "/companion/meta"][-1]
     assert final["log"]["ticks_dropped"] == c.ticks_dropped
-    assert final["log"]["suspended_by_reason"] == {"disk full": 1}
+    assert set(final["log"]["failures_by_kind"]) == {"disk full"}
 
 
 def test_write_error_abandons_the_part_which_still_reads_back(tmp_path: Path) -> None:
@@ -150,7 +162,7 @@ def test_write_error_abandons_the_part_which_still_reads_back(tmp_path: Path) ->
         mp.undo()
     first = [r["i"] for r in read_ticks(rec.parts[0])]
     assert first == list(range(149))
-    assert rec.counters.reasons == {"disk full": 1}
+    assert set(rec.counters.reasons) == {"disk full"}
     assert len(rec.parts) == 2 and rec.counters.ticks_written + rec.counters.ticks_dropped == 400
 
 
@@ -195,7 +207,10 @@ def test_watchdog_pings_come_from_the_tick_and_stop_when_it_blocks(
                 drain()
         drain()
 
-    asyncio.run(fly())
+    try:
+        asyncio.run(fly())
+    finally:
+        server.close()
     states = [s for _, s in got]
     assert states[0] == "READY=1" and states[-1] == "STOPPING=1"
     pings = [t for t, s in got if s == "WATCHDOG=1"]
