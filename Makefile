@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean mosquitto
+.PHONY: demo test lint bench clean mosquitto browser
 
 # The MQTT tests need a real broker: Debian's mosquitto, installed when missing.
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
@@ -12,6 +12,12 @@ mosquitto:
 	@command -v mosquitto >/dev/null || [ -x /usr/sbin/mosquitto ] || \
 	  ( $(SUDO) apt-get update -qq && \
 	    DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq mosquitto >/dev/null )
+
+# The report tests open the HTML in a real headless browser: Debian's chromium and its driver.
+browser:
+	@command -v chromedriver >/dev/null || \
+	  ( $(SUDO) apt-get update -qq && \
+	    DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium chromium-driver >/dev/null )
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,7 +33,7 @@ lint: $(STAMP)
 	$(PY) -m ruff format --check companion sim_bridge tools tests
 	$(PY) -m mypy
 
-test: $(STAMP) mosquitto lint
+test: $(STAMP) mosquitto browser lint
 	$(PY) -m pytest
 
 bench: $(STAMP)

@@ -23,9 +23,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     )
     print(
         f"scenario {summary['scenario']}: min true separation "
-        f"{summary['min_true_separation_m']:.3f} m (r_min {summary['r_min_m']} m), "
-        f"violations {summary['violations']}, reached goal {summary['reached_goal']} "
-        f"at t = {summary['time_to_goal_s']} s"
+        f"{summary['min_true_separation_m']:.3g} m (r_min {summary['r_min_m']:g} m), "
+        f"violations {summary['violations']}, "
+        + (
+            f"goal reached at t = {summary['time_to_goal_s']:.1f} s"
+            if summary["reached_goal"]
+            else "goal not reached"
+        )
     )
     print(f"report: {out.resolve()}/summary.json and {', '.join(summary['figures'])}")
     return 0
@@ -165,10 +169,15 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         return 0
     from tqdm import tqdm  # type: ignore[import-untyped]
 
-    bar = tqdm(total=spec.encounters, unit="enc", file=sys.stderr, disable=args.quiet)
+    # A bar only on a terminal; in a log file a plain line every 5 % of the encounters.
+    tty = sys.stderr.isatty()
+    bar = tqdm(total=spec.encounters, unit="enc", file=sys.stderr, disable=args.quiet or not tty)
+    step = max(1, spec.encounters // 20)
 
     def progress(done: int, total: int) -> None:
         bar.update(1)
+        if not tty and not args.quiet and (done % step == 0 or done == total):
+            print(f"campaign: {done}/{total} encounters", file=sys.stderr, flush=True)
 
     t0 = time.monotonic()
     code = revision()
@@ -182,6 +191,9 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
             f"{figures['violations']} with a violation, goal rate {figures['goal_rate']:.3f}, "
             f"min sep/r_min {figures['min_sep_ratio_min']:.2f}"
         )
+    from tools.campaign_report import campaign_verdict
+
+    print("\n".join(campaign_verdict(doc).text()))
     print(f"summary: {(out / 'index.html').resolve()}")
     return 0
 
@@ -303,14 +315,17 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
         for s in sc.intruders:
             ids[f"icao:{s.icao:06X}" if s.announce == "adsb" else f"sys:{s.sysid}"] = s.id
     metrics = analyse(fd, Path(args.out), truth, ids)
-    print(
-        f"{fd.kind} log, {metrics.get('records')} records; "
-        f"min {metrics.get('separation_kind')} separation {metrics.get('min_separation_m')} m"
-    )
-    for note in fd.notes:
-        print(f"note: {note}")
+    print(f"{fd.kind} log, {metrics.get('records')} records")
+    print("\n".join(_verdict_lines(metrics)))
     print(f"report: {(Path(args.out) / 'report.html').resolve()}")
     return 0
+
+
+def _verdict_lines(metrics: dict[str, object]) -> list[str]:
+    """The report's verdict block as terminal lines (what `report.html` opens with)."""
+    v = metrics["verdict"]
+    assert isinstance(v, dict)
+    return [str(v["headline"]), *(f"  {line}" for line in v["lines"])]
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
@@ -319,12 +334,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
     overrides = read_toml(Path(args.config)) if args.config else None
     metrics = replay(Path(args.log), Path(args.out), overrides)
-    r = metrics["replay"]
-    print(
-        f"replayed {r['ticks']} ticks ({'same' if r['same_parameters'] else 'other'} parameters): "
-        f"max command difference {r['max_command_difference_mps']:.3g} m/s, "
-        f"min h recorded {r['recorded_min_h']:.3g} → replayed {r['replayed_min_h']:.3g}"
-    )
+    print(f"replayed {metrics['replay']['ticks']} ticks")
+    print("\n".join(_verdict_lines(metrics)))
     print(f"report: {(Path(args.out) / 'report.html').resolve()}")
     return 0
 

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import base64
 import html
-import math
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +10,8 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+
+from tools.page import Verdict, figures, number, section, table, write_page
 
 
 def _figures(out: Path, rows: list[dict[str, Any]], methods: list[str]) -> list[tuple[str, Path]]:
@@ -64,17 +64,38 @@ def _figures(out: Path, rows: list[dict[str, Any]], methods: list[str]) -> list[
     return figs
 
 
-def _table(rows: list[dict[str, Any]], columns: list[str]) -> str:
-    def fmt(v: Any) -> str:
-        if isinstance(v, float):
-            return "–" if not math.isfinite(v) else f"{v:.4g}"
-        return "–" if v is None else html.escape(str(v))
-
-    head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
-    body = "".join(
-        "<tr>" + "".join(f"<td>{fmt(r.get(c))}</td>" for c in columns) + "</tr>" for r in rows
+def campaign_verdict(doc: dict[str, Any]) -> Verdict:
+    """The method under test (the first) inside the design envelope: safe when none of its
+    encounters lost separation by the simulator's truth; its goal rate and margin."""
+    methods = doc["aggregate"]["methods"]
+    first = doc["spec"]["methods"][0]
+    m = methods.get(first)
+    if not m or not m.get("encounters"):
+        return Verdict(None, f"No encounter of {first} inside the envelope: nothing to judge")
+    v = int(m["violations"])
+    safe = v == 0
+    head = (
+        f"{'SAFE' if safe else 'NOT SAFE'}: {first} lost separation (true, below r_min) in "
+        f"{v} of {m['encounters']} encounters inside the design envelope"
     )
-    return f"<table><tr>{head}</tr>{body}</table>"
+    lines = [
+        f"closest: {number(float(m['min_sep_ratio_min']))} r_min; median minimum separation "
+        f"{number(float(m['min_sep_ratio_p50']))} r_min",
+        f"goal reached in {number(100 * float(m['goal_rate']))} % of encounters; median time "
+        f"overhead {number(float(m['time_overhead_p50_s']))} s",
+    ]
+    for name, other in methods.items():
+        if name != first:
+            lines.append(
+                f"{name}: {other['violations']} of {other['encounters']} lost separation, "
+                f"goal {number(100 * float(other['goal_rate']))} %"
+            )
+    faults = doc["aggregate"].get("faults") or {}
+    if faults:
+        held = sum(int(f.get("held", 0)) for f in faults.values())
+        total = sum(int(f.get("encounters", 0)) for f in faults.values())
+        lines.append(f"fault injection: held in {held} of {total} faulted encounters")
+    return Verdict(safe, head, lines)
 
 
 def write_html(out: Path, doc: dict[str, Any], rows: list[dict[str, Any]]) -> Path:
@@ -96,44 +117,24 @@ def write_html(out: Path, doc: dict[str, Any], rows: list[dict[str, Any]]) -> Pa
         w | {"replay": f"companion campaign --spec {spec_arg} --replay {w['index']} --out DIR"}
         for w in doc["worst"]
     ]
-    imgs = "".join(
-        f"<h2>{html.escape(name)}</h2><img alt='{html.escape(name)}' "
-        f"src='data:image/png;base64,{base64.b64encode(p.read_bytes()).decode()}'>"
-        for name, p in figs
-    )
-    page = (
-        "<!doctype html><html><head><meta charset='utf-8'>"
-        f"<title>Campaign {html.escape(doc['spec']['name'])}</title><style>"
-        "body{font-family:sans-serif;max-width:1200px;margin:auto}"
-        "table{border-collapse:collapse;margin-bottom:1em}"
-        "th,td{border:1px solid #ccc;padding:3px 6px;text-align:right}"
-        "img{max-width:100%}</style></head><body>"
-        f"<h1>Campaign {html.escape(doc['spec']['name'])}</h1>"
+    fault_cols = [
+        "fault", "expected", "encounters", "held", "violations", "bad_setpoints",
+        "stale_setpoints",
+    ]  # fmt: skip
+    body = (
         f"<p>{doc['encounters']} encounters, {html.escape(doc['date'])}, "
         f"{html.escape(doc['machine'])}, {doc['elapsed_s']:.0f} s. "
         f"Command: <code>{html.escape(doc['command'])}</code></p>"
-        "<h2>Methods, encounters inside the design envelope</h2>"
-        + _table(method_rows, cols)
-        + "<h2>Fault injection (first method)</h2>"
-        + _table(
-            fault_rows,
-            [
-                "fault",
-                "expected",
-                "encounters",
-                "held",
-                "violations",
-                "bad_setpoints",
-                "stale_setpoints",
-            ],
+        + section("Methods, encounters inside the design envelope", table(method_rows, cols))
+        + section("Fault injection (first method)", table(fault_rows, fault_cols))
+        + section(
+            "Worst ten encounters (first method)",
+            table(
+                worst_rows,
+                ["index", "class", "min_sep_m", "min_sep_ratio", "violation_s", "replay"],
+            ),
         )
-        + "<h2>Worst ten encounters (first method)</h2>"
-        + _table(
-            worst_rows, ["index", "class", "min_sep_m", "min_sep_ratio", "violation_s", "replay"]
-        )
-        + imgs
-        + "</body></html>\n"
+        + figures(figs)
     )
-    path = out / "index.html"
-    path.write_text(page)
-    return path
+    name = doc["spec"]["name"]
+    return write_page(out / "index.html", f"Campaign {name}", campaign_verdict(doc), body)

@@ -9,7 +9,6 @@ reproduces the recorded commands to numerical tolerance.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import struct
 from pathlib import Path
@@ -23,7 +22,6 @@ import numpy as np
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import CompanionConfig, load_section, redacted
-from companion.demo import json_safe
 from companion.flightlog import FlightLog, LogError, flight_parts, iter_log
 from companion.runtime import CompanionCore
 from tools.flightdata import read
@@ -125,8 +123,11 @@ def replay(log_path: Path, out: Path, overrides: dict[str, Any] | None = None) -
         h_rec = [n["h"] for n in rec["neighbors"] if n.get("h") is not None]
         h_new = [n["h"] for n in new["neighbors"] if n.get("h") is not None]
         rows.append((t, a, b, min(h_rec, default=math.nan), min(h_new, default=math.nan)))
+    log.meta(
+        (unix0 + round(float(recorded[-1]["t_s"]) * 1e6)) * 1000 if recorded else unix0 * 1000,
+        core.counters() | {"tick_overruns": 0, "replay": True},
+    )
     log.close()
-    metrics = analyse(read(out / "replay.mcap"), out, title=f"Replay of {log_path.name}")
     _comparison(rows, out / "replay_vs_recorded.png")
     same_params = dataclasses.asdict(cfg) == dataclasses.asdict(recorded_cfg)
     summary = {
@@ -140,8 +141,13 @@ def replay(log_path: Path, out: Path, overrides: dict[str, Any] | None = None) -
         "recorded_min_h": float(np.nanmin([r[3] for r in rows])) if rows else math.nan,
         "replayed_min_h": float(np.nanmin([r[4] for r in rows])) if rows else math.nan,
     }
-    metrics["replay"] = json_safe(summary)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    metrics = analyse(
+        read(out / "replay.mcap"),
+        out,
+        title=f"Replay of {log_path.name}",
+        replay=summary,
+        extra_figures=[("Recorded against replayed", out / "replay_vs_recorded.png")],
+    )
     return metrics
 
 

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import base64
-import html
+import dataclasses
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +18,8 @@ from numpy.typing import NDArray
 
 from companion.demo import json_safe
 from tools.flightdata import ACTIONS, FlightData, Truth
+from tools.page import Verdict, kv_table, number, section, table, write_page
+from tools.page import figures as figure_html
 
 Arr = NDArray[np.float64]
 _COLORS = [
@@ -57,8 +59,11 @@ def analyse(
     truth: Truth | None = None,
     truth_ids: dict[str, str] | None = None,
     title: str = "",
+    replay: dict[str, Any] | None = None,
+    extra_figures: Sequence[tuple[str, Path]] = (),
 ) -> dict[str, Any]:
-    """Write figures, metrics.json and report.html for `fd`; returns the metrics."""
+    """Write figures, metrics.json and report.html for `fd`; returns the metrics. `replay`:
+    the comparison of a replay with its recorded run (`tools.replay`), shown in the verdict."""
     out.mkdir(parents=True, exist_ok=True)
     truth_ids = truth_ids or {}
     own, cmd, ticks = fd.own.array(), fd.cmd.array(), fd.ticks.array()
@@ -157,19 +162,25 @@ def analyse(
     # 4. separation over time
     fig, ax = plt.subplots(figsize=(7.0, 3.6))
     sep_kind = "estimated"
-    min_sep = math.inf
+    min_sep, worst_t, worst_id = math.inf, math.nan, ""
+
+    def worst(t: Arr, sep: Arr, ident: str) -> None:
+        nonlocal min_sep, worst_t, worst_id
+        if sep.size and float(np.nanmin(sep)) < min_sep:
+            j = int(np.nanargmin(sep))
+            min_sep, worst_t, worst_id = float(sep[j]), float(t[j]), ident
+
     if truth is not None and "own" in truth.tracks:
         sep_kind = "true"
         for i, (tid, tr) in enumerate((k, v) for k, v in truth.tracks.items() if k != "own"):
             sep = np.linalg.norm(truth.tracks["own"][:, :3] - tr[:, :3], axis=1)
-            min_sep = min(min_sep, float(sep.min()))
+            worst(truth.t_s, sep, tid)
             ax.plot(truth.t_s, sep, color=_COLORS[i % len(_COLORS)], label=tid)
     elif own.size:
         for i, (ident, rows) in enumerate(tracks.items()):
             k = np.clip(np.searchsorted(own[:, 0], rows[:, 0]), 0, len(own) - 1)
             sep = np.linalg.norm(own[k, 1:4] - rows[:, 1:4], axis=1)
-            if sep.size:
-                min_sep = min(min_sep, float(sep.min()))
+            worst(rows[:, 0], sep, ident)
             ax.plot(rows[:, 0], sep, color=_COLORS[i % len(_COLORS)], label=ident)
     if fd.r_min_m is not None:
         ax.axhline(fd.r_min_m, color="tab:red", ls="--", label="r_min")
@@ -182,6 +193,9 @@ def analyse(
     figures.append(("Separation", _save(fig, out / "separation.png")))
     metrics["separation_kind"] = sep_kind
     metrics["min_separation_m"] = json_safe(min_sep)
+    metrics["worst_t_s"] = json_safe(worst_t)
+    metrics["worst_neighbor"] = worst_id
+    metrics |= _goal(fd, own, truth)
     if fd.r_min_m is not None:
         metrics["r_min_m"] = fd.r_min_m
 
@@ -248,31 +262,135 @@ def analyse(
     }
     if fd.commands:
         metrics["vehicle_commands"] = dict(fd.commands)
+    if replay is not None:
+        metrics["replay"] = json_safe(replay)
+        figures = figures + list(extra_figures)
     metrics = json_safe(metrics)
+    verdict = flight_verdict(metrics)
+    metrics["verdict"] = dataclasses.asdict(verdict)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    _html(out / "report.html", title or f"Flight report: {fd.path.name}", metrics, figures)
+    title = title or f"Flight report: {fd.path.name}"
+    _html(out / "report.html", title, metrics, verdict, figures)
     return metrics
 
 
-def _html(path: Path, title: str, metrics: dict[str, Any], figures: list[tuple[str, Path]]) -> None:
-    def cell(v: Any) -> str:
-        return html.escape(v if isinstance(v, str) else json.dumps(v))
+def _goal(fd: FlightData, own: Arr, truth: Truth | None) -> dict[str, Any]:
+    """Whether and when the own vehicle came within the goal's arrival radius (goal mode
+    with a recorded configuration only: otherwise the log does not say what the goal was)."""
+    cfg = fd.config or {}
+    daemon, goal_cfg = cfg.get("daemon", {}), cfg.get("goal", {})
+    if daemon.get("mode") != "goal" or "destination_ned_m" not in daemon:
+        return {}
+    goal = np.asarray(daemon["destination_ned_m"], dtype=float)
+    radius = float(goal_cfg.get("arrive_radius_m", 1.0))
+    if truth is not None and "own" in truth.tracks:
+        t, p = truth.t_s, truth.tracks["own"][:, :3]
+    elif own.size:
+        t, p = own[:, 0], own[:, 1:4]
+    else:
+        return {}
+    at = np.flatnonzero(np.linalg.norm(p - goal, axis=1) < radius)
+    return {"goal_reached": bool(at.size), "time_to_goal_s": float(t[at[0]]) if at.size else None}
 
-    rows = "".join(
-        f"<tr><th>{html.escape(k)}</th><td><code>{cell(v)}</code></td></tr>"
-        for k, v in metrics.items()
+
+def flight_verdict(m: dict[str, Any]) -> Verdict:
+    """Safe or not against r_min, by the true separation when there is ground truth (else
+    the estimated one, and it says so); the worst moment; what the filter did; the goal;
+    for a replay what changed against the recorded run."""
+    r_min, sep = m.get("r_min_m"), m.get("min_separation_m")
+    kind = m.get("separation_kind", "estimated")
+    lines: list[str] = []
+    if r_min is None or sep is None or not math.isfinite(float(sep)):
+        safe, head = None, "Safety cannot be judged: no r_min or no separation in this log"
+    else:
+        safe = float(sep) >= float(r_min)
+        head = (
+            f"{'SAFE' if safe else 'NOT SAFE'}: minimum {kind} separation "
+            f"{number(float(sep))} m {'≥' if safe else '<'} r_min {number(float(r_min))} m "
+            f"({number(float(sep) / float(r_min))} r_min)"
+        )
+        if kind != "true":
+            lines.append("estimated from the companion's own estimates: no ground truth given")
+        if m.get("worst_neighbor"):
+            lines.append(
+                f"worst moment: t = {number(float(m['worst_t_s']))} s, "
+                f"neighbor {m['worst_neighbor']}"
+            )
+    acts = m.get("actions") or {}
+    if acts:
+        total = sum(acts.values()) or 1
+        why = {"filter": "barrier QP", "softened": "softened fallback", "brake": "brake"}
+        parts = [
+            f"{label} on {number(100 * acts.get(name, 0) / total)} % of ticks"
+            for name, label in why.items()
+            if acts.get(name)
+        ]
+        lines.append(
+            f"the filter changed the mission's command for "
+            f"{number(float(m.get('intervention_time_s', 0.0)))} s in "
+            f"{m.get('interventions', 0)} episode(s): {', '.join(parts)}"
+            if parts
+            else "the filter never changed the mission's command"
+        )
+    if "goal_reached" in m:
+        lines.append(
+            f"goal reached at t = {number(float(m['time_to_goal_s']))} s"
+            if m["goal_reached"]
+            else "goal not reached"
+        )
+    rp = m.get("replay")
+    if rp:
+        lines.append(
+            ("same parameters as recorded" if rp["same_parameters"] else "parameters changed")
+            + f": command differs by up to {number(rp['max_command_difference_mps'])} m/s; "
+            f"min h recorded {number(rp['recorded_min_h'])} → replayed "
+            f"{number(rp['replayed_min_h'])} m; {rp['commanding_mismatches']} ticks where "
+            "one commanded and the other did not"
+        )
+    lines += [f"note: {n}" for n in m.get("notes", [])]
+    return Verdict(safe, head, lines)
+
+
+_SUMMARY_KEYS = (
+    ("duration_s", "duration, s"),
+    ("min_separation_m", "min separation, m"),
+    ("r_min_m", "r_min, m"),
+    ("ticks", "ticks"),
+    ("commanding_share", "commanding_share"),
+    ("interventions", "interventions"),
+    ("intervention_time_s", "intervening, s"),
+    ("actions", "actions (ticks)"),
+    ("qp_status_counts", "QP status (ticks)"),
+    ("min_h", "min h per neighbor, m"),
+    ("qp_solve_p50_us", "QP solve p50, µs"),
+    ("qp_solve_p99_us", "QP solve p99, µs"),
+    ("tick_compute_p50_us", "tick compute p50, µs"),
+    ("tick_compute_p99_us", "tick compute p99, µs"),
+    ("tick_jitter_p99_ms", "tick jitter p99, ms"),
+    ("setpoints", "setpoints"),
+    ("vehicle_commands", "vehicle commands"),
+)
+
+
+def _html(
+    path: Path,
+    title: str,
+    metrics: dict[str, Any],
+    verdict: Verdict,
+    figs: list[tuple[str, Path]],
+) -> None:
+    summary = {label: metrics[k] for k, label in _SUMMARY_KEYS if k in metrics}
+    neighbors = [{"neighbor": k} | v for k, v in metrics.get("neighbors", {}).items()]
+    estimation = [{"neighbor": k} | v for k, v in metrics.get("estimation", {}).items()]
+    body = (
+        section("Flight", kv_table(summary))
+        + section("Neighbors", table(neighbors, ["neighbor", "source", "samples"]))
+        + section(
+            "Estimation against ground truth",
+            table(estimation, ["neighbor", "truth_id", "rmse_m", "bound_coverage"]),
+        )
+        + section("Replay against the recorded run", kv_table(metrics.get("replay") or {}))
+        + section("Counters at exit", kv_table(metrics.get("counters") or {}))
+        + figure_html(figs)
     )
-    imgs = "".join(
-        f"<h2>{html.escape(name)}</h2><img alt='{html.escape(name)}' "
-        f"src='data:image/png;base64,{base64.b64encode(p.read_bytes()).decode()}'>"
-        for name, p in figures
-    )
-    path.write_text(
-        "<!doctype html><html><head><meta charset='utf-8'>"
-        f"<title>{html.escape(title)}</title><style>"
-        "body{font-family:sans-serif;max-width:1100px;margin:auto}"
-        "table{border-collapse:collapse}"
-        "th,td{border:1px solid #ccc;padding:3px 8px;text-align:left;vertical-align:top}"
-        "img{max-width:100%}code{white-space:pre-wrap;word-break:break-all}</style>"
-        f"</head><body><h1>{html.escape(title)}</h1><table>{rows}</table>{imgs}</body></html>\n"
-    )
+    write_page(path, title, verdict, body)
