@@ -119,6 +119,8 @@ class Daemon:
             tg = await self._stack.enter_async_context(asyncio.TaskGroup())
         except BaseException:
             await self._stack.aclose()
+            if self.log is not None:
+                self.log.close({"startup_failed": True})
             raise
         self._tasks = [
             tg.create_task(
