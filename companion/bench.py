@@ -447,7 +447,7 @@ def bench_loop(
     import tempfile
     from pathlib import Path
 
-    from companion.config import CompanionConfig, DaemonConfig, LinkConfig, TrafficConfig
+    from companion.config import DaemonConfig, LinkConfig, LiveViewConfig, TrafficConfig
     from companion.daemon import Daemon
     from companion.flightlog import read_ticks
     from companion.sitl import free_udp_port
@@ -479,26 +479,31 @@ def bench_loop(
             ),
         )
 
-        async def measure() -> tuple[list[float], Daemon, float]:
-            bare = await _bare_loop(duration_s / 2, 50.0)  # same process, same flood, no work
-            async with Daemon(cfg, tmp_path) as d:
+        live_cfg = dataclasses.replace(
+            cfg, liveview=LiveViewConfig(enabled=True, port=0, rate_hz=10.0)
+        )
+
+        async def fly(c: CompanionConfig) -> tuple[Daemon, float, list[dict[str, Any]]]:
+            async with Daemon(c, tmp_path) as d:
                 t0 = time.monotonic()
                 await asyncio.sleep(duration_s)
                 elapsed = time.monotonic() - t0
-            return bare, d, elapsed
+            return d, elapsed, read_ticks(d.log.mcap_path) if d.log else []
+
+        async def measure() -> tuple[list[float], list[tuple[str, Daemon, float, Any]]]:
+            bare = await _bare_loop(duration_s / 2, 50.0)  # same process, same flood, no work
+            runs = []
+            for name, c in (("daemon", cfg), ("daemon + live view (10 Hz)", live_cfg)):
+                runs.append((name, *await fly(c)))
+            return bare, runs
 
         try:
             time.sleep(0.5)
-            bare, daemon, elapsed = asyncio.run(measure())
+            bare, runs = asyncio.run(measure())
         finally:
             sim.terminate()
             sim.wait(10)
-        ticks = read_ticks(daemon.log.mcap_path) if daemon.log else []
-    received = sum(daemon.core.decoder.received.values())
-    compute = [r["compute_us"] for r in ticks]
-    jitter = [r["jitter_ms"] for r in ticks]
-    commanding = sum(r["commanding"] for r in ticks)
-    return [
+    rows: list[dict[str, Any]] = [
         {
             "case": "bare asyncio loop",
             "tick_hz": 50.0,
@@ -510,21 +515,27 @@ def bench_loop(
             "jitter_p99_ms": _pct(bare, 99),
             "overruns": 0,
             "tracks": 0,
-        },
-        {
-            "case": "daemon",
-            "tick_hz": 50.0,
-            "ticks": len(ticks),
-            "msgs_per_s": received / elapsed,
-            "tick_compute_p50_us": _pct(compute, 50),
-            "tick_compute_p99_us": _pct(compute, 99),
-            "jitter_p50_ms": _pct(jitter, 50),
-            "jitter_p99_ms": _pct(jitter, 99),
-            "overruns": daemon.overruns,
-            "tracks": daemon.core.bank.n_tracks(),
-            "commanding_share": commanding / max(len(ticks), 1),
-        },
+        }
     ]
+    for name, daemon, elapsed, ticks in runs:
+        compute = [r["compute_us"] for r in ticks]
+        jitter = [r["jitter_ms"] for r in ticks]
+        rows.append(
+            {
+                "case": name,
+                "tick_hz": 50.0,
+                "ticks": len(ticks),
+                "msgs_per_s": sum(daemon.core.decoder.received.values()) / elapsed,
+                "tick_compute_p50_us": _pct(compute, 50),
+                "tick_compute_p99_us": _pct(compute, 99),
+                "jitter_p50_ms": _pct(jitter, 50),
+                "jitter_p99_ms": _pct(jitter, 99),
+                "overruns": daemon.overruns,
+                "tracks": daemon.core.bank.n_tracks(),
+                "commanding_share": sum(r["commanding"] for r in ticks) / max(len(ticks), 1),
+            }
+        )
+    return rows
 
 
 def bench_analyze(

@@ -440,6 +440,17 @@ class MqttConfig:
 
 
 @dataclass(frozen=True)
+class LiveViewConfig:
+    """The live view over the Foxglove WebSocket protocol (companion.liveview); off by
+    default. Loopback by default: the protocol has no authentication."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: int = field(default=8765, metadata=rng(0, 65535))
+    rate_hz: float = field(default=10.0, metadata=rng(0.1, 200.0))
+
+
+@dataclass(frozen=True)
 class CompanionConfig:
     """The whole companion configuration file (one TOML, every section optional)."""
 
@@ -452,6 +463,7 @@ class CompanionConfig:
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     mqtt: MqttConfig = field(default_factory=MqttConfig)
+    liveview: LiveViewConfig = field(default_factory=LiveViewConfig)
 
     @property
     def filter(self) -> FilterConfig:

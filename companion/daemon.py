@@ -21,13 +21,16 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from companion.config import CompanionConfig, redacted
 from companion.fleet import FleetReport
 from companion.flightlog import FlightRecorder, RecorderSettings
 from companion.mavlink_codec import SEVERITY_WARNING, Decoder
 from companion.mqtt import MqttLink, status_document
+
+if TYPE_CHECKING:
+    from companion.liveview import LiveView
 from companion.runtime import CompanionCore
 from companion.service import SystemdNotifier
 from companion.signing import SigningClock, read_signing_key, wall_timestamp
@@ -67,6 +70,7 @@ class Daemon:
         self._unix0_us = 0  # .tlog stamps = this + companion clock, so replay recovers t_rx
         self._last_record: dict[str, Any] | None = None
         self.mqtt: MqttLink | None = None
+        self.liveview: LiveView | None = None
         if cfg.mqtt.enabled:
             self.mqtt = MqttLink(
                 cfg.mqtt,
@@ -116,6 +120,13 @@ class Daemon:
                 logger=self._log.getChild("log"),
             )
             self.log.start()
+            if self.cfg.liveview.enabled:
+                from companion.liveview import LiveView
+
+                self.liveview = LiveView(
+                    self.cfg.liveview, self.cfg.barrier.r_h_m, self._log.getChild("liveview")
+                )
+                self._stack.callback(self.liveview.close)
             tg = await self._stack.enter_async_context(asyncio.TaskGroup())
         except BaseException:
             await self._stack.aclose()
@@ -133,6 +144,8 @@ class Daemon:
         ]
         if self.mqtt is not None:
             self._tasks.append(tg.create_task(self.mqtt.run(self._mqtt_stop), name="mqtt"))
+        if self.liveview is not None:
+            self._tasks.append(tg.create_task(self._live(self.liveview), name="liveview"))
         if self._upstream is not None:
             self.core.upstream_decoder.stream = self._upstream.stream
             self._tasks.append(
@@ -308,6 +321,17 @@ class Daemon:
 
     def _fleet_report(self, rep: FleetReport, age_s: float) -> None:
         self.core.handle_fleet(rep, self._now(), age_s)
+
+    async def _live(self, view: LiveView) -> None:
+        """The newest tick record to the live view at its rate, between ticks."""
+        period = 1.0 / self.cfg.liveview.rate_hz
+        last: dict[str, Any] | None = None
+        while not self._stop.is_set():
+            await asyncio.sleep(period)
+            rec = self._last_record
+            if rec is not None and rec is not last:
+                view.publish(rec, self._unix0_us * 1000 + round(float(rec["t_s"]) * 1e9))
+                last = rec
 
     async def _status(self) -> None:
         period = 1.0 / self.cfg.daemon.status_hz

@@ -1,0 +1,150 @@
+"""The live view: the tick record served over the Foxglove WebSocket protocol (foxglove-sdk).
+
+Off by default (`[liveview] enabled`). A task of the daemon publishes the newest tick
+record at `rate_hz`, outside the control tick (the SDK's server runs in its own threads;
+publishing only queues), on three channels:
+
+* `/companion/scene` (foxglove.SceneUpdate): the own vehicle with its protection sphere
+  (radius r_min), each neighbor's estimate with its uncertainty sphere (radius b_i, red
+  while its barrier row binds, amber when h_i < r_min, else blue);
+* `/companion/tick` (JSON, schema `companion.Tick`): the whole record, for Plot panels
+  (`/companion/tick.u_cmd_ned_mps[0]`, `/companion/tick.neighbors[:]{id=="icao:…"}.h`);
+* `/companion/status` (JSON): action, QP status, commanding and why not, threat.
+
+Frames: the scene is in frame `local_enu`, the autopilot's local frame with Foxglove's
+axes (x east, y north, z up: x = e, y = n, z = −d of NED), so the 3D panel shows north up.
+`configs/foxglove-layout.json` opens the 3D panel and the plots.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from typing import Any
+
+from companion.config import LiveViewConfig
+from companion.errors import CompanionError
+from companion.flightlog import TICK_SCHEMA
+
+FRAME = "local_enu"
+_STATUS_SCHEMA = {
+    "title": "companion.Status",
+    "type": "object",
+    "properties": {
+        "t_s": {"type": "number"},
+        "action": {"type": "string"},
+        "qp_status": {"type": "string"},
+        "commanding": {"type": "boolean"},
+        "not_ready": {"type": "string"},
+        "threat": {"type": ["object", "null"]},
+    },
+}
+
+
+_STATUS_KEYS = ("t_s", "action", "qp_status", "commanding", "not_ready", "threat")
+
+
+class LiveViewError(CompanionError):
+    """The live view cannot start (the SDK is missing or the port is taken)."""
+
+
+def enu(p_ned_m: list[float]) -> tuple[float, float, float]:
+    """A local NED point in Foxglove's z-up frame: (east, north, up)."""
+    return float(p_ned_m[1]), float(p_ned_m[0]), -float(p_ned_m[2])
+
+
+class LiveView:
+    """A Foxglove WebSocket server and its channels; `publish(record)` sends one tick."""
+
+    def __init__(self, cfg: LiveViewConfig, r_min_m: float, logger: logging.Logger) -> None:
+        try:
+            import foxglove
+            from foxglove.channels import SceneUpdateChannel
+        except ImportError as exc:
+            raise LiveViewError(
+                "liveview.enabled needs the foxglove-sdk package: pip install '.[liveview]'"
+            ) from exc
+        self._fg = foxglove
+        self._log = logger
+        self.r_min_m = r_min_m
+        self._ctx = foxglove.Context()
+        try:
+            self.server = foxglove.start_server(
+                name="drone-safety-companion", host=cfg.host, port=cfg.port, context=self._ctx
+            )
+        except RuntimeError as exc:
+            raise LiveViewError(f"live view on {cfg.host}:{cfg.port}: {exc}") from exc
+        self.scene = SceneUpdateChannel("/companion/scene", context=self._ctx)
+        self.tick = foxglove.Channel(
+            "/companion/tick", schema=TICK_SCHEMA, message_encoding="json", context=self._ctx
+        )
+        self.status = foxglove.Channel(
+            "/companion/status", schema=_STATUS_SCHEMA, message_encoding="json", context=self._ctx
+        )
+        self.published = 0
+        self.errors = 0
+        logger.info("live view: foxglove WebSocket on ws://%s:%d", cfg.host, self.server.port)
+
+    @property
+    def port(self) -> int:
+        return int(self.server.port)
+
+    def _sphere(self, p_ned_m: list[float], radius_m: float, rgba: tuple[float, ...]) -> Any:
+        m = self._fg.messages
+        x, y, z = enu(p_ned_m)
+        d = 2.0 * max(radius_m, 0.1)
+        return m.SpherePrimitive(
+            pose=m.Pose(position=m.Vector3(x=x, y=y, z=z), orientation=m.Quaternion(w=1.0)),
+            size=m.Vector3(x=d, y=d, z=d),
+            color=m.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]),
+        )
+
+    def publish(self, record: dict[str, Any], t_unix_ns: int) -> None:
+        """Send one tick record on every channel; errors are counted, never raised."""
+        m = self._fg.messages
+        try:
+            entities = []
+            if record.get("own_p_ned_m") is not None:
+                own = record["own_p_ned_m"]
+                entities.append(
+                    m.SceneEntity(
+                        frame_id=FRAME,
+                        id="own",
+                        spheres=[
+                            self._sphere(own, 0.5, (0.1, 0.8, 0.1, 1.0)),
+                            self._sphere(own, self.r_min_m, (0.1, 0.8, 0.1, 0.15)),
+                        ],
+                    )
+                )
+            for nb in record.get("neighbors", []):
+                if nb.get("p_est_ned_m") is None:
+                    continue
+                h = nb.get("h")
+                if nb.get("active"):
+                    rgba = (0.9, 0.1, 0.1, 0.35)
+                elif h is not None and h < self.r_min_m:
+                    rgba = (1.0, 0.6, 0.0, 0.3)
+                else:
+                    rgba = (0.2, 0.4, 1.0, 0.25)
+                entities.append(
+                    m.SceneEntity(
+                        frame_id=FRAME,
+                        id=str(nb["id"]),
+                        spheres=[
+                            self._sphere(nb["p_est_ned_m"], 0.5, (*rgba[:3], 1.0)),
+                            self._sphere(nb["p_est_ned_m"], float(nb["bound_m"]), rgba),
+                        ],
+                    )
+                )
+            self.scene.log(m.SceneUpdate(entities=entities), log_time=t_unix_ns)
+            self.tick.log(json.dumps(record).encode(), log_time=t_unix_ns)
+            status = {k: record.get(k) for k in _STATUS_KEYS}
+            self.status.log(json.dumps(status).encode(), log_time=t_unix_ns)
+            self.published += 1
+        except (RuntimeError, ValueError, TypeError) as exc:
+            self.errors += 1
+            if self.errors == 1:
+                self._log.warning("live view: cannot publish a tick: %s", exc)
+
+    def close(self) -> None:
+        self.server.stop()
