@@ -702,7 +702,7 @@ def bench_soak(
                     "rss_mb": round(_rss_mb(), 1),
                     "tracks_max": max(tracks),
                     "tracks_mean": round(float(np.mean(tracks)), 2),
-                    "largest_container": _containers(run.core),
+                    "largest_container": _containers(run, depth=4),
                     "tick_p50_us": round(_pct(compute, 50), 1),
                     "tick_p99_us": round(_pct(compute, 99), 1),
                     "setpoints_sent": run.core.setpoints_sent,

@@ -133,7 +133,7 @@ class Lockstep:
         if self.sim.t_s >= self._next_hb:
             outp.packets.append(self.core.heartbeat())
             self._next_hb += 1.0 / self.cfg.daemon.heartbeat_hz
-        if outp.record["u_cmd_ned_mps"] is not None and outp.record["commanding"]:
+        if self.log is not None and outp.record["commanding"]:  # kept with the logs only
             self.sent_setpoints.append((self.sim.t_s, outp.record))
         for pkt in outp.packets:
             if not f.drop_to_vehicle:

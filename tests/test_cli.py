@@ -59,6 +59,7 @@ def test_bench_loop_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert d["tracks"] == 20
     assert 0 < d["tick_compute_p50_us"] <= d["tick_compute_p99_us"]
     assert d["ticks"] > 150
+    assert rows["daemon + live view (10 Hz)"]["ticks"] > 150
 
 
 def test_bench_analyze_json(capsys: pytest.CaptureFixture[str]) -> None:
