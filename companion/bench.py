@@ -495,6 +495,7 @@ def bench_loop(
             runs = []
             for name, c in (("daemon", cfg), ("daemon + live view (10 Hz)", live_cfg)):
                 runs.append((name, *await fly(c)))
+                await asyncio.sleep(0.2)  # the closed socket's port is free again
             return bare, runs
 
         try:

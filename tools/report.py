@@ -340,6 +340,11 @@ def flight_verdict(m: dict[str, Any]) -> Verdict:
         )
     rp = m.get("replay")
     if rp:
+        head = f"Replay (open loop), the recorded flight: {head}"
+        lines.append(
+            "open loop: the recorded trajectory does not react to the replayed commands, so "
+            "separations are the recorded ones and h is the replayed filter's prediction"
+        )
         lines.append(
             ("same parameters as recorded" if rp["same_parameters"] else "parameters changed")
             + f": command differs by up to {number(rp['max_command_difference_mps'])} m/s; "
