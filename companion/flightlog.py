@@ -189,8 +189,18 @@ class FlightLog:
 
 
 def recompress(path: Path) -> None:
-    """Rewrite a closed MCAP part as zstd-compressed chunks (same records), in place."""
+    """Rewrite a closed MCAP part as zstd-compressed chunks (same records), in place; on an
+    error the part stays as it was and the half-written copy is removed."""
     tmp = path.with_name(path.name + ".tmp")
+    try:
+        _rewrite_compressed(path, tmp)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+
+
+def _rewrite_compressed(path: Path, tmp: Path) -> None:
     with path.open("rb") as src, tmp.open("wb") as dst:
         writer = Writer(dst, compression=CompressionType.ZSTD)
         writer.start(profile="", library="drone-safety-companion")
@@ -215,7 +225,6 @@ def recompress(path: Path) -> None:
         except (McapError, EOFError, struct.error, ValueError):
             pass  # a part cut short by a write error: keep what was whole
         writer.finish()  # type: ignore[no-untyped-call]
-    os.replace(tmp, path)
 
 
 _PART = re.compile(r"^(companion-\d{8}-\d{6})(?:_p(\d{3,}))?\.mcap$")

@@ -296,3 +296,27 @@ def test_systemd_unit_is_notify_with_a_watchdog_and_runs_our_cli() -> None:
     assert argv[0].endswith("/companion")
     args = build_parser().parse_args(argv[1:])
     assert args.func.__name__ == "_cmd_run"
+
+
+def test_recompress_failure_leaves_the_part_and_no_copy(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from mcap.writer import Writer
+
+    from companion.flightlog import recompress
+
+    part = tmp_path / "companion-20260101-000000.mcap"
+    log = FlightLog(part)
+    for i in range(50):
+        log.tick(i, _record(i))
+    log.close()
+    before = part.read_bytes()
+
+    def full(*args: Any, **kw: Any) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Writer, "add_message", full)
+    with pytest.raises(OSError):
+        recompress(part)
+    assert part.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == [part.name]
