@@ -331,7 +331,8 @@ def test_daemon_over_in_memory_transport(tmp_path: Path) -> None:
                 for pkt in sim.step(0.01):
                     theirs.send(pkt)
             names = {t.get_name() for t in daemon._tasks}
-            assert {"receive-vehicle", "heartbeat", "control-tick", "log-writer", "status"} <= names
+            assert {"receive-vehicle", "heartbeat", "control-tick", "status"} <= names
+            assert daemon.log is not None and daemon.log._thread.name == "log-writer"
         return daemon
 
     daemon = asyncio.run(fly())
