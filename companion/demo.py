@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from pathlib import Path
 from typing import Any
 
 from companion.config import CompanionConfig, load_config
 from companion.core.observer import EstimatorBank
+from companion.flightlog import json_safe
 from companion.offline import RunRecord, run_closed_loop
 from companion.reports import ObservedNeighbors
 from companion.scenario import Scenario, load_scenario
@@ -18,17 +18,6 @@ from tools import plots
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = PACKAGE_ROOT / "configs" / "paper.toml"
 DEFAULT_SCENARIO = PACKAGE_ROOT / "configs" / "scenarios" / "paper.toml"
-
-
-def json_safe(obj: Any) -> Any:
-    """Replace non-finite floats by None so the JSON is standard."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [json_safe(v) for v in obj]
-    return obj
 
 
 def write_report(rec: RunRecord, out: Path, extra: dict[str, Any] | None = None) -> dict[str, Any]:

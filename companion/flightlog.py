@@ -27,6 +27,7 @@ import contextlib
 import errno
 import json
 import logging
+import math
 import os
 import re
 import shutil
@@ -112,6 +113,17 @@ TICK_SCHEMA: dict[str, Any] = {
     "required": ["t_s", "commanding", "action", "neighbors"],
 }
 META_SCHEMA: dict[str, Any] = {"title": "companion.Meta", "type": "object"}
+
+
+def json_safe(obj: Any) -> Any:
+    """Replace non-finite floats by None so the JSON is standard."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj
 
 
 class LogError(CompanionError):

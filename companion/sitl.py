@@ -29,8 +29,7 @@ import numpy as np
 
 from companion.config import MQTT_PASSWORD_ENV, REDACTED, CompanionConfig, redacted
 from companion.core.barrier import q_distance
-from companion.demo import json_safe
-from companion.flightlog import FlightLog, iter_log
+from companion.flightlog import FlightLog, iter_log, json_safe
 from companion.offline import RunRecord
 from companion.runtime import CompanionCore
 from companion.scenario import Scenario
