@@ -10,6 +10,7 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from companion.errors import CompanionError, ConfigError
 
@@ -321,11 +322,11 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
-def _verdict_lines(metrics: dict[str, object]) -> list[str]:
+def _verdict_lines(metrics: dict[str, Any]) -> list[str]:
     """The report's verdict block as terminal lines (what `report.html` opens with)."""
-    v = metrics["verdict"]
-    assert isinstance(v, dict)
-    return [str(v["headline"]), *(f"  {line}" for line in v["lines"])]
+    from tools.page import Verdict
+
+    return Verdict(**metrics["verdict"]).text()
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
