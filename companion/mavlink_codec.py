@@ -18,12 +18,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pymap3d
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import LinkConfig, TrafficConfig
 from companion.core.observer import NeighborReport
+from companion.geodesy import LocalFrame
 
 Arr = NDArray[np.float64]
 MavMessage = Any  # pymavlink messages are untyped
@@ -85,29 +85,20 @@ Event = (
 )
 
 
-class LocalFrame:
-    """Geodetic ⇄ the autopilot's local NED frame about its origin (pymap3d, WGS-84)."""
+class OriginFrame:
+    """The autopilot's local NED frame about its origin, and where the origin came from."""
 
     def __init__(self, origin: Origin) -> None:
         self.origin = origin
+        self._frame = LocalFrame(origin.lat_deg, origin.lon_deg, origin.alt_m)
 
     def to_ned(self, lat_deg: float, lon_deg: float, alt_m: float) -> Arr:
-        n, e, d = pymap3d.geodetic2ned(
-            lat_deg, lon_deg, alt_m, self.origin.lat_deg, self.origin.lon_deg, self.origin.alt_m
-        )
-        return np.array([float(n), float(e), float(d)])
+        return np.array(self._frame.to_ned(lat_deg, lon_deg, alt_m))
 
     def to_geodetic(self, p_ned_m: Arr) -> tuple[float, float, float]:
         """(lat_deg, lon_deg, alt_m AMSL) of a local NED position."""
-        lat, lon, alt = pymap3d.ned2geodetic(
-            float(p_ned_m[0]),
-            float(p_ned_m[1]),
-            float(p_ned_m[2]),
-            self.origin.lat_deg,
-            self.origin.lon_deg,
-            self.origin.alt_m,
-        )
-        return float(lat), float(lon), float(alt)
+        n, e, d = np.asarray(p_ned_m, dtype=float).tolist()
+        return self._frame.to_geodetic(n, e, d)
 
 
 def signing_state(key: bytes, link_id: int, timestamp: int) -> Any:
@@ -175,7 +166,7 @@ class Decoder:
             self.mav.signing = signing
         self.rejected: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
-        self.frame: LocalFrame | None = None
+        self.frame: OriginFrame | None = None
         self.own_p_ned_m: Arr | None = None
         self.frames: list[bytes] = []
         self.from_peer = False
@@ -258,7 +249,7 @@ class Decoder:
                 or kind == "GPS_GLOBAL_ORIGIN"
                 or self.frame.origin.source != "GPS_GLOBAL_ORIGIN"
             ):
-                self.frame = LocalFrame(origin)
+                self.frame = OriginFrame(origin)
             return origin
         if kind == "HEARTBEAT":
             if msg.autopilot == M.MAV_AUTOPILOT_INVALID:

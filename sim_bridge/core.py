@@ -3,7 +3,7 @@
 `SimBridge.receive(data)` takes MAVLink bytes from any client; `SimBridge.step(dt)` advances
 the truth model and returns the MAVLink packets due in that interval. The UDP server
 (real time) and the lockstep harness both drive this class, so both use the same encode and
-decode path. Frames: local NED about the configured home; geodesy by pymap3d.
+decode path. Frames: local NED about the configured home; geodesy by companion.geodesy.
 """
 
 from __future__ import annotations
@@ -17,13 +17,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pymap3d
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.config import VehicleConfig
 from companion.core.intruders import IntruderMotion
 from companion.core.vehicle import PointMassVehicle, clip_setpoint
+from companion.geodesy import LocalFrame
 from companion.mavlink_codec import VerifyingMAVLink, signing_state
 from companion.reports import ReportGenerator
 from companion.scenario import IntruderSpec, Scenario
@@ -100,6 +100,7 @@ class SimBridge:
     ) -> None:
         self.scenario = scenario
         self.sim = scenario.sim
+        self._frame = LocalFrame(self.sim.home_lat_deg, self.sim.home_lon_deg, self.sim.home_alt_m)
         self._log = logger or logging.getLogger(__name__)
         self.limits = vehicle or VehicleConfig()
         start = np.asarray(scenario.own.start_ned_m, dtype=float)
@@ -151,16 +152,8 @@ class SimBridge:
     # -- geodesy ----------------------------------------------------------------------------
     def geodetic(self, p_ned_m: Arr) -> tuple[float, float, float]:
         """(lat_deg, lon_deg, alt_amsl_m) of a local NED point."""
-        s = self.sim
-        lat, lon, alt = pymap3d.ned2geodetic(
-            float(p_ned_m[0]),
-            float(p_ned_m[1]),
-            float(p_ned_m[2]),
-            s.home_lat_deg,
-            s.home_lon_deg,
-            s.home_alt_m,
-        )
-        return float(lat), float(lon), float(alt)
+        n, e, d = np.asarray(p_ned_m, dtype=float).tolist()
+        return self._frame.to_geodetic(n, e, d)
 
     # -- input ------------------------------------------------------------------------------
     def receive(self, data: bytes) -> None:

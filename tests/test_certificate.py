@@ -31,7 +31,8 @@ FLIGHT = BUNDLED["companion"]
 
 def _lp_max(filt: SafetyFilter, v: Arr, c: Arr) -> float:
     """max c·u over the filter's admissible set U(v) (speed ∩ acceleration limits)."""
-    G, lo, hi, u_lo, u_hi = filt.limit_rows(v, 3)
+    G, lo, hi, u_lo, u_hi = filt.limit_rows(v)
+    G = G[:, :3]  # the columns of u (the fourth is the slack)
     res = linprog(
         -c,
         A_ub=np.vstack([G, -G]),
@@ -234,7 +235,7 @@ def test_above_the_speed_limit_the_softened_problem_stays_feasible() -> None:
     QPs infeasible and the vehicle braked with u = 0, ignoring every row."""
     filt = SafetyFilter(FLIGHT)
     v = np.array([20.0, 0.0, 4.5])
-    _, lo, hi, u_lo, u_hi = filt.limit_rows(v, 3)
+    _, lo, hi, u_lo, u_hi = filt.limit_rows(v)
     assert np.all(lo <= hi) and np.all(u_lo <= u_hi)
     est = NeighborEstimates.exact(np.array([[150.0, 30.0, 0.0]]), np.array([[-5.0, 0.0, 0.0]]), 1.5)
     res = filt.step(np.zeros(3), v, v, est, np.array([500.0, 0.0, 0.0]))

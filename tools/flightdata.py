@@ -22,11 +22,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pymap3d
 from numpy.typing import NDArray
 
 from companion.errors import CompanionError
 from companion.flightlog import LogError, iter_log
+from companion.geodesy import LocalFrame
 
 Arr = NDArray[np.float64]
 
@@ -201,7 +201,7 @@ def read_tlog(path: Path) -> FlightData:
         conn = mavutil.mavlink_connection(str(path), dialect="common", robust_parsing=True)
     except Exception as exc:  # pymavlink raises bare Exceptions for unreadable files
         raise LogError(f"{path}: cannot open as a tlog: {exc}") from exc
-    origin: tuple[float, float, float] | None = None
+    origin: LocalFrame | None = None
     t0: float | None = None
     bad = 0
     try:
@@ -226,7 +226,7 @@ def read_tlog(path: Path) -> FlightData:
             if kind in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION") and (
                 origin is None or kind == "GPS_GLOBAL_ORIGIN"
             ):
-                origin = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+                origin = LocalFrame(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
             elif kind == "LOCAL_POSITION_NED" and msg.get_srcComponent() == 1:
                 fd.own.add(t, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
             elif kind == "SET_POSITION_TARGET_LOCAL_NED":
@@ -238,7 +238,7 @@ def read_tlog(path: Path) -> FlightData:
                     continue
                 lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
                 alt = (msg.altitude if kind == "ADSB_VEHICLE" else msg.alt) * 1e-3
-                n, e, d = pymap3d.geodetic2ned(lat, lon, alt, *origin)
+                n, e, d = origin.to_ned(lat, lon, alt)
                 ident = f"icao:{msg.ICAO_address:06X}" if kind == "ADSB_VEHICLE" else f"sys:{src}"
                 fd.track(ident, "adsb" if kind == "ADSB_VEHICLE" else "mavlink").rows.add(
                     t, float(n), float(e), float(d), math.nan, math.nan, 0.0
@@ -272,13 +272,15 @@ def read_ulog(path: Path) -> FlightData:
     topics = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
     t0 = ulog.start_timestamp
     lp = topics.get("vehicle_local_position")
-    ref: tuple[float, float, float] | None = None
+    ref: LocalFrame | None = None
     if lp is not None:
         t = (lp["timestamp"] - t0) * 1e-6
         for i in range(len(t)):
             fd.own.add(float(t[i]), *(float(lp[k][i]) for k in ("x", "y", "z", "vx", "vy", "vz")))
         if "ref_lat" in lp and len(lp["ref_lat"]):
-            ref = (float(lp["ref_lat"][-1]), float(lp["ref_lon"][-1]), float(lp["ref_alt"][-1]))
+            ref = LocalFrame(
+                float(lp["ref_lat"][-1]), float(lp["ref_lon"][-1]), float(lp["ref_alt"][-1])
+            )
         fd.n_records += len(t)
     sp = topics.get("trajectory_setpoint")
     if sp is not None:
@@ -297,9 +299,7 @@ def read_ulog(path: Path) -> FlightData:
             if int(tr["icao_address"][i]) == 0 or (tr["lat"][i] == 0 and tr["lon"][i] == 0):
                 invalid += 1
                 continue
-            n, e, d = pymap3d.geodetic2ned(
-                float(tr["lat"][i]), float(tr["lon"][i]), float(tr["altitude"][i]), *ref
-            )
+            n, e, d = ref.to_ned(float(tr["lat"][i]), float(tr["lon"][i]), float(tr["altitude"][i]))
             fd.track(f"icao:{int(tr['icao_address'][i]):06X}", "adsb").rows.add(
                 float(t[i]), float(n), float(e), float(d), math.nan, math.nan, 0.0
             )

@@ -179,57 +179,83 @@ def barrier_rows(
 
     With `est.previous`, each neighbor's row is that of the ball with the larger h: the
     neighbor lies in both, so either certifies, and h no longer drops at a report whose
-    correction moves the estimate towards us (h after ≥ h of the ball before).
+    correction moves the estimate towards us (h after ≥ h of the ball before). Both balls
+    are assembled in one pass over 2N rows (numpy's cost is per call, not per row).
     """
-    rows = _rows(p_ned_m, v_ned_mps, est, cfg, vehicle)
-    if est.previous is None or rows.n == 0:
-        return rows
-    alt = _rows(p_ned_m, v_ned_mps, est.previous, cfg, vehicle)
-    use = rows.valid & alt.valid & (alt.h > rows.h)
+    prev = est.previous
+    if prev is None or est.n == 0:
+        return _rows(
+            p_ned_m, v_ned_mps, est.p_ned_m, est.v_ned_mps, est.a_ned_mps2,
+            est.bound_m, est.bound_rate_mps, est.bound_accel_mps2, cfg, vehicle,
+        )  # fmt: skip
+    n = est.n
+    both = _rows(
+        p_ned_m,
+        v_ned_mps,
+        np.concatenate((est.p_ned_m, prev.p_ned_m)),
+        np.concatenate((est.v_ned_mps, prev.v_ned_mps)),
+        np.concatenate((est.a_ned_mps2, prev.a_ned_mps2)),
+        np.concatenate((est.bound_m, prev.bound_m)),
+        np.concatenate((est.bound_rate_mps, prev.bound_rate_mps)),
+        np.concatenate((est.bound_accel_mps2, prev.bound_accel_mps2)),
+        cfg,
+        vehicle,
+    )
+    h_now, h_alt = both.h[:n], both.h[n:]
+    use = h_alt > h_now  # False where either is NaN (invalid)
+    valid = both.valid[:n]
+    if not use.any():
+        return BarrierRows(both.coef[:n], both.rhs[:n], h_now, valid)
     return BarrierRows(
-        coef=np.where(use[:, None], alt.coef, rows.coef),
-        rhs=np.where(use, alt.rhs, rows.rhs),
-        h=np.where(use, alt.h, rows.h),
-        valid=rows.valid,
+        coef=np.where(use[:, None], both.coef[n:], both.coef[:n]),
+        rhs=np.where(use, both.rhs[n:], both.rhs[:n]),
+        h=np.where(use, h_alt, h_now),
+        valid=valid,
     )
 
 
 def _rows(
     p_ned_m: Arr,
     v_ned_mps: Arr,
-    est: NeighborEstimates,
+    p_hat: Arr,
+    v_hat: Arr,
+    a_hat: Arr,
+    b: Arr,
+    b_dot: Arr,
+    b_ddot: Arr,
     cfg: BarrierConfig,
     vehicle: VehicleConfig,
 ) -> BarrierRows:
-    n_nb = est.n
+    """Rows for neighbors given as arrays (N, 3) and (N,); see the module docstring.
+
+    An estimate is valid when every input is finite and b ≥ 0 (tested through one sum: a
+    sum of finite values that overflows marks the row invalid too, which only stops the
+    vehicle). Invalid rows are computed on zeros and returned as 0·u ≥ 0 with h = NaN.
+    """
+    n_nb = p_hat.shape[0]
     if n_nb == 0:
         return BarrierRows(np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))
     with np.errstate(invalid="ignore", over="ignore"):
-        valid = (
-            np.all(np.isfinite(est.p_ned_m), axis=1)
-            & np.all(np.isfinite(est.v_ned_mps), axis=1)
-            & np.all(np.isfinite(est.a_ned_mps2), axis=1)
-            & np.isfinite(est.bound_m)
-            & np.isfinite(est.bound_rate_mps)
-            & np.isfinite(est.bound_accel_mps2)
-            & (est.bound_m >= 0.0)
-        )
-    p_hat = np.where(valid[:, None], est.p_ned_m, 0.0)
-    v_hat = np.where(valid[:, None], est.v_ned_mps, 0.0)
-    a_hat = np.where(valid[:, None], est.a_ned_mps2, 0.0)
+        total = p_hat.sum(axis=1) + v_hat.sum(axis=1) + a_hat.sum(axis=1) + b + b_dot + b_ddot
+        valid = np.isfinite(total) & (b >= 0.0)
+    all_valid = bool(valid.all())
+    if not all_valid:
+        keep = valid[:, None]
+        p_hat, v_hat, a_hat = (np.where(keep, x, 0.0) for x in (p_hat, v_hat, a_hat))
+        b, b_dot, b_ddot = (np.where(valid, x, 0.0) for x in (b, b_dot, b_ddot))
     s = cfg.bound_scale
-    b = s * np.where(valid, est.bound_m, 0.0)
-    b_dot = s * np.where(valid, est.bound_rate_mps, 0.0)
-    b_ddot = s * np.where(valid, est.bound_accel_mps2, 0.0)
+    if s != 1.0:
+        b, b_dot, b_ddot = s * b, s * b_dot, s * b_ddot
 
     qw = q_weights(cfg)
-    d = p_ned_m[None, :] - p_hat
-    rho = np.sqrt(np.sum(qw * d * d, axis=1))
+    d = p_ned_m - p_hat
+    rho = np.sqrt((d * d) @ qw)
     coincident = rho < _EPS_DIST_M
-    # Coincident positions have no gradient: push north (any unit direction is a valid choice).
-    d = np.where(coincident[:, None], np.array([_EPS_DIST_M, 0.0, 0.0]), d)
-    rho = np.maximum(rho, _EPS_DIST_M)
-    qd = qw * d
+    if coincident.any():
+        # Coincident positions have no gradient: push north (any unit direction is valid).
+        d = np.where(coincident[:, None], np.array([_EPS_DIST_M, 0.0, 0.0]), d)
+        rho = np.maximum(rho, _EPS_DIST_M)
+    qd = d * qw
     n_vec = qd / rho[:, None]
     k = cfg.alpha_per_s
 
@@ -242,28 +268,30 @@ def _rows(
     elif not cfg.lag_model:
         h = rho - (cfg.r_h_m + b)
         coef = n_vec
-        rhs = np.sum(n_vec * v_hat, axis=1) + b_dot - k * h
+        rhs = (n_vec * v_hat).sum(axis=1) + b_dot - k * h
     else:
         tau = vehicle.tau_s
-        a_b = cfg.brake_accel_mps2
-        w = v_ned_mps[None, :] - v_hat
-        n_w = np.sum(n_vec * w, axis=1)
-        closing = -n_w + b_dot
+        inv_ab = 1.0 / cfg.brake_accel_mps2
+        w = v_ned_mps - v_hat
+        n_w = (n_vec * w).sum(axis=1)
+        closing = b_dot - n_w
         c_pos = np.maximum(closing, 0.0)
-        h = rho - (cfg.r_h_m + b) - (tau * c_pos + c_pos**2 / (2.0 * a_b))
+        h = rho - (cfg.r_h_m + b) - c_pos * (tau + (0.5 * inv_ab) * c_pos)
         # ṅ·w ≥ 0: turning the relative velocity away lowers the closing speed. Its 1/ρ is
         # bounded by 1/r_h so that the row stays meaningful near coincidence.
-        turn = np.maximum(np.sum(qw * w * w, axis=1) - n_w**2, 0.0) / np.maximum(rho, cfg.r_h_m)
-        scale = tau / (tau + c_pos / a_b)  # τ/β'
+        turn = np.maximum((w * w) @ qw - n_w * n_w, 0.0) / np.maximum(rho, cfg.r_h_m)
+        scale = tau / (tau + inv_ab * c_pos)  # τ/β'
         closing_row = closing > 0.0
-        coef = np.where(closing_row[:, None], n_vec, 0.0)
+        coef = n_vec * closing_row[:, None]
         rhs = np.where(
             closing_row,
-            np.sum(n_vec * v_ned_mps[None, :], axis=1)
+            n_vec @ v_ned_mps
             + scale * (closing - k * h)
-            + tau * (np.sum(n_vec * a_hat, axis=1) + b_ddot - turn),
+            + tau * ((n_vec * a_hat).sum(axis=1) + b_ddot - turn),
             0.0,
         )
+    if all_valid:
+        return BarrierRows(coef=coef, rhs=rhs, h=h, valid=valid)
     return BarrierRows(
         coef=np.where(valid[:, None], coef, 0.0),
         rhs=np.where(valid, rhs, 0.0),

@@ -48,7 +48,9 @@ Arr = NDArray[np.float64]
 
 _OCT_ANGLES = np.array([0.0, math.pi / 4, math.pi / 2, 3 * math.pi / 4])
 _OCT_DIRS = np.stack([np.cos(_OCT_ANGLES), np.sin(_OCT_ANGLES)], axis=1)  # (4, 2)
+_OCT_DIRS_LIST = [(float(cx), float(cy)) for cx, cy in _OCT_DIRS]
 _OCT_APOTHEM = math.cos(math.pi / 8)
+_MINUS_INF_1 = np.array((-np.inf,))
 _ROW_TOL = 1e-7  # pass-through check (relative to 1 + |rhs|)
 VERIFY_TOL = 1e-6  # verification of the command that leaves (relative to 1 + |rhs|), m/s
 _TIE_CONE_COS = math.cos(math.radians(15.0))
@@ -117,14 +119,16 @@ class SafetyFilter:
         self._log = logger or logging.getLogger(__name__)
         self._qp = backend or make_backend(cfg.qp.backend, cfg.qp.max_iter)
         self._soft = make_backend(self._qp.name, cfg.qp.max_iter)
-
-    @property
-    def backend_name(self) -> str:
-        return self._qp.name
+        # Constant parts of the two problems, built once (x = [u (3), δ]).
+        self._P_main = np.diag([1.0, 1.0, 1.0, 2.0 * cfg.qp.slack_weight])
+        self._P_soft = np.diag([1.0, 1.0, 1.0, cfg.qp.soft_violation_weight])
+        octagon = np.zeros((4, 4))
+        octagon[:, :2] = _OCT_DIRS
+        self._G_lim = np.vstack([octagon, octagon]) if cfg.barrier.lag_model else octagon
 
     # -- limit rows -----------------------------------------------------------------------
-    def limit_rows(self, v: Arr, n_var: int) -> tuple[Arr, Arr, Arr, Arr, Arr]:
-        """Speed/acceleration rows (G, h_l, h_u) and bounds on u (x_l, x_u), 3 columns used.
+    def limit_rows(self, v: Arr) -> tuple[Arr, Arr, Arr, Arr, Arr]:
+        """Speed/acceleration rows (G, h_l, h_u) over x = [u, δ] and bounds on u (x_l, x_u).
 
         With the lag model the speed octagon is widened to max(v_max, ‖v‖_oct − τA)·cos 22.5°
         and the vertical speed box to what one lag can shed, so that speed and acceleration
@@ -132,31 +136,28 @@ class SafetyFilter:
         """
         veh = self.cfg.vehicle
         r_speed = veh.speed_hor_max_mps * _OCT_APOTHEM
-        u_lo = np.array([-veh.speed_hor_max_mps, -veh.speed_hor_max_mps, -veh.speed_vert_max_mps])
-        u_hi = -u_lo
-        G = np.zeros((4, n_var))
-        G[:, :2] = _OCT_DIRS
+        vh, vv = veh.speed_hor_max_mps, veh.speed_vert_max_mps
         if not self.cfg.barrier.lag_model:
-            return G, np.full(4, -r_speed), np.full(4, r_speed), u_lo, u_hi
+            lim = np.full(4, r_speed)
+            return self._G_lim, -lim, lim, np.array((-vh, -vh, -vv)), np.array((vh, vh, vv))
+        vx, vy, vz = v.tolist()
         r_acc = veh.tau_s * veh.accel_hor_max_mps2 * _OCT_APOTHEM
-        mid = _OCT_DIRS @ v[:2]
-        r_speed = max(r_speed, float(np.max(np.abs(mid))) - r_acc)
-        u_hi[:2] = r_speed / _OCT_APOTHEM  # the octagon's circumradius: the box is implied
-        u_lo[:2] = -u_hi[:2]
-        G = np.vstack([G, G])
-        lo = np.concatenate([np.full(4, -r_speed), mid - r_acc])
-        hi = np.concatenate([np.full(4, r_speed), mid + r_acc])
+        mid = [cx * vx + cy * vy for cx, cy in _OCT_DIRS_LIST]
+        r_speed = max(r_speed, max(abs(m) for m in mid) - r_acc)
+        circ = r_speed / _OCT_APOTHEM  # the octagon's circumradius: the box is implied
+        lo = np.array([-r_speed] * 4 + [m - r_acc for m in mid])
+        hi = np.array([r_speed] * 4 + [m + r_acc for m in mid])
         dv = veh.tau_s * veh.accel_vert_max_mps2
-        vz_max = max(veh.speed_vert_max_mps, abs(float(v[2])) - dv)
-        u_lo[2] = max(-vz_max, v[2] - dv)
-        u_hi[2] = min(vz_max, v[2] + dv)
-        return G, lo, hi, u_lo, u_hi
+        vz_max = max(vv, abs(vz) - dv)
+        u_lo = np.array((-circ, -circ, max(-vz_max, vz - dv)))
+        u_hi = np.array((circ, circ, min(vz_max, vz + dv)))
+        return self._G_lim, lo, hi, u_lo, u_hi
 
     # -- verification ---------------------------------------------------------------------
     def violation(self, u_ned_mps: Arr, v_ned_mps: Arr, coef: Arr, rhs: Arr) -> tuple[float, bool]:
         """(worst violation in m/s, within tolerance) of command u against rows coef·u ≥ rhs,
         evaluated at the vehicle's saturated response to u (the command PX4 would follow)."""
-        if not bool(np.all(np.isfinite(u_ned_mps))):
+        if not all(map(math.isfinite, u_ned_mps.tolist())):
             return math.inf, False
         if coef.shape[0] == 0:
             return 0.0, True
@@ -166,31 +167,34 @@ class SafetyFilter:
             else clip_setpoint(u_ned_mps, self.cfg.vehicle)
         )
         gap = rhs - coef @ u_eff
-        worst = max(float(np.max(gap)), 0.0)
-        return worst, bool(np.all(gap <= VERIFY_TOL * (1.0 + np.abs(rhs))))
+        worst = max(float(gap.max()), 0.0)
+        return worst, bool((gap <= VERIFY_TOL * (1.0 + np.abs(rhs))).all())
 
     # -- tie-break ------------------------------------------------------------------------
     def _pass_right(self, u: Arr, coef: Arr, violated: NDArray[np.bool_]) -> Arr:
         """The nominal turned right by 35° when the neighbors marked (rows the nominal
         violates) lie ahead within ±15° (each, or their mean bearing); otherwise u."""
-        hor = float(np.hypot(u[0], u[1]))
-        toward = -coef[violated, :2]
-        norms = np.linalg.norm(toward, axis=1)
-        toward = toward[norms > 1e-9] / norms[norms > 1e-9, None]
-        if hor < 1e-3 or toward.shape[0] == 0:
+        ux, uy, _ = u.tolist()
+        hor = math.hypot(ux, uy)
+        if hor < 1e-3 or not violated.any():
             return u
-        t = u[:2] / hor
-        mean = toward.sum(axis=0)
-        m_norm = float(np.linalg.norm(mean))
-        ahead = float(np.max(toward @ t)) >= _TIE_CONE_COS or (
-            m_norm > 1e-9 and float(mean @ t) / m_norm >= _TIE_CONE_COS
+        toward = -coef[violated, :2]
+        norms = np.hypot(toward[:, 0], toward[:, 1])
+        unit = norms > 1e-9
+        if not unit.any():
+            return u
+        toward = toward[unit] / norms[unit, None]
+        tx, ty = ux / hor, uy / hor
+        mx, my = toward.sum(axis=0).tolist()
+        m_norm = math.hypot(mx, my)
+        ahead = float((toward @ np.array((tx, ty))).max()) >= _TIE_CONE_COS or (
+            m_norm > 1e-9 and (mx * tx + my * ty) / m_norm >= _TIE_CONE_COS
         )
         if not ahead:
             return u
-        right = np.array([-t[1], t[0]])  # NED: right of north is east
-        out = u.copy()
-        out[:2] = hor * (math.cos(_TIE_TURN_RAD) * t + math.sin(_TIE_TURN_RAD) * right)
-        return out
+        # NED: right of north is east, (−t_y, t_x).
+        c, s = math.cos(_TIE_TURN_RAD), math.sin(_TIE_TURN_RAD)
+        return np.array((hor * (c * tx - s * ty), hor * (c * ty + s * tx), u[2]))
 
     # -- main entry -----------------------------------------------------------------------
     def step(
@@ -203,15 +207,17 @@ class SafetyFilter:
     ) -> FilterResult:
         """Filter nominal command ū for own state (p, v) against all neighbors."""
         n_all = neighbors.n
-        empty_b = np.zeros(n_all, dtype=bool)
-        nan_h = np.full(n_all, np.nan)
-        own_ok = bool(np.all(np.isfinite(p_ned_m)) and np.all(np.isfinite(v_ned_mps)))
-        nom_ok = bool(np.all(np.isfinite(u_nom_ned_mps)))
+        p = np.asarray(p_ned_m, dtype=float)
+        v = np.asarray(v_ned_mps, dtype=float)
+        u_in = np.asarray(u_nom_ned_mps, dtype=float)
+        own_ok = all(map(math.isfinite, p.tolist() + v.tolist()))
+        nom_ok = all(map(math.isfinite, u_in.tolist()))
         goal_ok = goal_ned_m is None or bool(np.all(np.isfinite(goal_ned_m)))
         if not (own_ok and nom_ok and goal_ok):
             what = "own state" if not own_ok else ("nominal command" if not nom_ok else "goal")
             self._log.warning("safety filter braking: non-finite %s", what)
             zero = np.zeros(3)
+            empty_b = np.zeros(n_all, dtype=bool)
             return FilterResult(
                 zero,
                 zero.copy(),
@@ -221,7 +227,7 @@ class SafetyFilter:
                 0.0,
                 0,
                 0.0,
-                nan_h,
+                np.full(n_all, np.nan),
                 empty_b,
                 empty_b.copy(),
                 empty_b.copy(),
@@ -229,35 +235,34 @@ class SafetyFilter:
                 math.nan,
             )
 
-        p = np.asarray(p_ned_m, dtype=float)
-        v = np.asarray(v_ned_mps, dtype=float)
-        u_nom = clip_setpoint(np.asarray(u_nom_ned_mps, dtype=float), self.cfg.vehicle)
-        rows_all = barrier_rows(p, v, neighbors, self.cfg.barrier, self.cfg.vehicle)
-        considered = rows_all.valid.copy()
-        if int(considered.sum()) > self.cfg.barrier.max_neighbors:
+        veh, bar = self.cfg.vehicle, self.cfg.barrier
+        u_nom = clip_setpoint(u_in, veh)
+        rows_all = barrier_rows(p, v, neighbors, bar, veh)
+        n_valid = int(np.count_nonzero(rows_all.valid))
+        considered = rows_all.valid
+        coef, rhs, h_c = rows_all.coef, rows_all.rhs, rows_all.h
+        if n_valid > bar.max_neighbors:
             h_key = np.where(considered, rows_all.h, np.inf)
-            keep = np.argsort(h_key, kind="stable")[: self.cfg.barrier.max_neighbors]
+            keep = np.argsort(h_key, kind="stable")[: bar.max_neighbors]
             considered = np.zeros(n_all, dtype=bool)
             considered[keep] = True
         idx = np.flatnonzero(considered)
-        coef, rhs = rows_all.coef[idx], rows_all.rhs[idx]
-        inside = bool(np.any(rows_all.h[idx] < 0.0))
-        if self.cfg.barrier.floor_alt_m is not None:
-            f_coef, f_rhs, f_h = floor_row(p, v, self.cfg.barrier, self.cfg.vehicle)
+        n_used = idx.size
+        if n_used < n_all:
+            coef, rhs, h_c = coef[idx], rhs[idx], h_c[idx]
+        inside = bool((h_c < 0.0).any())
+        if bar.floor_alt_m is not None:
+            f_coef, f_rhs, f_h = floor_row(p, v, bar, veh)
             coef, rhs = np.vstack([coef, f_coef]), np.append(rhs, f_rhs)
             inside = inside or f_h < 0.0
-        n_invalid = int((~rows_all.valid).sum())
+        n_invalid = n_all - n_valid
         target = u_nom
         reason = ""
         if n_invalid:
             target = np.zeros(3)
             reason = f"{n_invalid} neighbor estimate(s) non-finite: stopping"
 
-        u_eff = (
-            effective_setpoint(target, v, self.cfg.vehicle)
-            if self.cfg.barrier.lag_model
-            else target
-        )
+        u_eff = effective_setpoint(target, v, veh) if bar.lag_model else target
         violated = coef @ u_eff < rhs - _ROW_TOL * (1 + np.abs(rhs))
         if not (n_invalid or inside or violated.any()):
             return FilterResult(
@@ -270,18 +275,19 @@ class SafetyFilter:
                 0,
                 0.0,
                 rows_all.h,
-                empty_b.copy(),
+                np.zeros(n_all, dtype=bool),
                 rows_all.valid,
                 considered,
                 reason,
             )
-        target = self._pass_right(target, coef[: idx.size], violated[: idx.size])
+        target = self._pass_right(target, coef[:n_used], violated[:n_used])
         # Empty rows (0·u ≥ 0: opening neighbors) stay out of the solver: an interior-point
         # method reads a zero row with a tight bound as infeasible (piqp did, measured).
         live = np.any(coef != 0.0, axis=1) | (rhs > 0.0)
+        coef_live, rhs_live = (coef, rhs) if live.all() else (coef[live], rhs[live])
 
         try:
-            sol = self._solve_main(p, v, target, coef[live], rhs[live], goal_ned_m)
+            sol = self._solve_main(p, v, target, coef_live, rhs_live, goal_ned_m)
         except SolverError as exc:
             self._log.error("QP backend error: %s", exc)
             sol = QpSolution(np.zeros(4), QpStatus.NUMERICS, 0, 0.0)
@@ -292,7 +298,7 @@ class SafetyFilter:
         ) -> FilterResult:
             """The outcome of a QP tick; `worst` is u's verified violation."""
             if action is not Action.BRAKE:
-                active[idx] = _binding(coef, rhs, u)[: idx.size]
+                active[idx] = _binding(coef, rhs, u)[:n_used]
             return FilterResult(
                 u,
                 u_nom,
@@ -314,19 +320,19 @@ class SafetyFilter:
         soft = QpSolution(np.zeros(4), QpStatus.NOT_RUN, 0, 0.0)
         main_note = f"QP {sol.status.value}"
         if sol.status is QpStatus.SOLVED:
-            u = clip_setpoint(sol.x[:3], self.cfg.vehicle)
+            u = clip_setpoint(sol.x[:3], veh)
             worst, ok = self.violation(u, v, coef, rhs)
             if ok:
                 return result(u, worst, Action.FILTER, QpStatus.NOT_RUN, float(sol.x[3]), reason)
             main_note = f"QP solved but its command violates a row by {worst:.3g} m/s"
 
         try:
-            soft = self._solve_soft(v, target, coef[live], rhs[live])
+            soft = self._solve_soft(v, target, coef_live, rhs_live)
         except SolverError as exc:
             self._log.error("softened QP backend error: %s", exc)
             soft = QpSolution(np.zeros(4), QpStatus.NUMERICS, 0, 0.0)
         if soft.status is QpStatus.SOLVED:
-            u = clip_setpoint(soft.x[:3], self.cfg.vehicle)
+            u = clip_setpoint(soft.x[:3], veh)
             worst, _ = self.violation(u, v, coef, rhs)
             note = _join(reason, main_note, f"softened, worst violation {worst:.3g} m/s")
             return result(u, worst, Action.SOFTENED, soft.status, float(soft.x[3]), note)
@@ -345,53 +351,51 @@ class SafetyFilter:
         self, p: Arr, v: Arr, u_nom: Arr, coef: Arr, rhs: Arr, goal: Arr | None
     ) -> QpProblem:
         """The QP of one tick over x = [u (3), δ], for rows coef·u ≥ rhs (M, 3), (M,)."""
-        n_var = 4
-        P = np.diag([1.0, 1.0, 1.0, 2.0 * self.cfg.qp.slack_weight])
-        c = np.concatenate([-u_nom, [0.0]])
-        G_lim, lo_lim, hi_lim, u_lo, u_hi = self.limit_rows(v, n_var)
-        G_bar = np.zeros((coef.shape[0], n_var))
+        m = coef.shape[0]
+        c = np.append(-u_nom, 0.0)
+        G_lim, lo_lim, hi_lim, u_lo, u_hi = self.limit_rows(v)
+        G_bar = np.zeros((m, 4))
         G_bar[:, :3] = -coef
         blocks_G = [G_bar, G_lim]
-        blocks_lo = [np.full(coef.shape[0], -np.inf), lo_lim]
+        blocks_lo = [np.full(m, -np.inf), lo_lim]
         blocks_hi = [-rhs, hi_lim]
         if goal is not None:
-            e = p - np.asarray(goal, dtype=float)
-            dist = float(np.linalg.norm(e))
+            ex, ey, ez = (p - np.asarray(goal, dtype=float)).tolist()
+            dist = math.sqrt(ex * ex + ey * ey + ez * ez)
             if dist > 1e-9:
                 # V̇_e ≤ −c V_e with V_e = ½‖e‖², divided by ‖e‖ and capped at the cruise
                 # speed: ê·u ≤ −min(c‖e‖/2, v_cruise) + δ. Unscaled, δ grows with ‖e‖² and
                 # overpowers the minimal-deviation objective far from the goal.
                 rate = min(0.5 * self.cfg.qp.clf_rate_per_s * dist, self.cfg.goal.cruise_mps)
-                blocks_G.append(np.concatenate([e / dist, [-1.0]])[None, :])
-                blocks_lo.append(np.array([-np.inf]))
-                blocks_hi.append(np.array([-rate]))
-        x_l = np.concatenate([u_lo, [-np.inf]])
-        x_u = np.concatenate([u_hi, [np.inf]])
+                blocks_G.append(np.array(((ex / dist, ey / dist, ez / dist, -1.0),)))
+                blocks_lo.append(_MINUS_INF_1)
+                blocks_hi.append(np.array((-rate,)))
         return QpProblem(
-            P,
+            self._P_main,
             c,
             np.vstack(blocks_G),
             np.concatenate(blocks_lo),
             np.concatenate(blocks_hi),
-            x_l,
-            x_u,
+            np.append(u_lo, -np.inf),
+            np.append(u_hi, np.inf),
         )
 
     def _solve_soft(self, v: Arr, u_nom: Arr, coef: Arr, rhs: Arr) -> QpSolution:
         """min ½‖u − ū‖² + ½W s²  s.t. coef·u + s ≥ rhs, s ≥ 0, limits: minimises the worst
         barrier violation s; feasible whenever the limit rows are."""
         m = coef.shape[0]
-        n_var = 4
-        P = np.diag([1.0, 1.0, 1.0, self.cfg.qp.soft_violation_weight])
-        c = np.concatenate([-u_nom, [0.0]])
-        G_lim, lo_lim, hi_lim, u_lo, u_hi = self.limit_rows(v, n_var)
+        G_lim, lo_lim, hi_lim, u_lo, u_hi = self.limit_rows(v)
         G_bar = np.hstack([-coef, -np.ones((m, 1))])
-        G = np.vstack([G_bar, G_lim])
-        lo = np.concatenate([np.full(m, -np.inf), lo_lim])
-        hi = np.concatenate([-rhs, hi_lim])
-        x_l = np.concatenate([u_lo, [0.0]])
-        x_u = np.concatenate([u_hi, [np.inf]])
-        return self._soft.solve(QpProblem(P, c, G, lo, hi, x_l, x_u))
+        problem = QpProblem(
+            self._P_soft,
+            np.append(-u_nom, 0.0),
+            np.vstack([G_bar, G_lim]),
+            np.concatenate([np.full(m, -np.inf), lo_lim]),
+            np.concatenate([-rhs, hi_lim]),
+            np.append(u_lo, 0.0),
+            np.append(u_hi, np.inf),
+        )
+        return self._soft.solve(problem)
 
 
 def _binding(coef: Arr, rhs: Arr, u: Arr) -> NDArray[np.bool_]:

@@ -8,6 +8,8 @@ are used by the simulator (truth) and by the safety filter (its model of the veh
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,27 +18,45 @@ from numpy.typing import NDArray
 from companion.config import VehicleConfig
 
 Vec = NDArray[np.float64]
+Vec3 = tuple[float, float, float]
 
 
-def _limit(vec: Vec, hor_max: float, vert_max: float) -> Vec:
-    """Copy of NED vector (3,) with its horizontal norm ≤ hor_max and |down| ≤ vert_max."""
-    out = np.array(vec, dtype=float, copy=True)
-    hor = float(np.hypot(out[0], out[1]))
+def _limit3(x: float, y: float, z: float, hor_max: float, vert_max: float) -> Vec3:
+    """(x, y, z) with its horizontal norm ≤ hor_max and |z| ≤ vert_max (NaN stays NaN)."""
+    hor = math.hypot(x, y)
     if hor > hor_max:
-        out[:2] *= hor_max / hor
-    out[2] = np.clip(out[2], -vert_max, vert_max)
-    return out
+        k = hor_max / hor
+        x, y = x * k, y * k
+    return x, y, min(max(z, -vert_max), vert_max)
+
+
+def _rate3(u: Vec3, v: Vec3, limits: VehicleConfig) -> Vec3:
+    """v̇ as floats for setpoint u at velocity v (the one implementation of the model)."""
+    ux, uy, uz = _limit3(u[0], u[1], u[2], limits.speed_hor_max_mps, limits.speed_vert_max_mps)
+    k = 1.0 / limits.tau_s
+    return _limit3(
+        (ux - v[0]) * k,
+        (uy - v[1]) * k,
+        (uz - v[2]) * k,
+        limits.accel_hor_max_mps2,
+        limits.accel_vert_max_mps2,
+    )
+
+
+def _floats(vec: Vec | Sequence[float]) -> Vec3:
+    x, y, z = vec.tolist() if isinstance(vec, np.ndarray) else (float(c) for c in vec)
+    return float(x), float(y), float(z)
 
 
 def clip_setpoint(u_ned_mps: Vec, limits: VehicleConfig) -> Vec:
     """Velocity setpoint (3,) limited to the vehicle's horizontal and vertical speed."""
-    return _limit(u_ned_mps, limits.speed_hor_max_mps, limits.speed_vert_max_mps)
+    x, y, z = _floats(u_ned_mps)
+    return np.array(_limit3(x, y, z, limits.speed_hor_max_mps, limits.speed_vert_max_mps))
 
 
 def velocity_rate(u_ned_mps: Vec, v_ned_mps: Vec, limits: VehicleConfig) -> Vec:
     """v̇ (3,) in m/s² produced by setpoint `u` at velocity `v` (lag, then accel limits)."""
-    a = (clip_setpoint(u_ned_mps, limits) - v_ned_mps) / limits.tau_s
-    return _limit(a, limits.accel_hor_max_mps2, limits.accel_vert_max_mps2)
+    return np.array(_rate3(_floats(u_ned_mps), _floats(v_ned_mps), limits))
 
 
 def effective_setpoint(u_ned_mps: Vec, v_ned_mps: Vec, limits: VehicleConfig) -> Vec:
@@ -45,7 +65,10 @@ def effective_setpoint(u_ned_mps: Vec, v_ned_mps: Vec, limits: VehicleConfig) ->
     u_eff = v + τ·v̇(u). Barrier rows are linear in u under the unsaturated lag, so checking
     them at u_eff checks the true (saturated) response to `u`.
     """
-    return v_ned_mps + limits.tau_s * velocity_rate(u_ned_mps, v_ned_mps, limits)
+    v = _floats(v_ned_mps)
+    a = _rate3(_floats(u_ned_mps), v, limits)
+    tau = limits.tau_s
+    return np.array((v[0] + tau * a[0], v[1] + tau * a[1], v[2] + tau * a[2]))
 
 
 @dataclass
@@ -74,15 +97,28 @@ class PointMassVehicle:
         self, u_ned_mps: Vec, dt_s: float, disturbance_accel_mps2: Vec | None = None
     ) -> VehicleState:
         """Advance by `dt_s` holding setpoint `u`; sub-steps keep the lag integration accurate."""
-        n_sub = max(1, int(np.ceil(dt_s / (self.limits.tau_s / 20.0))))
+        n_sub = max(1, math.ceil(dt_s / (self.limits.tau_s / 20.0)))
         h = dt_s / n_sub
-        p, v = self.state.p_ned_m, self.state.v_ned_mps
-        dist = np.zeros(3) if disturbance_accel_mps2 is None else disturbance_accel_mps2
+        u = _floats(u_ned_mps)
+        px, py, pz = _floats(self.state.p_ned_m)
+        vx, vy, vz = _floats(self.state.v_ned_mps)
+        dx, dy, dz = (
+            (0.0, 0.0, 0.0) if disturbance_accel_mps2 is None else _floats(disturbance_accel_mps2)
+        )
         for _ in range(n_sub):  # midpoint (RK2) integration
-            a1 = velocity_rate(u_ned_mps, v, self.limits) + dist
-            a2 = velocity_rate(u_ned_mps, v + 0.5 * h * a1, self.limits) + dist
-            v_next = v + h * a2
-            p = p + 0.5 * h * (v + v_next)
-            v = v_next
-        self.state = VehicleState(p, v)
+            a1 = _rate3(u, (vx, vy, vz), self.limits)
+            mid = (
+                vx + 0.5 * h * (a1[0] + dx),
+                vy + 0.5 * h * (a1[1] + dy),
+                vz + 0.5 * h * (a1[2] + dz),
+            )
+            a2 = _rate3(u, mid, self.limits)
+            nx, ny, nz = vx + h * (a2[0] + dx), vy + h * (a2[1] + dy), vz + h * (a2[2] + dz)
+            px, py, pz = (
+                px + 0.5 * h * (vx + nx),
+                py + 0.5 * h * (vy + ny),
+                pz + 0.5 * h * (vz + nz),
+            )
+            vx, vy, vz = nx, ny, nz
+        self.state = VehicleState(np.array((px, py, pz)), np.array((vx, vy, vz)))
         return self.state
