@@ -492,14 +492,14 @@ def run_method(
     rb = cfg.barrier
     r_min = rb.r_h_m
     lim = cfg.vehicle
-    goal = np.asarray(enc.scenario.own.goal_ned_m)
+    goal = [float(x) for x in enc.scenario.own.goal_ned_m]
     dt = ls.dt
     n_steps = math.ceil(enc.scenario.duration_s / dt)
     sep_min = math.inf
     viol_ticks = 0
     path_m = 0.0
     t_goal: float | None = None
-    prev = np.asarray(enc.scenario.own.start_ned_m, dtype=float)
+    prev = [float(x) for x in enc.scenario.own.start_ned_m]
     intervening: list[bool] = []
     qp = Counter[str]()
     actions = Counter[str]()
@@ -518,17 +518,18 @@ def run_method(
         ls.step()
         t = ls.sim.t_s
         rec = ls.last_record
-        own = ls.sim.vehicle.state.p_ned_m
+        own_arr = ls.sim.vehicle.state.p_ned_m
+        own = own_arr.tolist()
         if ls.sim.neighbors:
             nb_p = np.stack([nb.motion.p_ned_m for nb in ls.sim.neighbors])
-            sep = float(np.min(q_distance(own - nb_p, rb)))
+            sep = float(np.min(q_distance(own_arr - nb_p, rb)))
             sep_min = min(sep_min, sep)
             viol_ticks += sep < r_min
         if t_goal is None:
-            path_m += float(np.linalg.norm(own - prev))
-            if float(np.linalg.norm(own - goal)) < cfg.goal.arrive_radius_m:
+            path_m += math.dist(own, prev)
+            if math.dist(own, goal) < cfg.goal.arrive_radius_m:
                 t_goal = t
-        prev = own.copy()
+        prev = own
         act = rec["action"]
         actions[act] += 1
         qp[rec["qp_status"]] += 1
@@ -553,9 +554,7 @@ def run_method(
             j = ids.get(nb["id"])
             if j is None or j >= len(ls.sim.neighbors):
                 continue
-            err = float(
-                np.linalg.norm(np.asarray(nb["p_est_ned_m"]) - ls.sim.neighbors[j].motion.p_ned_m)
-            )
+            err = math.dist(nb["p_est_ned_m"], ls.sim.neighbors[j].motion.p_ned_m.tolist())
             checked += 1
             covered += err <= nb["bound_m"] + 1e-9
         if t_goal is not None and t > t_goal + 2.0 and t > enc.meet_time_s + 8.0:

@@ -412,23 +412,27 @@ class CompanionCore:
         compute_us: float,
     ) -> dict[str, Any]:
         def vec(a: Arr | None) -> list[float] | None:
-            return None if a is None else [float(x) for x in a]
+            return None if a is None else np.asarray(a, dtype=float).tolist()
 
         neighbors = []
-        for i, ident in enumerate(ids):
-            neighbors.append(
-                {
-                    "id": ident,
-                    "source": self.bank.source_of(ident),
-                    "p_est_ned_m": vec(est.p_ned_m[i]),
-                    "v_est_ned_mps": vec(est.v_ned_mps[i]),
-                    "bound_m": float(est.bound_m[i]),
-                    "h": None
-                    if res is None or not math.isfinite(float(res.h[i]))
-                    else float(res.h[i]),
-                    "active": bool(res.active[i]) if res is not None else False,
-                }
-            )
+        if ids:
+            p_est, v_est = est.p_ned_m.tolist(), est.v_ned_mps.tolist()
+            bounds = est.bound_m.tolist()
+            h = res.h.tolist() if res is not None else None
+            active = res.active.tolist() if res is not None else None
+            for i, ident in enumerate(ids):
+                h_i = None if h is None or not math.isfinite(h[i]) else h[i]
+                neighbors.append(
+                    {
+                        "id": ident,
+                        "source": self.bank.source_of(ident),
+                        "p_est_ned_m": p_est[i],
+                        "v_est_ned_mps": v_est[i],
+                        "bound_m": bounds[i],
+                        "h": h_i,
+                        "active": active[i] if active is not None else False,
+                    }
+                )
         return {
             "t_s": t_s,
             "own_p_ned_m": vec(self.own.p_ned_m) if self.own else None,

@@ -100,6 +100,8 @@ class SimBridge:
     ) -> None:
         self.scenario = scenario
         self.sim = scenario.sim
+        wind = np.asarray(self.sim.wind_ned_mps, dtype=float)
+        self._wind = wind if np.any(wind) else None
         self._frame = LocalFrame(self.sim.home_lat_deg, self.sim.home_lon_deg, self.sim.home_alt_m)
         self._log = logger or logging.getLogger(__name__)
         self.limits = vehicle or VehicleConfig()
@@ -520,10 +522,9 @@ class SimBridge:
                 0, self.sim.gust_accel_mps2, 3
             ) * math.sqrt(1 - decay**2)
             disturbance = self._gust
-        wind = np.asarray(self.sim.wind_ned_mps, dtype=float)
-        if np.any(wind):
+        if self._wind is not None:
             # Steady wind the velocity loop has not fully rejected: a drag-like pull.
-            drag = 0.05 * (wind - self.vehicle.state.v_ned_mps)
+            drag = 0.05 * (self._wind - self.vehicle.state.v_ned_mps)
             disturbance = drag if disturbance is None else disturbance + drag
         self.vehicle.step(self._command(), dt, disturbance)
         st = self.vehicle.state

@@ -219,20 +219,23 @@ class EstimatorBank:
             dz = dz + np.einsum("kl,kln->kn", self._features(z), W)
         return dz
 
-    def _propagate(self, z: Arr, W: Arr, dt: float | Arr) -> Arr:
-        """Prediction of states z (k, 6) over dt (scalar or (k,)); dt ≤ 0 is no change.
+    def _propagate(self, z: Arr, slots: NDArray[np.intp] | list[int], dt: float | Arr) -> Arr:
+        """Prediction of states z (k, 6) of tracks `slots` over dt (scalar or (k,)); dt ≤ 0
+        is no change.
 
         Kalman: exact constant velocity. NN: RK2 on ż = A z + Ŵᵀφ(z), substeps ≤ 0.1 s.
         """
-        dt_k = np.maximum(np.broadcast_to(np.asarray(dt, dtype=float), (z.shape[0],)), 0.0)
-        if not np.any(dt_k > 0.0):
-            return z
         if self.cfg.kind == "raw":
             return z  # baseline: the last report, held
+        dt_k = np.maximum(np.asarray(dt, dtype=float), 0.0)
         if self.cfg.kind == "kalman":
             out = z.copy()
-            out[:, :3] += dt_k[:, None] * z[:, 3:]
+            out[:, :3] += (dt_k[:, None] if dt_k.ndim else dt_k) * z[:, 3:]
             return out
+        dt_k = np.broadcast_to(dt_k, (z.shape[0],))
+        if not np.any(dt_k > 0.0):
+            return z
+        W = self._tr.W[slots]
         n_sub = max(1, math.ceil(float(np.max(dt_k)) / 0.1))
         h = (dt_k / n_sub)[:, None]
         for _ in range(n_sub):
@@ -337,7 +340,7 @@ class EstimatorBank:
         tr.sd[slot] = _block_sd(tr.cov[slot])
         tr.hidden_m[slot] = self._hidden_m(noise, z[3:], float(tr.sd[slot, 1]))
         now = max(self.t_now, rep.t_s)
-        tr.z_now[slot] = self._propagate(z[None, :], tr.W[slot][None], now - rep.t_s)[0]
+        tr.z_now[slot] = self._propagate(z[None, :], [slot], now - rep.t_s)[0]
         tr.t_state[slot] = now
         self.accepted += 1
         return IngestResult(True)
@@ -354,9 +357,8 @@ class EstimatorBank:
         tr.prev_innov[slot] = tr.innov[slot]
         tr.prev_hidden_m[slot] = tr.hidden_m[slot]
         tr.prev_sd[slot] = tr.sd[slot]
-        W = tr.W[slot]
         z0 = tr.z_meas[slot]
-        z_pred = self._propagate(z0[None, :], W[None], dt)[0]
+        z_pred = self._propagate(z0[None, :], [slot], dt)[0]
         y = p - tr.origin[slot]
         innov_p = y - z_pred[:3]
         if self.cfg.kind == "raw":
@@ -377,7 +379,7 @@ class EstimatorBank:
         tr.has_vel[slot] = v is not None
         tr.n_reports[slot] += 1
         now = max(self.t_now, t_m)
-        tr.z_now[slot] = self._propagate(z_new[None, :], tr.W[slot][None], now - t_m)[0]
+        tr.z_now[slot] = self._propagate(z_new[None, :], [slot], now - t_m)[0]
         tr.t_state[slot] = now
 
     def _hidden_m(self, noise: _Noise, v_ned_mps: Arr, vel_sd: float) -> float:
@@ -482,7 +484,7 @@ class EstimatorBank:
         if slot is None:
             return None
         tr = self._tr
-        z = self._propagate(tr.z_meas[slot][None, :], tr.W[slot][None], t_s - tr.t_meas[slot])
+        z = self._propagate(tr.z_meas[slot][None, :], [slot], t_s - tr.t_meas[slot])
         out: Arr = z[0, :3] + tr.origin[slot]
         return out
 
@@ -504,11 +506,11 @@ class EstimatorBank:
         ids = list(tr.ids)
         slots = np.fromiter(tr.ids.values(), dtype=np.intp, count=len(ids))
         if slots.size:
-            tr.z_now[slots] = self._propagate(tr.z_now[slots], tr.W[slots], t_s - tr.t_state[slots])
+            tr.z_now[slots] = self._propagate(tr.z_now[slots], slots, t_s - tr.t_state[slots])
             tr.t_state[slots] = np.maximum(tr.t_state[slots], t_s)
             prev = slots[tr.prev_ok[slots]]
             tr.prev_z_now[prev] = self._propagate(
-                tr.prev_z_now[prev], tr.W[prev], t_s - tr.prev_t_state[prev]
+                tr.prev_z_now[prev], prev, t_s - tr.prev_t_state[prev]
             )
             tr.prev_t_state[prev] = np.maximum(tr.prev_t_state[prev], t_s)
         self.t_now = t_s
@@ -534,6 +536,11 @@ class EstimatorBank:
             tr.prev_sd,
         )
         missing = ~tr.prev_ok[slots]
+        if missing.any():  # no ball before the last report: NaN rows (the arrays are fresh)
+            for a in (prev.p_ned_m, prev.v_ned_mps, prev.a_ned_mps2):
+                a[missing] = np.nan
+            for b in (prev.bound_m, prev.bound_rate_mps, prev.bound_accel_mps2):
+                b[missing] = np.nan
         return NeighborEstimates(
             current.p_ned_m,
             current.v_ned_mps,
@@ -541,7 +548,7 @@ class EstimatorBank:
             current.bound_rate_mps,
             current.bound_accel_mps2,
             current.a_ned_mps2,
-            previous=prev.select(np.where(missing, -1, np.arange(slots.size))),
+            previous=prev,
         )
 
     def _ball(
@@ -573,7 +580,7 @@ class EstimatorBank:
             drift_v = np.linalg.norm(learned[:, :3], axis=1)
             drift_a = np.linalg.norm(learned[:, 3:], axis=1)
         else:
-            v = z[:, 3:].copy()
+            v = z[:, 3:]  # z is a fresh copy (fancy index)
             a = np.zeros_like(v)
             drift_v = drift_a = np.zeros(slots.size)
         age = np.maximum(t_s - t_meas[slots], 0.0)
