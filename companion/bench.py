@@ -29,16 +29,21 @@ from companion.scenario import ReportModel, Scenario
 Arr = NDArray[np.float64]
 
 
-def _neighbor_sets(n: int, ticks: int, rng: np.random.Generator) -> list[NeighborEstimates]:
-    """Neighbors 150-1500 m away, one closing head-on near its braking distance (QP active)."""
+def _neighbor_sets(
+    n: int, ticks: int, rng: np.random.Generator, kind: str = "qp"
+) -> list[NeighborEstimates]:
+    """Neighbors 150-1500 m away; for `kind` "qp" one closes head-on near its braking
+    distance (the QP runs every tick), for "pass" all are 400-1500 m away (the nominal is
+    safe: the pass-through tick, the common case in flight)."""
     sets = []
     for _ in range(ticks):
-        r = rng.uniform(150.0, 1500.0, n)
+        r = rng.uniform(150.0 if kind == "qp" else 400.0, 1500.0, n)
         th = rng.uniform(0, 2 * np.pi, n)
         p = np.stack([r * np.cos(th), r * np.sin(th), rng.uniform(-5, 5, n)], axis=1)
         v = np.concatenate([rng.uniform(-10, 10, (n, 2)), np.zeros((n, 1))], axis=1)
-        p[0] = [rng.uniform(95.0, 105.0), rng.uniform(-3, 3), 0.0]
-        v[0] = [-10.0, 0.0, 0.0]
+        if kind == "qp":
+            p[0] = [rng.uniform(95.0, 105.0), rng.uniform(-3, 3), 0.0]
+            v[0] = [-10.0, 0.0, 0.0]
         b = rng.uniform(0.0, 5.0, n)
         sets.append(NeighborEstimates.constant_velocity(p, v, b, np.full(n, 0.5), np.zeros(n)))
     return sets
@@ -54,16 +59,19 @@ def bench_tick(
     backends: Sequence[str] = ("piqp", "daqp"),
     seed: int = 7,
 ) -> list[dict[str, Any]]:
-    """Per-tick cost of row assembly + QP (`SafetyFilter.step`) beside the bare solve."""
+    """Per-tick cost of `SafetyFilter.step` (row assembly, pass-through check, QP,
+    verification) beside the bare solve of the same problem, timed tick by tick in one
+    run; and the pass-through tick (`kind` "pass", no QP: the backend does not matter)."""
     rows_out: list[dict[str, Any]] = []
     p = np.zeros(3)
     v = np.array([8.0, 0.0, 0.0])
     u_nom = np.array([10.0, 0.0, 0.0])
-    for backend in backends:
+    cases = [(b, "qp") for b in backends] + [(backends[0], "pass")]
+    for backend, kind in cases:
         cfg = FilterConfig(qp=QpConfig(backend=backend))  # type: ignore[arg-type]
         for n in ns:
             rng = np.random.default_rng(seed + n)
-            sets = _neighbor_sets(n, ticks, rng)
+            sets = _neighbor_sets(n, ticks, rng, kind)
             filt = SafetyFilter(cfg)
             bare = make_backend(backend, cfg.qp.max_iter)
             tick_us: list[float] = []
@@ -88,7 +96,8 @@ def bench_tick(
                 bare.solve(problem)
                 qp_us.append((time.perf_counter_ns() - t1) / 1e3)
             row: dict[str, Any] = {
-                "backend": backend,
+                "backend": backend if kind == "qp" else "-",
+                "kind": kind,
                 "n": n,
                 "ticks": ticks,
                 "qp_share": qp_ran / ticks,
@@ -101,6 +110,100 @@ def bench_tick(
             row["overhead_ratio_p50"] = row["tick_p50_us"] / row["qp_p50_us"]
             rows_out.append(row)
     return rows_out
+
+
+def _traffic_scenario(n_intruders: int) -> Scenario:
+    """Own vehicle 300 m north at 8 m/s; `n_intruders` straight ADS-B intruders (10 m/s,
+    1 Hz, 0.5 s late, 3 m noise) crossing its path at spread times and angles."""
+    from companion.scenario import IntruderSpec, OwnSpec, StraightMotion
+
+    intruders = []
+    for i in range(n_intruders):
+        t_meet = 12.0 + 20.0 * i / max(n_intruders, 1)
+        meet = np.array([8.0 * t_meet, 15.0 * ((i % 3) - 1), -50.0])
+        ang = math.radians(60.0 + 240.0 * i / max(n_intruders, 1))
+        v = 10.0 * np.array([math.cos(ang), math.sin(ang), 0.0])
+        p0 = meet - v * t_meet
+        intruders.append(
+            IntruderSpec(
+                id=f"T{i:02d}",
+                motion_kind="straight",
+                motion=StraightMotion(
+                    (float(p0[0]), float(p0[1]), float(p0[2])),
+                    (float(v[0]), float(v[1]), 0.0),
+                ),
+                report=ReportModel(
+                    rate_hz=1.0, latency_s=0.5, pos_noise_m=3.0, vel_noise_mps=0.5, seed=i
+                ),
+                icao=0xC30000 + i,
+            )
+        )
+    own = OwnSpec((0.0, 0.0, -50.0), (300.0, 0.0, -50.0))
+    return Scenario(f"traffic{n_intruders}", 60.0, 0.02, own, tuple(intruders))
+
+
+def bench_lockstep(
+    cfg: CompanionConfig,
+    intruders: Sequence[int] = (1, 10),
+    top: int = 12,
+    duration_s: float = 60.0,
+) -> dict[str, Any]:
+    """Sim-seconds per wall-second of lockstep flight (MAVLink bytes both ways, decoder,
+    tick, encoder; no logs, as in a campaign), then a cProfile run of the same flight for
+    where the time goes (its own, slower, wall time)."""
+    import cProfile
+    import pstats
+    import tempfile
+    from pathlib import Path
+
+    from companion.sitl import Lockstep
+
+    rows: list[dict[str, Any]] = []
+    profiles: dict[str, list[dict[str, Any]]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        warm = Lockstep(_traffic_scenario(1), cfg, Path(tmp), record=False)
+        for _ in range(100):  # first-call costs (solver set-up, lazy imports) stay out
+            warm.step()
+        warm.finish()
+        for n in intruders:
+            sc = dataclasses.replace(_traffic_scenario(n), duration_s=duration_s)
+            steps = math.ceil(sc.duration_s / sc.dt_s)
+            ls = Lockstep(sc, cfg, Path(tmp), record=False)
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                ls.step()
+            wall = time.perf_counter() - t0
+            ls.finish()
+            rows.append(
+                {
+                    "scenario": sc.name,
+                    "intruders": n,
+                    "sim_s": sc.duration_s,
+                    "wall_s": wall,
+                    "sim_per_wall": sc.duration_s / wall,
+                    "step_us": wall / steps * 1e6,
+                }
+            )
+            ls = Lockstep(sc, cfg, Path(tmp), record=False)
+            prof = cProfile.Profile()
+            prof.enable()
+            for _ in range(steps):
+                ls.step()
+            prof.disable()
+            ls.finish()
+            stats = pstats.Stats(prof).stats  # type: ignore[attr-defined]
+            total = sum(v[2] for v in stats.values())
+            ranked = sorted(stats.items(), key=lambda kv: kv[1][2], reverse=True)[:top]
+            profiles[sc.name] = [
+                {
+                    "function": f"{Path(f).name}:{line}({name})",
+                    "calls": v[1],
+                    "own_share": v[2] / total,
+                    "cum_share": v[3] / total,
+                }
+                for (f, line, name), v in ranked
+            ]
+    return {"rows": rows, "profiles": profiles}
 
 
 def format_table(rows: list[dict[str, Any]], columns: Sequence[str]) -> str:

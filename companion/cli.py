@@ -48,6 +48,7 @@ def _cmd_bench_tick(args: argparse.Namespace) -> int:
                 rows,
                 [
                     "backend",
+                    "kind",
                     "n",
                     "ticks",
                     "qp_share",
@@ -60,6 +61,21 @@ def _cmd_bench_tick(args: argparse.Namespace) -> int:
                 ],
             )
         )
+    return 0
+
+
+def _cmd_bench_lockstep(args: argparse.Namespace) -> int:
+    from companion.bench import bench_lockstep, format_table
+    from companion.config import load_config
+
+    res = bench_lockstep(load_config(Path(args.config)), top=args.top, duration_s=args.duration)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    print(format_table(res["rows"], list(res["rows"][0])))
+    for name, prof in res["profiles"].items():
+        print(f"\nprofile of {name} (cProfile, share of the profiled run; top by own time):")
+        print(format_table(prof, ["function", "calls", "own_share", "cum_share"]))
     return 0
 
 
@@ -419,6 +435,14 @@ def build_parser() -> argparse.ArgumentParser:
     tick.add_argument("--ticks", type=int, default=2000)
     tick.add_argument("--backend", action="append", choices=["piqp", "daqp"])
     tick.set_defaults(func=_cmd_bench_tick)
+    ls = bench_sub.add_parser("lockstep", help="lockstep sim-seconds per wall-second + profile")
+    ls.add_argument("--json", action="store_true")
+    ls.add_argument("--top", type=int, default=12, help="profile entries per scenario")
+    ls.add_argument("--duration", type=float, default=60.0, help="simulated seconds per flight")
+    ls.add_argument(
+        "--config", default=str(Path(__file__).parent.parent / "configs" / "companion.toml")
+    )
+    ls.set_defaults(func=_cmd_bench_lockstep)
     est = bench_sub.add_parser("estimation", help="NN observer vs Kalman baseline on seeded cases")
     est.add_argument("--json", action="store_true", help="machine-readable rows, one per case")
     est.add_argument("--duration", type=float, default=120.0, help="simulated seconds per case")

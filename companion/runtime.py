@@ -252,21 +252,20 @@ class CompanionCore:
         valid = np.flatnonzero(res.valid)
         if valid.size == 0:
             return None
-        d = est_p[valid] - p
-        w = est_v[valid] - v
-        ww = np.sum(w * w, axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_cpa = np.where(ww > 1e-9, np.maximum(0.0, -np.sum(d * w, axis=1) / ww), 0.0)
+        if valid.size == est_p.shape[0]:
+            d, w, h, act = est_p - p, est_v - v, res.h, res.active
+        else:
+            d, w, h, act = est_p[valid] - p, est_v[valid] - v, res.h[valid], res.active[valid]
+        ww = (w * w).sum(axis=1)
+        moving = ww > 1e-9
+        t_cpa = np.where(moving, np.maximum(0.0, -(d * w).sum(axis=1) / np.maximum(ww, 1e-9)), 0.0)
         cpa = d + w * t_cpa[:, None]
         d_hor = np.hypot(cpa[:, 0], cpa[:, 1])
         d_alt = np.abs(cpa[:, 2])
-        h = res.h[valid]
         b = self.cfg.barrier
         low = (t_cpa < _THREAT_HORIZON_S) & (d_hor < 2 * b.r_h_m) & (d_alt < 2 * b.r_v_m)
-        level = np.where(
-            (h <= 0.0) | res.active[valid], THREAT_HIGH, np.where(low, THREAT_LOW, THREAT_NONE)
-        )
-        k = int(np.lexsort((np.arange(valid.size), h, -level))[0])
+        level = np.where((h <= 0.0) | act, THREAT_HIGH, np.where(low, THREAT_LOW, THREAT_NONE))
+        k = 0 if valid.size == 1 else int(np.lexsort((np.arange(valid.size), h, -level))[0])
         return Threat(
             ids[int(valid[k])],
             int(level[k]),

@@ -20,11 +20,26 @@ def test_demo_writes_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
 def test_bench_tick_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "tick", "--json", "--ticks", "30"]) == 0
     rows = json.loads(capsys.readouterr().out)
-    assert {r["backend"] for r in rows} == {"piqp", "daqp"}
-    assert sorted({r["n"] for r in rows}) == [1, 2, 10, 50, 200]
-    for r in rows:
+    qp = [r for r in rows if r["kind"] == "qp"]
+    passing = [r for r in rows if r["kind"] == "pass"]
+    assert {r["backend"] for r in qp} == {"piqp", "daqp"}
+    assert sorted({r["n"] for r in qp}) == sorted({r["n"] for r in passing}) == [1, 2, 10, 50, 200]
+    for r in qp:
         assert r["qp_share"] == 1.0
         assert 0 < r["qp_p50_us"] <= r["tick_p50_us"] <= r["tick_p99_us"]
+    for r in passing:  # the nominal is safe: no QP runs
+        assert r["qp_share"] == 0.0 and 0 < r["tick_p50_us"] <= r["tick_p99_us"]
+
+
+def test_bench_lockstep_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "lockstep", "--json", "--duration", "6", "--top", "40"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert [r["intruders"] for r in res["rows"]] == [1, 10]
+    for r in res["rows"]:
+        assert r["sim_per_wall"] > 1.0  # lockstep runs faster than real time
+    for prof in res["profiles"].values():  # the whole byte path is in the profile
+        names = " ".join(e["function"] for e in prof)
+        assert "(tick)" in names and "(decode)" in names and "(step)" in names
 
 
 def test_bad_config_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
