@@ -52,7 +52,7 @@ printed, no lag model, kept as a baseline).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -77,6 +77,37 @@ class NeighborEstimates:
     # The same neighbors as estimated before their last report (NaN rows: none): the row
     # uses whichever of the two uncertainty balls gives the larger h.
     previous: NeighborEstimates | None = None
+    # The 2N rows [current; previous] when the producer has them in one piece (`stacked`):
+    # the barrier then assembles both balls without copying them together again.
+    both: NeighborEstimates | None = field(default=None, repr=False, compare=False)
+
+    @staticmethod
+    def stacked(both: NeighborEstimates) -> NeighborEstimates:
+        """Current estimates (rows [0, N)) with `previous` (rows [N, 2N)) of `both`, as views."""
+        n = both.n // 2
+        head, tail = slice(0, n), slice(n, 2 * n)
+
+        def part(rows: slice) -> NeighborEstimates:
+            return NeighborEstimates(
+                both.p_ned_m[rows],
+                both.v_ned_mps[rows],
+                both.bound_m[rows],
+                both.bound_rate_mps[rows],
+                both.bound_accel_mps2[rows],
+                both.a_ned_mps2[rows],
+            )
+
+        cur = part(head)
+        return NeighborEstimates(
+            cur.p_ned_m,
+            cur.v_ned_mps,
+            cur.bound_m,
+            cur.bound_rate_mps,
+            cur.bound_accel_mps2,
+            cur.a_ned_mps2,
+            previous=part(tail),
+            both=both,
+        )
 
     @property
     def n(self) -> int:
@@ -189,18 +220,20 @@ def barrier_rows(
             est.bound_m, est.bound_rate_mps, est.bound_accel_mps2, cfg, vehicle,
         )  # fmt: skip
     n = est.n
+    two = est.both
+    if two is None:
+        two = NeighborEstimates(
+            np.concatenate((est.p_ned_m, prev.p_ned_m)),
+            np.concatenate((est.v_ned_mps, prev.v_ned_mps)),
+            np.concatenate((est.bound_m, prev.bound_m)),
+            np.concatenate((est.bound_rate_mps, prev.bound_rate_mps)),
+            np.concatenate((est.bound_accel_mps2, prev.bound_accel_mps2)),
+            np.concatenate((est.a_ned_mps2, prev.a_ned_mps2)),
+        )
     both = _rows(
-        p_ned_m,
-        v_ned_mps,
-        np.concatenate((est.p_ned_m, prev.p_ned_m)),
-        np.concatenate((est.v_ned_mps, prev.v_ned_mps)),
-        np.concatenate((est.a_ned_mps2, prev.a_ned_mps2)),
-        np.concatenate((est.bound_m, prev.bound_m)),
-        np.concatenate((est.bound_rate_mps, prev.bound_rate_mps)),
-        np.concatenate((est.bound_accel_mps2, prev.bound_accel_mps2)),
-        cfg,
-        vehicle,
-    )
+        p_ned_m, v_ned_mps, two.p_ned_m, two.v_ned_mps, two.a_ned_mps2,
+        two.bound_m, two.bound_rate_mps, two.bound_accel_mps2, cfg, vehicle,
+    )  # fmt: skip
     h_now, h_alt = both.h[:n], both.h[n:]
     use = h_alt > h_now  # False where either is NaN (invalid)
     valid = both.valid[:n]

@@ -129,37 +129,44 @@ class _Tracks:
     def __init__(self, cap: int, hidden: int) -> None:
         self.ids: dict[str, int] = {}
         self.free = list(range(cap - 1, -1, -1))
-        self.origin = np.zeros((cap, 3))
+        # What the bound reads is stored for the current track (rows [0, cap)) and, right
+        # after it, for the track as it was before its last report (rows [cap, 2 cap)), so
+        # one tick computes both uncertainty balls in one pass; `x` and `prev_x` are views.
+        both = {
+            "origin": np.zeros((2 * cap, 3)),
+            "z_now": np.zeros((2 * cap, 6)),  # state predicted to t_state (centred)
+            "t_meas": np.zeros(2 * cap),
+            "innov": np.zeros((2 * cap, 3)),  # last position innovation
+            "hidden_m": np.zeros(2 * cap),  # ‖v̂‖·δt at the last report: hidden latency
+            # √λ_max of the position and velocity blocks of `cov`, for the bound: they
+            # change only at a report, so they are computed there and not every tick.
+            "sd": np.zeros((2 * cap, 2)),
+        }
+        self.both = both
+        self.origin, self.prev_origin = both["origin"][:cap], both["origin"][cap:]
+        self.z_now, self.prev_z_now = both["z_now"][:cap], both["z_now"][cap:]
+        self.t_meas, self.prev_t_meas = both["t_meas"][:cap], both["t_meas"][cap:]
+        self.innov, self.prev_innov = both["innov"][:cap], both["innov"][cap:]
+        self.hidden_m, self.prev_hidden_m = both["hidden_m"][:cap], both["hidden_m"][cap:]
+        self.sd, self.prev_sd = both["sd"][:cap], both["sd"][cap:]
+        self.cap = cap
         self.z_meas = np.zeros((cap, 6))  # state at the last used report (centred)
-        self.z_now = np.zeros((cap, 6))  # state predicted to t_state (centred)
         self.t_state = np.zeros(cap)
-        self.t_meas = np.zeros(cap)
         self.t_rx = np.zeros(cap)
-        self.innov = np.zeros((cap, 3))  # last position innovation
         self.innov_post = np.zeros((cap, 3))  # output error right after the last correction
         self.accuracy = np.zeros(cap)
-        self.hidden_m = np.zeros(cap)  # ‖v̂‖·δt at the last report: hidden-latency term
         self.nu_mean = np.zeros((cap, 3))  # EWMA of whitened position innovations
         self.innov_sd = np.ones(cap)  # √λ_max of the last position innovation covariance
         self.has_vel = np.zeros(cap, dtype=bool)
         self.n_reports = np.zeros(cap, dtype=np.int64)
         self.cov = np.zeros((cap, 6, 6))
-        # √λ_max of the position and velocity blocks of `cov`, for the bound: they change
-        # only at a report, so they are computed there and not every tick.
-        self.sd = np.zeros((cap, 2))
         self.W = np.zeros((cap, hidden, 6))
         self.active = np.zeros(cap, dtype=bool)
         self.source: dict[int, str] = {}
         # The track as it was before its last report (predicted on), for the barrier's
         # max over the two uncertainty balls (companion.core.barrier).
         self.prev_ok = np.zeros(cap, dtype=bool)
-        self.prev_origin = np.zeros((cap, 3))
-        self.prev_z_now = np.zeros((cap, 6))
         self.prev_t_state = np.zeros(cap)
-        self.prev_t_meas = np.zeros(cap)
-        self.prev_innov = np.zeros((cap, 3))
-        self.prev_hidden_m = np.zeros(cap)
-        self.prev_sd = np.zeros((cap, 2))
 
 
 class EstimatorBank:
@@ -518,54 +525,30 @@ class EstimatorBank:
 
     def _estimates(self, slots: NDArray[np.intp], t_s: float) -> NeighborEstimates:
         tr = self._tr
-        if slots.size == 0:
+        n = slots.size
+        if n == 0:
             return NeighborEstimates.empty()
-        current = self._ball(
-            slots, t_s, tr.z_now, tr.origin, tr.t_meas, tr.innov, tr.hidden_m, tr.sd
-        )
         if self.cfg.bound != "default":
-            return current
-        prev = self._ball(
-            slots,
-            t_s,
-            tr.prev_z_now,
-            tr.prev_origin,
-            tr.prev_t_meas,
-            tr.prev_innov,
-            tr.prev_hidden_m,
-            tr.prev_sd,
-        )
+            return self._ball(slots, slots, t_s)
+        both = self._ball(np.concatenate((slots, slots + tr.cap)), np.tile(slots, 2), t_s)
         missing = ~tr.prev_ok[slots]
         if missing.any():  # no ball before the last report: NaN rows (the arrays are fresh)
-            for a in (prev.p_ned_m, prev.v_ned_mps, prev.a_ned_mps2):
-                a[missing] = np.nan
-            for b in (prev.bound_m, prev.bound_rate_mps, prev.bound_accel_mps2):
-                b[missing] = np.nan
-        return NeighborEstimates(
-            current.p_ned_m,
-            current.v_ned_mps,
-            current.bound_m,
-            current.bound_rate_mps,
-            current.bound_accel_mps2,
-            current.a_ned_mps2,
-            previous=prev,
-        )
+            rows = n + np.flatnonzero(missing)
+            for a in (both.p_ned_m, both.v_ned_mps, both.a_ned_mps2):
+                a[rows] = np.nan
+            for b in (both.bound_m, both.bound_rate_mps, both.bound_accel_mps2):
+                b[rows] = np.nan
+        return NeighborEstimates.stacked(both)
 
     def _ball(
-        self,
-        slots: NDArray[np.intp],
-        t_s: float,
-        z_now: Arr,
-        origin: Arr,
-        t_meas: Arr,
-        innov_p: Arr,
-        hidden_m: Arr,
-        sd_all: Arr,
+        self, rows: NDArray[np.intp], slots: NDArray[np.intp], t_s: float
     ) -> NeighborEstimates:
-        """Estimates and bounds at t_s of one set of track states (current or previous)."""
+        """Estimates and bounds at t_s of storage rows `rows` (current track states are rows
+        [0, cap), those before the last report [cap, 2 cap)) of tracks `slots`."""
         tr = self._tr
-        z = z_now[slots]
-        p = z[:, :3] + origin[slots]
+        both = tr.both
+        z = both["z_now"][rows]
+        p = z[:, :3] + both["origin"][rows]
         # Velocity estimate: ṗ̂ of the model (the network corrects the position rows too), and
         # its rate v̂̇ (zero for the constant-velocity filter and the held report).
         if self.cfg.kind == "nn":
@@ -582,22 +565,23 @@ class EstimatorBank:
         else:
             v = z[:, 3:]  # z is a fresh copy (fancy index)
             a = np.zeros_like(v)
-            drift_v = drift_a = np.zeros(slots.size)
-        age = np.maximum(t_s - t_meas[slots], 0.0)
-        innov = np.linalg.norm(innov_p[slots], axis=1) / math.sqrt(self.cfg.gamma)
-        b_ddot = np.zeros(slots.size)
+            drift_v = drift_a = np.zeros(rows.size)
+        age = np.maximum(t_s - both["t_meas"][rows], 0.0)
+        innov_p = both["innov"][rows]
+        innov = np.sqrt((innov_p * innov_p).sum(axis=1)) / math.sqrt(self.cfg.gamma)
+        b_ddot = np.zeros(rows.size)
         if self.cfg.bound == "none":
-            b = np.zeros(slots.size)
+            b = np.zeros(rows.size)
             b_dot = np.zeros_like(b)
         elif self.cfg.bound == "paper":
             b = innov
             b_dot = np.zeros_like(b)
         else:
-            pos_sd, vel_sd = sd_all[slots, 0], sd_all[slots, 1]
+            sd = both["sd"][rows]
             k = self.cfg.bound_sigmas
-            eps_v = np.maximum(self.eps_v, k * vel_sd) + drift_v
+            eps_v = np.maximum(self.eps_v, k * sd[:, 1]) + drift_v
             acc = self.a_max + drift_a
-            b0 = np.maximum(innov, k * pos_sd) + hidden_m[slots]
+            b0 = np.maximum(innov, k * sd[:, 0]) + both["hidden_m"][rows]
             b = b0 + eps_v * age + 0.5 * acc * age**2
             b_dot = eps_v + acc * age
             b_ddot = acc
