@@ -637,9 +637,34 @@ def bench_loop(
                 "overruns": daemon.overruns,
                 "tracks": daemon.core.bank.n_tracks(),
                 "commanding_share": sum(r["commanding"] for r in ticks) / max(len(ticks), 1),
+                # From the daemon's start to its first setpoint (vehicle state and origin
+                # received, first tick commanding).
+                "first_setpoint_s": next((r["t_s"] for r in ticks if r["commanding"]), math.nan),
             }
         )
     return rows
+
+
+_IMPORT_PROBE = """
+import sys, time
+t0 = time.perf_counter()
+import companion.cli, companion.daemon, companion.runtime
+dt = time.perf_counter() - t0
+plots = sorted({m.split(".")[0] for m in sys.modules} & {"matplotlib", "PIL", "tools"})
+print(dt, ",".join(plots))
+"""
+
+
+def bench_startup() -> dict[str, Any]:
+    """Import time of what `companion run` loads, in a fresh interpreter, and which
+    plotting or analysis packages it pulled in (there should be none)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _IMPORT_PROBE], capture_output=True, text=True, check=True
+    ).stdout.split()
+    return {"run_import_s": float(out[0]), "plotting_imported": out[1] if len(out) > 1 else ""}
 
 
 def bench_analyze(

@@ -292,11 +292,12 @@ def _cmd_bench_soak(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_loop(args: argparse.Namespace) -> int:
-    from companion.bench import bench_loop, format_table
+    from companion.bench import bench_loop, bench_startup, format_table
 
     rows = bench_loop(duration_s=args.duration)
+    startup = bench_startup()
     if args.json:
-        print(json.dumps(rows, indent=2))
+        print(json.dumps({"rows": rows, "startup": startup}, indent=2))
     else:
         print(
             format_table(
@@ -312,8 +313,14 @@ def _cmd_bench_loop(args: argparse.Namespace) -> int:
                     "jitter_p99_ms",
                     "overruns",
                     "tracks",
+                    "first_setpoint_s",
                 ],
             )
+        )
+        imported = startup["plotting_imported"] or "none"
+        print(
+            f"start-up: `companion run` imports in {startup['run_import_s']:.2f} s "
+            f"(fresh interpreter); plotting/analysis packages imported: {imported}"
         )
     return 0
 

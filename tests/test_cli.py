@@ -68,13 +68,16 @@ def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_bench_loop_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "loop", "--json", "--duration", "4"]) == 0
-    rows = {r["case"]: r for r in json.loads(capsys.readouterr().out)}
+    res = json.loads(capsys.readouterr().out)
+    rows = {r["case"]: r for r in res["rows"]}
     d = rows["daemon"]
     assert d["msgs_per_s"] > 500  # the flood really arrived
     assert d["tracks"] == 20
     assert 0 < d["tick_compute_p50_us"] <= d["tick_compute_p99_us"]
     assert d["ticks"] > 150
     assert rows["daemon + live view (10 Hz)"]["ticks"] > 150
+    assert 0.0 < d["first_setpoint_s"] < 4.0  # it commanded within the run
+    assert res["startup"]["plotting_imported"] == ""  # `companion run` loads no plotting
 
 
 def test_bench_analyze_json(capsys: pytest.CaptureFixture[str]) -> None:
