@@ -30,7 +30,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,6 +39,7 @@ from pymavlink.dialects.v20 import common as M
 from companion.config import CompanionConfig, load_config, load_section, read_toml, rng
 from companion.core.barrier import q_distance
 from companion.errors import ConfigError
+from companion.risk import risk_ratio
 from companion.scenario import (
     IntruderSpec,
     OwnSpec,
@@ -104,8 +105,10 @@ class Envelope:
     latency_s: Span = (0.0, 1.0)
     noise_m: Span = (0.0, 5.0)
     dropout: Span = (0.0, 0.5)
-    tau_s: Span = (0.2, 0.5)
+    tau_s: Span = (0.2, 0.5)  # the simulated vehicle's (the companion keeps its configured τ)
     wind_mps: Span = (0.0, 5.0)
+    accel_scale: Span = (0.8, 1.2)  # simulated acceleration limits / the configured ones
+    speed_scale: Span = (0.8, 1.2)  # simulated speed limits / the configured ones
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -134,6 +137,13 @@ class CampaignSpec:
     meet_time_s: Span = (12.0, 18.0)
     goal_time_s: float = field(default=32.0, metadata=rng(10.0, 600.0))
     velocity_valid_share: float = field(default=0.8, metadata=rng(0.0, 1.0))
+    # True: the companion flies its configured [vehicle] while the simulated vehicle's τ and
+    # limits are drawn (`tau_s`, `accel_scale`, `speed_scale`). False: the campaigns before
+    # issue 15 (the drawn τ handed to the companion, the simulated vehicle its own model).
+    model_mismatch: bool = True
+    # With model mismatch: the share of encounters whose simulated vehicle is the PX4-like
+    # cascaded velocity loop (sim_bridge.cascade) instead of a first-order lag.
+    cascade_share: float = field(default=0.5, metadata=rng(0.0, 1.0))
     envelope: Envelope = field(default_factory=Envelope)
     sample: Envelope | None = None
     classes: dict[str, float] = field(default_factory=lambda: dict.fromkeys(GEOMETRIES, 1.0))
@@ -181,17 +191,17 @@ class Encounter:
     scenario: Scenario
     params: dict[str, float]  # the drawn quantities that the envelope bounds
     in_envelope: bool
-    tau_s: float
+    tau_s: float | None  # the vehicle lag handed to the companion (None: its configured τ)
     cruise_mps: float
     meet_time_s: float
     fault: dict[str, Any]
 
 
-def _u(g: np.random.Generator, span: Span) -> float:
+def _u(g: Draws, span: Span) -> float:
     return float(g.uniform(span[0], span[1]))
 
 
-def _report(g: np.random.Generator, d: Envelope, share_vel: float, seed: int) -> ReportModel:
+def _report(g: Draws, d: Envelope, share_vel: float, seed: int) -> ReportModel:
     noise = _u(g, d.noise_m)
     return ReportModel(
         rate_hz=_u(g, d.report_rate_hz),
@@ -212,9 +222,18 @@ def _straight(meet: Arr, v: Arr, t: float) -> StraightMotion:
     return StraightMotion(_t3(meet - v * t), _t3(v))
 
 
-def generate(spec: CampaignSpec, index: int) -> Encounter:
-    """Encounter `index` of `spec` (deterministic)."""
-    g = np.random.default_rng([spec.seed, index])
+class Draws(Protocol):
+    """What `generate` draws from: numpy's Generator, or the falsification search's point."""
+
+    def uniform(self, low: float = 0.0, high: float = 1.0, /) -> Any: ...
+    def choice(self, a: Any, /, *, p: Any = None) -> Any: ...
+    def integers(self, high: int, /) -> Any: ...
+
+
+def generate(spec: CampaignSpec, index: int, draws: Draws | None = None) -> Encounter:
+    """Encounter `index` of `spec` (deterministic). With `draws`, every random quantity is
+    taken from it instead (companion.search: a point of the encounter space)."""
+    g: Draws = np.random.default_rng([spec.seed, index]) if draws is None else draws
     names = [k for k, w in spec.classes.items() if w > 0]
     weights = np.array([spec.classes[k] for k in names])
     cls = names[int(g.choice(len(names), p=weights / weights.sum()))]
@@ -233,6 +252,17 @@ def generate(spec: CampaignSpec, index: int) -> Encounter:
     meet = start + fwd * own_speed * max(t_meet - 1.5, 1.0)
     r = 10.0
     params: dict[str, float] = {"own_speed_mps": own_speed, "tau_s": tau, "wind_mps": wind}
+    truth: dict[str, Any] = {}
+    if spec.model_mismatch:  # own stream: the encounters stay those of the same seed
+        gm: Draws = np.random.default_rng([spec.seed, index, 1]) if draws is None else draws
+        params["accel_scale"] = _u(gm, d.accel_scale)
+        params["speed_scale"] = _u(gm, d.speed_scale)
+        truth = {
+            "vehicle_tau_s": tau,
+            "accel_scale": params["accel_scale"],
+            "speed_scale": params["speed_scale"],
+            "vehicle_model": "cascade" if gm.uniform() < spec.cascade_share else "lag",
+        }
     intruders: list[IntruderSpec] = []
     fault: dict[str, Any] = {}
 
@@ -338,13 +368,15 @@ def generate(spec: CampaignSpec, index: int) -> Encounter:
             wind_ned_mps=(wind * math.cos(wind_dir), wind * math.sin(wind_dir), 0.0),
             gust_accel_mps2=0.1 * wind,
             seed=int(g.integers(1 << 30)),
+            **truth,
         ),
     )
     inside = spec.envelope.contains(params) and cls in GEOMETRIES
-    return Encounter(index, cls, sc, params, inside, tau, own_speed, t_meet, fault)
+    told = None if spec.model_mismatch else tau
+    return Encounter(index, cls, sc, params, inside, told, own_speed, t_meet, fault)
 
 
-def _fault(cls: str, g: np.random.Generator, t_meet: float) -> dict[str, Any]:
+def _fault(cls: str, g: Draws, t_meet: float) -> dict[str, Any]:
     if cls == "adsb_burst_loss":
         t0 = t_meet - g.uniform(4, 8)
         return {"t0_s": t0, "t1_s": t0 + g.uniform(3, 6)}
@@ -367,8 +399,11 @@ def _fault(cls: str, g: np.random.Generator, t_meet: float) -> dict[str, Any]:
 
 # -- methods -------------------------------------------------------------------------------
 def method_config(base: CompanionConfig, method: str, enc: Encounter) -> CompanionConfig:
-    """The companion configuration of one method for one encounter."""
-    vehicle = dataclasses.replace(base.vehicle, tau_s=enc.tau_s)
+    """The companion configuration of one method for one encounter: its mission's cruise
+    speed; its configured vehicle model unless the spec turns model mismatch off."""
+    vehicle = (
+        base.vehicle if enc.tau_s is None else dataclasses.replace(base.vehicle, tau_s=enc.tau_s)
+    )
     goal = dataclasses.replace(base.goal, cruise_mps=enc.cruise_mps)
     cfg = dataclasses.replace(base, vehicle=vehicle, goal=goal)
     if method == "nominal":
@@ -709,6 +744,47 @@ def _q(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
+# Near mid-air collision for small UAS: half the protection radius (5 m at r_min = 10 m), in
+# the barrier's Q-distance (so half the vertical radius too). Chosen here, not a standard.
+NMAC_FRACTION = 0.5
+
+
+def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Risk ratios (loss of separation, NMAC) against the same encounters flown deaf, with
+    their 95 % intervals (companion.risk), nuisance interventions on encounters that were
+    not conflicts, interventions per conflict and the share of encounters needing the
+    fallback (a softened or braking tick)."""
+    n = len(rs)
+    conflicts = [r for r in rs if r["conflict"]]
+    clear = [r for r in rs if not r["conflict"]]
+    nmac_none = sum(r["nominal_min_sep_m"] < NMAC_FRACTION * r["r_min_m"] for r in rs)
+    nmac = sum(r["min_sep_m"] < NMAC_FRACTION * r["r_min_m"] for r in rs)
+    los = risk_ratio(sum(r["violation_s"] > 0 for r in rs), len(conflicts), n)
+    near = risk_ratio(nmac, nmac_none, n)
+
+    def fallback(r: dict[str, Any]) -> bool:
+        return bool(r["actions"].get("softened", 0) + r["actions"].get("brake", 0) > 0)
+
+    return {
+        "risk_ratio": los.ratio,
+        "risk_ratio_ci": [los.lo, los.hi],
+        "nmac": nmac,
+        "nmac_unmitigated": nmac_none,
+        "nmac_risk_ratio": near.ratio,
+        "nmac_risk_ratio_ci": [near.lo, near.hi],
+        "non_conflicts": len(clear),
+        "nuisance_rate": sum(r["interventions"] > 0 for r in clear) / len(clear) if clear else None,
+        "interventions_per_conflict": sum(r["interventions"] for r in conflicts) / len(conflicts)
+        if conflicts
+        else None,
+        "intervention_s_per_conflict": sum(r["intervention_total_s"] for r in conflicts)
+        / len(conflicts)
+        if conflicts
+        else None,
+        "fallback_share": sum(fallback(r) for r in rs) / n,
+    }
+
+
 def aggregate(rows: list[dict[str, Any]], methods: tuple[str, ...]) -> dict[str, Any]:
     """Per-method figures over the in-envelope geometry encounters, and the fault table."""
     table = {}
@@ -742,7 +818,7 @@ def aggregate(rows: list[dict[str, Any]], methods: tuple[str, ...]) -> dict[str,
             "bound_coverage_min": min(cov, default=None),
             "bad_setpoints": sum(r["bad_setpoints"] for r in rs),
             "qp_status": dict(status),
-        }
+        } | _field_metrics(rs)
     faults = {}
     for cls in FAULTS:
         rs = [

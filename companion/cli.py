@@ -10,9 +10,13 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from companion.errors import CompanionError, ConfigError
+
+if TYPE_CHECKING:
+    from companion.campaign import CampaignSpec
+    from companion.config import CompanionConfig
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -184,6 +188,10 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         rows = run_encounter(spec, cfg, args.replay, out)
         print(json.dumps(rows, indent=2, default=str))
         return 0
+    if args.replay_search is not None:
+        return _replay_search(spec, cfg, Path(args.replay_search), out)
+    if args.search:
+        return _search(args, spec, cfg, out)
     from tqdm import tqdm  # type: ignore[import-untyped]
 
     # A bar only on a terminal; in a log file a plain line every 5 % of the encounters.
@@ -212,6 +220,44 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
 
     print("\n".join(campaign_verdict(doc).text()))
     print(f"summary: {(out / 'index.html').resolve()}")
+    return 0
+
+
+def _search(args: argparse.Namespace, spec: CampaignSpec, cfg: CompanionConfig, out: Path) -> int:
+    """`campaign --search`: the worst encounter found for each method, within a budget."""
+    from companion.flightlog import json_safe
+    from companion.search import search, summary
+    from tools.page import number
+
+    out.mkdir(parents=True, exist_ok=True)
+    methods = args.method or list(spec.methods)
+    for method in methods:
+        res = search(spec, cfg, method, args.budget, args.seed, args.workers)
+        doc = summary(res, args.spec, out)
+        (out / f"search-{method}.json").write_text(json.dumps(json_safe(doc), indent=2) + "\n")
+        w = doc["worst"]
+        print(
+            f"{method:>11}: worst min sep/r_min {number(w['min_sep_ratio'])} "
+            f"({w['class']}, {'inside' if w['in_envelope'] else 'OUTSIDE'} the envelope), "
+            f"found at flight {w['found_at_flight']} of {doc['flights']}, "
+            f"{doc['elapsed_s']:.0f} s; replay: {doc['replay']}",
+            flush=True,
+        )
+    return 0
+
+
+def _replay_search(spec: CampaignSpec, cfg: CompanionConfig, found: Path, out: Path) -> int:
+    """Fly the worst encounter a search found again, with logs."""
+    from companion.campaign import run_method
+    from companion.search import encounter_at
+
+    try:
+        doc = json.loads(found.read_text())
+        method, x = str(doc["method"]), [float(v) for v in doc["worst"]["x"]]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"{found}: not a search result ({exc})") from exc
+    row = run_method(encounter_at(spec, x), cfg, method, out / method)
+    print(json.dumps(row, indent=2, default=str))
     return 0
 
 
@@ -412,6 +458,13 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--encounters", type=int, help="override the spec's number of encounters")
     cp.add_argument("--replay", type=int, metavar="INDEX", help="fly one encounter, with logs")
     cp.add_argument("--quiet", action="store_true", help="no progress bar")
+    cp.add_argument(
+        "--search", action="store_true", help="falsification: CMA-ES for the worst encounter"
+    )
+    cp.add_argument("--budget", type=int, default=120, help="with --search: flights per method")
+    cp.add_argument("--method", action="append", help="with --search: method(s) (default: all)")
+    cp.add_argument("--seed", type=int, default=1, help="with --search: the optimiser's seed")
+    cp.add_argument("--replay-search", metavar="FILE", help="fly a search's worst, with logs")
     cp.set_defaults(func=_cmd_campaign)
 
     fz = sub.add_parser("fuzz", help="hostile MAVLink input against the decoder and the tick")

@@ -29,13 +29,14 @@ Schema (unknown keys are rejected with their dotted name):
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
-from companion.config import load_section, read_toml, rng
+from companion.config import VehicleConfig, load_section, read_toml, rng
 from companion.core import intruders as im
 from companion.errors import ConfigError, ScenarioError
 
@@ -132,6 +133,26 @@ class SimSpec:
     gust_accel_mps2: float = field(default=0.0, metadata=rng(0.0, 20.0))
     physics_dt_s: float = field(default=0.01, metadata=rng(0.0, 0.1, open_lo=True))
     seed: int = 0
+    # Model mismatch: the simulated vehicle's velocity-loop time constant (None: the model's)
+    # and its acceleration and speed limits as multiples of the [vehicle] model it is given
+    # (1 = the companion's own model). The campaign draws them; the companion is never told.
+    vehicle_tau_s: float | None = field(default=None, metadata=rng(0.0, 2.0, open_lo=True))
+    # "lag": the companion's own first-order model; "cascade": a PX4-like cascaded velocity
+    # loop (PI, attitude lag, jerk and tilt limits; sim_bridge.cascade).
+    vehicle_model: Literal["lag", "cascade"] = "lag"
+    accel_scale: float = field(default=1.0, metadata=rng(0.0, 10.0, open_lo=True))
+    speed_scale: float = field(default=1.0, metadata=rng(0.0, 10.0, open_lo=True))
+
+    def truth_vehicle(self, model: VehicleConfig) -> VehicleConfig:
+        """The vehicle the simulator flies, given the model the companion is configured with."""
+        return dataclasses.replace(
+            model,
+            tau_s=model.tau_s if self.vehicle_tau_s is None else self.vehicle_tau_s,
+            accel_hor_max_mps2=model.accel_hor_max_mps2 * self.accel_scale,
+            accel_vert_max_mps2=model.accel_vert_max_mps2 * self.accel_scale,
+            speed_hor_max_mps=model.speed_hor_max_mps * self.speed_scale,
+            speed_vert_max_mps=model.speed_vert_max_mps * self.speed_scale,
+        )
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from companion.mavlink_codec import VerifyingMAVLink, signing_state
 from companion.reports import ReportGenerator
 from companion.scenario import IntruderSpec, Scenario
 from companion.signing import wall_timestamp
+from sim_bridge.cascade import CascadeVehicle
 from sim_bridge.px4 import Mode
 from sim_bridge.truth import TruthWriter
 
@@ -104,9 +105,14 @@ class SimBridge:
         self._wind = wind if np.any(wind) else None
         self._frame = LocalFrame(self.sim.home_lat_deg, self.sim.home_lon_deg, self.sim.home_alt_m)
         self._log = logger or logging.getLogger(__name__)
-        self.limits = vehicle or VehicleConfig()
+        # The vehicle flown: the given model, scaled by the scenario's model mismatch.
+        self.limits = self.sim.truth_vehicle(vehicle or VehicleConfig())
         start = np.asarray(scenario.own.start_ned_m, dtype=float)
-        self.vehicle = PointMassVehicle(self.limits, start)
+        self.vehicle: PointMassVehicle | CascadeVehicle = (
+            CascadeVehicle(self.limits, start)
+            if self.sim.vehicle_model == "cascade"
+            else PointMassVehicle(self.limits, start)
+        )
         self.airborne = bool(start[2] < -0.5)
         self.armed = self.airborne
         self.mode = Mode.HOLD if self.airborne else Mode.POSCTL

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from companion.campaign import (
@@ -15,6 +16,7 @@ from companion.campaign import (
     CampaignSpec,
     generate,
     load_spec,
+    method_config,
     run_campaign,
     run_encounter,
     write_outputs,
@@ -135,3 +137,37 @@ def test_fault_classes_keep_their_guarantees(
         sys.stdout.write(
             f"\n{fault}: expected held {row['expected_held']}, min sep {row['min_sep_m']:.1f} m"
         )
+
+
+def test_model_mismatch_is_applied_and_never_handed_to_the_companion(tmp_path: Path) -> None:
+    """The simulated vehicle flies the drawn τ and limits; the companion keeps its model.
+    The simulated lag is measured from the simulator's own response, not read back."""
+    from companion.sitl import Lockstep
+
+    spec, cfg = load_spec(SMALL)
+    assert spec.model_mismatch
+    enc = next(
+        e
+        for e in (generate(spec, i) for i in range(40))
+        if abs(e.params["tau_s"] - cfg.vehicle.tau_s) > 0.1
+    )
+    ls = Lockstep(enc.scenario, method_config(cfg, "ours", enc), tmp_path, record=False)
+    assert ls.core.cfg.vehicle == cfg.vehicle  # the companion's model, untouched
+    truth = ls.sim.limits
+    assert truth.tau_s == pytest.approx(enc.params["tau_s"])
+    assert truth.speed_hor_max_mps == pytest.approx(
+        cfg.vehicle.speed_hor_max_mps * enc.params["speed_scale"]
+    )
+    # A small velocity step (no limit binds): v reaches 1 − 1/e of it after the true τ.
+    veh = ls.sim.vehicle
+    veh.state.v_ned_mps[:] = 0.0
+    t, dt = 0.0, 0.001
+    while veh.state.v_ned_mps[0] < (1.0 - 1.0 / np.e) * 0.2:
+        veh.step(np.array([0.2, 0.0, 0.0]), dt)
+        t += dt
+    assert t == pytest.approx(enc.params["tau_s"], abs=0.01)
+    assert abs(t - cfg.vehicle.tau_s) > 0.05
+    off = dataclasses.replace(spec, model_mismatch=False)
+    before = generate(off, enc.index)
+    assert before.scenario.sim.vehicle_tau_s is None and before.tau_s == enc.params["tau_s"]
+    assert before.scenario.own == enc.scenario.own  # the same encounter either way

@@ -84,6 +84,14 @@ def campaign_verdict(doc: dict[str, Any]) -> Verdict:
         f"goal reached in {number(100 * float(m['goal_rate']))} % of encounters; median time "
         f"overhead {number(float(m['time_overhead_p50_s']))} s",
     ]
+    if m.get("risk_ratio") is not None:
+        lo, hi = m["risk_ratio_ci"]
+        lines.append(
+            f"risk ratio {number(float(m['risk_ratio']))} (95 % interval "
+            f"{number(float(lo))}-{number(float(hi))}) against {m['conflicts']} unmitigated "
+            f"losses; nuisance interventions on {number(100 * float(m['nuisance_rate'] or 0))} "
+            f"% of {m['non_conflicts']} non-conflicts"
+        )
     for name, other in methods.items():
         if name != first:
             lines.append(
@@ -109,6 +117,11 @@ def write_html(out: Path, doc: dict[str, Any], rows: list[dict[str, Any]]) -> Pa
         "time_overhead_p95_s", "path_overhead_p50", "interventions_mean",
         "bound_coverage_mean", "bad_setpoints",
     ]  # fmt: skip
+    field_cols = [
+        "method", "risk_ratio", "risk_ratio_ci", "nmac", "nmac_unmitigated", "nmac_risk_ratio",
+        "nmac_risk_ratio_ci", "non_conflicts", "nuisance_rate", "interventions_per_conflict",
+        "intervention_s_per_conflict", "fallback_share",
+    ]  # fmt: skip
     fault_rows = [{"fault": k} | v for k, v in agg["faults"].items()]
     spec_arg = (
         doc["command"].split("--spec", 1)[1].split()[0] if "--spec" in doc["command"] else "SPEC"
@@ -126,6 +139,11 @@ def write_html(out: Path, doc: dict[str, Any], rows: list[dict[str, Any]]) -> Pa
         f"{html.escape(doc['machine'])}, {doc['elapsed_s']:.0f} s. "
         f"Command: <code>{html.escape(doc['command'])}</code></p>"
         + section("Methods, encounters inside the design envelope", table(method_rows, cols))
+        + section(
+            "The field's metrics: risk ratio against the same encounters flown deaf (95 % "
+            "interval), NMAC below r_min / 2, nuisance interventions on non-conflicts",
+            table(method_rows, field_cols),
+        )
         + section("Fault injection (first method)", table(fault_rows, fault_cols))
         + section(
             "Worst ten encounters (first method)",
