@@ -50,32 +50,52 @@ class CascadeVehicle:
             limits.accel_hor_max_mps2, GRAVITY_MPS2 * math.tan(math.radians(TILT_MAX_DEG))
         )
 
-    def _setpoint_accel(self, u: Arr, v: Arr) -> tuple[Arr, bool]:
-        a = (u - v) / self.limits.tau_s + KI_PER_S2 * self._integral
-        hor = math.hypot(a[0], a[1])
-        saturated = hor > self._a_hor_max or abs(a[2]) > self.limits.accel_vert_max_mps2
-        if hor > self._a_hor_max:
-            a[:2] *= self._a_hor_max / hor
-        a[2] = min(max(a[2], -self.limits.accel_vert_max_mps2), self.limits.accel_vert_max_mps2)
-        return a, saturated
-
     def step(
         self, u_ned_mps: Arr, dt_s: float, disturbance_accel_mps2: Arr | None = None
     ) -> VehicleState:
-        """Advance by `dt_s` holding setpoint `u` (explicit Euler in sub-steps ≤ 2 ms)."""
-        u = clip_setpoint(np.asarray(u_ned_mps, dtype=float), self.limits)
-        dist = np.zeros(3) if disturbance_accel_mps2 is None else disturbance_accel_mps2
-        n_sub = max(1, math.ceil(dt_s / 0.002))
+        """Advance by `dt_s` holding setpoint `u` (explicit Euler in sub-steps ≤ 5 ms, on
+        floats: the simulator calls this twice a tick)."""
+        lim = self.limits
+        ux, uy, uz = clip_setpoint(np.asarray(u_ned_mps, dtype=float), lim).tolist()
+        dx, dy, dz = (
+            (0.0, 0.0, 0.0)
+            if disturbance_accel_mps2 is None
+            else (float(c) for c in disturbance_accel_mps2)
+        )
+        px, py, pz = self.state.p_ned_m.tolist()
+        vx, vy, vz = self.state.v_ned_mps.tolist()
+        ax, ay, az = self.a_ned_mps2.tolist()
+        ix, iy, iz = self._integral.tolist()
+        kp, a_v, a_h = 1.0 / lim.tau_s, lim.accel_vert_max_mps2, self._a_hor_max
+        n_sub = max(1, math.ceil(dt_s / 0.005))
         h = dt_s / n_sub
-        p, v, a = self.state.p_ned_m.copy(), self.state.v_ned_mps.copy(), self.a_ned_mps2
+        jump = JERK_MAX_MPS3 * h  # the largest change of acceleration in one sub-step
         for _ in range(n_sub):
-            a_sp, saturated = self._setpoint_accel(u, v)
-            if not saturated:
-                self._integral += h * (u - v)
-            a = a + np.clip((a_sp - a) / TAU_ATT_S, -JERK_MAX_MPS3, JERK_MAX_MPS3) * h
-            v_next = v + h * (a + dist)
-            p = p + 0.5 * h * (v + v_next)
-            v = v_next
-        self.a_ned_mps2 = a
-        self.state = VehicleState(p, v)
+            ex, ey, ez = ux - vx, uy - vy, uz - vz
+            sx, sy, sz = (
+                kp * ex + KI_PER_S2 * ix,
+                kp * ey + KI_PER_S2 * iy,
+                kp * ez + KI_PER_S2 * iz,
+            )
+            hor = math.hypot(sx, sy)
+            if hor > a_h or abs(sz) > a_v:  # saturated: the integrator holds (anti-windup)
+                if hor > a_h:
+                    sx, sy = sx * a_h / hor, sy * a_h / hor
+                sz = min(max(sz, -a_v), a_v)
+            else:
+                ix, iy, iz = ix + h * ex, iy + h * ey, iz + h * ez
+            k = h / TAU_ATT_S
+            ax += min(max(k * (sx - ax), -jump), jump)
+            ay += min(max(k * (sy - ay), -jump), jump)
+            az += min(max(k * (sz - az), -jump), jump)
+            nx, ny, nz = vx + h * (ax + dx), vy + h * (ay + dy), vz + h * (az + dz)
+            px, py, pz = (
+                px + 0.5 * h * (vx + nx),
+                py + 0.5 * h * (vy + ny),
+                pz + 0.5 * h * (vz + nz),
+            )
+            vx, vy, vz = nx, ny, nz
+        self.a_ned_mps2 = np.array((ax, ay, az))
+        self._integral = np.array((ix, iy, iz))
+        self.state = VehicleState(np.array((px, py, pz)), np.array((vx, vy, vz)))
         return self.state
