@@ -24,7 +24,7 @@ from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, Neighbor
 from companion.core.qp import make_backend
 from companion.errors import CompanionError
 from companion.reports import ReportGenerator
-from companion.scenario import ReportModel, Scenario
+from companion.scenario import IntruderSpec, OwnSpec, ReportModel, Scenario, StraightMotion
 
 Arr = NDArray[np.float64]
 
@@ -112,11 +112,26 @@ def bench_tick(
     return rows_out
 
 
+def _straight_intruder(
+    ident: str, p0_ned_m: Arr, v_ned_mps: Arr, report: ReportModel, icao: int, callsign: str = ""
+) -> IntruderSpec:
+    """A level straight-line ADS-B intruder of a benchmark scenario."""
+    return IntruderSpec(
+        id=ident,
+        motion_kind="straight",
+        motion=StraightMotion(
+            (float(p0_ned_m[0]), float(p0_ned_m[1]), float(p0_ned_m[2])),
+            (float(v_ned_mps[0]), float(v_ned_mps[1]), 0.0),
+        ),
+        report=report,
+        icao=icao,
+        callsign=callsign,
+    )
+
+
 def _traffic_scenario(n_intruders: int) -> Scenario:
     """Own vehicle 300 m north at 8 m/s; `n_intruders` straight ADS-B intruders (10 m/s,
     1 Hz, 0.5 s late, 3 m noise) crossing its path at spread times and angles."""
-    from companion.scenario import IntruderSpec, OwnSpec, StraightMotion
-
     intruders = []
     for i in range(n_intruders):
         t_meet = 12.0 + 20.0 * i / max(n_intruders, 1)
@@ -124,20 +139,8 @@ def _traffic_scenario(n_intruders: int) -> Scenario:
         ang = math.radians(60.0 + 240.0 * i / max(n_intruders, 1))
         v = 10.0 * np.array([math.cos(ang), math.sin(ang), 0.0])
         p0 = meet - v * t_meet
-        intruders.append(
-            IntruderSpec(
-                id=f"T{i:02d}",
-                motion_kind="straight",
-                motion=StraightMotion(
-                    (float(p0[0]), float(p0[1]), float(p0[2])),
-                    (float(v[0]), float(v[1]), 0.0),
-                ),
-                report=ReportModel(
-                    rate_hz=1.0, latency_s=0.5, pos_noise_m=3.0, vel_noise_mps=0.5, seed=i
-                ),
-                icao=0xC30000 + i,
-            )
-        )
+        report = ReportModel(rate_hz=1.0, latency_s=0.5, pos_noise_m=3.0, vel_noise_mps=0.5, seed=i)
+        intruders.append(_straight_intruder(f"T{i:02d}", p0, v, report, 0xC30000 + i))
     own = OwnSpec((0.0, 0.0, -50.0), (300.0, 0.0, -50.0))
     return Scenario(f"traffic{n_intruders}", 60.0, 0.02, own, tuple(intruders))
 
@@ -748,8 +751,6 @@ def _soak_scenario(hours: float, neighbors: int, seed: int) -> Scenario:
     """Own vehicle holding a station at 30 m; `neighbors` straight ADS-B intruders, each
     passing it once (offset 30-500 m, 15-40 m/s, ±40 m in altitude) at evenly spread times,
     so they arrive inside the range gate, pass, and leave it: tracks come and go."""
-    from companion.scenario import IntruderSpec, OwnSpec, StraightMotion
-
     rng = np.random.default_rng(seed)
     duration = hours * 3600.0
     station = (0.0, 0.0, -30.0)
@@ -762,18 +763,9 @@ def _soak_scenario(hours: float, neighbors: int, seed: int) -> Scenario:
         offset = rng.uniform(30.0, 500.0) * np.array([-np.sin(heading), np.cos(heading), 0.0])
         p_pass = np.array(station) + offset + np.array([0.0, 0.0, rng.uniform(-40.0, 40.0)])
         p0 = p_pass - v * t_pass
+        report = ReportModel(rate_hz=2.0, pos_noise_m=3.0, vel_noise_mps=0.5, seed=i)
         intruders.append(
-            IntruderSpec(
-                id=f"S{i:02d}",
-                motion_kind="straight",
-                motion=StraightMotion(
-                    (float(p0[0]), float(p0[1]), float(p0[2])),
-                    (float(v[0]), float(v[1]), 0.0),
-                ),
-                report=ReportModel(rate_hz=2.0, pos_noise_m=3.0, vel_noise_mps=0.5, seed=i),
-                icao=0xC20000 + i,
-                callsign=f"SOAK{i:02d}",
-            )
+            _straight_intruder(f"S{i:02d}", p0, v, report, 0xC20000 + i, f"SOAK{i:02d}")
         )
     return Scenario("soak", duration, 0.02, OwnSpec(station, station), tuple(intruders))
 

@@ -14,6 +14,9 @@ from typing import TYPE_CHECKING, Any
 
 from companion.errors import CompanionError, ConfigError
 
+# The bundled flight configuration: the default of the commands that fly it.
+_FLIGHT_CONFIG = str(Path(__file__).parent.parent / "configs" / "companion.toml")
+
 if TYPE_CHECKING:
     from companion.campaign import CampaignSpec
     from companion.config import CompanionConfig
@@ -470,9 +473,7 @@ def build_parser() -> argparse.ArgumentParser:
     fz = sub.add_parser("fuzz", help="hostile MAVLink input against the decoder and the tick")
     fz.add_argument("--cases", type=int, default=20_000)
     fz.add_argument("--seed", type=int, default=0)
-    fz.add_argument(
-        "--config", default=str(Path(__file__).parent.parent / "configs" / "companion.toml")
-    )
+    fz.add_argument("--config", default=_FLIGHT_CONFIG)
     fz.add_argument("--json", action="store_true")
     fz.add_argument(
         "--udp",
@@ -499,9 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
     ls.add_argument("--json", action="store_true")
     ls.add_argument("--top", type=int, default=12, help="profile entries per scenario")
     ls.add_argument("--duration", type=float, default=60.0, help="simulated seconds per flight")
-    ls.add_argument(
-        "--config", default=str(Path(__file__).parent.parent / "configs" / "companion.toml")
-    )
+    ls.add_argument("--config", default=_FLIGHT_CONFIG)
     ls.set_defaults(func=_cmd_bench_lockstep)
     est = bench_sub.add_parser("estimation", help="NN observer vs Kalman baseline on seeded cases")
     est.add_argument("--json", action="store_true", help="machine-readable rows, one per case")
@@ -515,9 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
     sk.add_argument("--json", action="store_true")
     sk.add_argument("--hours", type=float, default=2.0, help="simulated hours")
     sk.add_argument("--neighbors", type=int, default=50, help="intruders, each passing once")
-    sk.add_argument(
-        "--config", default=str(Path(__file__).parent.parent / "configs" / "companion.toml")
-    )
+    sk.add_argument("--config", default=_FLIGHT_CONFIG)
     sk.set_defaults(func=_cmd_bench_soak)
     ba = bench_sub.add_parser("analyze", help="analysis time and memory on a long synthetic log")
     ba.add_argument("--json", action="store_true")
