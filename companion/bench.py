@@ -164,19 +164,14 @@ def bench_lockstep(
     rows: list[dict[str, Any]] = []
     profiles: dict[str, list[dict[str, Any]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        warm = Lockstep(_traffic_scenario(1), cfg, Path(tmp), record=False)
-        for _ in range(100):  # first-call costs (solver set-up, lazy imports) stay out
-            warm.step()
-        warm.finish()
+        # First-call costs (solver set-up, lazy imports) stay out of the figures.
+        Lockstep(_traffic_scenario(1), cfg, Path(tmp), record=False).run(2.0)
         for n in intruders:
             sc = dataclasses.replace(_traffic_scenario(n), duration_s=duration_s)
             steps = math.ceil(sc.duration_s / sc.dt_s)
-            ls = Lockstep(sc, cfg, Path(tmp), record=False)
             t0 = time.perf_counter()
-            for _ in range(steps):
-                ls.step()
+            Lockstep(sc, cfg, Path(tmp), record=False).run()
             wall = time.perf_counter() - t0
-            ls.finish()
             rows.append(
                 {
                     "scenario": sc.name,
@@ -190,10 +185,8 @@ def bench_lockstep(
             ls = Lockstep(sc, cfg, Path(tmp), record=False)
             prof = cProfile.Profile()
             prof.enable()
-            for _ in range(steps):
-                ls.step()
+            ls.run()
             prof.disable()
-            ls.finish()
             stats = pstats.Stats(prof).stats  # type: ignore[attr-defined]
             total = sum(v[2] for v in stats.values())
             ranked = sorted(stats.items(), key=lambda kv: kv[1][2], reverse=True)[:top]

@@ -667,9 +667,14 @@ def run_encounter(
 
 
 # -- a whole campaign ----------------------------------------------------------------------
+def quiet_worker_logs() -> None:
+    """In a worker process: only errors from the companion (thousands of flights)."""
+    logging.getLogger("companion").setLevel(logging.ERROR)
+
+
 def _worker(args: tuple[CampaignSpec, CompanionConfig, int]) -> list[dict[str, Any]]:
     spec, base, index = args
-    logging.getLogger("companion").setLevel(logging.ERROR)
+    quiet_worker_logs()
     return run_encounter(spec, base, index)
 
 

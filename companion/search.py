@@ -12,7 +12,6 @@ testing did for ACAS X, with a plain evolution strategy instead of reinforcement
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -22,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.campaign import CampaignSpec, Encounter, generate, run_method
+from companion.campaign import CampaignSpec, Encounter, generate, quiet_worker_logs, run_method
 from companion.config import CompanionConfig
 from companion.errors import ConfigError
 
@@ -95,10 +94,8 @@ def encounter_at(spec: CampaignSpec, x: Sequence[float]) -> Encounter:
 
 
 def _evaluate(args: tuple[CampaignSpec, CompanionConfig, str, tuple[float, ...]]) -> Flight:
-    import logging
-
     spec, base, method, x = args
-    logging.getLogger("companion").setLevel(logging.ERROR)
+    quiet_worker_logs()
     enc = encounter_at(spec, x)
     row = run_method(enc, base, method)
     ratio = float(row["min_sep_ratio"])
@@ -171,5 +168,4 @@ def summary(result: SearchResult, spec_path: Path | str, out: Path) -> dict[str,
             f"{out / f'search-{result.method}.json'} --out DIR"
         ),
         "violation_found": w.in_envelope and w.min_sep_ratio < 1.0,
-        "first_flight_ratio": result.flights[0].min_sep_ratio if result.flights else math.nan,
     }

@@ -52,6 +52,7 @@ printed, no lag model, kept as a baseline).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -97,17 +98,7 @@ class NeighborEstimates:
                 both.a_ned_mps2[rows],
             )
 
-        cur = part(head)
-        return NeighborEstimates(
-            cur.p_ned_m,
-            cur.v_ned_mps,
-            cur.bound_m,
-            cur.bound_rate_mps,
-            cur.bound_accel_mps2,
-            cur.a_ned_mps2,
-            previous=part(tail),
-            both=both,
-        )
+        return dataclasses.replace(part(head), previous=part(tail), both=both)
 
     @property
     def n(self) -> int:
