@@ -23,6 +23,9 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	@# `tools` is not in the wheel (a vehicle installs the product and the simulator only);
+	@# the checkout's root on this venv's path makes it importable, so `companion campaign` etc.
+	$(PY) -c "import pathlib, sysconfig; pathlib.Path(sysconfig.get_paths()['purelib'], 'companion-checkout.pth').write_text('$(CURDIR)\n')"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -361,7 +361,7 @@ class DaemonConfig:
     heartbeat_hz: float = field(default=1.0, metadata=rng(0.1, 10.0))
     status_hz: float = field(default=1.0, metadata=rng(0.1, 50.0))
     log_dir: str = "logs"
-    # Bounded logs (companion.flightlog.FlightRecorder): parts rotated at `log_max_mb`, the
+    # Bounded logs (companion.logs.flightlog.FlightRecorder): parts rotated at `log_max_mb`, the
     # newest `log_keep` parts in log_dir kept, logging paused below `log_min_free_mb` of free
     # space and after any write error, retried every `log_retry_s`; closed parts zstd-compressed.
     log_max_mb: float = field(default=100.0, metadata=rng(0.01, 1e6))
@@ -441,7 +441,7 @@ class MqttConfig:
 
 @dataclass(frozen=True)
 class LiveViewConfig:
-    """The live view over the Foxglove WebSocket protocol (companion.liveview); off by
+    """The live view over the Foxglove WebSocket protocol (companion.logs.liveview); off by
     default. Loopback by default: the protocol has no authentication."""
 
     enabled: bool = False

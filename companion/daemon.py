@@ -24,17 +24,17 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
 from companion.config import CompanionConfig, redacted
-from companion.fleet import FleetReport
-from companion.flightlog import FlightRecorder, RecorderSettings
-from companion.mavlink_codec import SEVERITY_WARNING, Decoder
-from companion.mqtt import MqttLink, status_document
+from companion.fleet.feed import FleetReport
+from companion.fleet.mqtt import MqttLink, status_document
+from companion.link.codec import SEVERITY_WARNING, Decoder
+from companion.logs.flightlog import FlightRecorder, RecorderSettings
 
 if TYPE_CHECKING:
-    from companion.liveview import LiveView
+    from companion.logs.liveview import LiveView
+from companion.link.signing import SigningClock, read_signing_key, wall_timestamp
+from companion.link.transport import Transport, open_transport
 from companion.runtime import CompanionCore
 from companion.service import SystemdNotifier
-from companion.signing import SigningClock, read_signing_key, wall_timestamp
-from companion.transport import Transport, open_transport
 
 _UNPINNED = "datagram from an address other than the pinned peer"
 
@@ -87,7 +87,7 @@ class Daemon:
         self._t0 = loop.time()
         try:
             if self._vehicle is None and self.cfg.link.backend == "mavsdk":
-                from companion.mavsdk_link import open_mavsdk
+                from companion.link.mavsdk_backend import open_mavsdk
 
                 self._vehicle = await self._stack.enter_async_context(open_mavsdk(self.cfg.link))
             elif self._vehicle is None:
@@ -121,7 +121,7 @@ class Daemon:
             )
             self.log.start()
             if self.cfg.liveview.enabled:
-                from companion.liveview import LiveView
+                from companion.logs.liveview import LiveView
 
                 self.liveview = LiveView(
                     self.cfg.liveview, self.cfg.barrier.r_h_m, self._log.getChild("liveview")
@@ -238,7 +238,7 @@ class Daemon:
 
     async def _heartbeat(self) -> None:
         """Heartbeats; with signing, the signing timestamp follows the wall clock and its
-        reservation is kept ahead (see `companion.signing`), outside the tick."""
+        reservation is kept ahead (see `companion.link.signing`), outside the tick."""
         period = 1.0 / self.cfg.daemon.heartbeat_hz
         clock, st = self._signing_clock, self.core.signing
         warned = False

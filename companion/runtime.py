@@ -28,8 +28,8 @@ from companion.core.cpa import CpaSwitch
 from companion.core.filter import Action, FilterResult, SafetyFilter
 from companion.core.nominal import goal_velocity
 from companion.core.observer import EstimatorBank, NeighborReport
-from companion.fleet import FleetReport
-from companion.mavlink_codec import (
+from companion.fleet.feed import FleetReport
+from companion.link.codec import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
     PX4_SUB_LOITER,
@@ -109,7 +109,7 @@ class CompanionCore:
         signing_timestamp: int = 0,
     ) -> None:
         """`signing_key`: MAVLink 2 signing on both links (the key file's content, read by
-        the caller), starting at `signing_timestamp` (see `companion.signing`)."""
+        the caller), starting at `signing_timestamp` (see `companion.link.signing`)."""
         self.cfg = cfg
         self._log = logger or logging.getLogger(__name__)
         link = cfg.link

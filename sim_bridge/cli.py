@@ -12,9 +12,9 @@ from pathlib import Path
 
 from companion.config import VehicleConfig, load_config
 from companion.errors import CompanionError
-from companion.scenario import load_scenario
-from companion.signing import read_signing_key
+from companion.link.signing import read_signing_key
 from sim_bridge.core import SimBridge
+from sim_bridge.scenario import load_scenario
 from sim_bridge.server import parse_addr, run_realtime
 
 

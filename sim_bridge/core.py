@@ -21,15 +21,15 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.config import VehicleConfig
-from companion.core.intruders import IntruderMotion
 from companion.core.vehicle import PointMassVehicle, clip_setpoint
 from companion.geodesy import LocalFrame
-from companion.mavlink_codec import VerifyingMAVLink, signing_state
-from companion.reports import ReportGenerator
-from companion.scenario import IntruderSpec, Scenario
-from companion.signing import wall_timestamp
+from companion.link.codec import VerifyingMAVLink, signing_state
+from companion.link.px4 import Mode
+from companion.link.signing import wall_timestamp
 from sim_bridge.cascade import CascadeVehicle
-from sim_bridge.px4 import Mode
+from sim_bridge.intruders import IntruderMotion
+from sim_bridge.reports import ReportGenerator
+from sim_bridge.scenario import IntruderSpec, Scenario
 from sim_bridge.truth import TruthWriter
 
 Arr = NDArray[np.float64]

@@ -11,8 +11,8 @@ from typing import Any
 
 import pytest
 
-from companion.broker import terminate
-from companion.sitl import free_udp_port
+from tools.broker import terminate
+from tools.sitl import free_udp_port
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "configs" / "scenarios"

@@ -15,9 +15,9 @@ from pymavlink import mavutil
 
 from companion.cli import main
 from companion.config import load_config
-from companion.scenario import load_scenario
-from companion.sitl import run_lockstep
+from sim_bridge.scenario import load_scenario
 from tests.conftest import ROOT, SCENARIOS, SimProcess
+from tools.sitl import run_lockstep
 
 ULOG_DIR = ROOT.parent / "shared" / "data" / "ulog"
 CFG = load_config(ROOT / "configs" / "companion.toml")

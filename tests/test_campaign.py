@@ -11,7 +11,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from companion.campaign import (
+from companion.cli import main
+from companion.errors import ConfigError
+from tests.conftest import ROOT
+from tools.campaign import (
     FAULTS,
     CampaignSpec,
     generate,
@@ -21,9 +24,6 @@ from companion.campaign import (
     run_encounter,
     write_outputs,
 )
-from companion.cli import main
-from companion.errors import ConfigError
-from tests.conftest import ROOT
 
 SMALL = ROOT / "configs" / "campaigns" / "small.toml"
 
@@ -142,7 +142,7 @@ def test_fault_classes_keep_their_guarantees(
 def test_model_mismatch_is_applied_and_never_handed_to_the_companion(tmp_path: Path) -> None:
     """The simulated vehicle flies the drawn τ and limits; the companion keeps its model.
     The simulated lag is measured from the simulator's own response, not read back."""
-    from companion.sitl import Lockstep
+    from tools.sitl import Lockstep
 
     spec, cfg = load_spec(SMALL)
     assert spec.model_mismatch

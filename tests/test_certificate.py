@@ -18,8 +18,8 @@ from companion.core.filter import VERIFY_TOL, Action, FilterResult, SafetyFilter
 from companion.core.qp import QpProblem, QpSolution, QpStatus
 from companion.core.vehicle import effective_setpoint
 from companion.errors import ConfigError
-from companion.offline import run_closed_loop
-from companion.scenario import parse_scenario
+from sim_bridge.offline import run_closed_loop
+from sim_bridge.scenario import parse_scenario
 
 Arr = NDArray[np.float64]
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

@@ -5,9 +5,9 @@ from typing import Any
 import pytest
 
 from companion.config import BarrierConfig, FilterConfig, GoalConfig, VehicleConfig, load_config
-from companion.demo import DEFAULT_CONFIG, DEFAULT_SCENARIO
-from companion.offline import run_closed_loop
-from companion.scenario import load_scenario, parse_scenario
+from sim_bridge.offline import run_closed_loop
+from sim_bridge.scenario import load_scenario, parse_scenario
+from tools.demo import DEFAULT_CONFIG, DEFAULT_SCENARIO
 
 TOP_SPEED = 12.0
 VEH = VehicleConfig(tau_s=0.3, speed_hor_max_mps=TOP_SPEED, accel_hor_max_mps2=5.0)

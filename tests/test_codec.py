@@ -10,7 +10,7 @@ from pymavlink.dialects.v20 import common as M
 
 from companion.config import LinkConfig, TrafficConfig
 from companion.core.observer import NeighborReport
-from companion.mavlink_codec import Decoder, Origin, OwnState
+from companion.link.codec import Decoder, Origin, OwnState
 
 HOME = (47.397742, 8.545594, 488.0)
 VALID = M.ADSB_FLAGS_VALID_COORDS | M.ADSB_FLAGS_VALID_ALTITUDE

@@ -3,9 +3,9 @@ from pathlib import Path
 import pytest
 
 from companion.config import BarrierConfig, FilterConfig, load_config, load_section
-from companion.demo import DEFAULT_CONFIG
 from companion.errors import ConfigError
-from companion.scenario import load_scenario, parse_scenario
+from sim_bridge.scenario import load_scenario, parse_scenario
+from tools.demo import DEFAULT_CONFIG
 
 ROOT = Path(__file__).resolve().parent.parent
 

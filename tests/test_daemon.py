@@ -17,11 +17,11 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import CompanionConfig, load_config
-from companion.flightlog import iter_log, read_ticks
-from companion.scenario import load_scenario, parse_scenario
-from companion.sitl import LinkFaults, Lockstep, free_udp_port, run_lockstep, write_toml
-from sim_bridge.px4 import Mode
+from companion.link.px4 import Mode
+from companion.logs.flightlog import iter_log, read_ticks
+from sim_bridge.scenario import load_scenario, parse_scenario
 from tests.conftest import ROOT, SCENARIOS, run_sitl_processes
+from tools.sitl import LinkFaults, Lockstep, free_udp_port, run_lockstep, write_toml
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 PAPER_CFG = load_config(ROOT / "configs" / "paper.toml")
@@ -244,7 +244,7 @@ def test_sim_killed_then_companion_killed_minus_9(tmp_path: Path) -> None:
     vport, cport = free_udp_port(), free_udp_port()
     cfg_path = tmp_path / "c.toml"
     sc = load_scenario(SCENARIOS / "head_on.toml")
-    from companion.sitl import sitl_config
+    from tools.sitl import sitl_config
 
     write_toml(sitl_config(sc, CFG, f"udpin:127.0.0.1:{cport}", tmp_path), cfg_path)
     sim = _start(
@@ -307,9 +307,9 @@ def test_daemon_over_in_memory_transport(tmp_path: Path) -> None:
     import asyncio
 
     from companion.daemon import Daemon
-    from companion.sitl import sitl_config
-    from companion.transport import MemoryTransport
+    from companion.link.transport import MemoryTransport
     from sim_bridge.core import SimBridge
+    from tools.sitl import sitl_config
 
     sc = load_scenario(SCENARIOS / "head_on.toml")
     cfg = sitl_config(sc, CFG, "memory", tmp_path)

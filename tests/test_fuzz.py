@@ -9,8 +9,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from companion.config import load_config
-from companion.fuzz import Harness, run_fuzz
 from tests.conftest import ROOT
+from tools.fuzz import Harness, run_fuzz
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])

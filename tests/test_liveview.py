@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 
 from companion.config import LiveViewConfig, load_config
-from companion.scenario import load_scenario
-from companion.sitl import sitl_config
+from sim_bridge.scenario import load_scenario
 from tests.conftest import ROOT, SCENARIOS
+from tools.sitl import sitl_config
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 
@@ -23,7 +23,7 @@ def test_foxglove_client_receives_scene_tick_and_status(tmp_path: Path) -> None:
     import websockets
 
     from companion.daemon import Daemon
-    from companion.transport import MemoryTransport
+    from companion.link.transport import MemoryTransport
     from sim_bridge.core import SimBridge
 
     sc = load_scenario(SCENARIOS / "head_on.toml")
@@ -74,7 +74,7 @@ def test_foxglove_client_receives_scene_tick_and_status(tmp_path: Path) -> None:
 def test_layout_shows_the_channels_the_live_view_serves() -> None:
     import re
 
-    from companion import liveview
+    from companion.logs import liveview
 
     layout = json.loads((ROOT / "configs" / "foxglove-layout.json").read_text())
     text = json.dumps(layout["configById"])

@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from companion.config import load_config
-from companion.flightlog import (
+from companion.logs.flightlog import (
     FlightLog,
     FlightRecorder,
     RecorderSettings,
@@ -25,9 +25,9 @@ from companion.flightlog import (
     iter_part,
     read_ticks,
 )
-from companion.scenario import load_scenario
-from companion.sitl import read_truth, sitl_config, summarise
+from sim_bridge.scenario import load_scenario
 from tests.conftest import ROOT, SCENARIOS, SimProcess
+from tools.sitl import read_truth, sitl_config, summarise
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 
@@ -171,7 +171,7 @@ def test_watchdog_pings_come_from_the_tick_and_stop_when_it_blocks(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from companion.daemon import Daemon
-    from companion.transport import MemoryTransport
+    from companion.link.transport import MemoryTransport
 
     path = tmp_path / "notify.sock"
     server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -303,7 +303,7 @@ def test_recompress_failure_leaves_the_part_and_no_copy(
 ) -> None:
     from mcap.writer import Writer
 
-    from companion.flightlog import recompress
+    from companion.logs.flightlog import recompress
 
     part = tmp_path / "companion-20260101-000000.mcap"
     log = FlightLog(part)

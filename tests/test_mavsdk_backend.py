@@ -13,11 +13,11 @@ from pymavlink.dialects.v20 import common as M
 
 from companion.config import load_config
 from companion.daemon import Daemon
-from companion.mavsdk_link import MavsdkTransport, mavsdk_url
-from companion.scenario import load_scenario
-from companion.sitl import sitl_config
-from sim_bridge.px4 import Mode
+from companion.link.mavsdk_backend import MavsdkTransport, mavsdk_url
+from companion.link.px4 import Mode
+from sim_bridge.scenario import load_scenario
 from tests.conftest import ROOT, SCENARIOS, SimProcess, run_sitl_processes
+from tools.sitl import sitl_config
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from companion.config import VehicleConfig
-from companion.core import intruders as im
 from companion.core.vehicle import PointMassVehicle, effective_setpoint, velocity_rate
+from sim_bridge import intruders as im
 
 
 def test_lag_time_constant_when_unsaturated() -> None:

@@ -25,16 +25,16 @@ from cryptography.x509.oid import NameOID
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion import geohash
-from companion.broker import COMPANION_ACL, Mosquitto, TlsFiles
 from companion.config import CompanionConfig, MqttConfig, load_config, load_section
 from companion.errors import ConfigError
-from companion.fleet import FleetReport, decode_report, encode_report
-from companion.flightlog import iter_log
-from companion.mqtt import MqttLink
-from companion.scenario import load_scenario
-from companion.sitl import run_realtime
+from companion.fleet import geohash
+from companion.fleet.feed import FleetReport, decode_report, encode_report
+from companion.fleet.mqtt import MqttLink
+from companion.logs.flightlog import iter_log
+from sim_bridge.scenario import load_scenario
 from tests.conftest import ROOT, SCENARIOS
+from tools.broker import COMPANION_ACL, Mosquitto, TlsFiles
+from tools.sitl import run_realtime
 
 SCHEMAS = {
     name: json.loads((ROOT / "docs" / "schemas" / f"{name}.schema.json").read_text())
@@ -501,7 +501,7 @@ def test_collision_message_names_fleet_tracks_by_crc32() -> None:
 
     from pymavlink.dialects.v20 import common as M
 
-    from companion.mavlink_codec import THREAT_HIGH, Encoder
+    from companion.link.codec import THREAT_HIGH, Encoder
 
     pkt = Encoder(CFG.link).collision("fleet:companion-2", THREAT_HIGH, 3.0, 12.0, 1.0)
     msg = M.MAVLink(None).parse_char(pkt)

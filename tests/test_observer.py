@@ -6,13 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from companion.bench import estimation_case, estimation_grid
 from companion.config import EstimatorConfig, load_config
-from companion.core import intruders as im
 from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
-from companion.demo import DEFAULT_CONFIG, DEFAULT_SCENARIO, run_observed
-from companion.reports import ReportGenerator
-from companion.scenario import ReportModel, load_scenario
+from sim_bridge import intruders as im
+from sim_bridge.reports import ReportGenerator
+from sim_bridge.scenario import ReportModel, load_scenario
+from tools.bench import estimation_case, estimation_grid
+from tools.demo import DEFAULT_CONFIG, DEFAULT_SCENARIO, run_observed
 
 
 def _bank(**kw: object) -> EstimatorBank:

@@ -20,9 +20,9 @@ import pytest
 
 from companion.cli import main
 from companion.config import load_config
-from companion.scenario import load_scenario
-from companion.sitl import run_lockstep
+from sim_bridge.scenario import load_scenario
 from tests.conftest import ROOT, SCENARIOS
+from tools.sitl import run_lockstep
 
 CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
 pytestmark = pytest.mark.skipif(

@@ -7,8 +7,8 @@ import math
 import pytest
 from scipy import stats
 
-from companion.campaign import aggregate
-from companion.risk import clopper_pearson, risk_ratio
+from tools.campaign import aggregate
+from tools.risk import clopper_pearson, risk_ratio
 
 
 @pytest.mark.parametrize(("k", "n"), [(0, 10), (0, 1000), (3, 40), (17, 300), (40, 40), (1, 2)])

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from companion.campaign import load_spec, run_method
 from companion.cli import main
-from companion.search import DIMENSIONS, VectorDraws, encounter_at, search
 from tests.conftest import ROOT
+from tools.campaign import load_spec, run_method
+from tools.search import DIMENSIONS, VectorDraws, encounter_at, search
 
 SMALL = ROOT / "configs" / "campaigns" / "small.toml"
 

@@ -19,16 +19,16 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as M
 
-from companion.broker import COMPANION_ACL, Mosquitto
 from companion.config import CompanionConfig, MqttConfig, load_config, load_section
 from companion.errors import ConfigError
-from companion.fuzz import run_udp_fuzz
-from companion.mavlink_codec import Decoder, signing_state
-from companion.scenario import load_scenario
-from companion.signing import SigningClock, read_signing_key, wall_timestamp
-from companion.sitl import Lockstep, free_udp_port, run_realtime, write_toml
-from companion.transport import UdpTransport
+from companion.link.codec import Decoder, signing_state
+from companion.link.signing import SigningClock, read_signing_key, wall_timestamp
+from companion.link.transport import UdpTransport
+from sim_bridge.scenario import load_scenario
 from tests.conftest import ROOT, SCENARIOS
+from tools.broker import COMPANION_ACL, Mosquitto
+from tools.fuzz import run_udp_fuzz
+from tools.sitl import Lockstep, free_udp_port, run_realtime, write_toml
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 CANARY_PASSWORD = "canary-pw-7f3a9c1e"

@@ -15,10 +15,10 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
-from companion.scenario import Scenario, parse_scenario
-from companion.signing import wall_timestamp
+from companion.link.px4 import Mode
+from companion.link.signing import wall_timestamp
 from sim_bridge.core import SimBridge
-from sim_bridge.px4 import Mode
+from sim_bridge.scenario import Scenario, parse_scenario
 from tests.conftest import SimProcess
 
 VEL_MASK = 0b0000_1111_1100_0111  # velocity only

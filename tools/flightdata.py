@@ -25,8 +25,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import CompanionError
-from companion.flightlog import LogError, iter_log
 from companion.geodesy import LocalFrame
+from companion.logs.flightlog import LogError, iter_log
 
 Arr = NDArray[np.float64]
 

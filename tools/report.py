@@ -16,7 +16,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.flightlog import json_safe
+from companion.logs.flightlog import json_safe
 from tools.flightdata import ACTIONS, FlightData, Truth
 from tools.page import Verdict, kv_table, number, section, table, write_page
 from tools.page import figures as figure_html

@@ -1,7 +1,7 @@
 """Fleet position reports exchanged over MQTT: topics and payloads (pure, no I/O).
 
 A companion publishes its own position to `{prefix}/{geohash cell}/{sender}` and reads
-the 3 x 3 cell block around it (`companion.geohash`). The sender's name is taken from the
+the 3 x 3 cell block around it (`companion.fleet.geohash`). The sender's name is taken from the
 topic, which the broker's ACL ties to the authenticated user; a payload naming someone
 else is refused. Times are UNIX seconds of the measurement; the receiver turns them into
 its own clock by the age at arrival, so the fleet's clocks must agree (GNSS/NTP) to
@@ -19,7 +19,7 @@ import json
 import math
 from dataclasses import dataclass
 
-from companion import geohash
+from companion.fleet import geohash
 
 REPORT_SCHEMA = "companion.fleet_report/1"
 

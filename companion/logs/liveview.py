@@ -24,7 +24,7 @@ from typing import Any
 
 from companion.config import LiveViewConfig
 from companion.errors import CompanionError
-from companion.flightlog import TICK_SCHEMA
+from companion.logs.flightlog import TICK_SCHEMA
 
 FRAME = "local_enu"
 _STATUS_SCHEMA = {

@@ -390,8 +390,8 @@ def run_udp_fuzz(
     second address, from `delay_s` after start (0: before the companion has pinned its
     vehicle). The figures that matter: the vehicle's OFFBOARD share during the attack, the
     setpoints it received against those the companion sent, true separation."""
-    from companion.scenario import load_scenario
-    from companion.sitl import run_realtime
+    from sim_bridge.scenario import load_scenario
+    from tools.sitl import run_realtime
 
     scenario = load_scenario(scenario_path)
     attack_s = cases / rate_hz

@@ -30,11 +30,11 @@ from typing import Any
 import aiomqtt
 import numpy as np
 
-from companion import geohash
-from companion.broker import Mosquitto
 from companion.config import MqttConfig
-from companion.fleet import FleetReport, decode_report, encode_report, report_topic
-from companion.mqtt import MqttLink
+from companion.fleet import geohash
+from companion.fleet.feed import FleetReport, decode_report, encode_report, report_topic
+from companion.fleet.mqtt import MqttLink
+from tools.broker import Mosquitto
 
 _LAT0, _LON0 = 47.3977, 8.5456
 _M_PER_DEG = 111_320.0

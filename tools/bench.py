@@ -16,15 +16,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import CompanionConfig, EstimatorConfig, FilterConfig, QpConfig
-from companion.core import intruders as im
 from companion.core.barrier import NeighborEstimates, barrier_rows
 from companion.core.filter import Action, SafetyFilter
-from companion.core.intruders import IntruderMotion
 from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
 from companion.core.qp import make_backend
 from companion.errors import CompanionError
-from companion.reports import ReportGenerator
-from companion.scenario import IntruderSpec, OwnSpec, ReportModel, Scenario, StraightMotion
+from sim_bridge import intruders as im
+from sim_bridge.intruders import IntruderMotion
+from sim_bridge.reports import ReportGenerator
+from sim_bridge.scenario import IntruderSpec, OwnSpec, ReportModel, Scenario, StraightMotion
 
 Arr = NDArray[np.float64]
 
@@ -159,7 +159,7 @@ def bench_lockstep(
     import tempfile
     from pathlib import Path
 
-    from companion.sitl import Lockstep
+    from tools.sitl import Lockstep
 
     rows: list[dict[str, Any]] = []
     profiles: dict[str, list[dict[str, Any]]] = {}
@@ -548,8 +548,8 @@ def bench_loop(
 
     from companion.config import DaemonConfig, LinkConfig, LiveViewConfig, TrafficConfig
     from companion.daemon import Daemon
-    from companion.flightlog import read_ticks
-    from companion.sitl import free_udp_port
+    from companion.logs.flightlog import read_ticks
+    from tools.sitl import free_udp_port
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp_path = Path(tmp)
@@ -673,7 +673,7 @@ def bench_analyze(
     import tempfile
     from pathlib import Path
 
-    from companion.flightlog import FlightLog
+    from companion.logs.flightlog import FlightLog
     from tools.flightdata import read
     from tools.report import analyse
 
@@ -795,7 +795,7 @@ def bench_soak(
     import tempfile
     from pathlib import Path
 
-    from companion.sitl import Lockstep
+    from tools.sitl import Lockstep
 
     scenario = _soak_scenario(hours, neighbors, seed=7)
     rows: list[dict[str, Any]] = []

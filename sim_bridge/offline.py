@@ -22,7 +22,7 @@ from companion.core.barrier import NeighborEstimates, q_distance
 from companion.core.filter import SafetyFilter
 from companion.core.nominal import goal_velocity
 from companion.core.vehicle import PointMassVehicle
-from companion.scenario import Scenario
+from sim_bridge.scenario import Scenario
 
 Arr = NDArray[np.float64]
 

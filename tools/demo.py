@@ -9,10 +9,10 @@ from typing import Any
 
 from companion.config import CompanionConfig, load_config
 from companion.core.observer import EstimatorBank
-from companion.flightlog import json_safe
-from companion.offline import RunRecord, run_closed_loop
-from companion.reports import ObservedNeighbors
-from companion.scenario import Scenario, load_scenario
+from companion.logs.flightlog import json_safe
+from sim_bridge.offline import RunRecord, run_closed_loop
+from sim_bridge.reports import ObservedNeighbors
+from sim_bridge.scenario import Scenario, load_scenario
 from tools import plots
 
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent
@@ -56,7 +56,7 @@ def run_demo(
 ) -> dict[str, Any]:
     """The paper scenario through the real daemon code path: `sim_bridge` and the companion
     exchanging MAVLink in lockstep; figures from the simulator's truth and the flight log."""
-    from companion.sitl import Lockstep, run_record
+    from tools.sitl import Lockstep, run_record
 
     cfg = load_config(config_path)
     scenario = load_scenario(scenario_path)

@@ -36,7 +36,13 @@ import aiomqtt
 from aiomqtt.exceptions import MqttConnectError
 
 from companion.config import MqttConfig
-from companion.fleet import FleetReport, decode_report, encode_report, report_topic, subscriptions
+from companion.fleet.feed import (
+    FleetReport,
+    decode_report,
+    encode_report,
+    report_topic,
+    subscriptions,
+)
 
 STATUS_SCHEMA = "companion.status/1"
 EVENT_SCHEMA = "companion.event/1"

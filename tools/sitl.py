@@ -29,11 +29,11 @@ import numpy as np
 
 from companion.config import MQTT_PASSWORD_ENV, REDACTED, CompanionConfig, redacted
 from companion.core.barrier import q_distance
-from companion.flightlog import FlightLog, iter_log, json_safe
-from companion.offline import RunRecord
+from companion.logs.flightlog import FlightLog, iter_log, json_safe
 from companion.runtime import CompanionCore
-from companion.scenario import Scenario
 from sim_bridge.core import SimBridge
+from sim_bridge.offline import RunRecord
+from sim_bridge.scenario import Scenario
 
 _EPOCH_US = 1_700_000_000_000_000  # lockstep logs: simulated time on a fixed epoch
 

@@ -34,8 +34,8 @@ from typing import Any
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import LinkConfig
-from companion.mavlink_codec import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LOITER
-from companion.transport import TransportError, _Queued
+from companion.link.codec import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LOITER
+from companion.link.transport import TransportError, _Queued
 
 
 class VehicleCommandError(TransportError):

@@ -4,7 +4,7 @@ A spec (TOML, `CampaignSpec`) states the design envelope and what to draw. Encou
 is a pure function of (spec, i): `generate(spec, i)` builds its scenario, configuration
 changes and fault from `numpy.random.default_rng([spec.seed, i])`, so any encounter is
 replayed by its index (`companion campaign --spec F --replay I`). Each encounter is flown
-in lockstep (`companion.sitl.Lockstep`: the simulator's MAVLink bytes through the
+in lockstep (`tools.sitl.Lockstep`: the simulator's MAVLink bytes through the
 companion's decoder, tick and encoder, as in flight) once per method, plus once with the
 companion deaf to traffic (`nominal`: the mission's own path, for the overheads and for
 whether the encounter was a conflict at all). Metrics are measured in memory from the
@@ -39,8 +39,7 @@ from pymavlink.dialects.v20 import common as M
 from companion.config import CompanionConfig, load_config, load_section, read_toml, rng
 from companion.core.barrier import q_distance
 from companion.errors import ConfigError
-from companion.risk import risk_ratio
-from companion.scenario import (
+from sim_bridge.scenario import (
     IntruderSpec,
     OwnSpec,
     RandomAccelMotion,
@@ -50,7 +49,8 @@ from companion.scenario import (
     StraightMotion,
     TurningMotion,
 )
-from companion.sitl import LinkFaults, Lockstep
+from tools.risk import risk_ratio
+from tools.sitl import LinkFaults, Lockstep
 
 Arr = NDArray[np.float64]
 Span = tuple[float, float]
@@ -232,7 +232,7 @@ class Draws(Protocol):
 
 def generate(spec: CampaignSpec, index: int, draws: Draws | None = None) -> Encounter:
     """Encounter `index` of `spec` (deterministic). With `draws`, every random quantity is
-    taken from it instead (companion.search: a point of the encounter space)."""
+    taken from it instead (tools.search: a point of the encounter space)."""
     g: Draws = np.random.default_rng([spec.seed, index]) if draws is None else draws
     names = [k for k, w in spec.classes.items() if w > 0]
     weights = np.array([spec.classes[k] for k in names])
@@ -756,7 +756,7 @@ NMAC_FRACTION = 0.5
 
 def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
     """Risk ratios (loss of separation, NMAC) against the same encounters flown deaf, with
-    their 95 % intervals (companion.risk), nuisance interventions on encounters that were
+    their 95 % intervals (tools.risk), nuisance interventions on encounters that were
     not conflicts, interventions per conflict and the share of encounters needing the
     fallback (a softened or braking tick)."""
     n = len(rs)

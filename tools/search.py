@@ -1,6 +1,6 @@
 """Falsification: search the encounter space for the worst encounter, do not only sample.
 
-The space is the campaign generator's own: every random quantity `companion.campaign.generate`
+The space is the campaign generator's own: every random quantity `tools.campaign.generate`
 draws (class, speeds, angles, offsets, meeting time, report model, vehicle lag and limits,
 wind) is one coordinate of a point x in [0, 1]^D, mapped linearly into the spec's draw
 ranges (`VectorDraws`); the noise seeds stay fixed, so a point is one deterministic
@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from companion.campaign import CampaignSpec, Encounter, generate, quiet_worker_logs, run_method
 from companion.config import CompanionConfig
 from companion.errors import ConfigError
+from tools.campaign import CampaignSpec, Encounter, generate, quiet_worker_logs, run_method
 
 DIMENSIONS = 64  # draws one encounter may take (a converging one with ten intruders uses ~90)
 _OUTSIDE_PENALTY = 100.0

@@ -37,8 +37,8 @@ from typing import Any, Literal
 import numpy as np
 
 from companion.config import VehicleConfig, load_section, read_toml, rng
-from companion.core import intruders as im
 from companion.errors import ConfigError, ScenarioError
+from sim_bridge import intruders as im
 
 Triple = tuple[float, float, float]
 

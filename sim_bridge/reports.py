@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from companion.core.barrier import NeighborEstimates
 from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
-from companion.scenario import ReportModel, Scenario
+from sim_bridge.scenario import ReportModel, Scenario
 
 Arr = NDArray[np.float64]
 
