@@ -28,6 +28,7 @@ from companion.fleet.feed import FleetReport
 from companion.fleet.mqtt import MqttLink, status_document
 from companion.link.codec import SEVERITY_WARNING, Decoder
 from companion.logs.flightlog import FlightRecorder, RecorderSettings
+from companion.logs.record import TickEvent, TickRecord
 
 if TYPE_CHECKING:
     from companion.logs.liveview import LiveView
@@ -68,7 +69,7 @@ class Daemon:
         self.overruns = 0
         self._t0 = 0.0
         self._unix0_us = 0  # .tlog stamps = this + companion clock, so replay recovers t_rx
-        self._last_record: dict[str, Any] | None = None
+        self._last_record: TickRecord | None = None
         self.mqtt: MqttLink | None = None
         self.liveview: LiveView | None = None
         if cfg.mqtt.enabled:
@@ -272,8 +273,7 @@ class Daemon:
                 self.overruns += missed
                 k += missed
             t = self._now()
-            out = self.core.tick(t)
-            out.record["jitter_ms"] = late * 1e3
+            out = self.core.tick(t, jitter_ms=late * 1e3)
             for pkt in out.packets:
                 self._send(pkt)
             if self.log is not None:
@@ -282,7 +282,7 @@ class Daemon:
             self._last_record = out.record
             self._publish_events(out.record["events"], t)
 
-    def _publish_events(self, events: list[dict[str, str]], t_s: float) -> None:
+    def _publish_events(self, events: list[TickEvent], t_s: float) -> None:
         if self.mqtt is not None:
             for ev in events:
                 self.mqtt.event(ev["kind"], ev["detail"], t_s)
@@ -325,7 +325,7 @@ class Daemon:
     async def _live(self, view: LiveView) -> None:
         """The newest tick record to the live view at its rate, between ticks."""
         period = 1.0 / self.cfg.liveview.rate_hz
-        last: dict[str, Any] | None = None
+        last: TickRecord | None = None
         while not self._stop.is_set():
             await asyncio.sleep(period)
             rec = self._last_record

@@ -49,6 +49,7 @@ from companion.link.codec import (
     VehicleStatus,
     signing_state,
 )
+from companion.logs.record import EventKind, NeighborRecord, TickEvent, TickRecord
 
 Arr = NDArray[np.float64]
 
@@ -60,11 +61,10 @@ _THREAT_HORIZON_S = 30.0
 
 @dataclass
 class TickOutput:
-    """What one tick sends and records. `record["events"]` lists the tick's transitions
-    ({"kind", "detail"}): commanding_start/stop, intervention_start/end, fallback_start/end."""
+    """What one tick sends and records (`companion.logs.record.TickRecord`)."""
 
     packets: list[bytes]
-    record: dict[str, Any]
+    record: TickRecord
 
 
 @dataclass
@@ -156,7 +156,7 @@ class CompanionCore:
         self.last_u_ned_mps: Arr | None = None
         self.fallback = False
         self.rejected_fleet: Counter[str] = Counter()
-        self._events: list[dict[str, str]] = []
+        self._events: list[TickEvent] = []
 
     # -- input ------------------------------------------------------------------------------
     def handle_vehicle(self, data: bytes, t_rx_s: float) -> bool:
@@ -199,7 +199,7 @@ class CompanionCore:
         lat, lon, alt = self.decoder.frame.to_geodetic(self.own.p_ned_m)
         return lat, lon, alt, self.own.v_ned_mps, self.own.t_s
 
-    def _event(self, kind: str, detail: str = "") -> None:
+    def _event(self, kind: EventKind, detail: str = "") -> None:
         self._events.append({"kind": kind, "detail": detail})
 
     def handle_upstream(self, data: bytes, t_rx_s: float) -> bool:
@@ -275,8 +275,9 @@ class CompanionCore:
             float(d_alt[k]),
         )
 
-    def tick(self, t_s: float) -> TickOutput:
-        """One control step at time t_s: estimates → barrier rows → QP → setpoint."""
+    def tick(self, t_s: float, jitter_ms: float = 0.0) -> TickOutput:
+        """One control step at time t_s: estimates → barrier rows → QP → setpoint.
+        `jitter_ms`: how late the caller started the tick against its schedule (recorded)."""
         t0 = time.perf_counter()
         self.ticks += 1
         packets: list[bytes] = []
@@ -340,8 +341,9 @@ class CompanionCore:
         if note is not None:
             packets.append(self.encoder.statustext(*note))
         compute_us = (time.perf_counter() - t0) * 1e6
+        events, self._events = self._events, []
         record = self._record(t_s, ids, est, res, u_nom, threat, reason, compute_us)
-        record["events"], self._events = self._events, []
+        record["jitter_ms"], record["events"] = jitter_ms, events
         return TickOutput(packets, record)
 
     def _end_episodes(self) -> None:
@@ -393,7 +395,7 @@ class CompanionCore:
         self.commanding = False
         return out
 
-    def take_events(self) -> list[dict[str, str]]:
+    def take_events(self) -> list[TickEvent]:
         """Events raised outside a tick (shutdown), once."""
         events, self._events = self._events, []
         return events
@@ -409,11 +411,13 @@ class CompanionCore:
         threat: Threat | None,
         reason: str,
         compute_us: float,
-    ) -> dict[str, Any]:
+    ) -> TickRecord:
+        """The record without `jitter_ms` and `events` (the caller's), which `tick` sets."""
+
         def vec(a: Arr | None) -> list[float] | None:
             return None if a is None else np.asarray(a, dtype=float).tolist()
 
-        neighbors = []
+        neighbors: list[NeighborRecord] = []
         if ids:
             p_est, v_est = est.p_ned_m.tolist(), est.v_ned_mps.tolist()
             bounds = est.bound_m.tolist()
@@ -458,4 +462,6 @@ class CompanionCore:
                 "t_cpa_s": threat.t_cpa_s,
                 "d_cpa_hor_m": threat.d_cpa_hor_m,
             },
+            "jitter_ms": 0.0,
+            "events": [],
         }

@@ -25,6 +25,8 @@ from companion.logs.flightlog import (
     iter_part,
     read_ticks,
 )
+from companion.logs.record import TickRecord
+from companion.runtime import TickOutput
 from sim_bridge.scenario import load_scenario
 from tests.conftest import ROOT, SCENARIOS, SimProcess
 from tools.sitl import read_truth, sitl_config, summarise
@@ -43,8 +45,32 @@ def _settings(**kw: Any) -> RecorderSettings:
     return RecorderSettings(**(base | kw))
 
 
-def _record(i: int) -> dict[str, Any]:
-    return {"t_s": i * 0.02, "commanding": True, "action": "pass", "neighbors": [], "i": i}
+def _record(i: int) -> TickRecord:
+    """A tick record whose `t_s` is its index i (read back with `_index`)."""
+    return {
+        "t_s": float(i),
+        "own_p_ned_m": None,
+        "own_v_ned_mps": None,
+        "commanding": True,
+        "not_ready": "",
+        "u_nom_ned_mps": None,
+        "u_cmd_ned_mps": None,
+        "action": "pass",
+        "qp_status": "not_run",
+        "soft_status": "not_run",
+        "solve_time_us": 0.0,
+        "compute_us": 0.0,
+        "reason": "",
+        "violation_mps": None,
+        "neighbors": [],
+        "threat": None,
+        "jitter_ms": 0.0,
+        "events": [],
+    }
+
+
+def _index(record: Any) -> int:
+    return int(record["t_s"])
 
 
 def _feed(rec: FlightRecorder, n: int, pace_s: float = 0.0) -> None:
@@ -67,9 +93,9 @@ def test_rotation_parts_each_read_back_and_together_hold_every_tick(tmp_path: Pa
     for k, part in enumerate(parts, 1):
         records = list(iter_part(part))
         assert records[0][0] == "/companion/meta" and records[0][1]["part"] == k
-        seen += [r["i"] for topic, r in records if topic == "/companion/tick"]
+        seen += [_index(r) for topic, r in records if topic == "/companion/tick"]
     assert seen == list(range(3000))
-    assert [r["i"] for r in read_ticks(parts[2])] == seen  # any part names the whole flight
+    assert [_index(r) for r in read_ticks(parts[2])] == seen  # any part names the whole flight
     assert _compressions(parts[0]) == {"zstd"}  # closed parts are zstd chunks ...
     assert _compressions(parts[-1]) == set()  # ... the last one stays unchunked
 
@@ -130,7 +156,7 @@ def test_full_disk_suspends_logging_and_resumes(tmp_path: Path) -> None:
     rec.close({"ticks": 600})
     assert rec.notice() == "Companion log resumed"
     assert len(rec.parts) == 2
-    written = [r["i"] for r in read_ticks(rec.parts[0])]
+    written = [_index(r) for r in read_ticks(rec.parts[0])]
     c = rec.counters
     assert c.ticks_written == len(written) and c.ticks_dropped >= 300
     assert c.ticks_written + c.ticks_dropped == 600
@@ -145,7 +171,7 @@ def test_write_error_abandons_the_part_which_still_reads_back(tmp_path: Path) ->
     calls = {"n": 0}
     real_tick = FlightLog.tick
 
-    def failing(self: FlightLog, t_ns: int, record: dict[str, Any]) -> None:
+    def failing(self: FlightLog, t_ns: int, record: TickRecord) -> None:
         calls["n"] += 1
         if 150 <= calls["n"] < 160:
             raise OSError(errno.ENOSPC, "No space left on device")
@@ -160,7 +186,7 @@ def test_write_error_abandons_the_part_which_still_reads_back(tmp_path: Path) ->
         rec.close({})
     finally:
         mp.undo()
-    first = [r["i"] for r in read_ticks(rec.parts[0])]
+    first = [_index(r) for r in read_ticks(rec.parts[0])]
     assert first == list(range(149))
     assert set(rec.counters.reasons) == {"disk full"}
     assert len(rec.parts) == 2 and rec.counters.ticks_written + rec.counters.ticks_dropped == 400
@@ -195,11 +221,11 @@ def test_watchdog_pings_come_from_the_tick_and_stop_when_it_blocks(
             real = d.core.tick
             blocked = {"done": False}
 
-            def tick(t_s: float) -> Any:
+            def tick(t_s: float, jitter_ms: float = 0.0) -> TickOutput:
                 if t_s > 1.0 and not blocked["done"]:
                     blocked["done"] = True
                     time.sleep(1.2)  # a stalled control loop
-                return real(t_s)
+                return real(t_s, jitter_ms)
 
             d.core.tick = tick  # type: ignore[method-assign]
             for _ in range(25):
@@ -234,7 +260,7 @@ def test_disk_full_mid_flight_keeps_commanding_and_separation(
     written = {"bytes": 0}
     real_tick = FlightLog.tick
 
-    def filling(self: FlightLog, t_ns: int, record: dict[str, Any]) -> None:
+    def filling(self: FlightLog, t_ns: int, record: TickRecord) -> None:
         if written["bytes"] > 300_000:
             raise OSError(errno.ENOSPC, "No space left on device")
         real_tick(self, t_ns, record)
@@ -247,14 +273,14 @@ def test_disk_full_mid_flight_keeps_commanding_and_separation(
     sc = load_scenario(scenario_path)
     sim = SimProcess(scenario_path, tmp_path / "sim")
     cfg = sitl_config(sc, CFG, f"udpin:127.0.0.1:{sim.client_port}", tmp_path / "log")
-    records: list[dict[str, Any]] = []
+    records: list[TickRecord] = []
 
     async def fly() -> Daemon:
         async with Daemon(cfg, tmp_path / "log") as d:
             real = d.core.tick
 
-            def tick(t_s: float) -> Any:
-                out = real(t_s)
+            def tick(t_s: float, jitter_ms: float = 0.0) -> TickOutput:
+                out = real(t_s, jitter_ms)
                 records.append(out.record)
                 return out
 

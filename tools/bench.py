@@ -21,6 +21,7 @@ from companion.core.filter import Action, SafetyFilter
 from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
 from companion.core.qp import make_backend
 from companion.errors import CompanionError
+from companion.logs.record import NeighborRecord, TickRecord
 from sim_bridge import intruders as im
 from sim_bridge.intruders import IntruderMotion
 from sim_bridge.reports import ReportGenerator
@@ -582,7 +583,7 @@ def bench_loop(
             cfg, liveview=LiveViewConfig(enabled=True, port=0, rate_hz=10.0)
         )
 
-        async def fly(c: CompanionConfig) -> tuple[Daemon, float, list[dict[str, Any]]]:
+        async def fly(c: CompanionConfig) -> tuple[Daemon, float, list[TickRecord]]:
             async with Daemon(c, tmp_path) as d:
                 t0 = time.monotonic()
                 await asyncio.sleep(duration_s)
@@ -686,7 +687,7 @@ def bench_analyze(
         t0 = time.perf_counter()
         for k in range(n_ticks):
             t = k / tick_hz
-            nbs = [
+            nbs: list[NeighborRecord] = [
                 {
                     "id": f"icao:{i:06X}",
                     "source": "adsb",
@@ -714,9 +715,11 @@ def bench_analyze(
                     "solve_time_us": 0.0,
                     "compute_us": float(rng.uniform(300, 400)),
                     "reason": "",
+                    "violation_mps": None,
                     "neighbors": nbs,
                     "threat": None,
                     "jitter_ms": float(rng.uniform()),
+                    "events": [],
                 },
             )
         log.close()
@@ -808,7 +811,7 @@ def bench_soak(
             tracks: list[int] = []
             for _ in range(steps):
                 run.step()
-                compute.append(float(run.last_record.get("compute_us", 0.0)))
+                compute.append(run.last_record["compute_us"] if run.last_record else 0.0)
                 tracks.append(run.core.bank.n_tracks())
             rows.append(
                 {

@@ -553,6 +553,7 @@ def run_method(
         ls.step()
         t = ls.sim.t_s
         rec = ls.last_record
+        assert rec is not None
         own_arr = ls.sim.vehicle.state.p_ned_m
         own = own_arr.tolist()
         if ls.sim.neighbors:
@@ -572,13 +573,12 @@ def run_method(
         if rec["commanding"]:
             commanding_ticks += 1
             u = rec["u_cmd_ned_mps"]
-            ok = u is not None and all(math.isfinite(x) for x in u)
-            if ok:
-                hor = math.hypot(u[0], u[1])
-                ok = (
-                    hor <= lim.speed_hor_max_mps + 1e-6
-                    and abs(u[2]) <= lim.speed_vert_max_mps + 1e-6
-                )
+            ok = (
+                u is not None
+                and all(math.isfinite(x) for x in u)
+                and math.hypot(u[0], u[1]) <= lim.speed_hor_max_mps + 1e-6
+                and abs(u[2]) <= lim.speed_vert_max_mps + 1e-6
+            )
             bad_setpoints += not ok
             own_state = ls.core.own
             if own_state is None or ls.clock(t) - own_state.t_s > timeout + 1e-9:

@@ -115,13 +115,13 @@ def replay(log_path: Path, out: Path, overrides: dict[str, Any] | None = None) -
                 core.handle_vehicle(buf, t_rx)
         new = core.tick(t).record
         log.tick((unix0 + round(t * 1e6)) * 1000, new)
-        a, b = rec.get("u_cmd_ned_mps"), new.get("u_cmd_ned_mps")
+        a, b = rec["u_cmd_ned_mps"], new["u_cmd_ned_mps"]
         if (a is None) != (b is None):
             mismatched += 1
         elif a is not None and b is not None:
             diffs.append(float(np.max(np.abs(np.subtract(a, b)))))
-        h_rec = [n["h"] for n in rec["neighbors"] if n.get("h") is not None]
-        h_new = [n["h"] for n in new["neighbors"] if n.get("h") is not None]
+        h_rec = [h for n in rec["neighbors"] if (h := n["h"]) is not None]
+        h_new = [h for n in new["neighbors"] if (h := n["h"]) is not None]
         rows.append((t, a, b, min(h_rec, default=math.nan), min(h_new, default=math.nan)))
     log.meta(
         (unix0 + round(float(recorded[-1]["t_s"]) * 1e6)) * 1000 if recorded else unix0 * 1000,

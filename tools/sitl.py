@@ -30,6 +30,7 @@ import numpy as np
 from companion.config import MQTT_PASSWORD_ENV, REDACTED, CompanionConfig, redacted
 from companion.core.barrier import q_distance
 from companion.logs.flightlog import FlightLog, iter_log, json_safe
+from companion.logs.record import TickRecord
 from companion.runtime import CompanionCore
 from sim_bridge.core import SimBridge
 from sim_bridge.offline import RunRecord
@@ -101,7 +102,7 @@ class Lockstep:
         self.dt = 1.0 / self.cfg.daemon.tick_hz
         self.upstream: Callable[[float], bytes | None] | None = None
         self.sent_setpoints: list[tuple[float, Any]] = []
-        self.last_record: dict[str, Any] = {}
+        self.last_record: TickRecord | None = None
         self._next_hb = 0.0
         self._last_flush = 0.0
 
@@ -127,7 +128,6 @@ class Lockstep:
             if up is not None:
                 self.core.handle_upstream(up, t_c)
         outp = self.core.tick(t_c)
-        outp.record["jitter_ms"] = 0.0
         self.last_record = outp.record
         if self.sim.t_s >= self._next_hb:
             outp.packets.append(self.core.heartbeat())

@@ -43,6 +43,7 @@ from companion.fleet.feed import (
     report_topic,
     subscriptions,
 )
+from companion.logs.record import TickRecord
 
 STATUS_SCHEMA = "companion.status/1"
 EVENT_SCHEMA = "companion.event/1"
@@ -57,7 +58,7 @@ def _json(doc: dict[str, Any]) -> bytes:
     return json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
 
 
-def status_document(ident: str, record: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+def status_document(ident: str, record: TickRecord, extra: dict[str, Any]) -> dict[str, Any]:
     """A `companion.status/1` message from a tick record (flightlog.TICK_SCHEMA); the link
     adds its `seq` when it publishes."""
     return {

@@ -6,7 +6,7 @@ file reads up to its last whole record (`read_ticks`). Channels:
 
 * `/companion/meta` (once): scenario/config parameters, schema `companion.Meta`;
 * `/companion/tick` (every tick): the record built by `CompanionCore`, schema
-  `companion.Tick` (`TICK_SCHEMA` below documents every field).
+  `companion.Tick`, generated from `companion.logs.record.TickRecord`.
 
 The `.tlog` is the standard MAVLink telemetry log: each message prefixed by its 8-byte
 big-endian receive time in microseconds since the Unix epoch; pymavlink's `mavlogdump.py`
@@ -38,7 +38,7 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, cast
 
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Schema
@@ -47,71 +47,8 @@ from mcap.writer import CompressionType, Writer
 from pymavlink.dialects.v20 import common as M
 
 from companion.errors import CompanionError
+from companion.logs.record import TICK_SCHEMA, TickRecord
 
-_VEC3 = {"type": ["array", "null"], "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
-TICK_SCHEMA: dict[str, Any] = {
-    "title": "companion.Tick",
-    "description": "One control tick of the drone safety companion (local NED, SI units).",
-    "type": "object",
-    "properties": {
-        "t_s": {"type": "number", "description": "tick time, companion clock, s"},
-        "own_p_ned_m": _VEC3 | {"description": "own position, local NED, m"},
-        "own_v_ned_mps": _VEC3 | {"description": "own velocity, local NED, m/s"},
-        "commanding": {"type": "boolean", "description": "a setpoint was sent this tick"},
-        "not_ready": {"type": "string", "description": "why no setpoint was sent ('' if sent)"},
-        "u_nom_ned_mps": _VEC3 | {"description": "nominal command ū, m/s"},
-        "u_cmd_ned_mps": _VEC3 | {"description": "filtered command sent, m/s"},
-        "action": {"enum": ["pass", "filter", "softened", "brake", "none"]},
-        "qp_status": {"type": "string"},
-        "soft_status": {"type": "string"},
-        "solve_time_us": {"type": "number"},
-        "compute_us": {"type": "number", "description": "whole tick compute time, µs"},
-        "reason": {"type": "string"},
-        "violation_mps": {
-            "type": ["number", "null"],
-            "description": "worst barrier-row violation of the command sent, at the vehicle's "
-            "saturated response (0: every row holds), m/s",
-        },
-        "neighbors": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "properties": {
-                    "id": {"type": "string", "description": "icao:XXXXXX, sys:N or fleet:NAME"},
-                    "source": {"type": "string"},
-                    "p_est_ned_m": _VEC3,
-                    "v_est_ned_mps": _VEC3,
-                    "bound_m": {"type": "number", "description": "position-error bound b_i, m"},
-                    "h": {"type": ["number", "null"], "description": "AI-CBF value h_i"},
-                    "active": {"type": "boolean", "description": "its row binds the QP"},
-                },
-            },
-        },
-        "threat": {"type": ["object", "null"]},
-        "jitter_ms": {"type": "number", "description": "tick start minus its schedule, ms"},
-        "events": {
-            "type": "array",
-            "description": "transitions this tick (also published on MQTT .../events)",
-            "items": {
-                "type": "object",
-                "properties": {
-                    "kind": {
-                        "enum": [
-                            "commanding_start",
-                            "commanding_stop",
-                            "intervention_start",
-                            "intervention_end",
-                            "fallback_start",
-                            "fallback_end",
-                        ]
-                    },
-                    "detail": {"type": "string"},
-                },
-            },
-        },
-    },
-    "required": ["t_s", "commanding", "action", "neighbors"],
-}
 META_SCHEMA: dict[str, Any] = {"title": "companion.Meta", "type": "object"}
 
 
@@ -157,7 +94,7 @@ class FlightLog:
     def meta(self, t_ns: int, data: dict[str, Any]) -> None:
         self._writer.add_message(self._meta_ch, t_ns, json.dumps(data).encode(), t_ns, 0)
 
-    def tick(self, t_ns: int, record: dict[str, Any]) -> None:
+    def tick(self, t_ns: int, record: TickRecord) -> None:
         self._seq += 1
         self._writer.add_message(self._tick_ch, t_ns, json.dumps(record).encode(), t_ns, self._seq)
 
@@ -333,7 +270,7 @@ class FlightRecorder:
         self.counters = RecorderCounters()
         self.state = "starting"
         self._notices: deque[str] = deque(maxlen=8)
-        self._ticks: deque[tuple[int, dict[str, Any]]] = deque()
+        self._ticks: deque[tuple[int, TickRecord]] = deque()
         self._raw: deque[tuple[int, bytes]] = deque()
         self._part: FlightLog | None = None
         self._retry_at = 0.0
@@ -345,7 +282,7 @@ class FlightRecorder:
     def start(self) -> None:
         self._thread.start()
 
-    def tick(self, t_ns: int, record: dict[str, Any]) -> None:
+    def tick(self, t_ns: int, record: TickRecord) -> None:
         if len(self._ticks) >= self.settings.queue_max:  # the writer is stalled: keep the
             self.counters.ticks_queue_full += 1  # oldest (only the writer thread pops)
             return
@@ -524,6 +461,6 @@ def iter_part(path: Path) -> Iterator[tuple[str, dict[str, Any]]]:
                 raise LogError(f"{path} is not an MCAP flight log: {exc}") from exc
 
 
-def read_ticks(path: Path) -> list[dict[str, Any]]:
+def read_ticks(path: Path) -> list[TickRecord]:
     """All tick records that were written before the file ended."""
-    return [r for topic, r in iter_log(path) if topic == "/companion/tick"]
+    return [cast(TickRecord, r) for topic, r in iter_log(path) if topic == "/companion/tick"]

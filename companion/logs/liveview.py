@@ -24,7 +24,7 @@ from typing import Any
 
 from companion.config import LiveViewConfig
 from companion.errors import CompanionError
-from companion.logs.flightlog import TICK_SCHEMA
+from companion.logs.record import TICK_SCHEMA, TickRecord
 
 FRAME = "local_enu"
 _STATUS_SCHEMA = {
@@ -99,13 +99,13 @@ class LiveView:
             color=m.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]),
         )
 
-    def publish(self, record: dict[str, Any], t_unix_ns: int) -> None:
+    def publish(self, record: TickRecord, t_unix_ns: int) -> None:
         """Send one tick record on every channel; errors are counted, never raised."""
         m = self._fg.messages
         try:
             entities = []
-            if record.get("own_p_ned_m") is not None:
-                own = record["own_p_ned_m"]
+            own = record["own_p_ned_m"]
+            if own is not None:
                 entities.append(
                     m.SceneEntity(
                         frame_id=FRAME,
@@ -116,11 +116,9 @@ class LiveView:
                         ],
                     )
                 )
-            for nb in record.get("neighbors", []):
-                if nb.get("p_est_ned_m") is None:
-                    continue
-                h = nb.get("h")
-                if nb.get("active"):
+            for nb in record["neighbors"]:
+                h = nb["h"]
+                if nb["active"]:
                     rgba = (0.9, 0.1, 0.1, 0.35)
                 elif h is not None and h < self.r_min_m:
                     rgba = (1.0, 0.6, 0.0, 0.3)
