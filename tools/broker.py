@@ -20,7 +20,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from companion.errors import CompanionError
+from companion.errors import BrokerError
 
 # Fleet ACL: each companion (username = its MQTT client id) writes only under its own name.
 COMPANION_ACL = """\
@@ -43,8 +43,6 @@ def terminate(proc: subprocess.Popen[Any], timeout_s: float = 5.0) -> int:
     return int(proc.returncode)
 
 
-class BrokerError(CompanionError):
-    """mosquitto is missing or did not start."""
 
 
 def mosquitto_binary() -> str:

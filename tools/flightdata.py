@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.errors import CompanionError
+from companion.errors import CompanionError, LogError
 from companion.geodesy import LocalFrame
-from companion.logs.flightlog import LogError, iter_log
+from companion.logs.flightlog import iter_log
 
 Arr = NDArray[np.float64]
 

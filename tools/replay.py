@@ -22,7 +22,8 @@ import numpy as np
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import CompanionConfig, load_section, redacted
-from companion.logs.flightlog import FlightLog, LogError, flight_parts, iter_log
+from companion.errors import LogError
+from companion.logs.flightlog import FlightLog, flight_parts, iter_log
 from companion.runtime import CompanionCore
 from tools.flightdata import read
 from tools.report import analyse

@@ -17,7 +17,7 @@ import numpy as np
 import piqp
 from numpy.typing import NDArray
 
-from companion.errors import SolverError
+from companion.errors import ConfigError, SolverError
 
 Arr = NDArray[np.float64]
 
@@ -175,4 +175,4 @@ def make_backend(name: str, max_iter: int) -> QpBackend:
         return PiqpBackend(max_iter)
     if name == "daqp":
         return DaqpBackend(max_iter)
-    raise SolverError(f"unknown QP backend {name!r}")
+    raise ConfigError(f"unknown QP backend {name!r} (piqp or daqp)")

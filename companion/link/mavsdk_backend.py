@@ -34,16 +34,9 @@ from typing import Any
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import LinkConfig
+from companion.errors import TransportError, VehicleCommandError
 from companion.link.codec import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LOITER
-from companion.link.transport import TransportError, _Queued
-
-
-class VehicleCommandError(TransportError):
-    """The autopilot (through MAVSDK) refused or failed a command; `result` is MAVSDK's."""
-
-    def __init__(self, what: str, result: str) -> None:
-        super().__init__(f"{what} failed: {result}")
-        self.result = result
+from companion.link.transport import _Queued
 
 
 def mavsdk_url(url: str) -> str:

@@ -20,14 +20,12 @@ import threading
 from collections.abc import AsyncIterator
 from typing import Protocol
 
-from companion.errors import CompanionError
+from companion.errors import TransportError
 
 _QUEUE_MAX = 10_000
 Address = tuple[str, int]
 
 
-class TransportError(CompanionError):
-    """A link cannot be opened or is misconfigured."""
 
 
 class Transport(Protocol):

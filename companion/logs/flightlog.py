@@ -46,7 +46,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from pymavlink.dialects.v20 import common as M
 
-from companion.errors import CompanionError
+from companion.errors import LogError
 from companion.logs.record import TICK_SCHEMA, TickRecord
 
 META_SCHEMA: dict[str, Any] = {"title": "companion.Meta", "type": "object"}
@@ -63,8 +63,6 @@ def json_safe(obj: Any) -> Any:
     return obj
 
 
-class LogError(CompanionError):
-    """A log file cannot be read."""
 
 
 class FlightLog:

@@ -23,7 +23,7 @@ import logging
 from typing import Any
 
 from companion.config import LiveViewConfig
-from companion.errors import CompanionError
+from companion.errors import LiveViewError
 from companion.logs.record import TICK_SCHEMA, TickRecord
 
 FRAME = "local_enu"
@@ -44,8 +44,6 @@ _STATUS_SCHEMA = {
 _STATUS_KEYS = ("t_s", "action", "qp_status", "commanding", "not_ready", "threat")
 
 
-class LiveViewError(CompanionError):
-    """The live view cannot start (the SDK is missing or the port is taken)."""
 
 
 def enu(p_ned_m: list[float]) -> tuple[float, float, float]:
