@@ -370,6 +370,7 @@ class DaemonConfig:
     log_retry_s: float = field(default=10.0, metadata=rng(0.1, 3600.0))
     log_compress: bool = True
     # "cpa_switch": the AP_Avoidance-style baseline (companion.core.cpa), for comparisons only.
+    # cpa_horizon_s and cpa_distance_factor (× r_h, r_v) also define a "low" COLLISION threat.
     avoidance: Literal["cbf", "cpa_switch"] = "cbf"
     cpa_horizon_s: float = field(default=20.0, metadata=rng(0.0, 600.0, open_lo=True))
     cpa_distance_factor: float = field(default=2.0, metadata=rng(1.0, 100.0))

@@ -24,15 +24,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import CompanionConfig
-from companion.core.cpa import CpaSwitch
+from companion.core.cpa import CpaSwitch, closest_approach
 from companion.core.filter import Action, FilterResult, SafetyFilter
 from companion.core.nominal import goal_velocity
 from companion.core.observer import EstimatorBank, NeighborReport
 from companion.fleet.feed import FleetReport
 from companion.link.codec import (
-    PX4_MAIN_AUTO,
-    PX4_MAIN_OFFBOARD,
-    PX4_SUB_LOITER,
     SEVERITY_CRITICAL,
     SEVERITY_INFO,
     SEVERITY_WARNING,
@@ -49,6 +46,7 @@ from companion.link.codec import (
     VehicleStatus,
     signing_state,
 )
+from companion.link.px4 import Mode
 from companion.logs.record import EventKind, NeighborRecord, TickEvent, TickRecord
 
 Arr = NDArray[np.float64]
@@ -56,7 +54,6 @@ Arr = NDArray[np.float64]
 _STREAM_BEFORE_OFFBOARD_S = 1.0
 _OFFBOARD_RETRY_S = 2.0
 _COLLISION_PERIOD_S = 1.0
-_THREAT_HORIZON_S = 30.0
 
 
 @dataclass
@@ -248,7 +245,9 @@ class CompanionCore:
     def _threats(
         self, ids: list[str], res: FilterResult, p: Arr, v: Arr, est_p: Arr, est_v: Arr
     ) -> Threat | None:
-        """The most urgent neighbor (highest threat level, then lowest h), vectorised."""
+        """The most urgent neighbor (highest threat level, then lowest h), vectorised. Level
+        high: its barrier is at or past its boundary or its row binds; low: a CPA conflict
+        (`closest_approach`, the `[daemon] cpa_*` box and horizon)."""
         valid = np.flatnonzero(res.valid)
         if valid.size == 0:
             return None
@@ -256,23 +255,19 @@ class CompanionCore:
             d, w, h, act = est_p - p, est_v - v, res.h, res.active
         else:
             d, w, h, act = est_p[valid] - p, est_v[valid] - v, res.h[valid], res.active[valid]
-        ww = (w * w).sum(axis=1)
-        moving = ww > 1e-9
-        t_cpa = np.where(moving, np.maximum(0.0, -(d * w).sum(axis=1) / np.maximum(ww, 1e-9)), 0.0)
-        cpa = d + w * t_cpa[:, None]
-        d_hor = np.hypot(cpa[:, 0], cpa[:, 1])
-        d_alt = np.abs(cpa[:, 2])
-        b = self.cfg.barrier
-        low = (t_cpa < _THREAT_HORIZON_S) & (d_hor < 2 * b.r_h_m) & (d_alt < 2 * b.r_v_m)
+        cpa = closest_approach(d, w)
+        b, dm = self.cfg.barrier, self.cfg.daemon
+        f = dm.cpa_distance_factor
+        low = cpa.conflict(dm.cpa_horizon_s, f * b.r_h_m, f * b.r_v_m)
         level = np.where((h <= 0.0) | act, THREAT_HIGH, np.where(low, THREAT_LOW, THREAT_NONE))
         k = 0 if valid.size == 1 else int(np.lexsort((np.arange(valid.size), h, -level))[0])
         return Threat(
             ids[int(valid[k])],
             int(level[k]),
             float(h[k]),
-            float(t_cpa[k]),
-            float(d_hor[k]),
-            float(d_alt[k]),
+            float(cpa.t_cpa_s[k]),
+            float(cpa.d_hor_m[k]),
+            float(cpa.d_alt_m[k]),
         )
 
     def tick(self, t_s: float, jitter_ms: float = 0.0) -> TickOutput:
@@ -365,7 +360,7 @@ class CompanionCore:
             return []
         self.offboard_requested_s = t_s
         self.we_requested_offboard = True
-        return [self.encoder.set_mode(PX4_MAIN_OFFBOARD, 0)]
+        return [self.encoder.set_mode(Mode.OFFBOARD)]
 
     def _collision(self, t_s: float, threat: Threat | None) -> list[bytes]:
         self.last_threat = threat
@@ -389,7 +384,7 @@ class CompanionCore:
             out.append(self.encoder.velocity_setpoint(t_s, np.zeros(3)))
             out.append(self.encoder.statustext(SEVERITY_WARNING, "Companion exiting: hold"))
             if self.cfg.daemon.hold_on_exit and self.we_requested_offboard:
-                out.append(self.encoder.set_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER))
+                out.append(self.encoder.set_mode(Mode.HOLD))
             self._event("commanding_stop", "exiting")
             self._end_episodes()
         self.commanding = False

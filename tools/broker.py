@@ -43,8 +43,6 @@ def terminate(proc: subprocess.Popen[Any], timeout_s: float = 5.0) -> int:
     return int(proc.returncode)
 
 
-
-
 def mosquitto_binary() -> str:
     for cand in (shutil.which("mosquitto"), "/usr/sbin/mosquitto"):
         if cand and Path(cand).is_file():

@@ -34,6 +34,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import CompanionConfig, LinkConfig
+from companion.link.px4 import Mode
 from companion.runtime import CompanionCore
 
 _F = [math.nan, math.inf, -math.inf, 3.4e38, -3.4e38, 0.0, -0.0, 1e-45, 1e9, -1e9]
@@ -98,7 +99,7 @@ class HostileInputs:
         v = self.vehicle
         armed = M.MAV_MODE_FLAG_SAFETY_ARMED | M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         return [
-            self._packet(v.heartbeat_encode(2, 12, armed, 6 << 16, 4)),
+            self._packet(v.heartbeat_encode(2, 12, armed, Mode.OFFBOARD.custom_mode, 4)),
             self._packet(v.gps_global_origin_encode(473977420, 85455940, 488000, 0)),
             self._packet(v.extended_sys_state_encode(0, M.MAV_LANDED_STATE_IN_AIR)),
             self._packet(

@@ -1,16 +1,24 @@
-"""A closest-point-of-approach mode switch in the style of ArduPilot's AP_Avoidance.
+"""Closest point of approach: the one CPA computation, and a mode switch built on it.
 
-A baseline for `companion campaign`, not an alternative for flight. AP_Avoidance
-extrapolates each ADS-B track at its reported velocity, predicts the closest point of
-approach, and when it falls inside a distance threshold within a time horizon it takes an
-action (here AVD_F_ACTION = 3, "move horizontally": fly away from the threat at full
-speed) for the most urgent threat only, and resumes the mission after the threat has been
-clear for a recovery time. Same `step` contract and result type as `SafetyFilter`.
+`closest_approach` extrapolates neighbors and own vehicle at their current velocities
+(straight lines) and gives the time to and the separation at the closest point of approach;
+`ClosestApproach.conflict` is the CPA conflict test (inside a distance box within a time
+horizon). The runtime's threat level (MAVLink COLLISION) and `CpaSwitch` both use them with
+the same `[daemon] cpa_horizon_s` and `cpa_distance_factor`.
+
+`CpaSwitch` is a mode switch in the style of ArduPilot's AP_Avoidance: a baseline for
+`companion campaign`, not an alternative for flight. AP_Avoidance extrapolates each ADS-B
+track at its reported velocity, predicts the closest point of approach, and when it falls
+inside a distance threshold within a time horizon it takes an action (here AVD_F_ACTION =
+3, "move horizontally": fly away from the threat at full speed) for the most urgent threat
+only, and resumes the mission after the threat has been clear for a recovery time. Same
+`step` contract and result type as `SafetyFilter`.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,6 +30,31 @@ from companion.core.qp import QpStatus
 from companion.core.vehicle import clip_setpoint
 
 Arr = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ClosestApproach:
+    """Per neighbor, (N,) each: time to the CPA (≥ 0; 0 when receding or relatively
+    still) and the horizontal and vertical separation there."""
+
+    t_cpa_s: Arr
+    d_hor_m: Arr
+    d_alt_m: Arr
+
+    def conflict(self, horizon_s: float, d_hor_m: float, d_alt_m: float) -> NDArray[np.bool_]:
+        """The CPA falls inside the (d_hor_m, d_alt_m) box within horizon_s."""
+        return (self.t_cpa_s < horizon_s) & (self.d_hor_m < d_hor_m) & (self.d_alt_m < d_alt_m)
+
+
+def closest_approach(d_ned_m: Arr, w_ned_mps: Arr) -> ClosestApproach:
+    """d (N, 3): neighbor minus own position; w (N, 3): neighbor minus own velocity."""
+    ww = (w_ned_mps * w_ned_mps).sum(axis=1)
+    moving = ww > 1e-9
+    t_cpa = np.where(
+        moving, np.maximum(0.0, -(d_ned_m * w_ned_mps).sum(axis=1) / np.maximum(ww, 1e-9)), 0.0
+    )
+    cpa = d_ned_m + w_ned_mps * t_cpa[:, None]
+    return ClosestApproach(t_cpa, np.hypot(cpa[:, 0], cpa[:, 1]), np.abs(cpa[:, 2]))
 
 
 class CpaSwitch:
@@ -60,17 +93,9 @@ class CpaSwitch:
         h = np.full(n, np.nan)
         conflict = np.zeros(n, dtype=bool)
         if n and np.any(valid):
-            dv, wv = d[valid], w[valid]
-            ww = np.sum(wv * wv, axis=1)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t_cpa = np.where(ww > 1e-9, np.maximum(0.0, -np.sum(dv * wv, axis=1) / ww), 0.0)
-            cpa = dv + wv * t_cpa[:, None]
-            hits = (
-                (t_cpa < self.horizon_s)
-                & (np.hypot(cpa[:, 0], cpa[:, 1]) < self.d_hor_m)
-                & (np.abs(cpa[:, 2]) < self.d_alt_m)
-            )
-            conflict[valid] = hits
+            dv = d[valid]
+            cpa = closest_approach(dv, w[valid])
+            conflict[valid] = cpa.conflict(self.horizon_s, self.d_hor_m, self.d_alt_m)
             h[valid] = q_distance(-dv, self.cfg.barrier) - self.cfg.barrier.r_h_m
         if np.any(conflict):
             k = int(np.flatnonzero(conflict)[np.argmin(np.linalg.norm(d[conflict], axis=1))])

@@ -24,15 +24,13 @@ from pymavlink.dialects.v20 import common as M
 from companion.config import LinkConfig, TrafficConfig
 from companion.core.observer import NeighborReport
 from companion.geodesy import LocalFrame
+from companion.link import px4
 
 Arr = NDArray[np.float64]
 MavMessage = Any  # pymavlink messages are untyped
 
 VELOCITY_ONLY_MASK = 0b0000_1101_1100_0111  # ignore position, acceleration, yaw, yaw rate
 _IGNORE_VEL = 0b111000
-PX4_MAIN_OFFBOARD = 6
-PX4_MAIN_AUTO = 4
-PX4_SUB_LOITER = 3
 _NEW_STREAM_MAX_LAG = 6_000_000  # one minute in signing-timestamp units (10 µs)
 
 
@@ -59,7 +57,7 @@ class VehicleStatus:
 
     @property
     def offboard(self) -> bool:
-        return (self.custom_mode >> 16) & 0xFF == PX4_MAIN_OFFBOARD
+        return px4.main_mode(self.custom_mode) == px4.MAIN_OFFBOARD
 
 
 @dataclass(frozen=True)
@@ -404,15 +402,14 @@ class Encoder:
     def statustext(self, severity: int, text: str) -> bytes:
         return bytes(self.mav.statustext_encode(severity, text.encode()[:50]).pack(self.mav))
 
-    def set_mode(self, main: int, sub: int) -> bytes:
+    def set_mode(self, mode: px4.Mode) -> bytes:
         msg = self.mav.command_long_encode(
             self.link.vehicle_sysid,
             self.link.vehicle_compid,
             M.MAV_CMD_DO_SET_MODE,
             0,
             M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-            main,
-            sub,
+            *mode.value,
             0,
             0,
             0,

@@ -35,7 +35,7 @@ from pymavlink.dialects.v20 import common as M
 
 from companion.config import LinkConfig
 from companion.errors import TransportError, VehicleCommandError
-from companion.link.codec import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LOITER
+from companion.link import px4
 from companion.link.transport import _Queued
 
 
@@ -51,15 +51,15 @@ def mavsdk_url(url: str) -> str:
 
 
 _MODE = {  # MAVSDK FlightMode name → PX4 (main, sub)
-    "OFFBOARD": (PX4_MAIN_OFFBOARD, 0),
-    "HOLD": (PX4_MAIN_AUTO, PX4_SUB_LOITER),
-    "TAKEOFF": (PX4_MAIN_AUTO, 2),
-    "LAND": (PX4_MAIN_AUTO, 6),
-    "RETURN_TO_LAUNCH": (PX4_MAIN_AUTO, 5),
-    "MISSION": (PX4_MAIN_AUTO, 4),
-    "POSCTL": (3, 0),
-    "ALTCTL": (2, 0),
-    "MANUAL": (1, 0),
+    "OFFBOARD": px4.Mode.OFFBOARD.value,
+    "HOLD": px4.Mode.HOLD.value,
+    "TAKEOFF": px4.Mode.TAKEOFF.value,
+    "LAND": px4.Mode.LAND.value,
+    "RETURN_TO_LAUNCH": (px4.MAIN_AUTO, px4.SUB_AUTO_RTL),
+    "MISSION": (px4.MAIN_AUTO, px4.SUB_AUTO_MISSION),
+    "POSCTL": px4.Mode.POSCTL.value,
+    "ALTCTL": (px4.MAIN_ALTCTL, 0),
+    "MANUAL": (px4.MAIN_MANUAL, 0),
 }
 _LANDED = {
     "ON_GROUND": M.MAV_LANDED_STATE_ON_GROUND,
@@ -185,7 +185,7 @@ class MavsdkTransport(_Queued):
                 M.MAV_TYPE_QUADROTOR,
                 M.MAV_AUTOPILOT_PX4,
                 base,
-                (main << 16) | (sub << 24),
+                px4.pack(main, sub),
                 M.MAV_STATE_ACTIVE,
             )
         )
@@ -195,9 +195,9 @@ class MavsdkTransport(_Queued):
         self._heartbeat()
 
     def _mode_cb(self, mode: Any) -> None:
-        self._mode = _MODE.get(getattr(mode, "name", str(mode)), (3, 0))
+        self._mode = _MODE.get(getattr(mode, "name", str(mode)), px4.Mode.POSCTL.value)
         with self._lock:
-            if self._mode[0] != PX4_MAIN_OFFBOARD:
+            if self._mode[0] != px4.MAIN_OFFBOARD:
                 self._offboard_active = False
         self._heartbeat()
 
@@ -267,9 +267,10 @@ class MavsdkTransport(_Queued):
             if kind == "SET_POSITION_TARGET_LOCAL_NED":
                 self._setpoint(msg.vx, msg.vy, msg.vz)
             elif kind == "COMMAND_LONG" and msg.command == M.MAV_CMD_DO_SET_MODE:
-                if int(msg.param2) == PX4_MAIN_OFFBOARD:
+                mode = px4.Mode.from_custom(int(msg.param2), int(msg.param3))
+                if mode is px4.Mode.OFFBOARD:
                     self._run(self._off._plugin.start_async, "offboard.start()", active=True)
-                elif int(msg.param2) == PX4_MAIN_AUTO and int(msg.param3) == PX4_SUB_LOITER:
+                elif mode is px4.Mode.HOLD:
                     self._run(self._off._plugin.stop_async, "offboard.stop()", active=False)
             elif kind != "HEARTBEAT":
                 self.dropped_out[kind] += 1  # STATUSTEXT, COLLISION: not on this backend

@@ -26,8 +26,6 @@ _QUEUE_MAX = 10_000
 Address = tuple[str, int]
 
 
-
-
 class Transport(Protocol):
     stream: bool  # byte stream (partial frames possible) rather than datagrams
 

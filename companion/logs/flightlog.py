@@ -63,8 +63,6 @@ def json_safe(obj: Any) -> Any:
     return obj
 
 
-
-
 class FlightLog:
     """Writes the MCAP tick log and the raw `.tlog` of one run."""
 

@@ -44,8 +44,6 @@ _STATUS_SCHEMA = {
 _STATUS_KEYS = ("t_s", "action", "qp_status", "commanding", "not_ready", "threat")
 
 
-
-
 def enu(p_ned_m: list[float]) -> tuple[float, float, float]:
     """A local NED point in Foxglove's z-up frame: (east, north, up)."""
     return float(p_ned_m[1]), float(p_ned_m[0]), -float(p_ned_m[2])
