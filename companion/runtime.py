@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import CompanionConfig
+from companion.core import tracks
 from companion.core.cpa import CpaSwitch, closest_approach
 from companion.core.filter import Action, FilterResult, SafetyFilter
 from companion.core.nominal import goal_velocity
@@ -182,7 +183,7 @@ class CompanionCore:
             return
         v = None if rep.v_ned_mps is None else np.asarray(rep.v_ned_mps, dtype=float)
         acc = self.cfg.mqtt.fleet_accuracy_m if rep.accuracy_m is None else rep.accuracy_m
-        nr = NeighborReport(f"fleet:{rep.sender}", t_rx_s - age_s, p, v, acc, "mqtt")
+        nr = NeighborReport(tracks.fleet(rep.sender), t_rx_s - age_s, p, v, acc, "mqtt")
         res = self.bank.ingest(nr, t_rx_s)
         if res.accepted:
             self.reports_used += 1

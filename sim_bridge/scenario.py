@@ -37,6 +37,7 @@ from typing import Any, Literal
 import numpy as np
 
 from companion.config import VehicleConfig, load_section, read_toml, rng
+from companion.core import tracks
 from companion.errors import ConfigError, ScenarioError
 from sim_bridge import intruders as im
 
@@ -172,6 +173,11 @@ class IntruderSpec:
     emitter_type: int = 14  # ADSB_EMITTER_TYPE_UAV
     announce: str = "adsb"  # "adsb" (ADSB_VEHICLE) or "mavlink" (own sysid, GLOBAL_POSITION_INT)
     sysid: int = 0
+
+    @property
+    def track_id(self) -> str:
+        """The id the companion gives this intruder's track."""
+        return tracks.adsb(self.icao) if self.announce == "adsb" else tracks.cooperative(self.sysid)
 
 
 @dataclass(frozen=True)

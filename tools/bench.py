@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import CompanionConfig, EstimatorConfig, FilterConfig, QpConfig
+from companion.core import tracks
 from companion.core.barrier import NeighborEstimates, barrier_rows
 from companion.core.filter import Action, SafetyFilter
 from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
@@ -689,7 +690,7 @@ def bench_analyze(
             t = k / tick_hz
             nbs: list[NeighborRecord] = [
                 {
-                    "id": f"icao:{i:06X}",
+                    "id": tracks.adsb(i),
                     "source": "adsb",
                     "p_est_ned_m": [500 * math.cos(t / 60 + i), 500 * math.sin(t / 60 + i), -50.0],
                     "v_est_ned_mps": [1.0, 2.0, 0.0],

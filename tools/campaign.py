@@ -523,7 +523,7 @@ def run_method(
         tamper=tamper,
         clock=clock if cls == "clock_jump" and f else None,
     )
-    ids = {f"icao:{s.icao:06X}": j for j, s in enumerate(enc.scenario.intruders)}
+    ids = {s.track_id: j for j, s in enumerate(enc.scenario.intruders)}
     rb = cfg.barrier
     r_min = rb.r_h_m
     lim = cfg.vehicle

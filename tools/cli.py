@@ -368,7 +368,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
         sc = load_scenario(Path(args.scenario))
         for s in sc.intruders:
-            ids[f"icao:{s.icao:06X}" if s.announce == "adsb" else f"sys:{s.sysid}"] = s.id
+            ids[s.track_id] = s.id
     metrics = analyse(fd, Path(args.out), truth, ids)
     print(f"{fd.kind} log, {metrics.get('records')} records")
     print("\n".join(_verdict_lines(metrics)))

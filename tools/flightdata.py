@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.core import tracks
 from companion.errors import CompanionError, LogError
 from companion.geodesy import LocalFrame
 from companion.logs.flightlog import iter_log
@@ -239,8 +240,9 @@ def read_tlog(path: Path) -> FlightData:
                 lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
                 alt = (msg.altitude if kind == "ADSB_VEHICLE" else msg.alt) * 1e-3
                 n, e, d = origin.to_ned(lat, lon, alt)
-                ident = f"icao:{msg.ICAO_address:06X}" if kind == "ADSB_VEHICLE" else f"sys:{src}"
-                fd.track(ident, "adsb" if kind == "ADSB_VEHICLE" else "mavlink").rows.add(
+                adsb = kind == "ADSB_VEHICLE"
+                ident = tracks.adsb(msg.ICAO_address) if adsb else tracks.cooperative(src)
+                fd.track(ident, "adsb" if adsb else "mavlink").rows.add(
                     t, float(n), float(e), float(d), math.nan, math.nan, 0.0
                 )
     finally:
@@ -300,7 +302,7 @@ def read_ulog(path: Path) -> FlightData:
                 invalid += 1
                 continue
             n, e, d = ref.to_ned(float(tr["lat"][i]), float(tr["lon"][i]), float(tr["altitude"][i]))
-            fd.track(f"icao:{int(tr['icao_address'][i]):06X}", "adsb").rows.add(
+            fd.track(tracks.adsb(int(tr["icao_address"][i])), "adsb").rows.add(
                 float(t[i]), float(n), float(e), float(d), math.nan, math.nan, 0.0
             )
         if invalid:

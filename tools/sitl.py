@@ -383,10 +383,7 @@ def run_record(scenario: Scenario, cfg: CompanionConfig, out: Path, log_path: Pa
     rec.bound_m = np.full((len(t), n), np.nan)
     rec.h = np.full((len(t), n), np.nan)
     # Match tracks to intruders by ICAO (ADS-B) or system id (cooperative).
-    key = {
-        (f"icao:{s.icao:06X}" if s.announce == "adsb" else f"sys:{s.sysid}"): j
-        for j, s in enumerate(scenario.intruders)
-    }
+    key = {s.track_id: j for j, s in enumerate(scenario.intruders)}
     for i, r in enumerate(ticks):
         for nb in r["neighbors"]:
             j = key.get(nb["id"])

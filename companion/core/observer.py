@@ -67,6 +67,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import EstimatorConfig
+from companion.core import tracks
 from companion.core.barrier import NeighborEstimates
 
 Arr = NDArray[np.float64]
@@ -286,7 +287,7 @@ class EstimatorBank:
             return self._new_track(rep.id, rep, p, v, noise)
         # One address may carry several aircraft (duplicated ICAO): each has its own track
         # (id, id~2, id~3); a report goes to the one it fits, or starts the next.
-        names = [rep.id, *(f"{rep.id}~{k}" for k in range(2, _SPLITS + 2))]
+        names = [rep.id, *(tracks.split(rep.id, k) for k in range(2, _SPLITS + 2))]
         best: tuple[float, int] | None = None
         stale = False
         for name in names:
@@ -504,7 +505,7 @@ class EstimatorBank:
         for ident, slot in list(tr.ids.items()):
             age = t_s - tr.t_meas[slot]
             if age > self.cfg.retire_after_s or (
-                "~" in ident and tr.n_reports[slot] <= 1 and age > _SPLIT_CONFIRM_S
+                tracks.is_split(ident) and tr.n_reports[slot] <= 1 and age > _SPLIT_CONFIRM_S
             ):
                 del tr.ids[ident]
                 tr.active[slot] = False

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import LinkConfig, TrafficConfig
+from companion.core import tracks
 from companion.core.observer import NeighborReport
 from companion.geodesy import LocalFrame
 from companion.link import px4
@@ -321,7 +322,7 @@ class Decoder:
         half = 0.5 * self.traffic.adsb_hidden_latency_s
         t_meas = t - float(msg.tslc) - self.traffic.adsb_latency_s - half
         return NeighborReport(
-            f"icao:{icao:06X}",
+            tracks.adsb(icao),
             t_meas,
             p,
             v,
@@ -337,7 +338,7 @@ class Decoder:
             return None
         v = np.array([msg.vx, msg.vy, msg.vz], dtype=float) / 100.0
         return NeighborReport(
-            f"sys:{msg.get_srcSystem()}",
+            tracks.cooperative(msg.get_srcSystem()),
             t,
             p,
             v,
@@ -423,8 +424,7 @@ class Encoder:
         """COLLISION for a track: ADS-B tracks by ICAO address (src ADSB), cooperative ones
         by system id, fleet (MQTT) ones by the CRC-32 of their name (src GLOBAL_POSITION_INT,
         the nearest MAV_COLLISION_SRC there is)."""
-        kind, _, name = track_id.partition(":")
-        name = name.split("~")[0]  # a split track (duplicated address) reports its address
+        kind, name = tracks.parse(track_id)  # a split track reports its address
         if kind == "icao":
             src, ident = M.MAV_COLLISION_SRC_ADSB, int(name, 16)
         elif kind == "sys":

@@ -1,0 +1,46 @@
+"""Track identities: the one place their strings are built and parsed.
+
+A track is named by the source that identifies the aircraft: `icao:XXXXXX` (ADS-B, the
+24-bit address in hex), `sys:N` (a cooperative vehicle's MAVLink system id), `fleet:NAME`
+(an MQTT fleet sender). When one identity carries several aircraft (a duplicated ICAO
+address), the estimator splits it into `ID~2`, `ID~3`, …; `base` gives the identity back.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+Kind = Literal["icao", "sys", "fleet"]
+_SPLIT = "~"
+
+
+def adsb(icao: int) -> str:
+    return f"icao:{icao:06X}"
+
+
+def cooperative(sysid: int) -> str:
+    return f"sys:{sysid}"
+
+
+def fleet(sender: str) -> str:
+    return f"fleet:{sender}"
+
+
+def split(ident: str, k: int) -> str:
+    """The k-th (k ≥ 2) aircraft heard under one identity."""
+    return f"{ident}{_SPLIT}{k}"
+
+
+def is_split(ident: str) -> bool:
+    return _SPLIT in ident
+
+
+def base(ident: str) -> str:
+    """The identity a (possibly split) track was heard under."""
+    return ident.split(_SPLIT, 1)[0]
+
+
+def parse(ident: str) -> tuple[str, str]:
+    """(kind, name) of a track id, split suffix dropped: ("icao", "C0FFEE"), ("sys", "7")."""
+    kind, _, name = base(ident).partition(":")
+    return kind, name
