@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.config import VehicleConfig
 from companion.core.vehicle import PointMassVehicle, clip_setpoint
 from companion.geodesy import LocalFrame
-from companion.link.codec import VerifyingMAVLink, signing_state
+from companion.link.codec import VerifyingMAVLink, parse_frames, signing_state
 from companion.link.px4 import Mode
 from companion.link.signing import wall_timestamp
 from sim_bridge.cascade import CascadeVehicle
@@ -170,16 +170,9 @@ class SimBridge:
         A datagram holds whole frames: bytes left over at its end are a truncated frame and
         are dropped, so one bad datagram cannot corrupt the next.
         """
-        try:
-            msgs = self.mav.parse_buffer(data) or []
-        except M.MAVError as exc:
-            self.counters.rejected[f"parse error: {exc}"[:60]] += 1
-            msgs = []
-        if self.mav.buf_len() > 0:
-            self.counters.rejected["truncated frame"] += 1
-        self.mav.buf = bytearray()
-        self.mav.buf_index = 0
-        self.mav.expected_length = M.HEADER_LEN_V1 + 2
+        msgs, refused = parse_frames(self.mav, data)
+        for reason in refused:
+            self.counters.rejected[reason[:60]] += 1
         for msg in msgs:
             kind = msg.get_type()
             if kind == "BAD_DATA":

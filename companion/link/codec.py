@@ -35,6 +35,28 @@ _IGNORE_VEL = 0b111000
 _NEW_STREAM_MAX_LAG = 6_000_000  # one minute in signing-timestamp units (10 µs)
 
 
+def parse_frames(
+    mav: Any, data: bytes, *, whole: bool = True
+) -> tuple[list[MavMessage], list[str]]:
+    """The messages in `data` and the reasons for what was refused ("parse error: …",
+    "truncated frame"). `whole`: `data` is a datagram of whole frames, so bytes left over
+    are a truncated frame, dropped with the parser reset, and one bad datagram cannot
+    corrupt the next; otherwise (a serial stream) the parser keeps them for the next call."""
+    reasons: list[str] = []
+    try:
+        msgs = mav.parse_buffer(data) or []
+    except M.MAVError as exc:
+        reasons.append(f"parse error: {exc}")
+        msgs = []
+    if whole:
+        if mav.buf_len() > 0:
+            reasons.append("truncated frame")
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = M.HEADER_LEN_V1 + 2
+    return msgs, reasons
+
+
 @dataclass(frozen=True)
 class OwnState:
     t_s: float  # receive time, companion clock
@@ -184,17 +206,9 @@ class Decoder:
     def decode(self, data: bytes, t_rx_s: float) -> list[Event]:
         """Events in received bytes. A datagram holds whole frames: a truncated tail is
         counted and dropped so one bad datagram cannot corrupt the next."""
-        try:
-            msgs = self.mav.parse_buffer(data) or []
-        except M.MAVError:
-            self._reject("parse error")
-            msgs = []
-        if not self.stream:
-            if self.mav.buf_len() > 0:
-                self._reject("truncated frame")
-            self.mav.buf = bytearray()
-            self.mav.buf_index = 0
-            self.mav.expected_length = M.HEADER_LEN_V1 + 2
+        msgs, refused = parse_frames(self.mav, data, whole=not self.stream)
+        for reason in refused:
+            self._reject("parse error" if reason.startswith("parse error") else reason)
         events: list[Event] = []
         self.frames = []
         self.from_peer = False

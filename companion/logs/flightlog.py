@@ -47,6 +47,7 @@ from mcap.writer import CompressionType, Writer
 from pymavlink.dialects.v20 import common as M
 
 from companion.errors import LogError
+from companion.link.codec import parse_frames
 from companion.logs.record import TICK_SCHEMA, TickRecord
 
 META_SCHEMA: dict[str, Any] = {"title": "companion.Meta", "type": "object"}
@@ -98,13 +99,7 @@ class FlightLog:
         """Append every whole MAVLink message in `data` to the .tlog."""
         if self._tlog is None:
             return
-        try:
-            msgs = self._split.parse_buffer(data) or []
-        except M.MAVError:
-            msgs = []
-        self._split.buf = bytearray()
-        self._split.buf_index = 0
-        self._split.expected_length = M.HEADER_LEN_V1 + 2
+        msgs, _ = parse_frames(self._split, data)
         stamp = struct.pack(">Q", t_unix_us)
         for msg in msgs:
             if msg.get_type() != "BAD_DATA":
