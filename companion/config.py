@@ -434,10 +434,8 @@ class MqttConfig:
             raise ConfigError("mqtt.ca_file/cert_file are set but mqtt.tls = false")
         if self.password and not self.username:
             raise ConfigError("mqtt.password is set without mqtt.username")
-        for key in ("ca_file", "cert_file", "key_file"):
-            value = getattr(self, key)
-            if value and not Path(value).is_file():
-                raise ConfigError(f"mqtt.{key} = {value!r}: no such file")
+        # The TLS files are read (and their absence refused) when the link starts, not here:
+        # configuration does no I/O, so a TLS flight's log replays on another machine.
 
 
 @dataclass(frozen=True)

@@ -125,8 +125,10 @@ def test_mqtt_config_errors_name_the_key(tmp_path: Path) -> None:
         load_section(CompanionConfig, {"mqtt": {"hots": "x"}})
     with pytest.raises(ConfigError, match=r"mqtt\.client_id"):
         load_section(CompanionConfig, {"mqtt": {"client_id": "a/b"}})
-    with pytest.raises(ConfigError, match=r"mqtt\.ca_file .*no such file"):
-        load_section(CompanionConfig, {"mqtt": {"tls": True, "ca_file": str(tmp_path / "x")}})
+    # Configuration does no I/O: a missing TLS file is refused when the link is made.
+    tls = load_section(CompanionConfig, {"mqtt": {"tls": True, "ca_file": str(tmp_path / "x")}})
+    with pytest.raises(ConfigError, match=r"mqtt\.ca_file = .*x': No such file"):
+        MqttLink(tls.mqtt, "me", lambda: None)
     with pytest.raises(ConfigError, match=r"mqtt\.port = 0"):
         load_section(CompanionConfig, {"mqtt": {"port": 0}})
 

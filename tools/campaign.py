@@ -39,6 +39,7 @@ from pymavlink.dialects.v20 import common as M
 from companion.config import CompanionConfig, load_config, load_section, read_toml, rng
 from companion.core.barrier import q_distance
 from companion.errors import ConfigError
+from companion.logs.flightlog import json_safe
 from sim_bridge.scenario import (
     IntruderSpec,
     OwnSpec,
@@ -893,7 +894,7 @@ def write_outputs(
             for r in worst
         ],
     }
-    (out / "campaign.json").write_text(json.dumps(_finite(doc), indent=2) + "\n")
+    (out / "campaign.json").write_text(json.dumps(json_safe(doc), indent=2) + "\n")
     with (out / "encounters.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(CSV_COLUMNS)
@@ -925,11 +926,3 @@ def revision() -> str:
     return (head or "unknown") + ("+changes" if dirty else "")
 
 
-def _finite(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_finite(v) for v in x]
-    return x

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomli_w
 
 from companion.config import MQTT_PASSWORD_ENV, REDACTED, CompanionConfig, redacted
 from companion.core.barrier import q_distance
@@ -173,24 +174,13 @@ def free_udp_port() -> int:
 
 def write_toml(cfg: CompanionConfig, path: Path) -> None:
     """Serialise a configuration (all sections) so `companion run --config` reads it back;
-    secrets are left out (a password reaches `companion run` through `MQTT_PASSWORD_ENV`)."""
-
-    def value(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, tuple | list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
-
-    lines: list[str] = []
-    for section, body in redacted(cfg).items():
-        lines.append(f"[{section}]")
-        # TOML has no null: an unset optional key is left out (it reads back as None).
-        lines += [f"{k} = {value(v)}" for k, v in body.items() if v not in (None, REDACTED)]
-        lines.append("")
-    path.write_text("\n".join(lines))
+    secrets are left out (a password reaches `companion run` through `MQTT_PASSWORD_ENV`).
+    TOML has no null: an unset optional key is left out (it reads back as None)."""
+    doc = {
+        section: {k: v for k, v in body.items() if v is not None and v != REDACTED}
+        for section, body in redacted(cfg).items()
+    }
+    path.write_bytes(tomli_w.dumps(doc).encode())
 
 
 def run_realtime(

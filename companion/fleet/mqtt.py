@@ -36,6 +36,7 @@ import aiomqtt
 from aiomqtt.exceptions import MqttConnectError
 
 from companion.config import MqttConfig
+from companion.errors import ConfigError
 from companion.fleet.feed import (
     FleetReport,
     decode_report,
@@ -50,6 +51,25 @@ EVENT_SCHEMA = "companion.event/1"
 AVAILABILITY_SCHEMA = "companion.availability/1"
 
 StatusSource = Callable[[], dict[str, Any] | None]
+
+
+def _tls_context(c: MqttConfig) -> ssl.SSLContext | None:
+    """The TLS context of `[mqtt]`, its files read once when the link is made; a missing or
+    unreadable file is a ConfigError that names its key."""
+    if not c.tls:
+        return None
+    key = "ca_file"
+    try:
+        ctx = ssl.create_default_context(cafile=c.ca_file or None)
+        if c.cert_file:
+            key = "cert_file/key_file"
+            ctx.load_cert_chain(c.cert_file, c.key_file)
+    except (OSError, ssl.SSLError) as exc:
+        value = c.ca_file if key == "ca_file" else c.cert_file
+        raise ConfigError(f"mqtt.{key} = {value!r}: {exc.strerror or exc}") from exc
+    return ctx
+
+
 ReportSource = Callable[[], FleetReport | None]
 ReportSink = Callable[[FleetReport, float], None]
 
@@ -120,6 +140,7 @@ class MqttLink:
         self.connected = False
         self.counters: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
+        self._tls = _tls_context(cfg)
 
     # -- called from the control path: never blocks --------------------------------------------
     def event(self, kind: str, detail: str, t_s: float) -> None:
@@ -154,18 +175,13 @@ class MqttLink:
 
     def _client(self) -> aiomqtt.Client:
         c = self.cfg
-        tls_context = None
-        if c.tls:
-            tls_context = ssl.create_default_context(cafile=c.ca_file or None)
-            if c.cert_file:
-                tls_context.load_cert_chain(c.cert_file, c.key_file)
         return aiomqtt.Client(
             c.host,
             c.port,
             identifier=self.ident,
             username=c.username or None,
             password=c.password or None,
-            tls_context=tls_context,
+            tls_context=self._tls,
             keepalive=c.keepalive_s,
             timeout=5.0,
             will=aiomqtt.Will(self.availability_topic, self._availability(False), 1, True),
