@@ -103,7 +103,9 @@ class Daemon:
                 self._upstream = await self._stack.enter_async_context(
                     open_transport(self.cfg.link.upstream, self.cfg.link.peer_timeout_s)
                 )
-            self.core.decoder.stream = self._vehicle.stream
+            self.core.set_stream_links(
+                self._vehicle.stream, self._upstream is not None and self._upstream.stream
+            )
             stamp = time.strftime("%Y%m%d-%H%M%S")
             self._unix0_us = time.time_ns() // 1000 - round(self._now() * 1e6)
             d = self.cfg.daemon
@@ -148,7 +150,6 @@ class Daemon:
         if self.liveview is not None:
             self._tasks.append(tg.create_task(self._live(self.liveview), name="liveview"))
         if self._upstream is not None:
-            self.core.upstream_decoder.stream = self._upstream.stream
             self._tasks.append(
                 tg.create_task(
                     self._receive(

@@ -146,12 +146,9 @@ class CompanionCore:
         self.not_ready_reason = "starting"
         self.notices = _Notices(cfg.daemon.statustext_interval_s)
         self.last_collision_s = -math.inf
-        self.last_threat: Threat | None = None
         self.ticks = 0
         self.setpoints_sent = 0
         self.reports_used = 0
-        self.last_result: FilterResult | None = None
-        self.last_u_ned_mps: Arr | None = None
         self.fallback = False
         self.rejected_fleet: Counter[str] = Counter()
         self._events: list[TickEvent] = []
@@ -189,6 +186,12 @@ class CompanionCore:
             self.reports_used += 1
         else:
             self.rejected_fleet[res.reason] += 1
+
+    def set_stream_links(self, vehicle: bool, upstream: bool) -> None:
+        """Which links are byte streams (serial), where a frame may span two reads; on a
+        datagram link a frame cut at the end of a read is refused (`Decoder.decode`)."""
+        self.decoder.stream = vehicle
+        self.upstream_decoder.stream = upstream
 
     def own_geodetic(self) -> tuple[float, float, float, Arr, float] | None:
         """(lat_deg, lon_deg, alt_m, v_ned_mps, t_s) of the newest own state, if located."""
@@ -300,10 +303,8 @@ class CompanionCore:
                 assert self.upstream is not None
                 u_nom = self.upstream.v_ned_mps
             res = self.filter.step(p, v, u_nom, est, goal)
-            self.last_result = res
             packets.append(self.encoder.velocity_setpoint(t_s, res.u_ned_mps))
             self.setpoints_sent += 1
-            self.last_u_ned_mps = res.u_ned_mps
             if not self.commanding:
                 self.notices.push(SEVERITY_INFO, "Companion commanding velocity")
                 self._event("commanding_start")
@@ -364,7 +365,6 @@ class CompanionCore:
         return [self.encoder.set_mode(Mode.OFFBOARD)]
 
     def _collision(self, t_s: float, threat: Threat | None) -> list[bytes]:
-        self.last_threat = threat
         if (
             threat is None
             or threat.level == THREAT_NONE

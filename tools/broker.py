@@ -155,9 +155,6 @@ class Mosquitto:
             if self.proc.stderr is not None:
                 self.proc.stderr.close()
 
-    def log_text(self) -> str:
-        return self.log_path.read_text() if self.log_path.exists() else ""
-
     def __enter__(self) -> Mosquitto:
         self.start()
         return self

@@ -924,5 +924,3 @@ def revision() -> str:
     except OSError:
         return "unknown"
     return (head or "unknown") + ("+changes" if dirty else "")
-
-

@@ -201,10 +201,6 @@ class EstimatorBank:
         self._CACp = {k: c @ self._A @ np.linalg.pinv(c) for k, c in self._C.items()}
 
     # -- queries ----------------------------------------------------------------------------
-    @property
-    def track_ids(self) -> list[str]:
-        return list(self._tr.ids)
-
     def n_tracks(self) -> int:
         return len(self._tr.ids)
 

@@ -1,4 +1,8 @@
-"""MAVLink ⇄ domain events for the companion (DESIGN 4). pymavlink lives here and only here.
+"""MAVLink ⇄ domain events for the companion (DESIGN 4): the product's message contract.
+
+The product's other pymavlink users are the links beside it (the MAVSDK backend, the
+`.tlog` writer) and the PX4 mode numbers; decoding and encoding of what the companion
+reads and sends happen here only.
 
 Decoding turns datagrams into typed events with every refusal counted by reason: own state
 (LOCAL_POSITION_NED), the NED origin (GPS_GLOBAL_ORIGIN, else HOME_POSITION), vehicle
@@ -161,7 +165,8 @@ class VerifyingMAVLink(M.MAVLink):  # type: ignore[misc]
 
 
 class Decoder:
-    """Parses datagrams from one link; `counters` holds accepted kinds and refusals.
+    """Parses datagrams from one link; `received` counts accepted kinds, `rejected` refusals
+    by reason.
 
     After each `decode`: `frames` holds the bytes of the frames that were accepted (good
     CRC and, with `signing`, a good signature) — what the flight log keeps — and
