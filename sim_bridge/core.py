@@ -30,7 +30,7 @@ from sim_bridge.cascade import CascadeVehicle
 from sim_bridge.intruders import IntruderMotion
 from sim_bridge.reports import ReportGenerator
 from sim_bridge.scenario import IntruderSpec, Scenario
-from sim_bridge.truth import TruthWriter
+from sim_bridge.truth import TruthRow, TruthWriter
 
 Arr = NDArray[np.float64]
 M = mavlink
@@ -162,6 +162,12 @@ class SimBridge:
         """(lat_deg, lon_deg, alt_amsl_m) of a local NED point."""
         n, e, d = np.asarray(p_ned_m, dtype=float).tolist()
         return self._frame.to_geodetic(n, e, d)
+
+    def _truth_rows(self) -> list[TruthRow]:
+        st = self.vehicle.state
+        own = TruthRow("own", st.p_ned_m, st.v_ned_mps, self.mode.name, self.armed)
+        nbs = [TruthRow(n.spec.id, n.motion.p_ned_m, n.motion.v_ned_mps) for n in self.neighbors]
+        return [own, *nbs]
 
     # -- input ------------------------------------------------------------------------------
     def receive(self, data: bytes) -> None:
@@ -547,7 +553,7 @@ class SimBridge:
             for nb in self.neighbors:
                 self._adsb(nb, self.t_s)
             if self.truth is not None:
-                self.truth.write(self)
+                self.truth.write(self.t_s, self._truth_rows())
         for msg_id, rate in self.rates_hz.items():
             if self.t_s + 1e-9 >= self._next_due.get(msg_id, 0.0):
                 self._send(self._encode(msg_id))

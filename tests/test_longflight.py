@@ -28,8 +28,9 @@ from companion.logs.flightlog import (
 from companion.logs.record import TickRecord
 from companion.runtime import TickOutput
 from sim_bridge.scenario import load_scenario
+from sim_bridge.truth import read_truth
 from tests.conftest import ROOT, SCENARIOS, SimProcess
-from tools.sitl import read_truth, sitl_config, summarise
+from tools.sitl import sitl_config, summarise
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 
@@ -302,7 +303,8 @@ def test_disk_full_mid_flight_keeps_commanding_and_separation(
     assert 0 < len(kept) == c.ticks_written and kept[-1]["t_s"] < records[-1]["t_s"]
     s = summarise(sc, cfg, tmp_path / "sim", None)
     assert s["violations"] == 0 and s["reached_goal"], s
-    t, truth = read_truth(sim.truth)
+    truth_csv = read_truth(sim.truth)
+    t, truth = truth_csv.t_s, truth_csv.tracks
     assert len(t) > 0 and "own" in truth
 
 

@@ -357,7 +357,8 @@ def _cmd_bench_loop(args: argparse.Namespace) -> int:
 
 
 def _cmd_analyze(args: argparse.Namespace) -> int:
-    from tools.flightdata import read, read_truth
+    from sim_bridge.truth import read_truth
+    from tools.flightdata import read
     from tools.report import analyse
 
     fd = read(Path(args.log))

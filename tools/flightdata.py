@@ -12,7 +12,6 @@ bounded for hour-long logs); summary statistics are accumulated on every sample.
 
 from __future__ import annotations
 
-import csv
 import math
 import sys
 from array import array
@@ -25,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.core import tracks
-from companion.errors import CompanionError, LogError
+from companion.errors import LogError
 from companion.geodesy import LocalFrame
 from companion.logs.flightlog import iter_log
 
@@ -319,30 +318,3 @@ def read_ulog(path: Path) -> FlightData:
         for c in vc["command"]:
             fd.commands[str(int(c))] += 1
     return fd
-
-
-@dataclass
-class Truth:
-    t_s: Arr
-    tracks: dict[str, Arr]  # id → (T, 6)
-
-
-def read_truth(path: Path) -> Truth:
-    """A sim_bridge ground-truth CSV."""
-    rows: dict[str, list[list[float]]] = {}
-    times: list[float] = []
-    try:
-        with path.open() as fh:
-            for r in csv.DictReader(fh):
-                if r["id"] == "own":
-                    times.append(float(r["t_s"]))
-                rows.setdefault(r["id"], []).append(
-                    [
-                        float(r[k])
-                        for k in ("north_m", "east_m", "down_m", "vn_mps", "ve_mps", "vd_mps")
-                    ]
-                )
-    except (OSError, KeyError, ValueError) as exc:
-        raise CompanionError(f"{path}: not a sim_bridge truth CSV ({exc})") from exc
-    n = len(times)
-    return Truth(np.asarray(times), {k: np.asarray(v[:n]) for k, v in rows.items()})

@@ -17,7 +17,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.logs.flightlog import json_safe
-from tools.flightdata import ACTIONS, FlightData, Truth
+from sim_bridge.truth import Truth
+from tools.flightdata import ACTIONS, FlightData
 from tools.page import Verdict, kv_table, number, section, table, write_page
 from tools.page import figures as figure_html
 

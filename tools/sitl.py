@@ -9,7 +9,6 @@ The summary is computed from the simulator's ground truth and the companion's fl
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import json
 import math
@@ -36,6 +35,7 @@ from companion.runtime import CompanionCore
 from sim_bridge.core import SimBridge
 from sim_bridge.offline import RunRecord
 from sim_bridge.scenario import Scenario
+from sim_bridge.truth import read_truth
 
 _EPOCH_US = 1_700_000_000_000_000  # lockstep logs: simulated time on a fixed epoch
 
@@ -273,21 +273,6 @@ def run_realtime(
     )
 
 
-def read_truth(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """(t_s (T,), {id: (T, 6) [p, v]}) from a sim_bridge ground-truth CSV."""
-    rows: dict[str, list[list[float]]] = {}
-    times: list[float] = []
-    with path.open() as fh:
-        for r in csv.DictReader(fh):
-            if r["id"] == "own":
-                times.append(float(r["t_s"]))
-            rows.setdefault(r["id"], []).append(
-                [float(r[k]) for k in ("north_m", "east_m", "down_m", "vn_mps", "ve_mps", "vd_mps")]
-            )
-    n = len(times)
-    return np.asarray(times), {k: np.asarray(v[:n]) for k, v in rows.items()}
-
-
 def summarise(
     scenario: Scenario,
     cfg: CompanionConfig,
@@ -295,7 +280,8 @@ def summarise(
     log_path: Path | None,
     exit_codes: dict[str, int] | None = None,
 ) -> dict[str, Any]:
-    t, truth = read_truth(out / "truth.csv")
+    truth_csv = read_truth(out / "truth.csv")
+    t, truth = truth_csv.t_s, truth_csv.tracks
     own = truth["own"]
     r_min = cfg.barrier.r_h_m
     seps = {
@@ -350,7 +336,8 @@ def summarise(
 def run_record(scenario: Scenario, cfg: CompanionConfig, out: Path, log_path: Path) -> RunRecord:
     """A `RunRecord` (the offline loop's history type, which the figures read) from a SITL
     run's ground truth and flight log, sampled at the companion's ticks."""
-    t_truth, truth = read_truth(out / "truth.csv")
+    truth_csv = read_truth(out / "truth.csv")
+    t_truth, truth = truth_csv.t_s, truth_csv.tracks
     ids = [s.id for s in scenario.intruders]
     ticks = [r for topic, r in iter_log(log_path) if topic == "/companion/tick"]
     ticks = [r for r in ticks if r.get("own_p_ned_m") is not None]
