@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean mosquitto browser
+.PHONY: demo test check lint bench clean mosquitto browser
 
 # The MQTT tests need a real broker: Debian's mosquitto, installed when missing.
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
@@ -35,6 +35,11 @@ lint: $(STAMP)
 	$(PY) -m ruff check companion sim_bridge tools tests
 	$(PY) -m ruff format --check companion sim_bridge tools tests
 	$(PY) -m mypy
+	$(VENV)/bin/lint-imports --no-cache
+
+# While developing: lint, types, the layer contract and the tests not marked slow (< 2 min).
+check: $(STAMP) mosquitto lint
+	$(PY) -m pytest -q -m "not slow"
 
 test: $(STAMP) mosquitto browser lint
 	$(PY) -m pytest

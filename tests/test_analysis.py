@@ -45,6 +45,7 @@ def _min_true_separation(truth_csv: Path) -> float:
     )
 
 
+@pytest.mark.slow
 def test_report_of_sitl_run_matches_truth(
     sitl_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -102,6 +103,7 @@ def test_real_px4_logs(name: str, setpoints: bool, tmp_path: Path) -> None:
     assert (tmp_path / "trajectories.png").stat().st_size > 5_000
 
 
+@pytest.mark.slow
 def test_tlog_from_pymavlink_logging(tmp_path: Path) -> None:
     sim = SimProcess(SCENARIOS / "head_on.toml", tmp_path)
     tlog = tmp_path / "pymavlink.tlog"
@@ -162,6 +164,7 @@ def test_bad_files_give_clear_errors(
         assert rc == 0 or "ULog" in err
 
 
+@pytest.mark.slow
 def test_replay_reproduces_recorded_commands(sitl_run: Path, tmp_path: Path) -> None:
     assert main(["replay", str(sitl_run / "companion.mcap"), "--out", str(tmp_path / "same")]) == 0
     r = json.loads((tmp_path / "same" / "metrics.json").read_text())["replay"]

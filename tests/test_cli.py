@@ -7,6 +7,7 @@ import pytest
 from companion.cli import main
 
 
+@pytest.mark.slow
 def test_demo_writes_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["demo", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
@@ -49,6 +50,7 @@ def test_bad_config_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "unknown key 'barrier.r_h_mm'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "estimation", "--json", "--duration", "20"]) == 0
     rows = json.loads(capsys.readouterr().out)
@@ -66,6 +68,7 @@ def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
         assert 0.0 <= r["coverage"] <= 1.0
 
 
+@pytest.mark.slow
 def test_bench_loop_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "loop", "--json", "--duration", "4"]) == 0
     res = json.loads(capsys.readouterr().out)

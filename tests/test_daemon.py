@@ -34,6 +34,7 @@ def _cfg_for(name: str) -> tuple[Path, CompanionConfig]:
     return ROOT / "configs" / "companion.toml", CFG
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", [*ENCOUNTERS, "paper"])
 def test_lockstep_encounters_keep_separation(name: str, tmp_path: Path) -> None:
     _, cfg = _cfg_for(name)
@@ -159,6 +160,7 @@ def test_own_state_loss_stops_commanding_and_px4_failsafe_fires(tmp_path: Path) 
     assert s["violations"] == 0
 
 
+@pytest.mark.slow
 def test_link_loss_both_ways_and_return(tmp_path: Path) -> None:
     sc = load_scenario(SCENARIOS / "crossing.toml")
     down = lambda t: LinkFaults(drop_to_companion=5.0 <= t < 8.0, drop_to_vehicle=5.0 <= t < 8.0)  # noqa: E731
@@ -168,6 +170,7 @@ def test_link_loss_both_ways_and_return(tmp_path: Path) -> None:
     assert run.sim.counters.offboard_losses == 1
 
 
+@pytest.mark.slow
 def test_neighbor_silent_then_back(tmp_path: Path) -> None:
     sc = load_scenario(SCENARIOS / "head_on.toml")
     run = Lockstep(sc, CFG, tmp_path)
@@ -240,6 +243,7 @@ def _start(cmd: list[str], log: Path) -> subprocess.Popen[bytes]:
         )
 
 
+@pytest.mark.slow
 def test_sim_killed_then_companion_killed_minus_9(tmp_path: Path) -> None:
     vport, cport = free_udp_port(), free_udp_port()
     cfg_path = tmp_path / "c.toml"
@@ -301,6 +305,7 @@ def test_sim_killed_then_companion_killed_minus_9(tmp_path: Path) -> None:
     assert next(iter(iter_log(log)))[0] == "/companion/meta"
 
 
+@pytest.mark.slow
 def test_daemon_over_in_memory_transport(tmp_path: Path) -> None:
     """The asyncio Daemon (named tasks, tick loop, log writer) on the in-memory seam, with
     sim_bridge stepped in real time on the other end; COLLISION and STATUSTEXT go out."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -27,6 +28,7 @@ def _clean(h: Harness, datagrams: list[bytes], dt: float = 0.02) -> None:
     assert h.core.commanding  # the healthy vehicle stream keeps it commanding
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.lists(st.binary(max_size=400), min_size=1, max_size=20))
 def test_random_bytes(datagrams: list[bytes]) -> None:
@@ -38,6 +40,7 @@ def test_random_bytes(datagrams: list[bytes]) -> None:
 @given(
     uint32, int32, int32, st.integers(0, 255), int32, uint16, uint16, int16, uint8, uint8, uint16
 )
+@pytest.mark.slow
 def test_adsb_field_values(
     icao: int, lat: int, lon: int, alt_type: int, alt: int, hdg: int, hor: int, ver: int,
     emitter: int, tslc: int, flags: int,
@@ -59,6 +62,7 @@ def test_adsb_field_values(
         assert h.core.reports_used == used and after > before  # refused, and counted
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.lists(floats, min_size=6, max_size=6), uint32)
 def test_own_state_field_values(vals: list[float], t_ms: int) -> None:
@@ -70,6 +74,7 @@ def test_own_state_field_values(vals: list[float], t_ms: int) -> None:
     assert h.feed([], 0.02) == 0
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.lists(st.floats(-200.0, 5.0), min_size=1, max_size=30))
 def test_receive_time_going_backwards(steps: list[float]) -> None:
@@ -93,6 +98,7 @@ def test_flood_of_ten_thousand_messages_in_a_second() -> None:
     assert h.core.bank.n_tracks() <= CFG.estimator.max_tracks
 
 
+@pytest.mark.slow
 def test_bounded_campaign_of_mixed_cases() -> None:
     res = run_fuzz(CFG, 400, seed=11)
     assert res.cases == 400 and res.crashes == 0 and res.bad_setpoints == 0

@@ -194,6 +194,7 @@ def test_write_error_abandons_the_part_which_still_reads_back(tmp_path: Path) ->
 
 
 # -- systemd ------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_watchdog_pings_come_from_the_tick_and_stop_when_it_blocks(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

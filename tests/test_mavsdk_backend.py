@@ -54,6 +54,7 @@ def _watch_modes(port: int, seconds: float) -> list[tuple[float, int]]:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("watchdog", [True, False])
 def test_dead_control_tick_stops_setpoints(watchdog: bool, tmp_path: Path) -> None:
     """Kill the control-tick task: with the watchdog, MAVSDK's 20 Hz re-sending stops and
@@ -97,6 +98,7 @@ def test_dead_control_tick_stops_setpoints(watchdog: bool, tmp_path: Path) -> No
         assert after and all(m == Mode.OFFBOARD.custom_mode for m in after)
 
 
+@pytest.mark.slow
 def test_offboard_rejected_is_translated(tmp_path: Path) -> None:
     sim = SimProcess(SCENARIOS / "head_on.toml", tmp_path)
     link = dataclasses.replace(
@@ -129,6 +131,7 @@ def test_offboard_rejected_is_translated(tmp_path: Path) -> None:
     assert tr.dropped_out["STATUSTEXT"] == 1
 
 
+@pytest.mark.slow
 def test_connection_lost_and_back(tmp_path: Path) -> None:
     """The autopilot vanishes for 3 s and comes back: the companion stops commanding (own
     state lost, logged), then resumes and takes offboard again through MAVSDK."""

@@ -465,6 +465,7 @@ def _collect(seconds: float, make: Callable[[], MqttLink]) -> Counter[str]:
     return asyncio.run(main())
 
 
+@pytest.mark.slow
 def test_tls_with_client_certificate(tmp_path: Path) -> None:
     files, cert, key = _pki(tmp_path / "pki")
     with Mosquitto(tmp_path / "broker", users=USERS, acl=ACL, tls=files) as b:

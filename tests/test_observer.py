@@ -47,6 +47,7 @@ def test_converges_on_noiseless_dense_reports(kind: str, velocity_valid: bool) -
     assert max(v_err) < tol_v
 
 
+@pytest.mark.slow
 def test_weights_stay_bounded_under_noise_for_10000_s() -> None:
     # No dead zone: every noisy innovation drives the gradient, as in the paper's law.
     cfg = EstimatorConfig(kind="nn", weight_max=5.0, dead_zone=0.0, learning_rate=2.0)
@@ -69,6 +70,7 @@ def test_weights_stay_bounded_under_noise_for_10000_s() -> None:
     assert bank.accepted > 7000
 
 
+@pytest.mark.slow
 def test_default_bound_coverage_floor_on_seeded_set() -> None:
     """≥ 99.5 % of ticks have true error ≤ b in every case of the benchmark's seeded set
     (default estimator; true error from the simulated truth)."""

@@ -177,6 +177,7 @@ def test_key_files_and_secret_settings_are_refused_clearly(tmp_path: Path) -> No
     assert "zz" not in str(e2.value)
 
 
+@pytest.mark.slow
 def test_secrets_never_written_by_lockstep_sitl_replay_or_analyze(tmp_path: Path) -> None:
     """A canary password and a canary key: not in any byte of the flight log, the written
     configuration, the replay's and the analysis' outputs, nor their stdout/stderr."""

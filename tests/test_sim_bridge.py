@@ -194,6 +194,7 @@ def test_bad_input_is_counted_never_raised() -> None:
     assert np.all(np.isfinite(sim.vehicle.state.p_ned_m))
 
 
+@pytest.mark.slow
 def test_report_model_statistics() -> None:
     report = {
         "rate_hz": 2.0,
@@ -285,6 +286,7 @@ def test_signing_rejects_unsigned_clients() -> None:
     assert c.of("HEARTBEAT")
 
 
+@pytest.mark.slow
 def test_pymavlink_client_over_udp(sim_process: SimProcess) -> None:
     conn = mavutil.mavlink_connection(
         f"udpin:127.0.0.1:{sim_process.client_port}",
@@ -336,6 +338,7 @@ def test_pymavlink_client_over_udp(sim_process: SimProcess) -> None:
     assert rows and rows[0]["id"] == "own"
 
 
+@pytest.mark.slow
 def test_mavsdk_client_over_udp(sim_process: SimProcess) -> None:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
