@@ -162,7 +162,7 @@ class VehicleConfig:
 
 @dataclass(frozen=True)
 class BarrierConfig:
-    """AI-CBF shape and robustness margins (DESIGN 3.3).
+    """AI-CBF shape and robustness margins (docs/design.md §4.4-4.5).
 
     `form = "distance"`: h = ‖p − p̂‖_Q − (r_h + b) − braking term; `"paper"`: the paper's
     h = ‖p − p̂‖²_Q − b − r_h, kept for comparison (no lag model).
@@ -193,7 +193,7 @@ class BarrierConfig:
 
 @dataclass(frozen=True)
 class QpConfig:
-    """Safety-filter QP (DESIGN 3.4): backend, CLF rate c and slack weight p."""
+    """Safety-filter QP (docs/design.md §4.7): backend, CLF rate c and slack weight p."""
 
     backend: Literal["piqp", "daqp"] = "piqp"
     clf_rate_per_s: float = field(default=0.1, metadata=rng(0.0, 100.0))
@@ -250,7 +250,7 @@ class FilterConfig:
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Neighbor estimator (DESIGN 3.1) and error-bound model (DESIGN 3.2).
+    """Neighbor estimator (docs/design.md §4.2) and error-bound model (docs/design.md §4.3).
 
     Scales normalise the network input (positions relative to the newest report, speeds);
     the bound also uses barrier.velocity_error_mps (ε_v) and
@@ -261,7 +261,7 @@ class EstimatorConfig:
     bound: Literal["default", "paper", "none"] = "default"  # none: zero (a baseline only)
     gamma: float = field(default=1.5, metadata=rng(0.0, 1e6, open_lo=True))
     bound_sigmas: float = field(default=4.0, metadata=rng(0.0, 100.0))
-    # 95 % horizontal radii (DESIGN 3.2) for reports that state none.
+    # 95 % horizontal radii (docs/design.md §4.3) for reports that state none.
     default_accuracy_m: float = field(default=10.0, metadata=rng(0.0, 1e5, open_lo=True))
     default_velocity_accuracy_mps: float = field(default=2.5, metadata=rng(0.0, 1e4, open_lo=True))
     cv_damping_per_s: float = field(default=0.001, metadata=rng(0.0, 10.0, open_lo=True))

@@ -1,4 +1,4 @@
-"""`companion run`: the asyncio daemon around `CompanionCore` (DESIGN 2).
+"""`companion run`: the asyncio daemon around `CompanionCore` (docs/design.md §2).
 
 `Daemon` is an async context manager owning a TaskGroup of named loops: `receive-vehicle`,
 `receive-upstream` (filter mode), `heartbeat`, `control-tick`, `status` (and `mqtt`). The

@@ -1,4 +1,4 @@
-"""The companion's control logic, synchronous and deterministic (DESIGN 2, 4).
+"""The companion's control logic, synchronous and deterministic (docs/design.md §2, 5).
 
 `CompanionCore` takes received bytes (`handle_vehicle`, `handle_upstream`) and is ticked
 at a fixed rate (`tick`); it returns the bytes to send and the tick's flight record. The

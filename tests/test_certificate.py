@@ -1,4 +1,4 @@
-"""The barrier as a certificate (DESIGN 3.3-3.4, companion.core.barrier): satisfiable at
+"""The barrier as a certificate (docs/design.md §4.4-4.7, companion.core.barrier): satisfiable at
 h = 0 under the stated assumptions, every command verified, no fallback that ignores the
 rows, and no deadlock in symmetric conflicts (ground-truth separation in the closed loop)."""
 

@@ -1,4 +1,4 @@
-"""AI-CBF rows, one per neighbor, vectorised (DESIGN 3.3, paper (22)-(24)).
+"""AI-CBF rows, one per neighbor, vectorised (docs/design.md §4.4-4.5, paper (22)-(24)).
 
 Each neighbor i gives one linear constraint on the velocity setpoint u (NED, m/s):
 

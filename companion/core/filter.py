@@ -1,4 +1,4 @@
-"""The CLF-CBF safety filter (DESIGN 3.4, paper (25)).
+"""The CLF-CBF safety filter (docs/design.md §4.7, paper (25)).
 
     min over (u, δ):  ½‖u − ū‖² + p δ²
     s.t.  coef_i · u ≥ rhs_i          one AI-CBF row per neighbor
@@ -8,7 +8,7 @@
 Limits are inscribed octagons (horizontal) and boxes (vertical), so a solved u is always
 inside the vehicle's norm limits and its response is exactly the unsaturated lag the rows
 assume. Above the speed limit (wind, gusts) the speed rows are widened to what one lag can
-shed, so the limit set is never empty (DESIGN 3.4).
+shed, so the limit set is never empty (docs/design.md §4.7).
 
 `step` returns the nominal command (clipped to the speed limits) when every neighbor
 estimate is finite, every h ≥ 0 and its true response satisfies every row (PASS);

@@ -1,8 +1,8 @@
-"""Neighbor state estimation from sparse, late, noisy position reports (DESIGN 3.1, 3.2).
+"""Neighbor state estimation from sparse, late, noisy position reports (docs/design.md §4.2-4.3).
 
 One track per neighbor id. Two estimators share one interface (`EstimatorBank`):
 
-* `nn` — the paper's NN adaptive observer (12), (18) with the corrections DESIGN 3.1 asks
+* `nn` — the paper's NN adaptive observer (12), (18) with the corrections docs/design.md §4.2 asks
   for. Track-centred state z = [p − p₀, v] (6,), A = [[−a I, I], [0, −a I]] (Hurwitz, close
   to constant velocity; the origin p₀ moves to each new report), network F̂ = Ŵᵀ φ(z) with
   φ = tanh(V z_n + c) and z_n the state scaled by a length and a speed scale; V, c are fixed
@@ -23,12 +23,12 @@ One track per neighbor id. Two estimators share one interface (`EstimatorBank`):
   until the next report (no observer). With `bound = "none"` (b ≡ 0) it is the raw-report
   CBF the paper improves on; `companion campaign` compares against it.
 
-Accuracy (DESIGN 3.2), one semantic everywhere: `accuracy_m` is the 95 % horizontal radius
+Accuracy (docs/design.md §4.3), one semantic everywhere: `accuracy_m` is the 95 % horizontal radius
 of the position error (ADS-B NACp's EPU), √(−2 ln 0.05) ≈ 2.448 σ for a Gaussian error of σ
 per axis (`SIGMAS_PER_ACCURACY`); velocity accuracies alike. The Kalman gain uses exactly
 that σ as its measurement noise.
 
-Error bound b_i on the *position* error of the estimate (default, DESIGN 3.2):
+Error bound b_i on the *position* error of the estimate (default, docs/design.md §4.3):
 
     b = max(k σ_P, ‖ỹ‖/√γ) + ‖v̂‖ δt + e_v a + ½ a a²,   e_v = max(ε_v, k σ_V) + ‖F̂_p‖
     ḃ = e_v + a·age,   b̈ = a = a_max + ‖F̂_v‖
@@ -555,7 +555,7 @@ class EstimatorBank:
             step = 1e-3
             a = (self._f(z + step * dz, W)[:, :3] - v) / step
             # What the network adds to the CV model may be wrong: its rate and acceleration
-            # parts widen the bound (DESIGN 3.2: the learned drift inside the bound).
+            # parts widen the bound (docs/design.md §4.3: the learned drift inside the bound).
             learned = np.einsum("kl,kln->kn", self._features(z), W)
             drift_v = np.linalg.norm(learned[:, :3], axis=1)
             drift_a = np.linalg.norm(learned[:, 3:], axis=1)

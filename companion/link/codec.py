@@ -1,4 +1,4 @@
-"""MAVLink ⇄ domain events for the companion (DESIGN 4): the product's message contract.
+"""MAVLink ⇄ domain events for the companion (docs/design.md §5): the product's message contract.
 
 The product's other pymavlink users are the links beside it (the MAVSDK backend, the
 `.tlog` writer) and the PX4 mode numbers; decoding and encoding of what the companion

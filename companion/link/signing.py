@@ -1,4 +1,4 @@
-"""MAVLink 2 message signing: the key file, the timestamp and its store (DESIGN 4).
+"""MAVLink 2 message signing: the key file, the timestamp and its store (docs/design.md §5).
 
 A signed frame carries a 48-bit timestamp in units of 10 µs since 2015-01-01 00:00 UTC;
 a receiver refuses a stream whose timestamp goes backwards, and a new stream more than a

@@ -1,4 +1,4 @@
-"""The one transport seam: send and receive MAVLink bytes (DESIGN 2).
+"""The one transport seam: send and receive MAVLink bytes (docs/design.md §2).
 
 Connection strings follow pymavlink: `udpin:HOST:PORT` (listen; reply to the pinned peer),
 `udpout:HOST:PORT` (send there, receive the answers), `tcp:HOST:PORT` (client), a serial
