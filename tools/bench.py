@@ -647,8 +647,9 @@ _IMPORT_PROBE = """
 import sys, time
 t0 = time.perf_counter()
 import companion.cli, companion.daemon, companion.runtime
+companion.cli.build_parser()  # what `companion run` does first: the subcommands register
 dt = time.perf_counter() - t0
-plots = sorted({m.split(".")[0] for m in sys.modules} & {"matplotlib", "PIL", "tools"})
+plots = sorted({m.split(".")[0] for m in sys.modules} & {"matplotlib", "PIL", "ray", "tqdm"})
 print(dt, ",".join(plots))
 """
 

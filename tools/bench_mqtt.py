@@ -34,18 +34,20 @@ from companion.config import MqttConfig
 from companion.fleet import geohash
 from companion.fleet.feed import FleetReport, decode_report, encode_report, report_topic
 from companion.fleet.mqtt import MqttLink
+from companion.geodesy import LocalFrame
 from tools.broker import Mosquitto
 
-_LAT0, _LON0 = 47.3977, 8.5456
-_M_PER_DEG = 111_320.0
+_FRAME = LocalFrame(47.3977, 8.5456, 0.0)
 
 
 def _geodetic(n_m: float, e_m: float) -> tuple[float, float]:
-    return _LAT0 + n_m / _M_PER_DEG, _LON0 + e_m / (_M_PER_DEG * math.cos(math.radians(_LAT0)))
+    lat, lon, _ = _FRAME.to_geodetic(n_m, e_m, 0.0)
+    return lat, lon
 
 
 def _local(lat: float, lon: float) -> tuple[float, float]:
-    return (lat - _LAT0) * _M_PER_DEG, (lon - _LON0) * _M_PER_DEG * math.cos(math.radians(_LAT0))
+    n, e, _ = _FRAME.to_ned(lat, lon, 0.0)
+    return n, e
 
 
 @dataclass
@@ -230,7 +232,7 @@ def bench_mqtt(
             if proc.is_alive():
                 proc.kill()
                 proc.join(5)
-    ns_m, ew_m = geohash.cell_size_m(precision, _LAT0)
+    ns_m, ew_m = geohash.cell_size_m(precision, _FRAME.lat0_deg)
     return {
         "rows": rows,
         "setup": {
@@ -323,7 +325,7 @@ async def _measure(
         hose.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await asyncio.gather(*tasks)
-    radius = min(geohash.cell_size_m(precision, _LAT0))
+    radius = min(geohash.cell_size_m(precision, _FRAME.lat0_deg))
     pos = np.frombuffer(positions, dtype=float).reshape(publishers, 2)
     nearby: list[set[str]] = []
     for r in [*receivers, everything]:

@@ -39,6 +39,7 @@ from pymavlink.dialects.v20 import common as M
 from companion.config import CompanionConfig, load_config, load_section, read_toml, rng
 from companion.core.barrier import q_distance
 from companion.errors import ConfigError
+from companion.geodesy import LocalFrame
 from companion.logs.flightlog import json_safe
 from sim_bridge.scenario import (
     IntruderSpec,
@@ -472,17 +473,9 @@ class _Tamper:
         msg = self._parser.parse_char(pkt)
         if msg is None:
             return pkt
-        lat = msg.lat * 1e-7
-        msg.lat = int(round((lat + dist_m * math.cos(bearing) / 111_320.0) * 1e7))
-        msg.lon = int(
-            round(
-                (
-                    msg.lon * 1e-7
-                    + dist_m * math.sin(bearing) / (111_320.0 * math.cos(math.radians(lat)))
-                )
-                * 1e7
-            )
-        )
+        frame = LocalFrame(msg.lat * 1e-7, msg.lon * 1e-7, 0.0)
+        lat, lon, _ = frame.to_geodetic(dist_m * math.cos(bearing), dist_m * math.sin(bearing), 0.0)
+        msg.lat, msg.lon = round(lat * 1e7), round(lon * 1e7)
         enc = M.MAVLink(None, srcSystem=msg.get_srcSystem(), srcComponent=msg.get_srcComponent())
         return bytes(msg.pack(enc))
 
