@@ -213,7 +213,7 @@ def format_table(rows: list[dict[str, Any]], columns: Sequence[str]) -> str:
         return str(v)
 
     body = [[cell(r.get(c, "")) for c in columns] for r in rows]
-    widths = [max(len(c), *(len(b[i]) for b in body)) for i, c in enumerate(columns)]
+    widths = [max([len(c), *(len(b[i]) for b in body)]) for i, c in enumerate(columns)]
     lines = ["  ".join(c.rjust(w) for c, w in zip(columns, widths, strict=True))]
     lines += ["  ".join(x.rjust(w) for x, w in zip(b, widths, strict=True)) for b in body]
     return "\n".join(lines)

@@ -80,7 +80,7 @@ def _cmd_bench_lockstep(args: argparse.Namespace) -> int:
         print(json.dumps(res, indent=2))
         return 0
     print(format_table(res["rows"], list(res["rows"][0])))
-    for name, prof in res["profiles"].items():
+    for name, prof in res["profiles"].items() if args.top > 0 else ():
         print(f"\nprofile of {name} (cProfile, share of the profiled run; top by own time):")
         print(format_table(prof, ["function", "calls", "own_share", "cum_share"]))
     return 0
@@ -474,7 +474,7 @@ def register(sub: Subparsers) -> None:
     tick.set_defaults(func=_cmd_bench_tick)
     ls = bench_sub.add_parser("lockstep", help="lockstep sim-seconds per wall-second + profile")
     ls.add_argument("--json", action="store_true")
-    ls.add_argument("--top", type=int, default=12, help="profile entries per scenario")
+    ls.add_argument("--top", type=int, default=12, help="profile entries per scenario (0: none)")
     ls.add_argument("--duration", type=float, default=60.0, help="simulated seconds per flight")
     ls.add_argument("--config", default=_FLIGHT_CONFIG)
     ls.set_defaults(func=_cmd_bench_lockstep)
