@@ -322,7 +322,8 @@ class LinkConfig:
 
 @dataclass(frozen=True)
 class TrafficConfig:
-    """Which neighbor reports are used (ADS-B and cooperative GLOBAL_POSITION_INT)."""
+    """Which neighbor reports are used: ADS-B (ADSB_VEHICLE), cooperative vehicles
+    (GLOBAL_POSITION_INT of other systems) and Remote ID (OPEN_DRONE_ID_LOCATION)."""
 
     own_icao: int = field(default=0, metadata=rng(0, 0xFFFFFF))
     max_range_m: float = field(default=10_000.0, metadata=rng(0.0, 1e6, open_lo=True))
@@ -338,8 +339,24 @@ class TrafficConfig:
     cooperative_velocity_accuracy_mps: float = field(
         default=1.0, metadata=rng(0.0, 1e3, open_lo=True)
     )
+    # Remote ID (OPEN_DRONE_ID_LOCATION): the accuracies its enums state, these when they say
+    # "unknown" (30 m and 3 m/s: the FAA's Remote ID rule's 95 % requirements).
+    remote_id_accuracy_m: float = field(default=30.0, metadata=rng(0.0, 1e4, open_lo=True))
+    remote_id_velocity_accuracy_mps: float = field(
+        default=3.0, metadata=rng(0.0, 1e3, open_lo=True)
+    )
+    # The geoid's height above the WGS-84 ellipsoid here (N = HAE − AMSL, e.g. +47 m at
+    # Zurich): Remote ID's geodetic altitude is ellipsoidal, the NED origin's is AMSL.
+    geoid_height_m: float = field(default=0.0, metadata=rng(-120.0, 100.0))
+    # Remote ID's barometric altitude is against 1013.25 hPa, not QNH: when it is the only
+    # altitude, the bound widens by this much (≈ 8 m per hPa of QNH deviation).
+    remote_id_baro_extra_m: float = field(default=150.0, metadata=rng(0.0, 1e4))
+    # When the message's timestamp is unknown: dated this much before receipt, ± the same
+    # (Remote ID requires a position no older than 1 s).
+    remote_id_unknown_age_s: float = field(default=0.5, metadata=rng(0.0, 10.0))
     adsb: bool = True
     cooperative: bool = True
+    remote_id: bool = True
 
 
 @dataclass(frozen=True)

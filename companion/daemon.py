@@ -108,6 +108,7 @@ class Daemon:
             )
             stamp = time.strftime("%Y%m%d-%H%M%S")
             self._unix0_us = time.time_ns() // 1000 - round(self._now() * 1e6)
+            self.core.set_utc_offset(self._unix0_us * 1e-6)
             d = self.cfg.daemon
             self.log = FlightRecorder(
                 self.out_dir,

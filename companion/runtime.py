@@ -193,6 +193,11 @@ class CompanionCore:
         self.decoder.stream = vehicle
         self.upstream_decoder.stream = upstream
 
+    def set_utc_offset(self, offset_s: float) -> None:
+        """UTC (UNIX seconds) = the companion clock + `offset_s`: what turns Remote ID's time
+        stamps (seconds after the UTC hour) into ages."""
+        self.decoder.utc_offset_s = offset_s
+
     def own_geodetic(self) -> tuple[float, float, float, Arr, float] | None:
         """(lat_deg, lon_deg, alt_m, v_ned_mps, t_s) of the newest own state, if located."""
         if self.own is None or self.decoder.frame is None:

@@ -21,9 +21,17 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.config import VehicleConfig
+from companion.core.observer import NeighborReport
 from companion.core.vehicle import PointMassVehicle, clip_setpoint
 from companion.geodesy import LocalFrame
-from companion.link.codec import VerifyingMAVLink, parse_frames, signing_state
+from companion.link.codec import (
+    ODID_HOR_ACC_M,
+    ODID_SPEED_ACC_MPS,
+    ODID_VER_ACC_M,
+    VerifyingMAVLink,
+    parse_frames,
+    signing_state,
+)
 from companion.link.px4 import Mode
 from companion.link.signing import wall_timestamp
 from sim_bridge.cascade import CascadeVehicle
@@ -37,6 +45,7 @@ M = mavlink
 MavMessage = Any  # pymavlink messages are untyped
 
 SYSID = 1
+UTC0_S = 1_800_000_000.0  # 2027-01-15T08:00:00Z: lockstep's fixed UTC at t = 0
 COMPID = 1
 _TAKEOFF_DEFAULT_M = 2.5
 _CLIMB_MPS = 1.5
@@ -88,6 +97,11 @@ class _Neighbor:
     mav: Any  # own MAVLink identity when announced as a cooperative system
 
 
+def _enum_covering(bounds: dict[int, float], value: float) -> int:
+    """The Remote ID accuracy enum with the smallest bound ≥ value (0, "unknown", if none)."""
+    return min((k for k, m in bounds.items() if m >= value), key=bounds.__getitem__, default=0)
+
+
 class SimBridge:
     """One simulated PX4 multicopter (sysid 1) and the scenario's intruders."""
 
@@ -98,8 +112,12 @@ class SimBridge:
         truth_path: Path | None = None,
         signing_key: bytes | None = None,
         logger: logging.Logger | None = None,
+        utc0_s: float = UTC0_S,
     ) -> None:
+        """`utc0_s`: the UTC (UNIX seconds) at simulated time 0 — what Remote ID time stamps
+        are made from; fixed by default so that runs repeat, the wall clock in real time."""
         self.scenario = scenario
+        self.utc0_s = utc0_s
         self.sim = scenario.sim
         wind = np.asarray(self.sim.wind_ned_mps, dtype=float)
         self._wind = wind if np.any(wind) else None
@@ -427,6 +445,10 @@ class SimBridge:
     def _adsb(self, nb: _Neighbor, t_s: float) -> None:
         for rep in nb.reports.poll(t_s, nb.motion.p_ned_m, nb.motion.v_ned_mps):
             lat, lon, alt = self.geodetic(rep.p_ned_m)
+            if nb.spec.announce == "remote_id":
+                self._send(self._remote_id(nb, rep, lat, lon, alt))
+                self.counters.adsb_sent += 1
+                continue
             tslc = int(min(max(t_s - rep.t_s, 0.0), 255.0))
             if nb.mav is not None:
                 v = rep.v_ned_mps if rep.v_ned_mps is not None else np.zeros(3)
@@ -479,6 +501,44 @@ class SimBridge:
             )
             self._send(msg)
             self.counters.adsb_sent += 1
+
+    def _remote_id(
+        self, nb: _Neighbor, rep: NeighborReport, lat: float, lon: float, alt_amsl: float
+    ) -> Any:
+        """OPEN_DRONE_ID_LOCATION as a Remote ID receiver forwards it: the stated accuracies
+        are the smallest enum bounds that cover the report model's 95 % radii; the time
+        stamp is the measurement's, in seconds after the UTC hour (0.1 s)."""
+        acc, vacc = nb.reports.accuracy_m, nb.reports.velocity_accuracy_mps
+        hor, ver = _enum_covering(ODID_HOR_ACC_M, acc), _enum_covering(ODID_VER_ACC_M, acc)
+        spd = _enum_covering(ODID_SPEED_ACC_MPS, vacc)
+        direction, speed, climb = 36100, 25500, 6300  # "unknown"
+        if rep.v_ned_mps is not None:
+            vn, ve, vd = (float(x) for x in rep.v_ned_mps)
+            direction = round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100) % 36000
+            speed = min(round(math.hypot(vn, ve) * 100), 25425)
+            climb = max(-6200, min(6200, round(-vd * 100)))
+        geometric = nb.spec.report.altitude_type == "geometric"
+        return self.mav.open_drone_id_location_encode(
+            0,
+            0,
+            list(nb.spec.id.encode()[:20].ljust(20, b"\0")),
+            M.MAV_ODID_STATUS_AIRBORNE,
+            direction,
+            speed,
+            climb,
+            round(lat * 1e7),
+            round(lon * 1e7),
+            alt_amsl if not geometric else -1000.0,
+            alt_amsl + self.sim.geoid_height_m if geometric else -1000.0,
+            M.MAV_ODID_HEIGHT_REF_OVER_TAKEOFF,
+            -1000.0,
+            hor,
+            ver if geometric else 0,
+            0 if geometric else ver,
+            spd,
+            round((self.utc0_s + rep.t_s) % 3600.0, 1),
+            1,  # MAV_ODID_TIME_ACC_0_1_SECOND
+        )
 
     # -- dynamics ---------------------------------------------------------------------------
     def _command(self) -> Arr:

@@ -17,7 +17,8 @@ Schema (unknown keys are rejected with their dotted name):
          | "head_on" | "crossing"
     ...                            # the fields of that kind, see the *Motion classes
     emitter_type = 14              # ADSB_EMITTER_TYPE (14 = UAV)
-    announce = "adsb"              # "adsb": ADSB_VEHICLE; "mavlink": a cooperative system
+    announce = "adsb"              # "adsb": ADSB_VEHICLE; "mavlink": a cooperative system;
+                                   # "remote_id": OPEN_DRONE_ID_LOCATION (id_or_mac = id)
     sysid = 0                      # its MAVLink system id when announce = "mavlink" (2-255)
     [intruder.report]              # how the intruder is reported (observer, simulator)
     rate_hz, latency_s, pos_noise_m, vel_noise_mps, dropout, velocity_valid,
@@ -134,6 +135,9 @@ class SimSpec:
     gust_accel_mps2: float = field(default=0.0, metadata=rng(0.0, 20.0))
     physics_dt_s: float = field(default=0.01, metadata=rng(0.0, 0.1, open_lo=True))
     seed: int = 0
+    # The geoid's height above the ellipsoid (m) that Remote ID's geodetic altitude carries:
+    # the companion's `traffic.geoid_height_m` should say the same.
+    geoid_height_m: float = field(default=0.0, metadata=rng(-120.0, 100.0))
     # Model mismatch: the simulated vehicle's velocity-loop time constant (None: the model's)
     # and its acceleration and speed limits as multiples of the [vehicle] model it is given
     # (1 = the companion's own model). The campaign draws them; the companion is never told.
@@ -162,6 +166,9 @@ class OwnSpec:
     goal_ned_m: Triple
 
 
+_ANNOUNCE = ("adsb", "mavlink", "remote_id")
+
+
 @dataclass(frozen=True)
 class IntruderSpec:
     id: str
@@ -171,12 +178,16 @@ class IntruderSpec:
     icao: int = 0
     callsign: str = ""
     emitter_type: int = 14  # ADSB_EMITTER_TYPE_UAV
-    announce: str = "adsb"  # "adsb" (ADSB_VEHICLE) or "mavlink" (own sysid, GLOBAL_POSITION_INT)
+    # "adsb" (ADSB_VEHICLE), "mavlink" (own sysid, GLOBAL_POSITION_INT) or "remote_id"
+    # (OPEN_DRONE_ID_LOCATION with id_or_mac = id)
+    announce: str = "adsb"
     sysid: int = 0
 
     @property
     def track_id(self) -> str:
         """The id the companion gives this intruder's track."""
+        if self.announce == "remote_id":
+            return tracks.remote_id(self.id.encode()[:20])
         return tracks.adsb(self.icao) if self.announce == "adsb" else tracks.cooperative(self.sysid)
 
 
@@ -283,8 +294,10 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
         if isinstance(emitter, bool) or not isinstance(emitter, int) or not 0 <= emitter <= 19:
             raise ConfigError(f"{prefix}.emitter_type must be an ADSB_EMITTER_TYPE in [0, 19]")
         announce = raw.get("announce", "adsb")
-        if announce not in ("adsb", "mavlink"):
-            raise ConfigError(f"{prefix}.announce = {announce!r} is not one of ['adsb', 'mavlink']")
+        if announce not in _ANNOUNCE:
+            raise ConfigError(f"{prefix}.announce = {announce!r} is not one of {list(_ANNOUNCE)}")
+        if announce == "remote_id" and len(ident.encode()) > 20:
+            raise ConfigError(f"{prefix}.id must be at most 20 bytes when announce = 'remote_id'")
         sysid = raw.get("sysid", 0)
         if isinstance(sysid, bool) or not isinstance(sysid, int) or not 0 <= sysid <= 255:
             raise ConfigError(f"{prefix}.sysid must be an integer in [0, 255]")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import signal
+import time
 
 from sim_bridge.core import SimBridge
 
@@ -63,6 +64,7 @@ async def run_realtime(
                 t0, k = loop.time(), 0
             elif delay > 0:
                 await asyncio.sleep(delay)
+            sim.utc0_s = time.time() - sim.t_s  # Remote ID time stamps follow the wall clock
             for pkt in sim.step(step_s):
                 for peer in tuple(peers):
                     transport.sendto(pkt, peer)

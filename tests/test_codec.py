@@ -1,4 +1,5 @@
-"""MAVLink decoding: ADS-B filtering, time stamps, cooperative neighbors, bad frames."""
+"""MAVLink decoding: ADS-B filtering, time stamps, cooperative neighbors, Remote ID, bad
+frames."""
 
 from __future__ import annotations
 
@@ -118,3 +119,82 @@ def test_cooperative_neighbor_from_other_system() -> None:
     assert isinstance(rep, NeighborReport)
     assert rep.id == "sys:7" and rep.source == "mavlink" and rep.t_s == 5.0
     assert rep.v_ned_mps is not None and np.allclose(rep.v_ned_mps, [1.5, -0.5, 0.0])
+
+
+# -- Remote ID ----------------------------------------------------------------------------------
+UTC0 = 1_800_000_000.0  # UTC at companion time 0 in these tests: 08:00:00 on the hour
+
+
+def _rid(ap: M.MAVLink, **kw: Any) -> bytes:
+    f: dict[str, Any] = {
+        "id_or_mac": list(b"RID-TEST".ljust(20, b"\0")),
+        "status": M.MAV_ODID_STATUS_AIRBORNE,
+        "direction": 9000,  # east
+        "speed_horizontal": 1200,
+        "speed_vertical": -150,  # descending 1.5 m/s
+        "latitude": round((HOME[0] + 0.001) * 1e7),
+        "longitude": round(HOME[1] * 1e7),
+        "altitude_barometric": -1000.0,
+        "altitude_geodetic": 538.0 + 47.0,  # ellipsoidal; the geoid is 47 m up here
+        "height_reference": 0,
+        "height": -1000.0,
+        "horizontal_accuracy": M.MAV_ODID_HOR_ACC_10_METER,
+        "vertical_accuracy": M.MAV_ODID_VER_ACC_3_METER,
+        "barometer_accuracy": 0,
+        "speed_accuracy": M.MAV_ODID_SPEED_ACC_1_METERS_PER_SECOND,
+        "timestamp": 118.5,  # 08:01:58.5
+        "timestamp_accuracy": 1,
+    } | kw
+    return bytes(ap.open_drone_id_location_encode(0, 0, *f.values()).pack(ap))
+
+
+def test_remote_id_location_becomes_a_report_with_its_stated_accuracy_and_age() -> None:
+    dec, ap = _decoder(geoid_height_m=47.0)
+    dec.utc_offset_s = UTC0
+    [rep] = dec.decode(_rid(ap), 120.0)  # received 08:02:00.0: 1.5 s after the stamp
+    assert isinstance(rep, NeighborReport)
+    assert rep.id == "rid:RID-TEST" and rep.source == "remote_id"
+    assert rep.t_s == pytest.approx(120.0 - 1.5 - 0.05)  # the middle of the stamp's tenth
+    assert rep.time_uncertainty_s == pytest.approx(0.05)
+    assert rep.p_ned_m[0] == pytest.approx(111.2, abs=0.5)
+    assert rep.p_ned_m[2] == pytest.approx(-50.0, abs=0.1)  # AMSL = HAE − geoid height
+    assert rep.v_ned_mps is not None
+    assert rep.v_ned_mps == pytest.approx([0.0, 12.0, 1.5], abs=1e-9)
+    assert rep.accuracy_m == pytest.approx(10.0)  # max(horizontal 10 m, vertical 3 m)
+    assert rep.velocity_accuracy_mps == pytest.approx(1.0)
+    # Across the hour: stamped 59:59.5, received 00:00.5 → 1 s old, not 59 minutes.
+    [late] = dec.decode(_rid(ap, timestamp=3599.5), 3600.0 * 2 + 0.5)
+    assert isinstance(late, NeighborReport)
+    assert late.t_s == pytest.approx(7200.5 - 1.0 - 0.05)
+
+
+def test_remote_id_unknowns_widen_or_refuse_with_named_reasons() -> None:
+    dec, ap = _decoder()
+    [rep] = dec.decode(_rid(ap, timestamp=float(0xFFFF)), 50.0)  # no UTC, unknown stamp
+    assert isinstance(rep, NeighborReport)
+    assert rep.t_s == pytest.approx(49.5) and rep.time_uncertainty_s == pytest.approx(0.5)
+    [baro] = dec.decode(
+        _rid(ap, altitude_geodetic=-1000.0, altitude_barometric=538.0, horizontal_accuracy=0),
+        50.0,
+    )
+    assert isinstance(baro, NeighborReport)
+    assert baro.accuracy_m == pytest.approx(30.0 + 150.0)  # default + standard-pressure term
+    [still] = dec.decode(_rid(ap, speed_horizontal=25500), 50.0)
+    assert isinstance(still, NeighborReport) and still.v_ned_mps is None
+    dec.utc_offset_s = UTC0
+    refused = {
+        "remote ID: no id_or_mac (own or unidentified)": _rid(ap, id_or_mac=[0] * 20),
+        "remote ID: position unknown": _rid(ap, latitude=0, longitude=0),
+        "remote ID: altitude unknown": _rid(ap, altitude_geodetic=float("nan")),
+        "remote ID: timestamp in the future": _rid(ap, timestamp=130.0),
+        "lat/lon out of range": _rid(ap, latitude=95 * 10**7),
+    }
+    for reason, frame in refused.items():
+        assert dec.decode(frame, 120.0) == [], reason
+        assert dec.rejected[reason] == 1, (reason, dec.rejected)
+
+
+def test_remote_id_can_be_switched_off() -> None:
+    dec, ap = _decoder(remote_id=False)
+    assert dec.decode(_rid(ap), 1.0) == []
+    assert dec.received["OPEN_DRONE_ID_LOCATION"] == 1

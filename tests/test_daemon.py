@@ -25,7 +25,7 @@ from tools.sitl import LinkFaults, Lockstep, free_udp_port, run_lockstep, write_
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 PAPER_CFG = load_config(ROOT / "configs" / "paper.toml")
-ENCOUNTERS = ["head_on", "crossing", "overtaking", "converging3"]
+ENCOUNTERS = ["head_on", "crossing", "overtaking", "converging3", "remote_id"]
 
 
 def _cfg_for(name: str) -> tuple[Path, CompanionConfig]:
@@ -47,9 +47,35 @@ def test_lockstep_encounters_keep_separation(name: str, tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+def test_remote_id_tracks_bound_their_true_error(tmp_path: Path) -> None:
+    """Two drones heard only on Remote ID (the simulator's OPEN_DRONE_ID_LOCATION, time
+    stamps against its UTC): each is one `rid:` track whose bound covers the true error of
+    its estimate (the simulator's ground truth) on every tick, and both are avoided."""
+    sc = load_scenario(SCENARIOS / "remote_id.toml")
+    ls = Lockstep(sc, CFG, tmp_path)
+    truth = {s.track_id: j for j, s in enumerate(sc.intruders)}
+    checked = covered = 0
+    seen: set[str] = set()
+    for _ in range(round(sc.duration_s / sc.dt_s)):
+        ls.step()
+        assert ls.last_record is not None
+        for nb in ls.last_record["neighbors"]:
+            seen.add(nb["id"])
+            j = truth[nb["id"]]  # no track but the two drones'
+            err = math.dist(nb["p_est_ned_m"], ls.sim.neighbors[j].motion.p_ned_m.tolist())
+            checked += 1
+            covered += err <= nb["bound_m"]
+    s = ls.finish()
+    assert seen == {"rid:RID-CROSS-1", "rid:RID-HEAD-2"}
+    assert checked > 2000 and covered == checked, (covered, checked)
+    assert s["violations"] == 0 and s["reached_goal"], s
+    assert s["counters"]["received"]["OPEN_DRONE_ID_LOCATION"] > 100
+
+
+@pytest.mark.slow
 def test_realtime_two_processes_over_udp(tmp_path: Path) -> None:
-    """`companion sitl` (sim_bridge + companion run as OS processes, loopback UDP), the five
-    bundled scenarios, two at a time."""
+    """`companion sitl` (sim_bridge + companion run as OS processes, loopback UDP), the six
+    bundled scenarios, two at a time (Remote ID's time stamps on both wall clocks)."""
     for name, s in run_sitl_processes([*ENCOUNTERS, "paper"], tmp_path).items():
         assert s["violations"] == 0, (name, s)
         assert s["reached_goal"], (name, s)
@@ -60,9 +86,10 @@ def test_realtime_two_processes_over_udp(tmp_path: Path) -> None:
         while (m := conn.recv_match()) is not None:
             kinds.add(m.get_type())
         conn.close()
+        traffic = "OPEN_DRONE_ID_LOCATION" if name == "remote_id" else "ADSB_VEHICLE"
         assert {
             "SET_POSITION_TARGET_LOCAL_NED",
-            "ADSB_VEHICLE",
+            traffic,
             "LOCAL_POSITION_NED",
             "HEARTBEAT",
         } <= kinds

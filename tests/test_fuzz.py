@@ -64,6 +64,45 @@ def test_adsb_field_values(
 
 @pytest.mark.slow
 @FUZZ
+@given(
+    st.binary(max_size=20),
+    uint8,
+    uint16,
+    uint16,
+    int16,
+    int32,
+    int32,
+    floats,
+    floats,
+    uint8,
+    uint8,
+    uint8,
+    uint8,
+    floats,
+)
+def test_remote_id_field_values(
+    ident: bytes, status: int, direction: int, speed: int, climb: int, lat: int, lon: int,
+    baro: float, geo: float, hor: int, ver: int, spd: int, t_acc: int, stamp: float,
+) -> None:  # fmt: skip
+    """OPEN_DRONE_ID_LOCATION with hostile fields: never a crash or a bad setpoint; a report
+    without an identity, a position or a finite altitude is refused and counted."""
+    h = Harness(CFG, 5)
+    h.core.set_utc_offset(1_800_000_000.0)
+    msg = h.other.open_drone_id_location_encode(
+        0, 0, list(ident.ljust(20, b"\0")), status, direction, speed, climb, lat, lon, baro,
+        geo, 0, -1000.0, hor, ver, 0, spd, stamp, t_acc,
+    )  # fmt: skip
+    before = sum(h.core.decoder.rejected.values()) + sum(h.core.bank.rejected.values())
+    used = h.core.reports_used
+    _clean(h, [bytes(msg.pack(h.other))])
+    after = sum(h.core.decoder.rejected.values()) + sum(h.core.bank.rejected.values())
+    no_alt = not any(math.isfinite(a) and a > -1000.0 for a in (baro, geo))
+    if not ident.strip(b"\0") or (lat == 0 and lon == 0) or no_alt:
+        assert h.core.reports_used == used and after > before  # refused, and counted
+
+
+@pytest.mark.slow
+@FUZZ
 @given(st.lists(floats, min_size=6, max_size=6), uint32)
 def test_own_state_field_values(vals: list[float], t_ms: int) -> None:
     h = Harness(CFG, 3)

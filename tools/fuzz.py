@@ -44,8 +44,8 @@ _U16 = [0, 1, 65535, 36000, 32767]
 _I16 = [-32768, 32767, 0, -1]
 _U8 = [0, 1, 255, 19, 127]
 KINDS = (
-    "bytes", "mutated", "adsb", "adsb", "local", "global", "origin", "heartbeat", "forged",
-    "backwards", "flood",
+    "bytes", "mutated", "adsb", "adsb", "remote_id", "local", "global", "origin", "heartbeat",
+    "forged", "backwards", "flood",
 )  # fmt: skip
 
 
@@ -128,6 +128,31 @@ class HostileInputs:
         )
         return self._packet(msg, self.other)
 
+    def _remote_id(self) -> bytes:
+        r = self.rng
+        msg = self.other.open_drone_id_location_encode(
+            0,
+            0,
+            list(r.choice([bytes(20), b"FUZZ".ljust(20, b"\0"), r.randbytes(20)])),
+            r.choice(_U8),
+            r.choice([*_U16, 9000]),
+            r.choice([*_U16, 1200]),
+            r.choice([*_I16, 6300]),
+            r.choice([*_I32, 473977420 + r.randrange(-100000, 100000)]),
+            r.choice([*_I32, 85455940 + r.randrange(-100000, 100000)]),
+            r.choice([*_F, -1000.0, 538.0]),
+            r.choice([*_F, -1000.0, 538.0]),
+            r.choice(_U8),
+            r.choice([*_F, -1000.0]),
+            r.choice(_U8),
+            r.choice(_U8),
+            r.choice(_U8),
+            r.choice(_U8),
+            r.choice([*_F, 65535.0, 3599.9, r.uniform(0.0, 3600.0)]),
+            r.choice(_U8),
+        )
+        return self._packet(msg, self.other)
+
     def _local(self) -> bytes:
         r = self.rng
         vals = [r.choice([*_F, r.uniform(-1e3, 1e3)]) for _ in range(6)]
@@ -196,6 +221,8 @@ class HostileInputs:
             return kind, [self._mutated()], 0.02
         if kind == "adsb":
             return kind, [self._adsb()], 0.02
+        if kind == "remote_id":
+            return kind, [self._remote_id()], 0.02
         if kind == "local":
             return kind, [self._local()], 0.02
         if kind == "global":

@@ -85,6 +85,7 @@ class Lockstep:
         self.cfg = sitl_config(scenario, cfg, "lockstep", out)
         self.sim = SimBridge(scenario, self.cfg.vehicle, out / "truth.csv" if record else None)
         self.core = CompanionCore(self.cfg)
+        self.core.set_utc_offset(self.sim.utc0_s)  # one UTC for both, as GNSS gives in flight
         self.log: FlightLog | None = None
         if record:
             out.mkdir(parents=True, exist_ok=True)

@@ -2,7 +2,8 @@
 
 A track is named by the source that identifies the aircraft: `icao:XXXXXX` (ADS-B, the
 24-bit address in hex), `sys:N` (a cooperative vehicle's MAVLink system id), `fleet:NAME`
-(an MQTT fleet sender). When one identity carries several aircraft (a duplicated ICAO
+(an MQTT fleet sender), `rid:ID` (Remote ID: the transmitter's `id_or_mac`, printable
+text as it is, anything else in hex). When one identity carries several aircraft (a duplicated ICAO
 address), the estimator splits it into `ID~2`, `ID~3`, …; `base` gives the identity back.
 """
 
@@ -10,7 +11,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-Kind = Literal["icao", "sys", "fleet"]
+Kind = Literal["icao", "sys", "fleet", "rid"]
 _SPLIT = "~"
 
 
@@ -24,6 +25,14 @@ def cooperative(sysid: int) -> str:
 
 def fleet(sender: str) -> str:
     return f"fleet:{sender}"
+
+
+def remote_id(id_or_mac: bytes) -> str:
+    """The track of a Remote ID transmitter; `id_or_mac` without its NUL padding."""
+    raw = id_or_mac.rstrip(b"\0")
+    text = raw.decode("ascii", "replace")
+    readable = text.isprintable() and text.isascii() and _SPLIT not in text and " " not in text
+    return f"rid:{text if readable else raw.hex().upper()}"
 
 
 def split(ident: str, k: int) -> str:

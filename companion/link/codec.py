@@ -37,6 +37,17 @@ MavMessage = Any  # pymavlink messages are untyped
 VELOCITY_ONLY_MASK = 0b0000_1101_1100_0111  # ignore position, acceleration, yaw, yaw rate
 _IGNORE_VEL = 0b111000
 _NEW_STREAM_MAX_LAG = 6_000_000  # one minute in signing-timestamp units (10 µs)
+# Remote ID's accuracy enums (MAV_ODID_HOR_ACC, _VER_ACC, _SPEED_ACC) as 95 % bounds;
+# 0 is "unknown" (the configured default applies).
+_NM = 1852.0
+ODID_HOR_ACC_M = {
+    1: 10 * _NM, 2: 4 * _NM, 3: 2 * _NM, 4: _NM, 5: 0.5 * _NM, 6: 0.3 * _NM, 7: 0.1 * _NM,
+    8: 0.05 * _NM, 9: 30.0, 10: 10.0, 11: 3.0, 12: 1.0,
+}  # fmt: skip
+ODID_VER_ACC_M = {1: 150.0, 2: 45.0, 3: 25.0, 4: 10.0, 5: 3.0, 6: 1.0}
+ODID_SPEED_ACC_MPS = {1: 10.0, 2: 3.0, 3: 1.0, 4: 0.3}
+_ODID_ALT_UNKNOWN = -1000.0  # "if unknown: -1000 m"
+_ODID_FUTURE_TOLERANCE_S = 2.0  # clocks (GNSS time at both ends) agree better than this
 
 
 def parse_frames(
@@ -196,6 +207,8 @@ class Decoder:
         self.own_p_ned_m: Arr | None = None
         self.frames: list[bytes] = []
         self.from_peer = False
+        # UTC seconds = receive time + this (None: unknown; Remote ID ages then assumed).
+        self.utc_offset_s: float | None = None
 
     def _is_peer(self, msg: MavMessage) -> bool:
         if self.upstream:
@@ -246,6 +259,8 @@ class Decoder:
             return self._adsb(msg, t) if self.traffic.adsb else None
         if kind == "GLOBAL_POSITION_INT" and src != self.link.vehicle_sysid:
             return self._cooperative(msg, t) if self.traffic.cooperative else None
+        if kind == "OPEN_DRONE_ID_LOCATION":
+            return self._remote_id(msg, t) if self.traffic.remote_id else None
         if not from_vehicle:
             return None
         if kind == "LOCAL_POSITION_NED":
@@ -365,6 +380,64 @@ class Decoder:
             "mavlink",
             self.traffic.cooperative_velocity_accuracy_mps,
         )
+
+    def _remote_id(self, msg: MavMessage, t: float) -> NeighborReport | None:
+        """OPEN_DRONE_ID_LOCATION as a Remote ID receiver (or the autopilot) forwards it
+        (ASTM F3411 via MAVLink): its stated accuracies become the report's 95 % radii, its
+        timestamp (seconds after the UTC hour) an age on the companion's clock."""
+        ident = bytes(msg.id_or_mac).rstrip(b"\0")
+        if not ident:
+            self._reject("remote ID: no id_or_mac (own or unidentified)")
+            return None
+        if msg.latitude == 0 and msg.longitude == 0:
+            self._reject("remote ID: position unknown")
+            return None
+        tr = self.traffic
+        geo, baro = float(msg.altitude_geodetic), float(msg.altitude_barometric)
+        accuracy = ODID_HOR_ACC_M.get(int(msg.horizontal_accuracy)) or tr.remote_id_accuracy_m
+        if math.isfinite(geo) and geo > _ODID_ALT_UNKNOWN:
+            alt_amsl = geo - tr.geoid_height_m
+            accuracy = max(accuracy, ODID_VER_ACC_M.get(int(msg.vertical_accuracy), accuracy))
+        elif math.isfinite(baro) and baro > _ODID_ALT_UNKNOWN:
+            alt_amsl = baro
+            accuracy += tr.remote_id_baro_extra_m
+        else:
+            self._reject("remote ID: altitude unknown")
+            return None
+        p = self.locate(msg.latitude * 1e-7, msg.longitude * 1e-7, alt_amsl)
+        if isinstance(p, str):
+            self._reject(p)
+            return None
+        v = None
+        if msg.direction <= 35999 and msg.speed_horizontal < 25500:
+            hdg = math.radians(msg.direction / 100.0)
+            hor = msg.speed_horizontal / 100.0
+            vd = -msg.speed_vertical / 100.0 if abs(msg.speed_vertical) < 6300 else 0.0
+            v = np.array([hor * math.cos(hdg), hor * math.sin(hdg), vd])
+        speed_acc = (
+            ODID_SPEED_ACC_MPS.get(int(msg.speed_accuracy)) or tr.remote_id_velocity_accuracy_mps
+        )
+        age = self._odid_age(float(msg.timestamp), t)
+        if age is None:
+            return None
+        age_s, half_s = age
+        return NeighborReport(
+            tracks.remote_id(ident), t - age_s, p, v, accuracy, "remote_id", speed_acc, half_s
+        )
+
+    def _odid_age(self, timestamp_s: float, t: float) -> tuple[float, float] | None:
+        """(age, half-width of its uncertainty) of a Remote ID timestamp received at t."""
+        tr = self.traffic
+        if self.utc_offset_s is None or not (0.0 <= timestamp_s < 3600.0):  # 0xFFFF: unknown
+            return tr.remote_id_unknown_age_s, tr.remote_id_unknown_age_s
+        age = ((t + self.utc_offset_s) % 3600.0 - timestamp_s) % 3600.0
+        if age > 1800.0:  # behind us on the dial: a time stamp from the future
+            age -= 3600.0
+        if age < -_ODID_FUTURE_TOLERANCE_S:
+            self._reject("remote ID: timestamp in the future")
+            return None
+        # 0.1 s resolution: dated at the middle of its tenth, ± half of it.
+        return max(age, 0.0) + 0.05, 0.05
 
     def _upstream(self, kind: str, msg: MavMessage, t: float) -> Event | None:
         if kind != "SET_POSITION_TARGET_LOCAL_NED":
