@@ -8,7 +8,10 @@ from `sim_bridge` on a simulated clock. No I/O happens here.
 Offboard discipline: a setpoint is produced only by a tick whose inputs are fresh (own state
 younger than `own_state_timeout_s`, NED origin known, vehicle armed and not landed, and in
 filter mode an upstream setpoint younger than `upstream_timeout_s`). Otherwise the tick
-sends nothing, so PX4's offboard-loss failsafe fires; nothing re-sends old setpoints.
+sends nothing, and nothing re-sends old setpoints: PX4's offboard-loss failsafe
+(COM_OF_LOSS_T) switches to Hold, ArduCopter's GUIDED velocity timeout (GUID_TIMEOUT, 3 s)
+stops the vehicle. Both are told apart by HEARTBEAT.autopilot (`VehicleStatus`): OFFBOARD
+is requested from PX4, GUIDED from ArduPilot; HOLD or LOITER on exit.
 """
 
 from __future__ import annotations
@@ -47,7 +50,6 @@ from companion.link.codec import (
     VehicleStatus,
     signing_state,
 )
-from companion.link.px4 import Mode
 from companion.logs.record import EventKind, NeighborRecord, TickEvent, TickRecord
 
 Arr = NDArray[np.float64]
@@ -367,7 +369,7 @@ class CompanionCore:
             return []
         self.offboard_requested_s = t_s
         self.we_requested_offboard = True
-        return [self.encoder.set_mode(Mode.OFFBOARD)]
+        return [self.encoder.set_mode(*self.status.mode_request(offboard=True))]
 
     def _collision(self, t_s: float, threat: Threat | None) -> list[bytes]:
         if (
@@ -389,8 +391,8 @@ class CompanionCore:
         if self.commanding:
             out.append(self.encoder.velocity_setpoint(t_s, np.zeros(3)))
             out.append(self.encoder.statustext(SEVERITY_WARNING, "Companion exiting: hold"))
-            if self.cfg.daemon.hold_on_exit and self.we_requested_offboard:
-                out.append(self.encoder.set_mode(Mode.HOLD))
+            if self.cfg.daemon.hold_on_exit and self.we_requested_offboard and self.status:
+                out.append(self.encoder.set_mode(*self.status.mode_request(offboard=False)))
             self._event("commanding_stop", "exiting")
             self._end_episodes()
         self.commanding = False

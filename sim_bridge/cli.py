@@ -14,7 +14,7 @@ from companion.config import VehicleConfig, load_config
 from companion.errors import CompanionError
 from companion.link.signing import read_signing_key
 from sim_bridge.core import SimBridge
-from sim_bridge.scenario import load_scenario
+from sim_bridge.scenario import load_scenario, with_autopilot
 from sim_bridge.server import parse_addr, run_realtime
 
 
@@ -33,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="companion TOML whose [vehicle] is the truth model")
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
     p.add_argument("--step", type=float, default=0.01, help="real-time step, s")
+    p.add_argument("--autopilot", choices=["px4", "ardupilot"], help="override [sim] autopilot")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -45,6 +46,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         scenario = load_scenario(Path(args.scenario))
+        if args.autopilot:
+            scenario = with_autopilot(scenario, args.autopilot)
         vehicle = load_config(Path(args.config)).vehicle if args.config else VehicleConfig()
         key = read_signing_key(Path(args.signing_key)) if args.signing_key else None
         bind = parse_addr(args.bind)

@@ -24,6 +24,8 @@ from companion.config import VehicleConfig
 from companion.core.observer import NeighborReport
 from companion.core.vehicle import PointMassVehicle, clip_setpoint
 from companion.geodesy import LocalFrame
+from companion.link import px4
+from companion.link.ardupilot import CopterMode
 from companion.link.codec import (
     ODID_HOR_ACC_M,
     ODID_SPEED_ACC_MPS,
@@ -50,6 +52,24 @@ COMPID = 1
 _TAKEOFF_DEFAULT_M = 2.5
 _CLIMB_MPS = 1.5
 _LAND_MPS = 1.0
+# ArduCopter's modes as the simulator's own: GUIDED follows setpoints (OFFBOARD), LOITER and
+# BRAKE hold, POSHOLD/ALT_HOLD/STABILIZE are the pilot's; and how each of ours is shown.
+_COPTER_MODES: dict[int, Mode] = {
+    CopterMode.GUIDED: Mode.OFFBOARD,
+    CopterMode.LOITER: Mode.HOLD,
+    CopterMode.BRAKE: Mode.HOLD,
+    CopterMode.POSHOLD: Mode.POSCTL,
+    CopterMode.ALT_HOLD: Mode.POSCTL,
+    CopterMode.STABILIZE: Mode.POSCTL,
+    CopterMode.LAND: Mode.LAND,
+}
+_COPTER_SHOWN = {
+    Mode.OFFBOARD: CopterMode.GUIDED,
+    Mode.HOLD: CopterMode.LOITER,
+    Mode.POSCTL: CopterMode.POSHOLD,
+    Mode.TAKEOFF: CopterMode.GUIDED,  # Copter takes off in GUIDED
+    Mode.LAND: CopterMode.LAND,
+}
 _SETPOINT_FRESH_S = 0.5  # offboard may start only if a setpoint arrived this recently
 
 # SET_POSITION_TARGET type_mask bits
@@ -103,7 +123,8 @@ def _enum_covering(bounds: dict[int, float], value: float) -> int:
 
 
 class SimBridge:
-    """One simulated PX4 multicopter (sysid 1) and the scenario's intruders."""
+    """One simulated multicopter (sysid 1; PX4 or ArduCopter, `[sim] autopilot`) and the
+    scenario's intruders."""
 
     def __init__(
         self,
@@ -139,6 +160,7 @@ class SimBridge:
         self.counters = SimCounters()
         self.setpoint: tuple[str, Arr] | None = None
         self.setpoint_t_s = -math.inf
+        self._guided_stopped = False  # ArduCopter: GUIDED's target timed out
         self._takeoff_target_d = start[2]
         self._landed_since_s: float | None = None
         self._rng = np.random.default_rng(self.sim.seed)
@@ -263,7 +285,21 @@ class SimBridge:
         self.armed = False
         return M.MAV_RESULT_ACCEPTED
 
+    def _on_set_mode(self, msg: MavMessage) -> None:
+        """SET_MODE (the older way, no ack): custom_mode as HEARTBEAT carries it."""
+        if msg.target_system not in (0, SYSID):
+            self.counters.rejected["wrong target system"] += 1
+            return
+        custom = int(msg.custom_mode)
+        if self.sim.autopilot == "ardupilot":
+            self._set_mode(custom, 0)
+        else:
+            self._set_mode(px4.main_mode(custom), px4.sub_mode(custom))
+
     def _set_mode(self, main: int, sub: int) -> int:
+        """DO_SET_MODE's param2, param3: PX4's (main, sub) or ArduCopter's mode number."""
+        if self.sim.autopilot == "ardupilot":
+            return self._set_copter_mode(main)
         mode = Mode.from_custom(main, sub)
         if mode is None:
             return M.MAV_RESULT_UNSUPPORTED
@@ -274,7 +310,18 @@ class SimBridge:
             return self._takeoff(math.nan)
         return self._switch(mode)
 
+    def _set_copter_mode(self, number: int) -> int:
+        """ArduCopter: GUIDED needs no setpoint stream first (it holds until one comes)."""
+        mode = _COPTER_MODES.get(number)
+        if mode is None:
+            return M.MAV_RESULT_UNSUPPORTED
+        if mode is Mode.OFFBOARD:
+            self.hold_ned_m = self.vehicle.state.p_ned_m.copy()
+            self.setpoint = None  # a target from before GUIDED is not followed
+        return self._switch(mode)
+
     def _switch(self, mode: Mode) -> int:
+        self._guided_stopped = False
         if mode is Mode.HOLD or (mode is Mode.POSCTL and self.mode is not Mode.POSCTL):
             self.hold_ned_m = self.vehicle.state.p_ned_m.copy()
         self.mode = mode
@@ -338,6 +385,7 @@ class SimBridge:
             return
         self.setpoint = (kind, vec)
         self.setpoint_t_s = self.t_s
+        self._guided_stopped = False
         self.counters.setpoints += 1
 
     # -- output -----------------------------------------------------------------------------
@@ -357,9 +405,11 @@ class SimBridge:
         if self.armed:
             base |= M.MAV_MODE_FLAG_SAFETY_ARMED
         status = M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
-        return self.mav.heartbeat_encode(
-            M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, self.mode.custom_mode, status
-        )
+        if self.sim.autopilot == "ardupilot":
+            autopilot, custom = M.MAV_AUTOPILOT_ARDUPILOTMEGA, int(_COPTER_SHOWN[self.mode])
+        else:
+            autopilot, custom = M.MAV_AUTOPILOT_PX4, self.mode.custom_mode
+        return self.mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, autopilot, base, custom, status)
 
     def _encode(self, msg_id: int) -> MavMessage:
         st = self.vehicle.state
@@ -545,7 +595,7 @@ class SimBridge:
         st = self.vehicle.state
         if not self.armed or not self.airborne:
             return np.zeros(3)
-        if self.mode is Mode.OFFBOARD and self.setpoint is not None:
+        if self.mode is Mode.OFFBOARD and self.setpoint is not None and not self._guided_stopped:
             kind, vec = self.setpoint
             if kind == "velocity":
                 return vec
@@ -560,10 +610,18 @@ class SimBridge:
         return clip_setpoint(1.0 * (self.hold_ned_m - st.p_ned_m), self.limits)
 
     def _physics(self, dt: float) -> None:
-        if (
-            self.mode is Mode.OFFBOARD
-            and self.t_s - self.setpoint_t_s > self.sim.offboard_loss_timeout_s
-        ):
+        stale_s = self.t_s - self.setpoint_t_s
+        if self.sim.autopilot == "ardupilot":
+            if (
+                self.mode is Mode.OFFBOARD
+                and not self._guided_stopped
+                and (self.setpoint is None or stale_s > self.sim.guided_timeout_s)
+            ):
+                # GUIDED without a fresh target: stop and hold here, stay in GUIDED
+                self._guided_stopped = True
+                self.hold_ned_m = self.vehicle.state.p_ned_m.copy()
+                self.counters.offboard_losses += self.setpoint is not None
+        elif self.mode is Mode.OFFBOARD and stale_s > self.sim.offboard_loss_timeout_s:
             self.counters.offboard_losses += 1
             self._switch(Mode.HOLD)
             self.statustext(
@@ -627,6 +685,7 @@ class SimBridge:
 
 
 _HANDLERS: dict[str, Callable[[SimBridge, MavMessage], None]] = {
+    "SET_MODE": SimBridge._on_set_mode,
     "COMMAND_LONG": SimBridge._on_command,
     "COMMAND_INT": SimBridge._on_command,
     "SET_POSITION_TARGET_LOCAL_NED": SimBridge._on_setpoint,

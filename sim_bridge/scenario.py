@@ -25,7 +25,7 @@ Schema (unknown keys are rejected with their dotted name):
     altitude_type ("geometric" | "pressure"), seed
     [sim]                          # optional: how sim_bridge presents the world
     home_lat_deg, home_lon_deg, home_alt_m, offboard_loss_timeout_s, wind_ned_mps,
-    gust_accel_mps2, physics_dt_s, seed
+    gust_accel_mps2, physics_dt_s, seed, autopilot ("px4" | "ardupilot"), guided_timeout_s
 """
 
 from __future__ import annotations
@@ -145,6 +145,11 @@ class SimSpec:
     # "lag": the companion's own first-order model; "cascade": a PX4-like cascaded velocity
     # loop (PI, attitude lag, jerk and tilt limits; sim_bridge.cascade).
     vehicle_model: Literal["lag", "cascade"] = "lag"
+    # Which autopilot the simulator speaks: PX4 (OFFBOARD, custom main/sub modes, offboard-
+    # loss failsafe to Hold after offboard_loss_timeout_s) or ArduCopter (GUIDED, Copter mode
+    # numbers, a velocity target older than guided_timeout_s dropped: stop and hold).
+    autopilot: Literal["px4", "ardupilot"] = "px4"
+    guided_timeout_s: float = field(default=3.0, metadata=rng(0.0, 60.0, open_lo=True))
     accel_scale: float = field(default=1.0, metadata=rng(0.0, 10.0, open_lo=True))
     speed_scale: float = field(default=1.0, metadata=rng(0.0, 10.0, open_lo=True))
 
@@ -318,6 +323,14 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
         )
     sim = load_section(SimSpec, data.get("sim", {}), prefix="sim")
     return Scenario(top.name, top.duration_s, top.dt_s, own, tuple(specs), sim)
+
+
+def with_autopilot(scenario: Scenario, autopilot: str) -> Scenario:
+    """The same world with the simulator speaking another autopilot ("px4", "ardupilot")."""
+    if autopilot not in ("px4", "ardupilot"):
+        raise ConfigError(f"autopilot = {autopilot!r} is not one of ['px4', 'ardupilot']")
+    choice: Literal["px4", "ardupilot"] = "ardupilot" if autopilot == "ardupilot" else "px4"
+    return dataclasses.replace(scenario, sim=dataclasses.replace(scenario.sim, autopilot=choice))
 
 
 def load_scenario(path: Path) -> Scenario:

@@ -64,7 +64,11 @@ def sim_process(tmp_path: Path) -> Iterator[SimProcess]:
 
 
 def run_sitl_processes(
-    names: list[str], out: Path, backend: str = "pymavlink", parallel: int = 2
+    names: list[str],
+    out: Path,
+    backend: str = "pymavlink",
+    parallel: int = 2,
+    autopilot: str = "px4",
 ) -> dict[str, Any]:
     """`companion sitl` (real time, two OS processes each) for several bundled scenarios,
     `parallel` at a time (more would starve 2 cores); returns each summary after asserting
@@ -88,6 +92,8 @@ def run_sitl_processes(
                     str(cfg),
                     "--backend",
                     backend,
+                    "--autopilot",
+                    autopilot,
                     "--out",
                     str(out / name),
                 ],

@@ -17,11 +17,12 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import CompanionConfig, load_config
+from companion.link.ardupilot import GUID_TIMEOUT_S, CopterMode
 from companion.link.px4 import Mode
 from companion.logs.flightlog import iter_log, read_ticks
-from sim_bridge.scenario import load_scenario, parse_scenario
+from sim_bridge.scenario import load_scenario, parse_scenario, with_autopilot
 from tests.conftest import ROOT, SCENARIOS, run_sitl_processes
-from tools.sitl import LinkFaults, Lockstep, free_udp_port, run_lockstep, write_toml
+from tools.sitl import LinkFaults, Lockstep, free_udp_port, write_toml
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 PAPER_CFG = load_config(ROOT / "configs" / "paper.toml")
@@ -35,10 +36,15 @@ def _cfg_for(name: str) -> tuple[Path, CompanionConfig]:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 @pytest.mark.parametrize("name", [*ENCOUNTERS, "paper"])
-def test_lockstep_encounters_keep_separation(name: str, tmp_path: Path) -> None:
+def test_lockstep_encounters_keep_separation(name: str, autopilot: str, tmp_path: Path) -> None:
     _, cfg = _cfg_for(name)
-    s = run_lockstep(load_scenario(SCENARIOS / f"{name}.toml"), cfg, tmp_path)
+    sc = with_autopilot(load_scenario(SCENARIOS / f"{name}.toml"), autopilot)
+    run = Lockstep(sc, cfg, tmp_path)
+    s = run.run()
+    assert run.core.status is not None and run.core.status.ardupilot == (autopilot == "ardupilot")
+    assert run.core.we_requested_offboard  # OFFBOARD on PX4, GUIDED on ArduPilot
     assert s["violations"] == 0, s
     assert s["min_true_separation_m"] >= s["r_min_m"]
     assert s["reached_goal"], s
@@ -93,6 +99,29 @@ def test_realtime_two_processes_over_udp(tmp_path: Path) -> None:
             "LOCAL_POSITION_NED",
             "HEARTBEAT",
         } <= kinds
+
+
+@pytest.mark.slow
+def test_realtime_against_the_ardupilot_personality(tmp_path: Path) -> None:
+    """Two OS processes over loopback UDP with sim_bridge as ArduCopter: the companion
+    detects it from HEARTBEAT, asks for GUIDED (mode 4) and flies two bundled scenarios."""
+    for name, s in run_sitl_processes(
+        ["head_on", "crossing"], tmp_path, autopilot="ardupilot"
+    ).items():
+        assert s["violations"] == 0 and s["reached_goal"], (name, s)
+        assert s["ticks_commanding"] > 0.9 * s["ticks"]
+        conn = mavutil.mavlink_connection(s["logs"]["tlog"], dialect="common")
+        modes, requests = set(), set()
+        while (m := conn.recv_match()) is not None:
+            if m.get_type() == "HEARTBEAT" and m.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA:
+                modes.add(m.custom_mode)
+            if m.get_type() == "COMMAND_LONG" and m.command == M.MAV_CMD_DO_SET_MODE:
+                requests.add(int(m.param2))
+        conn.close()
+        assert CopterMode.GUIDED in modes, modes
+        # GUIDED to fly, LOITER on exit (hold_on_exit), nothing else
+        assert CopterMode.GUIDED in requests, requests
+        assert requests <= {CopterMode.GUIDED, CopterMode.LOITER}, requests
 
 
 def _straight_upstream(v: tuple[float, float, float]) -> object:
@@ -245,6 +274,38 @@ def test_boxed_in_qp_infeasible_falls_back_and_logs(tmp_path: Path) -> None:
         all(math.isfinite(x) for x in r["u_cmd_ned_mps"]) for r in ticks if r["u_cmd_ned_mps"]
     )
     assert any("softened" in r["reason"] for r in soft)
+
+
+@pytest.mark.parametrize(("autopilot", "timeout_s"), [("px4", 1.0), ("ardupilot", GUID_TIMEOUT_S)])
+def test_a_dead_control_tick_stops_the_vehicle_on_both_autopilots(
+    autopilot: str, timeout_s: float, tmp_path: Path
+) -> None:
+    """The companion's stop rule: when its tick dies, nothing re-sends a setpoint, so the
+    vehicle flies its last command for the autopilot's timeout (PX4: offboard_loss_timeout_s,
+    COM_OF_LOSS_T; ArduCopter: GUID_TIMEOUT) and then brakes. By the simulator's truth: it
+    never gets farther from where the tick died than v0 (timeout + τ) + v0²/(2 a_max) + 2 m,
+    and it is at rest (< 0.3 m/s) within the timeout + 6 s. PX4 then holds in HOLD,
+    ArduPilot in GUIDED."""
+    sc = with_autopilot(load_scenario(SCENARIOS / "head_on.toml"), autopilot)
+    run = Lockstep(sc, CFG, tmp_path, record=False)
+    for _ in range(round(8.0 / run.dt)):
+        run.step()
+    assert _mode(run) is Mode.OFFBOARD
+    st = run.sim.vehicle.state
+    v0, p0 = float(np.linalg.norm(st.v_ned_mps)), st.p_ned_m.copy()
+    assert v0 > 5.0
+    died = run.sim.t_s
+    veh = CFG.vehicle
+    reach_m = v0 * (timeout_s + veh.tau_s) + v0**2 / (2 * veh.accel_hor_max_mps2) + 2.0
+    rows: list[tuple[float, float, float]] = []
+    while run.sim.t_s < died + timeout_s + 8.0:  # the simulator flies on; no tick, no setpoint
+        run.sim.step(run.dt)
+        d = float(np.linalg.norm(run.sim.vehicle.state.p_ned_m - p0))
+        rows.append((run.sim.t_s - died, float(np.linalg.norm(run.sim.vehicle.state.v_ned_mps)), d))
+    assert min(v for t, v, _ in rows if t < timeout_s - 0.1) > 0.9 * v0  # coasting first
+    assert max(d for _, _, d in rows) <= reach_m
+    assert all(v < 0.3 for t, v, _ in rows if t > timeout_s + 6.0)
+    assert _mode(run) is (Mode.HOLD if autopilot == "px4" else Mode.OFFBOARD)
 
 
 def _mode(run: Lockstep) -> Mode:

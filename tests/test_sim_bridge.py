@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -15,6 +16,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
+from companion.link.ardupilot import CopterMode
 from companion.link.px4 import Mode
 from companion.link.signing import wall_timestamp
 from sim_bridge.core import SimBridge
@@ -112,6 +114,35 @@ def test_heartbeat_modes_and_offboard_rules() -> None:
     assert any("offboard setpoints lost" in t.text for t in c.of("STATUSTEXT"))
     c.run(1.0)
     assert c.of("HEARTBEAT")[-1].custom_mode == Mode.HOLD.custom_mode
+
+
+def test_ardupilot_personality_guided_and_its_timeout() -> None:
+    """`[sim] autopilot = "ardupilot"`: ArduCopter's HEARTBEAT and mode numbers; GUIDED is
+    accepted without a setpoint stream (it holds until a target comes), follows velocity
+    setpoints, and a target older than GUID_TIMEOUT (3 s) stops the vehicle, which holds
+    and stays in GUIDED; SET_MODE works as DO_SET_MODE does; an unknown mode is refused."""
+    sc = _scenario()
+    sim = SimBridge(dataclasses.replace(sc, sim=dataclasses.replace(sc.sim, autopilot="ardupilot")))
+    c = Client(sim)
+    c.run(1.1)
+    hb = c.of("HEARTBEAT")[-1]
+    assert (hb.type, hb.autopilot) == (M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    assert hb.custom_mode == CopterMode.LOITER  # airborne start holds
+    assert c.command(M.MAV_CMD_DO_SET_MODE, 1.0, float(CopterMode.GUIDED)) == M.MAV_RESULT_ACCEPTED
+    c.run(1.0)
+    assert c.of("HEARTBEAT")[-1].custom_mode == CopterMode.GUIDED
+    assert float(np.linalg.norm(sim.vehicle.state.v_ned_mps)) < 0.05  # no target yet: holds
+    c.run(4.0, setpoint=(3.0, 0.0, 0.0))
+    assert sim.vehicle.state.v_ned_mps[0] == pytest.approx(3.0, abs=0.05)
+    c.run(2.9)  # the target is still followed until GUID_TIMEOUT ...
+    assert sim.vehicle.state.v_ned_mps[0] == pytest.approx(3.0, abs=0.05)
+    c.run(3.0)  # ... then dropped: stopped, holding, still GUIDED
+    assert float(np.linalg.norm(sim.vehicle.state.v_ned_mps)) < 0.3
+    assert _mode(sim) is Mode.OFFBOARD and c.of("HEARTBEAT")[-1].custom_mode == CopterMode.GUIDED
+    c.send(c.mav.set_mode_encode(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, CopterMode.BRAKE))
+    c.run(1.1)
+    assert _mode(sim) is Mode.HOLD and c.of("HEARTBEAT")[-1].custom_mode == CopterMode.LOITER
+    assert c.command(M.MAV_CMD_DO_SET_MODE, 1.0, 99.0) == M.MAV_RESULT_UNSUPPORTED
 
 
 def test_commands_and_streams() -> None:

@@ -119,11 +119,13 @@ def _cmd_bench_estimation(args: argparse.Namespace) -> int:
 
 def _cmd_sitl(args: argparse.Namespace) -> int:
     from companion.config import CompanionConfig, load_config
-    from sim_bridge.scenario import load_scenario
+    from sim_bridge.scenario import load_scenario, with_autopilot
     from tools.sitl import run_lockstep, run_realtime
 
     scenario_path = Path(args.scenario)
     scenario = load_scenario(scenario_path)
+    if args.autopilot:
+        scenario = with_autopilot(scenario, args.autopilot)
     cfg = load_config(Path(args.config)) if args.config else CompanionConfig()
     if args.backend:
         cfg = dataclasses.replace(cfg, link=dataclasses.replace(cfg.link, backend=args.backend))
@@ -412,6 +414,7 @@ def register(sub: Subparsers) -> None:
     sitl.add_argument("--out", required=True)
     sitl.add_argument("--lockstep", action="store_true", help="faster than real time, one process")
     sitl.add_argument("--backend", choices=["pymavlink", "mavsdk"], help="override link.backend")
+    sitl.add_argument("--autopilot", choices=["px4", "ardupilot"], help="override [sim] autopilot")
     sitl.set_defaults(func=_cmd_sitl)
 
     an = sub.add_parser("analyze", help="report for a companion log, a .tlog or a PX4 .ulg")

@@ -225,6 +225,8 @@ def run_realtime(
             str(scenario.duration_s + 2.0),
             "--counters",
             str(out / "sim_counters.json"),
+            "--autopilot",
+            scenario.sim.autopilot,
             *(["--signing-key", sim_key] if sim_key else []),
         ],
         stdout=sim_log,

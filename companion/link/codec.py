@@ -30,12 +30,14 @@ from companion.core import tracks
 from companion.core.observer import NeighborReport
 from companion.geodesy import LocalFrame
 from companion.link import px4
+from companion.link.ardupilot import CopterMode
 
 Arr = NDArray[np.float64]
 MavMessage = Any  # pymavlink messages are untyped
 
 VELOCITY_ONLY_MASK = 0b0000_1101_1100_0111  # ignore position, acceleration, yaw, yaw rate
 _IGNORE_VEL = 0b111000
+_AUTOPILOT_ARDUPILOT: int = M.MAV_AUTOPILOT_ARDUPILOTMEGA
 _NEW_STREAM_MAX_LAG = 6_000_000  # one minute in signing-timestamp units (10 µs)
 # Remote ID's accuracy enums (MAV_ODID_HOR_ACC, _VER_ACC, _SPEED_ACC) as 95 % bounds;
 # 0 is "unknown" (the configured default applies).
@@ -89,13 +91,31 @@ class Origin:
 
 @dataclass(frozen=True)
 class VehicleStatus:
+    """The vehicle's HEARTBEAT: armed, its custom mode and which autopilot speaks."""
+
     t_s: float
     armed: bool
     custom_mode: int
+    autopilot: int = 12  # MAV_AUTOPILOT_PX4
+
+    @property
+    def ardupilot(self) -> bool:
+        return self.autopilot == _AUTOPILOT_ARDUPILOT
 
     @property
     def offboard(self) -> bool:
+        """Following our setpoints: OFFBOARD on PX4, GUIDED on ArduPilot."""
+        if self.ardupilot:
+            return self.custom_mode == CopterMode.GUIDED
         return px4.main_mode(self.custom_mode) == px4.MAIN_OFFBOARD
+
+    def mode_request(self, offboard: bool) -> tuple[int, int]:
+        """MAV_CMD_DO_SET_MODE's (param2, param3) for our setpoints (`offboard`) or a hold:
+        PX4 OFFBOARD / HOLD, ArduCopter GUIDED / LOITER."""
+        if self.ardupilot:
+            return (CopterMode.GUIDED if offboard else CopterMode.LOITER), 0
+        main, sub = (px4.Mode.OFFBOARD if offboard else px4.Mode.HOLD).value
+        return int(main), int(sub)
 
 
 @dataclass(frozen=True)
@@ -288,7 +308,10 @@ class Decoder:
             if msg.autopilot == M.MAV_AUTOPILOT_INVALID:
                 return None
             return VehicleStatus(
-                t, bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED), int(msg.custom_mode)
+                t,
+                bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED),
+                int(msg.custom_mode),
+                int(msg.autopilot),
             )
         if kind == "EXTENDED_SYS_STATE":
             return LandedState(
@@ -495,14 +518,16 @@ class Encoder:
     def statustext(self, severity: int, text: str) -> bytes:
         return bytes(self.mav.statustext_encode(severity, text.encode()[:50]).pack(self.mav))
 
-    def set_mode(self, mode: px4.Mode) -> bytes:
+    def set_mode(self, param2: int, param3: int = 0) -> bytes:
+        """MAV_CMD_DO_SET_MODE with a custom mode (`VehicleStatus.mode_request`)."""
         msg = self.mav.command_long_encode(
             self.link.vehicle_sysid,
             self.link.vehicle_compid,
             M.MAV_CMD_DO_SET_MODE,
             0,
             M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-            *mode.value,
+            param2,
+            param3,
             0,
             0,
             0,
