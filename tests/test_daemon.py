@@ -22,7 +22,7 @@ from companion.link.px4 import Mode
 from companion.logs.flightlog import iter_log, read_ticks
 from sim_bridge.scenario import load_scenario, parse_scenario, with_autopilot
 from tests.conftest import ROOT, SCENARIOS, run_sitl_processes
-from tools.sitl import LinkFaults, Lockstep, free_udp_port, write_toml
+from tools.sitl import LinkFaults, Lockstep, free_udp_port, run_realtime, write_toml
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
 PAPER_CFG = load_config(ROOT / "configs" / "paper.toml")
@@ -122,6 +122,23 @@ def test_realtime_against_the_ardupilot_personality(tmp_path: Path) -> None:
         # GUIDED to fly, LOITER on exit (hold_on_exit), nothing else
         assert CopterMode.GUIDED in requests, requests
         assert requests <= {CopterMode.GUIDED, CopterMode.LOITER}, requests
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_mavproxy_routes_between_the_vehicle_and_the_companion(
+    autopilot: str, tmp_path: Path
+) -> None:
+    """A real router in the loop, as on a companion computer: sim_bridge sends only to
+    MAVProxy's master port, MAVProxy forwards to the companion's port and back; the
+    companion flies head_on through it, against either autopilot personality."""
+    sc = with_autopilot(load_scenario(SCENARIOS / "head_on.toml"), autopilot)
+    s = run_realtime(sc, SCENARIOS / "head_on.toml", CFG, tmp_path, via_mavproxy=True)
+    assert s["exit_codes"] == {"sim_bridge": 0, "companion": 0}, s
+    assert s["violations"] == 0 and s["reached_goal"], s
+    assert s["ticks_commanding"] > 0.9 * s["ticks"]
+    assert s["sim_counters"]["setpoints"] > 0.9 * s["ticks"]  # our setpoints, routed back
+    assert s["counters"]["received"]["ADSB_VEHICLE"] > 30  # the traffic, routed to us
 
 
 def _straight_upstream(v: tuple[float, float, float]) -> object:

@@ -130,6 +130,8 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     if args.backend:
         cfg = dataclasses.replace(cfg, link=dataclasses.replace(cfg.link, backend=args.backend))
     out = Path(args.out)
+    if args.lockstep and args.via_mavproxy:
+        raise ConfigError("--via-mavproxy routes real UDP traffic; it has no --lockstep form")
     if args.lockstep and cfg.link.backend == "mavsdk":
         raise ConfigError(
             "--lockstep drives the pymavlink core directly; MAVSDK runs in real time only"
@@ -137,7 +139,7 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     if args.lockstep:
         summary = run_lockstep(scenario, cfg, out)
     else:
-        summary = run_realtime(scenario, scenario_path, cfg, out)
+        summary = run_realtime(scenario, scenario_path, cfg, out, via_mavproxy=args.via_mavproxy)
     print(
         f"scenario {summary['scenario']}: "
         f"min true separation {summary['min_true_separation_m']:.2f} m "
@@ -415,6 +417,9 @@ def register(sub: Subparsers) -> None:
     sitl.add_argument("--lockstep", action="store_true", help="faster than real time, one process")
     sitl.add_argument("--backend", choices=["pymavlink", "mavsdk"], help="override link.backend")
     sitl.add_argument("--autopilot", choices=["px4", "ardupilot"], help="override [sim] autopilot")
+    sitl.add_argument(
+        "--via-mavproxy", action="store_true", help="real time: MAVProxy routes between them"
+    )
     sitl.set_defaults(func=_cmd_sitl)
 
     an = sub.add_parser("analyze", help="report for a companion log, a .tlog or a PX4 .ulg")

@@ -192,14 +192,18 @@ def run_realtime(
     *,
     sim_signing_key_file: str | None = None,
     attack: Callable[[tuple[str, int]], contextlib.AbstractContextManager[Any]] | None = None,
+    via_mavproxy: bool = False,
 ) -> dict[str, Any]:
     """`sim-bridge` and `companion run` as two processes over UDP for the scenario's
     duration. The simulator signs with `sim_signing_key_file` (default: the companion's
     `link.signing_key_file`, if any). `attack(address)`: a context that runs while they fly,
-    given the companion's vehicle-link address (hostile traffic from a second address)."""
+    given the companion's vehicle-link address (hostile traffic from a second address).
+    `via_mavproxy`: MAVProxy routes between them, as on a companion computer (the simulator
+    sends only to MAVProxy's master port, MAVProxy forwards to the companion's and back)."""
     out.mkdir(parents=True, exist_ok=True)
     sim_key = cfg.link.signing_key_file if sim_signing_key_file is None else sim_signing_key_file
     vport, cport = free_udp_port(), free_udp_port()
+    mport = free_udp_port() if via_mavproxy else cport  # where the simulator sends
     cfg = sitl_config(scenario, cfg, f"udpin:127.0.0.1:{cport}", out)
     cfg_path = out / "companion.toml"
     write_toml(cfg, cfg_path)
@@ -216,7 +220,7 @@ def run_realtime(
             "--bind",
             f"127.0.0.1:{vport}",
             "--target",
-            f"127.0.0.1:{cport}",
+            f"127.0.0.1:{mport}",
             "--truth",
             str(out / "truth.csv"),
             "--config",
@@ -233,6 +237,29 @@ def run_realtime(
         stderr=subprocess.STDOUT,
         env=env,
     )
+    procs = [sim]
+    if via_mavproxy:
+        router_log = (out / "mavproxy.log").open("w")
+        procs.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "MAVProxy.mavproxy",
+                    f"--master=udpin:127.0.0.1:{mport}",
+                    f"--out=udpout:127.0.0.1:{cport}",
+                    "--daemon",
+                    "--non-interactive",
+                    "--no-state",
+                    "--default-modules=",
+                ],
+                stdin=subprocess.DEVNULL,
+                stdout=router_log,
+                stderr=subprocess.STDOUT,
+                env=env,
+            )
+        )
+        router_log.close()  # the child has its own descriptor
     comp = subprocess.Popen(
         [
             sys.executable,
@@ -255,10 +282,10 @@ def run_realtime(
             while time.monotonic() < deadline and sim.poll() is None and comp.poll() is None:
                 time.sleep(0.1)
     finally:
-        for proc in (comp, sim):
+        for proc in (comp, *procs):
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
-        for proc in (comp, sim):
+        for proc in (comp, *procs):
             try:
                 proc.wait(10)
             except subprocess.TimeoutExpired:

@@ -37,6 +37,7 @@ MavMessage = Any  # pymavlink messages are untyped
 
 VELOCITY_ONLY_MASK = 0b0000_1101_1100_0111  # ignore position, acceleration, yaw, yaw rate
 _IGNORE_VEL = 0b111000
+_AUTOPILOT_PX4: int = M.MAV_AUTOPILOT_PX4
 _AUTOPILOT_ARDUPILOT: int = M.MAV_AUTOPILOT_ARDUPILOTMEGA
 _NEW_STREAM_MAX_LAG = 6_000_000  # one minute in signing-timestamp units (10 µs)
 # Remote ID's accuracy enums (MAV_ODID_HOR_ACC, _VER_ACC, _SPEED_ACC) as 95 % bounds;
@@ -96,7 +97,7 @@ class VehicleStatus:
     t_s: float
     armed: bool
     custom_mode: int
-    autopilot: int = 12  # MAV_AUTOPILOT_PX4
+    autopilot: int = _AUTOPILOT_PX4
 
     @property
     def ardupilot(self) -> bool:
