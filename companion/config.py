@@ -326,6 +326,9 @@ class TrafficConfig:
     (GLOBAL_POSITION_INT of other systems) and Remote ID (OPEN_DRONE_ID_LOCATION)."""
 
     own_icao: int = field(default=0, metadata=rng(0, 0xFFFFFF))
+    # Our own Remote ID transmitter's id_or_mac as a receiver reports it (its MAC, or the ID
+    # text): its reports are dropped ("": none).
+    own_remote_id: str = ""
     max_range_m: float = field(default=10_000.0, metadata=rng(0.0, 1e6, open_lo=True))
     max_alt_diff_m: float = field(default=1_000.0, metadata=rng(0.0, 1e5, open_lo=True))
     adsb_accuracy_m: float = field(default=15.0, metadata=rng(0.0, 1e4, open_lo=True))

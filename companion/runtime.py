@@ -33,6 +33,7 @@ from companion.core.filter import Action, FilterResult, SafetyFilter
 from companion.core.nominal import goal_velocity
 from companion.core.observer import EstimatorBank, NeighborReport
 from companion.fleet.feed import FleetReport
+from companion.link.ardupilot import COPTER_TYPES
 from companion.link.codec import (
     SEVERITY_CRITICAL,
     SEVERITY_INFO,
@@ -244,6 +245,8 @@ class CompanionCore:
             return "no NED origin"
         if self.status is None or not self.status.armed:
             return "disarmed"
+        if self.status.ardupilot and self.status.vehicle_type not in COPTER_TYPES:
+            return f"ArduPilot vehicle type {self.status.vehicle_type}: only Copter's modes known"
         if self.landed:
             return "landed"
         if d.mode == "filter":

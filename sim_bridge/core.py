@@ -98,6 +98,7 @@ class SimCounters:
     setpoints: int = 0
     adsb_sent: int = 0
     offboard_losses: int = 0
+    remote_id_sent: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -106,6 +107,7 @@ class SimCounters:
             "setpoints": self.setpoints,
             "adsb_sent": self.adsb_sent,
             "offboard_losses": self.offboard_losses,
+            "remote_id_sent": self.remote_id_sent,
         }
 
 
@@ -287,8 +289,7 @@ class SimBridge:
 
     def _on_set_mode(self, msg: MavMessage) -> None:
         """SET_MODE (the older way, no ack): custom_mode as HEARTBEAT carries it."""
-        if msg.target_system not in (0, SYSID):
-            self.counters.rejected["wrong target system"] += 1
+        if not self._for_us(msg):
             return
         custom = int(msg.custom_mode)
         if self.sim.autopilot == "ardupilot":
@@ -497,7 +498,7 @@ class SimBridge:
             lat, lon, alt = self.geodetic(rep.p_ned_m)
             if nb.spec.announce == "remote_id":
                 self._send(self._remote_id(nb, rep, lat, lon, alt))
-                self.counters.adsb_sent += 1
+                self.counters.remote_id_sent += 1
                 continue
             tslc = int(min(max(t_s - rep.t_s, 0.0), 255.0))
             if nb.mav is not None:
@@ -586,7 +587,7 @@ class SimBridge:
             ver if geometric else 0,
             0 if geometric else ver,
             spd,
-            round((self.utc0_s + rep.t_s) % 3600.0, 1),
+            math.floor((self.utc0_s + rep.t_s) % 3600.0 * 10.0) / 10.0,  # cut to tenths
             1,  # MAV_ODID_TIME_ACC_0_1_SECOND
         )
 

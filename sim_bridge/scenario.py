@@ -40,6 +40,7 @@ import numpy as np
 from companion.config import VehicleConfig, load_section, read_toml, rng
 from companion.core import tracks
 from companion.errors import ConfigError, ScenarioError
+from companion.link.ardupilot import GUID_TIMEOUT_S
 from sim_bridge import intruders as im
 
 Triple = tuple[float, float, float]
@@ -149,7 +150,7 @@ class SimSpec:
     # loss failsafe to Hold after offboard_loss_timeout_s) or ArduCopter (GUIDED, Copter mode
     # numbers, a velocity target older than guided_timeout_s dropped: stop and hold).
     autopilot: Literal["px4", "ardupilot"] = "px4"
-    guided_timeout_s: float = field(default=3.0, metadata=rng(0.0, 60.0, open_lo=True))
+    guided_timeout_s: float = field(default=GUID_TIMEOUT_S, metadata=rng(0.0, 60.0, open_lo=True))
     accel_scale: float = field(default=1.0, metadata=rng(0.0, 10.0, open_lo=True))
     speed_scale: float = field(default=1.0, metadata=rng(0.0, 10.0, open_lo=True))
 

@@ -154,8 +154,10 @@ def test_remote_id_location_becomes_a_report_with_its_stated_accuracy_and_age() 
     [rep] = dec.decode(_rid(ap), 120.0)  # received 08:02:00.0: 1.5 s after the stamp
     assert isinstance(rep, NeighborReport)
     assert rep.id == "rid:RID-TEST" and rep.source == "remote_id"
-    assert rep.t_s == pytest.approx(120.0 - 1.5 - 0.05)  # the middle of the stamp's tenth
-    assert rep.time_uncertainty_s == pytest.approx(0.05)
+    # the stamp is cut to tenths: measured in [118.5, 118.6), dated at its middle, ± 0.05 s
+    # and ± the stated time accuracy (MAV_ODID_TIME_ACC 1: 0.1 s)
+    assert rep.t_s == pytest.approx(120.0 - 1.5 + 0.05)
+    assert rep.time_uncertainty_s == pytest.approx(0.15)
     assert rep.p_ned_m[0] == pytest.approx(111.2, abs=0.5)
     assert rep.p_ned_m[2] == pytest.approx(-50.0, abs=0.1)  # AMSL = HAE − geoid height
     assert rep.v_ned_mps is not None
@@ -165,7 +167,7 @@ def test_remote_id_location_becomes_a_report_with_its_stated_accuracy_and_age() 
     # Across the hour: stamped 59:59.5, received 00:00.5 → 1 s old, not 59 minutes.
     [late] = dec.decode(_rid(ap, timestamp=3599.5), 3600.0 * 2 + 0.5)
     assert isinstance(late, NeighborReport)
-    assert late.t_s == pytest.approx(7200.5 - 1.0 - 0.05)
+    assert late.t_s == pytest.approx(7200.5 - 1.0 + 0.05)
 
 
 def test_remote_id_unknowns_widen_or_refuse_with_named_reasons() -> None:
@@ -189,6 +191,8 @@ def test_remote_id_unknowns_widen_or_refuse_with_named_reasons() -> None:
         "remote ID: timestamp in the future": _rid(ap, timestamp=130.0),
         "lat/lon out of range": _rid(ap, latitude=95 * 10**7),
     }
+    own, _ = _decoder(own_remote_id="RID-TEST")
+    assert own.decode(_rid(ap), 1.0) == [] and own.rejected["remote ID: own transmitter"] == 1
     for reason, frame in refused.items():
         assert dec.decode(frame, 120.0) == [], reason
         assert dec.rejected[reason] == 1, (reason, dec.rejected)

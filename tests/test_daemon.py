@@ -293,9 +293,9 @@ def test_boxed_in_qp_infeasible_falls_back_and_logs(tmp_path: Path) -> None:
     assert any("softened" in r["reason"] for r in soft)
 
 
-@pytest.mark.parametrize(("autopilot", "timeout_s"), [("px4", 1.0), ("ardupilot", GUID_TIMEOUT_S)])
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_a_dead_control_tick_stops_the_vehicle_on_both_autopilots(
-    autopilot: str, timeout_s: float, tmp_path: Path
+    autopilot: str, tmp_path: Path
 ) -> None:
     """The companion's stop rule: when its tick dies, nothing re-sends a setpoint, so the
     vehicle flies its last command for the autopilot's timeout (PX4: offboard_loss_timeout_s,
@@ -304,6 +304,7 @@ def test_a_dead_control_tick_stops_the_vehicle_on_both_autopilots(
     and it is at rest (< 0.3 m/s) within the timeout + 6 s. PX4 then holds in HOLD,
     ArduPilot in GUIDED."""
     sc = with_autopilot(load_scenario(SCENARIOS / "head_on.toml"), autopilot)
+    timeout_s = sc.sim.offboard_loss_timeout_s if autopilot == "px4" else GUID_TIMEOUT_S
     run = Lockstep(sc, CFG, tmp_path, record=False)
     for _ in range(round(8.0 / run.dt)):
         run.step()
@@ -453,3 +454,22 @@ def test_daemon_over_in_memory_transport(tmp_path: Path) -> None:
     ticks = read_ticks(daemon.log.mcap_path) if daemon.log else []
     assert len(ticks) > 200 and sum(r["commanding"] for r in ticks) > 0.8 * len(ticks)
     assert any(r["action"] == "filter" for r in ticks)
+
+
+def test_an_ardupilot_vehicle_other_than_a_copter_is_not_commanded() -> None:
+    """ArduPlane and Rover number their modes differently (their 4 is not GUIDED): beside
+    them the companion sends no setpoint and says why; beside ArduCopter it commands."""
+    from tools.fuzz import Harness
+
+    h = Harness(CFG, 7)
+    armed = M.MAV_MODE_FLAG_SAFETY_ARMED | M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    for vehicle_type, commanding in ((M.MAV_TYPE_FIXED_WING, False), (M.MAV_TYPE_QUADROTOR, True)):
+        hb = h.vehicle.heartbeat_encode(
+            vehicle_type, M.MAV_AUTOPILOT_ARDUPILOTMEGA, armed, CopterMode.GUIDED, 4
+        )
+        h.core.handle_vehicle(bytes(hb.pack(h.vehicle)), h.t)
+        out = h.core.tick(h.t + 0.02)
+        assert h.core.commanding is commanding
+        assert (out.record["u_cmd_ned_mps"] is not None) is commanding
+        if not commanding:
+            assert h.core.not_ready_reason.startswith("ArduPilot vehicle type 1")

@@ -86,6 +86,7 @@ def replay(log_path: Path, out: Path, overrides: dict[str, Any] | None = None) -
         raise LogError(f"{tlog}: no recorded MAVLink input to replay")
     unix0 = int(meta["clock_unix0_us"])
     core = CompanionCore(cfg)
+    core.set_utc_offset(unix0 * 1e-6)  # as recorded: Remote ID ages come out the same
     own = (cfg.link.vehicle_sysid, cfg.link.own_compid)
     out.mkdir(parents=True, exist_ok=True)
     log = FlightLog(out / "replay.mcap")

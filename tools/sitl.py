@@ -37,8 +37,6 @@ from sim_bridge.offline import RunRecord
 from sim_bridge.scenario import Scenario
 from sim_bridge.truth import read_truth
 
-_EPOCH_US = 1_700_000_000_000_000  # lockstep logs: simulated time on a fixed epoch
-
 
 def sitl_config(
     scenario: Scenario, cfg: CompanionConfig, vehicle_url: str, out: Path
@@ -86,16 +84,17 @@ class Lockstep:
         self.sim = SimBridge(scenario, self.cfg.vehicle, out / "truth.csv" if record else None)
         self.core = CompanionCore(self.cfg)
         self.core.set_utc_offset(self.sim.utc0_s)  # one UTC for both, as GNSS gives in flight
+        self._epoch_us = round(self.sim.utc0_s * 1e6)  # the logs' clock: the same UTC
         self.log: FlightLog | None = None
         if record:
             out.mkdir(parents=True, exist_ok=True)
             self.log = FlightLog(out / "companion.mcap", out / "companion.tlog")
             self.log.meta(
-                _EPOCH_US * 1000,
+                self._epoch_us * 1000,
                 {
                     "config": redacted(self.cfg),
                     "lockstep": True,
-                    "clock_unix0_us": _EPOCH_US,
+                    "clock_unix0_us": self._epoch_us,
                 },
             )
         self.faults = faults or (lambda t: LinkFaults())
@@ -109,7 +108,7 @@ class Lockstep:
         self._last_flush = 0.0
 
     def _stamp_us(self) -> int:
-        return _EPOCH_US + round(self.sim.t_s * 1e6)
+        return self._epoch_us + round(self.sim.t_s * 1e6)
 
     def _raw(self, pkt: bytes) -> None:
         if self.log is not None:
@@ -389,7 +388,7 @@ def run_record(scenario: Scenario, cfg: CompanionConfig, out: Path, log_path: Pa
     rec.p_est_ned_m = np.full((len(t), n, 3), np.nan)
     rec.bound_m = np.full((len(t), n), np.nan)
     rec.h = np.full((len(t), n), np.nan)
-    # Match tracks to intruders by ICAO (ADS-B) or system id (cooperative).
+    # Match tracks to intruders by their track ids (ADS-B, cooperative, Remote ID).
     key = {s.track_id: j for j, s in enumerate(scenario.intruders)}
     for i, r in enumerate(ticks):
         for nb in r["neighbors"]:

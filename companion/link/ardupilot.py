@@ -13,6 +13,10 @@ from __future__ import annotations
 import enum
 
 GUID_TIMEOUT_S = 3.0  # ArduCopter's default GUID_TIMEOUT
+# HEARTBEAT.type values ArduCopter flies (MAV_TYPE_QUADROTOR, COAXIAL, HELICOPTER, HEXAROTOR,
+# OCTOROTOR, TRICOPTER, DODECAROTOR, DECAROTOR): Plane and Rover number their modes
+# differently (their 4 is not GUIDED), so the companion does not command them.
+COPTER_TYPES = frozenset({2, 3, 4, 13, 14, 15, 29, 35})
 
 
 class CopterMode(enum.IntEnum):

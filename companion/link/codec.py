@@ -6,8 +6,9 @@ reads and sends happen here only.
 
 Decoding turns datagrams into typed events with every refusal counted by reason: own state
 (LOCAL_POSITION_NED), the NED origin (GPS_GLOBAL_ORIGIN, else HOME_POSITION), vehicle
-status (HEARTBEAT, EXTENDED_SYS_STATE), neighbor reports (ADSB_VEHICLE; GLOBAL_POSITION_INT
-of other systems) and upstream velocity setpoints. Encoding builds what the companion sends.
+status (HEARTBEAT: PX4 or ArduPilot, EXTENDED_SYS_STATE), neighbor reports (ADSB_VEHICLE;
+OPEN_DRONE_ID_LOCATION; GLOBAL_POSITION_INT of other systems) and upstream velocity
+setpoints. Encoding builds what the companion sends.
 """
 
 from __future__ import annotations
@@ -98,6 +99,7 @@ class VehicleStatus:
     armed: bool
     custom_mode: int
     autopilot: int = _AUTOPILOT_PX4
+    vehicle_type: int = 2  # HEARTBEAT.type (MAV_TYPE_QUADROTOR)
 
     @property
     def ardupilot(self) -> bool:
@@ -228,6 +230,9 @@ class Decoder:
         self.own_p_ned_m: Arr | None = None
         self.frames: list[bytes] = []
         self.from_peer = False
+        self._own_rid = (
+            tracks.remote_id(traffic.own_remote_id.encode()) if traffic.own_remote_id else ""
+        )
         # UTC seconds = receive time + this (None: unknown; Remote ID ages then assumed).
         self.utc_offset_s: float | None = None
 
@@ -313,6 +318,7 @@ class Decoder:
                 bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED),
                 int(msg.custom_mode),
                 int(msg.autopilot),
+                int(msg.type),
             )
         if kind == "EXTENDED_SYS_STATE":
             return LandedState(
@@ -413,6 +419,9 @@ class Decoder:
         if not ident:
             self._reject("remote ID: no id_or_mac (own or unidentified)")
             return None
+        if tracks.remote_id(ident) == self._own_rid:
+            self._reject("remote ID: own transmitter")
+            return None
         if msg.latitude == 0 and msg.longitude == 0:
             self._reject("remote ID: position unknown")
             return None
@@ -421,7 +430,8 @@ class Decoder:
         accuracy = ODID_HOR_ACC_M.get(int(msg.horizontal_accuracy)) or tr.remote_id_accuracy_m
         if math.isfinite(geo) and geo > _ODID_ALT_UNKNOWN:
             alt_amsl = geo - tr.geoid_height_m
-            accuracy = max(accuracy, ODID_VER_ACC_M.get(int(msg.vertical_accuracy), accuracy))
+            vertical = ODID_VER_ACC_M.get(int(msg.vertical_accuracy), tr.remote_id_accuracy_m)
+            accuracy = max(accuracy, vertical)
         elif math.isfinite(baro) and baro > _ODID_ALT_UNKNOWN:
             alt_amsl = baro
             accuracy += tr.remote_id_baro_extra_m
@@ -441,7 +451,7 @@ class Decoder:
         speed_acc = (
             ODID_SPEED_ACC_MPS.get(int(msg.speed_accuracy)) or tr.remote_id_velocity_accuracy_mps
         )
-        age = self._odid_age(float(msg.timestamp), t)
+        age = self._odid_age(float(msg.timestamp), int(msg.timestamp_accuracy), t)
         if age is None:
             return None
         age_s, half_s = age
@@ -449,8 +459,10 @@ class Decoder:
             tracks.remote_id(ident), t - age_s, p, v, accuracy, "remote_id", speed_acc, half_s
         )
 
-    def _odid_age(self, timestamp_s: float, t: float) -> tuple[float, float] | None:
-        """(age, half-width of its uncertainty) of a Remote ID timestamp received at t."""
+    def _odid_age(self, timestamp_s: float, accuracy: int, t: float) -> tuple[float, float] | None:
+        """(age, half-width of its uncertainty) of a Remote ID timestamp received at t. The
+        stamp is cut to tenths (ASTM F3411), so the position's time lies in [stamp, stamp +
+        0.1 s): dated at the middle, ± 0.05 s plus the stated MAV_ODID_TIME_ACC (k × 0.1 s)."""
         tr = self.traffic
         if self.utc_offset_s is None or not (0.0 <= timestamp_s < 3600.0):  # 0xFFFF: unknown
             return tr.remote_id_unknown_age_s, tr.remote_id_unknown_age_s
@@ -460,8 +472,8 @@ class Decoder:
         if age < -_ODID_FUTURE_TOLERANCE_S:
             self._reject("remote ID: timestamp in the future")
             return None
-        # 0.1 s resolution: dated at the middle of its tenth, ± half of it.
-        return max(age, 0.0) + 0.05, 0.05
+        half = 0.05 + 0.1 * (accuracy if 1 <= accuracy <= 15 else 0)
+        return max(age - 0.05, 0.0), half
 
     def _upstream(self, kind: str, msg: MavMessage, t: float) -> Event | None:
         if kind != "SET_POSITION_TARGET_LOCAL_NED":

@@ -36,7 +36,7 @@ class TickEvent(TypedDict):
 class NeighborRecord(TypedDict):
     """One neighbor's estimate as the filter used it."""
 
-    id: Annotated[str, "track id: icao:XXXXXX, sys:N or fleet:NAME (companion.core.tracks)"]
+    id: Annotated[str, "track id: icao:XXXXXX, sys:N, fleet:NAME or rid:ID (companion.core.tracks)"]
     source: Annotated[str, "the source that last updated the track"]
     p_est_ned_m: Annotated[Vec3, "estimated position, local NED, m"]
     v_est_ned_mps: Annotated[Vec3, "estimated velocity, local NED, m/s"]
