@@ -86,6 +86,7 @@ DEFAULT_RATES_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 0.5,
     M.MAVLINK_MSG_ID_ALTITUDE: 2.0,
+    M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
 }
 
 
@@ -470,6 +471,10 @@ class SimBridge:
             )
         if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
             return mav.gps_global_origin_encode(lat0, lon0, home_mm, int(self.t_s * 1e6))
+        if msg_id == M.MAVLINK_MSG_ID_SYSTEM_TIME:  # the autopilot's GNSS time (UTC)
+            return mav.system_time_encode(
+                round((self.utc0_s + self.t_s) * 1e6), round(self.t_s * 1e3) & 0xFFFFFFFF
+            )
         if msg_id == M.MAVLINK_MSG_ID_ALTITUDE:
             amsl = s.home_alt_m - float(p[2])
             return mav.altitude_encode(

@@ -202,3 +202,22 @@ def test_remote_id_can_be_switched_off() -> None:
     dec, ap = _decoder(remote_id=False)
     assert dec.decode(_rid(ap), 1.0) == []
     assert dec.received["OPEN_DRONE_ID_LOCATION"] == 1
+
+
+def test_the_autopilots_system_time_is_the_remote_id_clock() -> None:
+    """SYSTEM_TIME from the vehicle (its GNSS time) sets the UTC that Remote ID stamps are
+    read against, over the host's; from another system it is ignored; nonsense is refused."""
+    dec, ap = _decoder()
+    dec.utc_offset_s = UTC0 + 30.0  # a host clock 30 s off
+    t_rx = 100.0
+    st = ap.system_time_encode(round((UTC0 + 120.0) * 1e6), 0)  # the vehicle: 08:02:00 UTC
+    assert dec.decode(bytes(st.pack(ap)), t_rx) == []
+    assert dec.utc_offset_s == pytest.approx(UTC0 + 20.0)
+    [rep] = dec.decode(_rid(ap, timestamp=119.0), t_rx)  # stamped 1 s before
+    assert isinstance(rep, NeighborReport) and rep.t_s == pytest.approx(t_rx - 1.0 + 0.05)
+    other = M.MAVLink(None, srcSystem=42, srcComponent=1)
+    dec.decode(bytes(other.system_time_encode(round(UTC0 * 1e6), 0).pack(other)), t_rx)
+    assert dec.utc_offset_s == pytest.approx(UTC0 + 20.0)
+    dec.decode(bytes(ap.system_time_encode(10**9, 0).pack(ap)), t_rx)  # 1970: refused
+    assert dec.rejected["SYSTEM_TIME out of range"] == 1
+    assert dec.utc_offset_s == pytest.approx(UTC0 + 20.0)

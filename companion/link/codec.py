@@ -51,6 +51,7 @@ ODID_HOR_ACC_M = {
 ODID_VER_ACC_M = {1: 150.0, 2: 45.0, 3: 25.0, 4: 10.0, 5: 3.0, 6: 1.0}
 ODID_SPEED_ACC_MPS = {1: 10.0, 2: 3.0, 3: 1.0, 4: 0.3}
 _ODID_ALT_UNKNOWN = -1000.0  # "if unknown: -1000 m"
+_UTC_SANE_US = (1_577_836_800_000_000, 4_102_444_800_000_000)  # 2020-01-01 … 2100-01-01
 _ODID_FUTURE_TOLERANCE_S = 2.0  # clocks (GNSS time at both ends) agree better than this
 
 
@@ -233,7 +234,9 @@ class Decoder:
         self._own_rid = (
             tracks.remote_id(traffic.own_remote_id.encode()) if traffic.own_remote_id else ""
         )
-        # UTC seconds = receive time + this (None: unknown; Remote ID ages then assumed).
+        # UTC seconds = receive time + this (None: unknown; Remote ID ages then assumed): the
+        # host's clock at start (`CompanionCore.set_utc_offset`), then the autopilot's
+        # SYSTEM_TIME whenever it states one.
         self.utc_offset_s: float | None = None
 
     def _is_peer(self, msg: MavMessage) -> bool:
@@ -326,7 +329,20 @@ class Decoder:
             )
         if kind == "COMMAND_ACK":
             return CommandAck(int(msg.command), int(msg.result))
+        if kind == "SYSTEM_TIME":
+            self._utc_from_vehicle(int(msg.time_unix_usec), t)
+            return None
         return None
+
+    def _utc_from_vehicle(self, time_unix_us: int, t: float) -> None:
+        """The autopilot's UTC (GNSS time) as the Remote ID clock: it overrides the host's,
+        which a companion computer without NTP may not have. 0 means unknown."""
+        if time_unix_us == 0:
+            return
+        if not _UTC_SANE_US[0] <= time_unix_us <= _UTC_SANE_US[1]:
+            self._reject("SYSTEM_TIME out of range")
+            return
+        self.utc_offset_s = time_unix_us * 1e-6 - t
 
     def locate(self, lat_deg: float, lon_deg: float, alt_m: float) -> Arr | str:
         """A neighbor's geodetic position in local NED, or why it is not used (no origin,
