@@ -120,6 +120,14 @@ class _Neighbor:
     mav: Any  # own MAVLink identity when announced as a cooperative system
 
 
+def _course(v_ned_mps: Arr) -> tuple[int, int, int]:
+    """(course over ground in centidegrees clockwise from north, ground speed, climb rate
+    up positive, both cm/s) of a NED velocity: how ADS-B and Remote ID state it."""
+    vn, ve, vd = (float(x) for x in v_ned_mps)
+    course = round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100) % 36000
+    return course, round(math.hypot(vn, ve) * 100), round(-vd * 100)
+
+
 def _enum_covering(bounds: dict[int, float], value: float) -> int:
     """The Remote ID accuracy enum with the smallest bound ≥ value (0, "unknown", if none)."""
     return min((k for k, m in bounds.items() if m >= value), key=bounds.__getitem__, default=0)
@@ -527,10 +535,8 @@ class SimBridge:
             )
             heading = hor = ver = 0
             if rep.v_ned_mps is not None:
-                vn, ve, vd = (float(x) for x in rep.v_ned_mps)
-                heading = int(round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100)) % 36000
-                hor = min(int(round(math.hypot(vn, ve) * 100)), 65535)
-                ver = int(round(-vd * 100))
+                heading, hor, ver = _course(rep.v_ned_mps)
+                hor = min(hor, 65535)
                 flags |= M.ADSB_FLAGS_VALID_HEADING | M.ADSB_FLAGS_VALID_VELOCITY
                 flags |= M.ADSB_FLAGS_VERTICAL_VELOCITY_VALID
             alt_type = (
@@ -569,10 +575,8 @@ class SimBridge:
         spd = _enum_covering(ODID_SPEED_ACC_MPS, vacc)
         direction, speed, climb = 36100, 25500, 6300  # "unknown"
         if rep.v_ned_mps is not None:
-            vn, ve, vd = (float(x) for x in rep.v_ned_mps)
-            direction = round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100) % 36000
-            speed = min(round(math.hypot(vn, ve) * 100), 25425)
-            climb = max(-6200, min(6200, round(-vd * 100)))
+            direction, speed, climb = _course(rep.v_ned_mps)
+            speed, climb = min(speed, 25425), max(-6200, min(6200, climb))
         geometric = nb.spec.report.altitude_type == "geometric"
         return self.mav.open_drone_id_location_encode(
             0,

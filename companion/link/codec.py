@@ -55,6 +55,14 @@ _UTC_SANE_US = (1_577_836_800_000_000, 4_102_444_800_000_000)  # 2020-01-01 … 
 _ODID_FUTURE_TOLERANCE_S = 2.0  # clocks (GNSS time at both ends) agree better than this
 
 
+def _course_velocity(course_cdeg: float, speed_cmps: float, climb_cmps: float) -> Arr:
+    """NED velocity (m/s) from a course over ground (centidegrees clockwise from true
+    north), a ground speed and a climb rate (cm/s, up positive), as ADS-B and Remote ID
+    state them."""
+    hdg, hor = math.radians(course_cdeg / 100.0), speed_cmps / 100.0
+    return np.array([hor * math.cos(hdg), hor * math.sin(hdg), -climb_cmps / 100.0])
+
+
 def parse_frames(
     mav: Any, data: bytes, *, whole: bool = True
 ) -> tuple[list[MavMessage], list[str]]:
@@ -386,14 +394,8 @@ class Decoder:
             return None
         v = None
         if msg.flags & M.ADSB_FLAGS_VALID_VELOCITY and msg.flags & M.ADSB_FLAGS_VALID_HEADING:
-            hdg = math.radians(msg.heading / 100.0)
-            hor = msg.hor_velocity / 100.0
-            vd = (
-                -msg.ver_velocity / 100.0
-                if msg.flags & M.ADSB_FLAGS_VERTICAL_VELOCITY_VALID
-                else 0.0
-            )
-            v = np.array([hor * math.cos(hdg), hor * math.sin(hdg), vd])
+            climb = msg.ver_velocity if msg.flags & M.ADSB_FLAGS_VERTICAL_VELOCITY_VALID else 0
+            v = _course_velocity(msg.heading, msg.hor_velocity, climb)
         accuracy = self.traffic.adsb_accuracy_m
         if msg.altitude_type == M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH:
             accuracy += self.traffic.pressure_altitude_extra_m
@@ -460,10 +462,8 @@ class Decoder:
             return None
         v = None
         if msg.direction <= 35999 and msg.speed_horizontal < 25500:
-            hdg = math.radians(msg.direction / 100.0)
-            hor = msg.speed_horizontal / 100.0
-            vd = -msg.speed_vertical / 100.0 if abs(msg.speed_vertical) < 6300 else 0.0
-            v = np.array([hor * math.cos(hdg), hor * math.sin(hdg), vd])
+            climb = msg.speed_vertical if abs(msg.speed_vertical) < 6300 else 0
+            v = _course_velocity(msg.direction, msg.speed_horizontal, climb)
         speed_acc = (
             ODID_SPEED_ACC_MPS.get(int(msg.speed_accuracy)) or tr.remote_id_velocity_accuracy_mps
         )
