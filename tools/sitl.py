@@ -83,8 +83,9 @@ class Lockstep:
         self.cfg = sitl_config(scenario, cfg, "lockstep", out)
         self.sim = SimBridge(scenario, self.cfg.vehicle, out / "truth.csv" if record else None)
         self.core = CompanionCore(self.cfg)
-        self.core.set_utc_offset(self.sim.utc0_s)  # one UTC for both, as GNSS gives in flight
-        self._epoch_us = round(self.sim.utc0_s * 1e6)  # the logs' clock: the same UTC
+        # The companion learns UTC from the vehicle's SYSTEM_TIME, as in flight; the logs'
+        # clock is the same UTC.
+        self._epoch_us = round(self.sim.utc0_s * 1e6)
         self.log: FlightLog | None = None
         if record:
             out.mkdir(parents=True, exist_ok=True)
