@@ -280,6 +280,14 @@ class EstimatorConfig:
     # little, and predicting it forward costs time in the receive path (found by fuzzing).
     max_report_age_s: float = field(default=5.0, metadata=rng(0.0, 600.0, open_lo=True))
     max_tracks: int = field(default=1000, metadata=rng(1, 100_000))
+    # One aircraft heard on several sources is one track (companion.core.association):
+    # merged after at least this many consecutive gated, unbiased reports spanning this
+    # long, and enough of them to tell apart two aircraft `association_resolution_m` apart;
+    # a merged track's bound grows by that resolution.
+    associate: bool = True
+    association_min_reports: int = field(default=5, metadata=rng(2, 1000))
+    association_min_span_s: float = field(default=3.0, metadata=rng(0.0, 600.0))
+    association_resolution_m: float = field(default=20.0, metadata=rng(0.0, 1e4, open_lo=True))
     seed: int = 0
 
 
@@ -323,7 +331,8 @@ class LinkConfig:
 @dataclass(frozen=True)
 class TrafficConfig:
     """Which neighbor reports are used: ADS-B (ADSB_VEHICLE), cooperative vehicles
-    (GLOBAL_POSITION_INT of other systems) and Remote ID (OPEN_DRONE_ID_LOCATION)."""
+    (GLOBAL_POSITION_INT of other systems), Remote ID (OPEN_DRONE_ID_LOCATION, with
+    OPEN_DRONE_ID_BASIC_ID for the identity) and UTM (UTM_GLOBAL_POSITION)."""
 
     own_icao: int = field(default=0, metadata=rng(0, 0xFFFFFF))
     # Our own Remote ID transmitter's id_or_mac as a receiver reports it (its MAC, or the ID
@@ -357,9 +366,13 @@ class TrafficConfig:
     # When the message's timestamp is unknown: dated this much before receipt, ± the same
     # (Remote ID requires a position no older than 1 s).
     remote_id_unknown_age_s: float = field(default=0.5, metadata=rng(0.0, 10.0))
+    # UTM_GLOBAL_POSITION: its 1-σ accuracies as 95 % radii, these when it states 0.
+    utm_accuracy_m: float = field(default=30.0, metadata=rng(0.0, 1e4, open_lo=True))
+    utm_velocity_accuracy_mps: float = field(default=3.0, metadata=rng(0.0, 1e3, open_lo=True))
     adsb: bool = True
     cooperative: bool = True
     remote_id: bool = True
+    utm: bool = True
 
 
 @dataclass(frozen=True)

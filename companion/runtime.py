@@ -44,6 +44,7 @@ from companion.link.codec import (
     CommandAck,
     Decoder,
     Encoder,
+    Identity,
     LandedState,
     Origin,
     OwnState,
@@ -165,6 +166,8 @@ class CompanionCore:
             elif isinstance(ev, NeighborReport):
                 if self.bank.ingest(ev, t_rx_s).accepted:
                     self.reports_used += 1
+            elif isinstance(ev, Identity):
+                self.bank.declare_identity(ev.track_id, ev.uas_id)
             elif isinstance(ev, VehicleStatus):
                 self.status = ev
             elif isinstance(ev, LandedState):
@@ -230,6 +233,7 @@ class CompanionCore:
             "rejected_mavlink": dict(self.decoder.rejected),
             "rejected_upstream": dict(self.upstream_decoder.rejected),
             "rejected_reports": dict(self.bank.rejected),
+            "association": dict(self.bank.assoc.counts),
             "rejected_fleet": dict(self.rejected_fleet),
             "received": dict(self.decoder.received),
         }
@@ -435,6 +439,8 @@ class CompanionCore:
                     {
                         "id": ident,
                         "source": self.bank.source_of(ident),
+                        "heard_as": self.bank.heard_as(ident),
+                        "uas_id": self.bank.uas_id(ident),
                         "p_est_ned_m": p_est[i],
                         "v_est_ned_mps": v_est[i],
                         "bound_m": bounds[i],

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.config import VehicleConfig
-from companion.core.observer import NeighborReport
+from companion.core.observer import SIGMAS_PER_ACCURACY, NeighborReport
 from companion.core.vehicle import PointMassVehicle, clip_setpoint
 from companion.geodesy import LocalFrame
 from companion.link import px4
@@ -100,6 +100,7 @@ class SimCounters:
     adsb_sent: int = 0
     offboard_losses: int = 0
     remote_id_sent: int = 0
+    utm_sent: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -109,6 +110,7 @@ class SimCounters:
             "adsb_sent": self.adsb_sent,
             "offboard_losses": self.offboard_losses,
             "remote_id_sent": self.remote_id_sent,
+            "utm_sent": self.utm_sent,
         }
 
 
@@ -116,8 +118,9 @@ class SimCounters:
 class _Neighbor:
     spec: IntruderSpec
     motion: IntruderMotion
-    reports: ReportGenerator
+    sources: list[tuple[str, ReportGenerator]]  # (announce, its reports), own source first
     mav: Any  # own MAVLink identity when announced as a cooperative system
+    next_basic_id_s: float = 0.0  # Remote ID's BASIC_ID, once a second
 
 
 def _course(v_ned_mps: Arr) -> tuple[int, int, int]:
@@ -186,7 +189,13 @@ class SimBridge:
         self._pending: list[bytes] = []
         self.neighbors = [
             _Neighbor(
-                spec, motion, ReportGenerator(spec.id, spec.report, i), self._neighbor_mav(spec)
+                spec,
+                motion,
+                [
+                    (announce, ReportGenerator(spec.id, model, i + 1000 * j))
+                    for j, (announce, model) in enumerate(spec.sources)
+                ],
+                self._neighbor_mav(spec),
             )
             for i, (spec, motion) in enumerate(
                 zip(scenario.intruders, scenario.build_motions(), strict=True)
@@ -201,7 +210,7 @@ class SimBridge:
         mav.signing = signing_state(key, 0, wall_timestamp())
 
     def _neighbor_mav(self, spec: IntruderSpec) -> Any:
-        if spec.announce != "mavlink":
+        if all(announce != "mavlink" for announce, _ in spec.sources):
             return None
         mav = M.MAVLink(None, srcSystem=spec.sysid, srcComponent=1)
         if self._signing_key is not None:
@@ -507,77 +516,97 @@ class SimBridge:
         )
 
     def _adsb(self, nb: _Neighbor, t_s: float) -> None:
-        for rep in nb.reports.poll(t_s, nb.motion.p_ned_m, nb.motion.v_ned_mps):
-            lat, lon, alt = self.geodetic(rep.p_ned_m)
-            if nb.spec.announce == "remote_id":
-                self._send(self._remote_id(nb, rep, lat, lon, alt))
-                self.counters.remote_id_sent += 1
-                continue
-            tslc = int(min(max(t_s - rep.t_s, 0.0), 255.0))
-            if nb.mav is not None:
-                v = rep.v_ned_mps if rep.v_ned_mps is not None else np.zeros(3)
-                msg = nb.mav.global_position_int_encode(
-                    int(round(rep.t_s * 1000)) & 0xFFFFFFFF,
-                    int(round(lat * 1e7)),
-                    int(round(lon * 1e7)),
-                    int(round(alt * 1000)),
-                    int(round(-rep.p_ned_m[2] * 1000)),
-                    *(int(round(x * 100)) for x in v),
-                    65535,
-                )
-                self._send(msg, nb.mav)
-                continue
-            flags = (
-                M.ADSB_FLAGS_VALID_COORDS
-                | M.ADSB_FLAGS_VALID_ALTITUDE
-                | M.ADSB_FLAGS_SIMULATED
-                | (M.ADSB_FLAGS_VALID_CALLSIGN if nb.spec.callsign else 0)
-            )
-            heading = hor = ver = 0
-            if rep.v_ned_mps is not None:
-                heading, hor, ver = _course(rep.v_ned_mps)
-                hor = min(hor, 65535)
-                flags |= M.ADSB_FLAGS_VALID_HEADING | M.ADSB_FLAGS_VALID_VELOCITY
-                flags |= M.ADSB_FLAGS_VERTICAL_VELOCITY_VALID
-            alt_type = (
-                M.ADSB_ALTITUDE_TYPE_GEOMETRIC
-                if nb.spec.report.altitude_type == "geometric"
-                else M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH
-            )
-            if alt_type == M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH:
-                flags |= M.ADSB_FLAGS_BARO_VALID
-            msg = self.mav.adsb_vehicle_encode(
-                nb.spec.icao,
+        for announce, gen in nb.sources:
+            if announce == "remote_id" and t_s >= nb.next_basic_id_s:
+                nb.next_basic_id_s = t_s + 1.0
+                self._send(self._basic_id(nb))
+            for rep in gen.poll(t_s, nb.motion.p_ned_m, nb.motion.v_ned_mps):
+                self._announce(nb, announce, gen, rep, t_s)
+
+    def _announce(
+        self, nb: _Neighbor, announce: str, gen: ReportGenerator, rep: NeighborReport, t_s: float
+    ) -> None:
+        """Send one report of a neighbor as its source `announce` would."""
+        lat, lon, alt = self.geodetic(rep.p_ned_m)
+        if announce == "remote_id":
+            self._send(self._remote_id(nb, gen, rep, lat, lon, alt))
+            self.counters.remote_id_sent += 1
+            return
+        if announce == "utm":
+            self._send(self._utm(nb, gen, rep, lat, lon, alt))
+            self.counters.utm_sent += 1
+            return
+        tslc = int(min(max(t_s - rep.t_s, 0.0), 255.0))
+        if announce == "mavlink":
+            v = rep.v_ned_mps if rep.v_ned_mps is not None else np.zeros(3)
+            msg = nb.mav.global_position_int_encode(
+                int(round(rep.t_s * 1000)) & 0xFFFFFFFF,
                 int(round(lat * 1e7)),
                 int(round(lon * 1e7)),
-                alt_type,
                 int(round(alt * 1000)),
-                heading,
-                hor,
-                ver,
-                nb.spec.callsign.encode()[:9].ljust(9, b"\0"),
-                nb.spec.emitter_type,
-                tslc,
-                flags,
-                1200,
+                int(round(-rep.p_ned_m[2] * 1000)),
+                *(int(round(x * 100)) for x in v),
+                65535,
             )
-            self._send(msg)
-            self.counters.adsb_sent += 1
+            self._send(msg, nb.mav)
+            return
+        flags = (
+            M.ADSB_FLAGS_VALID_COORDS
+            | M.ADSB_FLAGS_VALID_ALTITUDE
+            | M.ADSB_FLAGS_SIMULATED
+            | (M.ADSB_FLAGS_VALID_CALLSIGN if nb.spec.callsign else 0)
+        )
+        heading = hor = ver = 0
+        if rep.v_ned_mps is not None:
+            heading, hor, ver = _course(rep.v_ned_mps)
+            hor = min(hor, 65535)
+            flags |= M.ADSB_FLAGS_VALID_HEADING | M.ADSB_FLAGS_VALID_VELOCITY
+            flags |= M.ADSB_FLAGS_VERTICAL_VELOCITY_VALID
+        alt_type = (
+            M.ADSB_ALTITUDE_TYPE_GEOMETRIC
+            if gen.model.altitude_type == "geometric"
+            else M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH
+        )
+        if alt_type == M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH:
+            flags |= M.ADSB_FLAGS_BARO_VALID
+        msg = self.mav.adsb_vehicle_encode(
+            nb.spec.icao,
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            alt_type,
+            int(round(alt * 1000)),
+            heading,
+            hor,
+            ver,
+            nb.spec.callsign.encode()[:9].ljust(9, b"\0"),
+            nb.spec.emitter_type,
+            tslc,
+            flags,
+            1200,
+        )
+        self._send(msg)
+        self.counters.adsb_sent += 1
 
     def _remote_id(
-        self, nb: _Neighbor, rep: NeighborReport, lat: float, lon: float, alt_amsl: float
+        self,
+        nb: _Neighbor,
+        gen: ReportGenerator,
+        rep: NeighborReport,
+        lat: float,
+        lon: float,
+        alt_amsl: float,
     ) -> Any:
         """OPEN_DRONE_ID_LOCATION as a Remote ID receiver forwards it: the stated accuracies
         are the smallest enum bounds that cover the report model's 95 % radii; the time
         stamp is the measurement's, in seconds after the UTC hour (0.1 s)."""
-        acc, vacc = nb.reports.accuracy_m, nb.reports.velocity_accuracy_mps
+        acc, vacc = gen.accuracy_m, gen.velocity_accuracy_mps
         hor, ver = _enum_covering(ODID_HOR_ACC_M, acc), _enum_covering(ODID_VER_ACC_M, acc)
         spd = _enum_covering(ODID_SPEED_ACC_MPS, vacc)
         direction, speed, climb = 36100, 25500, 6300  # "unknown"
         if rep.v_ned_mps is not None:
             direction, speed, climb = _course(rep.v_ned_mps)
             speed, climb = min(speed, 25425), max(-6200, min(6200, climb))
-        geometric = nb.spec.report.altitude_type == "geometric"
+        geometric = gen.model.altitude_type == "geometric"
         return self.mav.open_drone_id_location_encode(
             0,
             0,
@@ -598,6 +627,61 @@ class SimBridge:
             spd,
             math.floor((self.utc0_s + rep.t_s) % 3600.0 * 10.0) / 10.0,  # cut to tenths
             1,  # MAV_ODID_TIME_ACC_0_1_SECOND
+        )
+
+    def _basic_id(self, nb: _Neighbor) -> Any:
+        """OPEN_DRONE_ID_BASIC_ID as a receiver forwards it: UAS ID = the intruder's id, a
+        serial number, a multirotor."""
+        return self.mav.open_drone_id_basic_id_encode(
+            0,
+            0,
+            list(nb.spec.id.encode()[:20].ljust(20, b"\0")),
+            M.MAV_ODID_ID_TYPE_SERIAL_NUMBER,
+            M.MAV_ODID_UA_TYPE_HELICOPTER_OR_MULTIROTOR,
+            list(nb.spec.id.encode()[:20].ljust(20, b"\0")),
+        )
+
+    def _utm(
+        self,
+        nb: _Neighbor,
+        gen: ReportGenerator,
+        rep: NeighborReport,
+        lat: float,
+        lon: float,
+        alt_amsl: float,
+    ) -> Any:
+        """UTM_GLOBAL_POSITION as a UTM service relays it: the measurement's UTC time (µs),
+        the ellipsoidal height, the report model's noise as 1-σ accuracies; no intent."""
+        flags = (
+            M.UTM_DATA_AVAIL_FLAGS_TIME_VALID
+            | M.UTM_DATA_AVAIL_FLAGS_UAS_ID_AVAILABLE
+            | M.UTM_DATA_AVAIL_FLAGS_POSITION_AVAILABLE
+            | M.UTM_DATA_AVAIL_FLAGS_ALTITUDE_AVAILABLE
+            | M.UTM_DATA_AVAIL_FLAGS_RELATIVE_ALTITUDE_AVAILABLE
+        )
+        v = np.zeros(3)
+        if rep.v_ned_mps is not None:
+            v = rep.v_ned_mps
+            flags |= M.UTM_DATA_AVAIL_FLAGS_HORIZONTAL_VELO_AVAILABLE
+            flags |= M.UTM_DATA_AVAIL_FLAGS_VERTICAL_VELO_AVAILABLE
+        sigma_mm = min(round(gen.accuracy_m / SIGMAS_PER_ACCURACY * 1000), 65535)
+        return self.mav.utm_global_position_encode(
+            round((self.utc0_s + rep.t_s) * 1e6),
+            list(nb.spec.id.encode()[:18].ljust(18, b"\0")),
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round((alt_amsl + self.sim.geoid_height_m) * 1000),
+            round(-float(rep.p_ned_m[2]) * 1000),
+            *(max(-32767, min(32767, round(float(x) * 100))) for x in v),
+            sigma_mm,
+            sigma_mm,
+            round(gen.velocity_accuracy_mps / SIGMAS_PER_ACCURACY * 100),
+            0,
+            0,
+            0,
+            round(100.0 / gen.model.rate_hz),
+            M.UTM_FLIGHT_STATE_AIRBORNE,
+            flags,
         )
 
     # -- dynamics ---------------------------------------------------------------------------

@@ -18,11 +18,16 @@ Schema (unknown keys are rejected with their dotted name):
     ...                            # the fields of that kind, see the *Motion classes
     emitter_type = 14              # ADSB_EMITTER_TYPE (14 = UAV)
     announce = "adsb"              # "adsb": ADSB_VEHICLE; "mavlink": a cooperative system;
-                                   # "remote_id": OPEN_DRONE_ID_LOCATION (id_or_mac = id)
+                                   # "remote_id": OPEN_DRONE_ID_LOCATION (id_or_mac = id) and
+                                   # BASIC_ID (uas_id = id); "utm": UTM_GLOBAL_POSITION
+                                   # (uas_id = id)
     sysid = 0                      # its MAVLink system id when announce = "mavlink" (2-255)
     [intruder.report]              # how the intruder is reported (observer, simulator)
     rate_hz, latency_s, pos_noise_m, vel_noise_mps, dropout, velocity_valid,
     altitude_type ("geometric" | "pressure"), seed
+    [[intruder.also]]              # optional: the same aircraft heard on another source
+    announce = "remote_id"         # a source other than the intruder's own
+    [intruder.also.report]         # its report model (default: [intruder.report], seed + 1)
     [sim]                          # optional: how sim_bridge presents the world
     home_lat_deg, home_lon_deg, home_alt_m, offboard_loss_timeout_s, wind_ned_mps,
     gust_accel_mps2, physics_dt_s, seed, autopilot ("px4" | "ardupilot"), guided_timeout_s
@@ -172,7 +177,7 @@ class OwnSpec:
     goal_ned_m: Triple
 
 
-_ANNOUNCE = ("adsb", "mavlink", "remote_id")
+_ANNOUNCE = ("adsb", "mavlink", "remote_id", "utm")
 
 
 @dataclass(frozen=True)
@@ -184,17 +189,35 @@ class IntruderSpec:
     icao: int = 0
     callsign: str = ""
     emitter_type: int = 14  # ADSB_EMITTER_TYPE_UAV
-    # "adsb" (ADSB_VEHICLE), "mavlink" (own sysid, GLOBAL_POSITION_INT) or "remote_id"
-    # (OPEN_DRONE_ID_LOCATION with id_or_mac = id)
+    # "adsb" (ADSB_VEHICLE), "mavlink" (own sysid, GLOBAL_POSITION_INT), "remote_id"
+    # (OPEN_DRONE_ID_LOCATION with id_or_mac = id) or "utm" (UTM_GLOBAL_POSITION, uas_id = id)
     announce: str = "adsb"
     sysid: int = 0
+    # The same aircraft heard on other sources: (announce, report model) each.
+    also: tuple[tuple[str, ReportModel], ...] = ()
+
+    @property
+    def sources(self) -> tuple[tuple[str, ReportModel], ...]:
+        """Every (announce, report model) this aircraft is heard on, its own first."""
+        return ((self.announce, self.report), *self.also)
+
+    def identity(self, announce: str) -> str:
+        """The track id the companion gives this aircraft as heard on `announce`."""
+        if announce == "remote_id":
+            return tracks.remote_id(self.id.encode()[:20])
+        if announce == "utm":
+            return tracks.utm(self.id.encode()[:18])
+        return tracks.adsb(self.icao) if announce == "adsb" else tracks.cooperative(self.sysid)
 
     @property
     def track_id(self) -> str:
-        """The id the companion gives this intruder's track."""
-        if self.announce == "remote_id":
-            return tracks.remote_id(self.id.encode()[:20])
-        return tracks.adsb(self.icao) if self.announce == "adsb" else tracks.cooperative(self.sysid)
+        """The id the companion gives this intruder's track (its own source's)."""
+        return self.identity(self.announce)
+
+    @property
+    def track_ids(self) -> tuple[str, ...]:
+        """Every identity this aircraft is heard under (one track once associated)."""
+        return tuple(self.identity(a) for a, _ in self.sources)
 
 
 @dataclass(frozen=True)
@@ -280,6 +303,7 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
             "emitter_type",
             "announce",
             "sysid",
+            "also",
         }
         for key in raw:
             if key not in allowed:
@@ -299,18 +323,10 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
         emitter = raw.get("emitter_type", 14)
         if isinstance(emitter, bool) or not isinstance(emitter, int) or not 0 <= emitter <= 19:
             raise ConfigError(f"{prefix}.emitter_type must be an ADSB_EMITTER_TYPE in [0, 19]")
-        announce = raw.get("announce", "adsb")
-        if announce not in _ANNOUNCE:
-            raise ConfigError(f"{prefix}.announce = {announce!r} is not one of {list(_ANNOUNCE)}")
-        if announce == "remote_id" and len(ident.encode()) > 20:
-            raise ConfigError(f"{prefix}.id must be at most 20 bytes when announce = 'remote_id'")
         sysid = raw.get("sysid", 0)
         if isinstance(sysid, bool) or not isinstance(sysid, int) or not 0 <= sysid <= 255:
             raise ConfigError(f"{prefix}.sysid must be an integer in [0, 255]")
-        if announce == "mavlink" and not 2 <= sysid <= 255:
-            raise ConfigError(f"{prefix}.sysid must be in [2, 255] when announce = 'mavlink'")
-        if announce == "adsb" and not 1 <= icao <= 0xFFFFFF:
-            raise ConfigError(f"{prefix}.icao must be in [1, 0xFFFFFF] for an ADS-B intruder")
+        announce = _announce(raw.get("announce", "adsb"), prefix, ident, icao, sysid)
         motion_raw = dict(raw.get("motion", {}))
         kind = motion_raw.pop("kind", None)
         if kind not in _MOTION_KINDS:
@@ -319,11 +335,68 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
             )
         motion: Any = load_section(_MOTION_KINDS[kind], motion_raw, prefix=f"{prefix}.motion")
         report = load_section(ReportModel, raw.get("report", {}), prefix=f"{prefix}.report")
+        also = _also(raw.get("also", []), prefix, report, (announce,), ident, icao, sysid)
         specs.append(
-            IntruderSpec(ident, kind, motion, report, icao, callsign, emitter, announce, sysid)
+            IntruderSpec(
+                ident, kind, motion, report, icao, callsign, emitter, announce, sysid, also
+            )
         )
     sim = load_section(SimSpec, data.get("sim", {}), prefix="sim")
     return Scenario(top.name, top.duration_s, top.dt_s, own, tuple(specs), sim)
+
+
+def _announce(announce: object, prefix: str, ident: str, icao: int, sysid: int) -> str:
+    """A checked `announce` value: the source exists and the aircraft has its identity."""
+    if announce not in _ANNOUNCE:
+        raise ConfigError(f"{prefix}.announce = {announce!r} is not one of {list(_ANNOUNCE)}")
+    assert isinstance(announce, str)
+    if announce == "remote_id" and len(ident.encode()) > 20:
+        raise ConfigError(f"{prefix}.id must be at most 20 bytes when announce = 'remote_id'")
+    if announce == "utm" and len(ident.encode()) > 18:
+        raise ConfigError(f"{prefix}.id must be at most 18 bytes when announce = 'utm'")
+    if announce == "mavlink" and not 2 <= sysid <= 255:
+        raise ConfigError(f"{prefix}.sysid must be in [2, 255] when announce = 'mavlink'")
+    if announce == "adsb" and not 1 <= icao <= 0xFFFFFF:
+        raise ConfigError(f"{prefix}.icao must be in [1, 0xFFFFFF] for an ADS-B intruder")
+    return announce
+
+
+def _also(
+    raw: object,
+    prefix: str,
+    report: ReportModel,
+    used: tuple[str, ...],
+    ident: str,
+    icao: int,
+    sysid: int,
+) -> tuple[tuple[str, ReportModel], ...]:
+    """The `[[intruder.also]]` sources: each another source than those before it."""
+    if not isinstance(raw, list):
+        raise ConfigError(f"{prefix}.also must be an array of tables")
+    out: list[tuple[str, ReportModel]] = []
+    for j, entry in enumerate(raw):
+        where = f"{prefix}.also[{j}]"
+        if not isinstance(entry, dict):
+            raise ConfigError(f"{where} must be a table")
+        for key in entry:
+            if key not in ("announce", "report"):
+                raise ConfigError(
+                    f"unknown key {where}.{key!r}; known keys: ['announce', 'report']"
+                )
+        announce = _announce(entry.get("announce"), where, ident, icao, sysid)
+        if announce in used:
+            raise ConfigError(
+                f"{where}.announce = {announce!r}: the aircraft is already heard on it"
+            )
+        used = (*used, announce)
+        given = entry.get("report")
+        model = (
+            load_section(ReportModel, given, prefix=f"{where}.report")
+            if given is not None
+            else dataclasses.replace(report, seed=report.seed + 1 + j)
+        )
+        out.append((announce, model))
+    return tuple(out)
 
 
 def with_autopilot(scenario: Scenario, autopilot: str) -> Scenario:

@@ -79,6 +79,40 @@ def test_remote_id_tracks_bound_their_true_error(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_one_aircraft_on_several_sources_is_one_track(tmp_path: Path, autopilot: str) -> None:
+    """multi_source.toml: a drone on ADS-B and Remote ID, one on UTM and Remote ID (the same
+    UAS ID in BASIC_ID), and two drones side by side 25 m apart on ADS-B and Remote ID.
+    The first two become one track each, the pair never does, and every track's bound
+    covers the true error of its estimate (the simulator's ground truth) on every tick."""
+    sc = with_autopilot(load_scenario(SCENARIOS / "multi_source.toml"), autopilot)
+    ls = Lockstep(sc, CFG, tmp_path)
+    truth = {ident: j for j, s in enumerate(sc.intruders) for ident in s.track_ids}
+    checked = covered = 0
+    groups: dict[tuple[str, ...], float] = {}
+    for _ in range(round(sc.duration_s / sc.dt_s)):
+        ls.step()
+        assert ls.last_record is not None
+        for nb in ls.last_record["neighbors"]:
+            heard = tuple(nb["heard_as"])
+            groups.setdefault(heard, ls.last_record["t_s"])
+            assert len({truth[i] for i in heard}) == 1, heard  # never two aircraft in one
+            j = truth[nb["id"]]
+            err = math.dist(nb["p_est_ned_m"], ls.sim.neighbors[j].motion.p_ned_m.tolist())
+            checked += 1
+            covered += err <= nb["bound_m"]
+            if heard == ("rid:UTM-B", "utm:UTM-B"):
+                assert nb["uas_id"] == "UTM-B"
+    s = ls.finish()
+    assert groups[("rid:UAV-A", "icao:A1B2C3")] < 30.0, groups
+    assert groups[("rid:UTM-B", "utm:UTM-B")] < 5.0, groups  # declared identity: at once
+    assert checked > 10_000 and covered == checked, (covered, checked)
+    assert s["violations"] == 0 and s["reached_goal"], s
+    assert s["counters"]["received"]["UTM_GLOBAL_POSITION"] > 60
+    assert not any(k.startswith("association undone") for k in s["counters"]["association"])
+
+
+@pytest.mark.slow
 def test_realtime_two_processes_over_udp(tmp_path: Path) -> None:
     """`companion sitl` (sim_bridge + companion run as OS processes, loopback UDP), the six
     bundled scenarios, two at a time (Remote ID's time stamps on both wall clocks)."""
@@ -247,9 +281,9 @@ def test_link_loss_both_ways_and_return(tmp_path: Path) -> None:
 def test_neighbor_silent_then_back(tmp_path: Path) -> None:
     sc = load_scenario(SCENARIOS / "head_on.toml")
     run = Lockstep(sc, CFG, tmp_path)
-    nb = run.sim.neighbors[0]
-    real_poll = nb.reports.poll
-    nb.reports.poll = lambda t, p, v: [] if 8.0 <= t < 14.0 else real_poll(t, p, v)  # type: ignore[method-assign,assignment]
+    gen = run.sim.neighbors[0].sources[0][1]
+    real_poll = gen.poll
+    gen.poll = lambda t, p, v: [] if 8.0 <= t < 14.0 else real_poll(t, p, v)  # type: ignore[method-assign,assignment]
     s = run.run()
     ticks = read_ticks(tmp_path / "companion.mcap")
     bounds = {round(r["t_s"], 1): r["neighbors"][0]["bound_m"] for r in ticks if r["neighbors"]}

@@ -693,6 +693,8 @@ def bench_analyze(
                 {
                     "id": tracks.adsb(i),
                     "source": "adsb",
+                    "heard_as": [tracks.adsb(i)],
+                    "uas_id": "",
                     "p_est_ned_m": [500 * math.cos(t / 60 + i), 500 * math.sin(t / 60 + i), -50.0],
                     "v_est_ned_mps": [1.0, 2.0, 0.0],
                     "bound_m": 12.0,

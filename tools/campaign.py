@@ -517,7 +517,7 @@ def run_method(
         tamper=tamper,
         clock=clock if cls == "clock_jump" and f else None,
     )
-    ids = {s.track_id: j for j, s in enumerate(enc.scenario.intruders)}
+    ids = {ident: j for j, s in enumerate(enc.scenario.intruders) for ident in s.track_ids}
     rb = cfg.barrier
     r_min = rb.r_h_m
     lim = cfg.vehicle

@@ -373,7 +373,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
         sc = load_scenario(Path(args.scenario))
         for s in sc.intruders:
-            ids[s.track_id] = s.id
+            ids.update(dict.fromkeys(s.track_ids, s.id))
     metrics = analyse(fd, Path(args.out), truth, ids)
     print(f"{fd.kind} log, {metrics.get('records')} records")
     print("\n".join(_verdict_lines(metrics)))

@@ -389,8 +389,9 @@ def run_record(scenario: Scenario, cfg: CompanionConfig, out: Path, log_path: Pa
     rec.p_est_ned_m = np.full((len(t), n, 3), np.nan)
     rec.bound_m = np.full((len(t), n), np.nan)
     rec.h = np.full((len(t), n), np.nan)
-    # Match tracks to intruders by their track ids (ADS-B, cooperative, Remote ID).
-    key = {s.track_id: j for j, s in enumerate(scenario.intruders)}
+    # Match tracks to intruders by their identities (ADS-B, cooperative, Remote ID, UTM;
+    # a merged track is named by one of them).
+    key = {ident: j for j, s in enumerate(scenario.intruders) for ident in s.track_ids}
     for i, r in enumerate(ticks):
         for nb in r["neighbors"]:
             j = key.get(nb["id"])

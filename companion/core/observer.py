@@ -30,12 +30,14 @@ that σ as its measurement noise.
 
 Error bound b_i on the *position* error of the estimate (default, docs/design.md §4.3):
 
-    b = max(k σ_P, ‖ỹ‖/√γ) + ‖v̂‖ δt + e_v a + ½ a a²,   e_v = max(ε_v, k σ_V) + ‖F̂_p‖
+    b = max(k σ_P, ‖ỹ‖/√γ) + ‖v̂‖ δt + D + e_v a + ½ a a²,   e_v = max(ε_v, k σ_V) + ‖F̂_p‖
     ḃ = e_v + a·age,   b̈ = a = a_max + ‖F̂_v‖
 
 ỹ the last innovation, a the age of the newest used report, σ_P and σ_V the largest
 standard deviations (√λ_max) of the filter's position and velocity covariance blocks after
-that report, k = bound_sigmas (4: 99.9 % of a 3-D Gaussian error norm), and δt the report
+that report, D = association_resolution_m on a track that another source's identity was
+ever merged into (two aircraft closer than D may be one track: companion.core.association;
+else 0), k = bound_sigmas (4: 99.9 % of a 3-D Gaussian error norm), and δt the report
 time's uncertainty (half the whole-second `tslc` resolution for ADS-B: the latency it
 hides), F̂ = Ŵᵀφ the network's learned term (rate and acceleration parts; zero for the
 Kalman filter: the learned drift is inside the bound, and the barrier's assumption A2
@@ -54,7 +56,10 @@ same address, `id~2`, `id~3`: two aircraft
 sharing an ICAO address are both tracked (found by `companion campaign`'s duplicate-ICAO
 fault: with one track, one of them was invisible and separation was lost); a split track
 without a second report within 3 s is dropped as a glitch. Tracks silent for
-`retire_after_s` are retired.
+`retire_after_s` are retired. One aircraft heard on several sources (ADS-B, Remote ID, UTM,
+the fleet feed, MAVLink) becomes one track, its identities merged after a confirmed
+statistical association and unmerged at the first sign of two aircraft
+(companion.core.association).
 """
 
 from __future__ import annotations
@@ -68,13 +73,14 @@ from numpy.typing import NDArray
 
 from companion.config import EstimatorConfig
 from companion.core import tracks
+from companion.core.association import CHI2_3, CHI2_6, Associations
 from companion.core.barrier import NeighborEstimates
 
 Arr = NDArray[np.float64]
 
 SIGMAS_PER_ACCURACY = math.sqrt(-2.0 * math.log(0.05))  # 95 % horizontal radius / σ per axis
 _GATE_FORGET = 0.1  # EWMA weight of the innovation-bias test (≈ 19 reports)
-_GATE_CHI2 = 16.27  # χ²(3) at 0.999: a bias this significant switches learning on
+_GATE_CHI2 = CHI2_3  # a bias this significant switches learning on
 _SPLITS = 2  # extra tracks one address may carry (duplicated ICAO)
 _SPLIT_CONFIRM_S = 3.0  # a split track without a second report by then was a glitch
 
@@ -137,7 +143,10 @@ class _Tracks:
             "origin": np.zeros((2 * cap, 3)),
             "z_now": np.zeros((2 * cap, 6)),  # state predicted to t_state (centred)
             "t_meas": np.zeros(2 * cap),
-            "innov": np.zeros((2 * cap, 3)),  # last position innovation
+            "innov_m": np.zeros(2 * cap),  # ‖last position innovation‖
+            # association_resolution_m once another identity is merged in (else 0): two
+            # aircraft closer than that may be one track, and its ball must hold both.
+            "merge_m": np.zeros(2 * cap),
             "hidden_m": np.zeros(2 * cap),  # ‖v̂‖·δt at the last report: hidden latency
             # √λ_max of the position and velocity blocks of `cov`, for the bound: they
             # change only at a report, so they are computed there and not every tick.
@@ -147,7 +156,8 @@ class _Tracks:
         self.origin, self.prev_origin = both["origin"][:cap], both["origin"][cap:]
         self.z_now, self.prev_z_now = both["z_now"][:cap], both["z_now"][cap:]
         self.t_meas, self.prev_t_meas = both["t_meas"][:cap], both["t_meas"][cap:]
-        self.innov, self.prev_innov = both["innov"][:cap], both["innov"][cap:]
+        self.innov_m, self.prev_innov_m = both["innov_m"][:cap], both["innov_m"][cap:]
+        self.merge_m = both["merge_m"]
         self.hidden_m, self.prev_hidden_m = both["hidden_m"][:cap], both["hidden_m"][cap:]
         self.sd, self.prev_sd = both["sd"][:cap], both["sd"][cap:]
         self.cap = cap
@@ -187,6 +197,9 @@ class EstimatorBank:
         self.retired = 0
         self.t_now = -math.inf
         self._tr = _Tracks(cfg.max_tracks, cfg.hidden)
+        self.assoc = Associations(
+            cfg.association_min_reports, cfg.association_min_span_s, cfg.association_resolution_m
+        )
         gen = np.random.default_rng(cfg.seed)
         self._V = gen.normal(0.0, 1.0, (cfg.hidden, 6))
         self._c = gen.uniform(-1.0, 1.0, cfg.hidden)
@@ -209,6 +222,19 @@ class EstimatorBank:
 
     def source_of(self, ident: str) -> str:
         return self._tr.source[self._tr.ids[ident]]
+
+    def heard_as(self, ident: str) -> list[str]:
+        """The identities whose reports track `ident` fuses, itself first."""
+        return self.assoc.heard_as(ident)
+
+    def uas_id(self, ident: str) -> str:
+        """The UAS ID one of track `ident`'s identities declared ('' if none)."""
+        return next(filter(None, map(self.assoc.label, self.heard_as(ident))), "")
+
+    def declare_identity(self, ident: str, uas_id: str) -> None:
+        """Identity `ident` states it is UAS `uas_id` (Remote ID BASIC_ID, UTM): a second
+        source declaring the same UAS ID is merged after one gated report."""
+        self.assoc.declare(ident, uas_id, self.cfg.max_tracks)
 
     # -- dynamics ---------------------------------------------------------------------------
     def _features(self, z: Arr) -> Arr:
@@ -279,8 +305,14 @@ class EstimatorBank:
         if max(t_rx_s, self.t_now) - rep.t_s > self.cfg.max_report_age_s:
             return self._reject("stale report")  # old at arrival, or behind the bank's clock
         tr = self._tr
+        target = self.assoc.alias.get(rep.id)
+        if target is not None:
+            return self._ingest_merged(rep, target, p, v, noise)
         if rep.id not in tr.ids:
-            return self._new_track(rep.id, rep, p, v, noise)
+            res = self._new_track(rep.id, rep, p, v, noise)
+            if res.accepted:
+                self._try_merge(rep, p, v, noise)
+            return res
         # One address may carry several aircraft (duplicated ICAO): each has its own track
         # (id, id~2, id~3); a report goes to the one it fits, or starts the next.
         names = [rep.id, *(tracks.split(rep.id, k) for k in range(2, _SPLITS + 2))]
@@ -309,7 +341,85 @@ class EstimatorBank:
             self.rejected["split track (duplicated address?)"] += 1
             return self._new_track(free, rep, p, v, noise)
         slot = best[1]
-        self._correct(slot, rep.t_s, p, v, noise, rep.t_s - tr.t_meas[slot])
+        self._correct(slot, rep.id, rep.t_s, p, v, noise, rep.t_s - tr.t_meas[slot])
+        tr.source[slot] = rep.source
+        self.accepted += 1
+        if slot == tr.ids[rep.id]:
+            self._try_merge(rep, p, v, noise)
+        return IngestResult(True)
+
+    # -- one aircraft, one track (companion.core.association) -------------------------------
+    def _gate(
+        self, slot: int, t_s: float, p: Arr, v: Arr | None, noise: _Noise
+    ) -> tuple[Arr, float] | None:
+        """(whitened position innovation (3,), √λ_max of its covariance in m) of a report
+        against track `slot`'s constant-velocity prediction; None outside χ²(3 or 6, 0.999)."""
+        tr = self._tr
+        dt = t_s - tr.t_meas[slot]
+        z_pred, P = self._predict_cov(tr.z_meas[slot], tr.cov[slot], dt)
+        Hm, meas, R = self._measurement(p - tr.origin[slot], v, noise)
+        speed = float(np.linalg.norm(z_pred[3:])) + self.cfg.bound_sigmas * float(tr.sd[slot, 1])
+        hidden = (noise.time_uncertainty_s * speed) ** 2 + float(tr.hidden_m[slot]) ** 2
+        S = Hm @ P @ Hm.T + R
+        S[:3, :3] += hidden * np.eye(3)
+        innov = meas - Hm @ z_pred
+        if float(innov @ np.linalg.solve(S, innov)) > (CHI2_3 if v is None else CHI2_6):
+            return None
+        nu: Arr = np.linalg.solve(np.linalg.cholesky(S[:3, :3]), innov[:3])
+        return nu, math.sqrt(float(np.linalg.eigvalsh(S[:3, :3])[-1]))
+
+    def _try_merge(self, rep: NeighborReport, p: Arr, v: Arr | None, noise: _Noise) -> None:
+        """Test a report of identity `rep.id` (its own track) against the tracks of other
+        sources; merge the identity into the one it is confirmed to be."""
+        if not self.cfg.associate:
+            return
+        tr = self._tr
+        ident = rep.id
+        if any(tracks.split(ident, k) in tr.ids for k in range(2, _SPLITS + 2)):
+            return  # an identity carrying two aircraft is no one's alias
+        names = [n for n in tr.ids if self.assoc.may_merge(ident, n)]
+        if not names:
+            self.assoc.observe(ident, [], rep.t_s)
+            return
+        slots = np.array([tr.ids[n] for n in names], dtype=np.intp)
+        # Coarse pre-gate on all candidates at once (the exact gate is per track): 10 σ of
+        # both positions plus the hidden latency, with a constant-velocity prediction.
+        dt = rep.t_s - tr.t_meas[slots]
+        pred = tr.origin[slots] + tr.z_meas[slots, :3] + dt[:, None] * tr.z_meas[slots, 3:]
+        reach = 10.0 * (noise.sigma_m + tr.sd[slots, 0] + np.abs(dt) * tr.sd[slots, 1])
+        reach += tr.hidden_m[slots] + noise.time_uncertainty_s * np.linalg.norm(
+            tr.z_meas[slots, 3:], axis=1
+        )
+        near = np.flatnonzero(np.linalg.norm(pred - p, axis=1) <= reach + self.a_max * dt**2)
+        fits = []
+        for i in near:
+            g = self._gate(int(slots[i]), rep.t_s, p, v, noise)
+            if g is not None:
+                fits.append((names[i], *g))
+        target = self.assoc.observe(ident, fits, rep.t_s)
+        if target is None:
+            return
+        own = tr.ids.pop(ident)
+        tr.active[own] = False
+        tr.free.append(own)
+        slot = tr.ids[target]
+        tr.merge_m[[slot, slot + tr.cap]] = self.cfg.association_resolution_m
+
+    def _ingest_merged(
+        self, rep: NeighborReport, target: str, p: Arr, v: Arr | None, noise: _Noise
+    ) -> IngestResult:
+        """A report of an identity merged into track `target`: used there while it fits."""
+        tr = self._tr
+        slot = tr.ids[target]
+        dt = rep.t_s - tr.t_meas[slot]
+        if dt <= 0.0:
+            return self._reject("older than the merged track's newest report")
+        g = self._gate(slot, rep.t_s, p, v, noise)
+        if g is None or not self.assoc.still_same(rep.id, g[0]):
+            if g is None:
+                self.assoc.undo(rep.id, "association undone (report outside the gate)")
+            return self._new_track(rep.id, rep, p, v, noise)
+        self._correct(slot, rep.id, rep.t_s, p, v, noise, dt)
         tr.source[slot] = rep.source
         self.accepted += 1
         return IngestResult(True)
@@ -323,6 +433,7 @@ class EstimatorBank:
         slot = tr.free.pop()
         tr.ids[name] = slot
         tr.source[slot] = rep.source
+        tr.merge_m[[slot, slot + tr.cap]] = 0.0
         tr.active[slot] = True
         tr.origin[slot] = p
         z = np.zeros(6)
@@ -330,7 +441,7 @@ class EstimatorBank:
             z[3:] = v
         tr.z_meas[slot] = z
         tr.t_meas[slot] = rep.t_s
-        tr.innov[slot] = 0.0
+        tr.innov_m[slot] = 0.0
         tr.innov_post[slot] = 0.0
         tr.accuracy[slot] = noise.accuracy_m
         tr.has_vel[slot] = v is not None
@@ -350,7 +461,7 @@ class EstimatorBank:
         return IngestResult(True)
 
     def _correct(
-        self, slot: int, t_m: float, p: Arr, v: Arr | None, noise: _Noise, dt: float
+        self, slot: int, ident: str, t_m: float, p: Arr, v: Arr | None, noise: _Noise, dt: float
     ) -> None:
         tr = self._tr
         tr.prev_ok[slot] = True
@@ -358,7 +469,7 @@ class EstimatorBank:
         tr.prev_z_now[slot] = tr.z_now[slot]
         tr.prev_t_state[slot] = tr.t_state[slot]
         tr.prev_t_meas[slot] = tr.t_meas[slot]
-        tr.prev_innov[slot] = tr.innov[slot]
+        tr.prev_innov_m[slot] = tr.innov_m[slot]
         tr.prev_hidden_m[slot] = tr.hidden_m[slot]
         tr.prev_sd[slot] = tr.sd[slot]
         z0 = tr.z_meas[slot]
@@ -371,7 +482,7 @@ class EstimatorBank:
             z_new = self._kalman_update(slot, z_pred, y, v, noise, dt)
         if self.cfg.kind == "nn":
             self._learn(slot, z0, z_pred, innov_p, v, dt)
-        tr.innov[slot] = innov_p
+        tr.innov_m[slot] = float(np.linalg.norm(innov_p))
         tr.innov_post[slot] = y - z_new[:3]
         # Re-centre on the report: the network sees positions relative to the newest report.
         tr.origin[slot] = p
@@ -449,21 +560,8 @@ class EstimatorBank:
         """Constant-velocity Kalman update with the report's true R (its stated 95 % radii
         as σ per axis) and white-noise-acceleration Q of PSD `kalman_accel_psd`."""
         tr = self._tr
-        F = np.eye(6)
-        F[:3, 3:] = dt * np.eye(3)
-        q = self.cfg.kalman_accel_psd
-        Q1 = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]) * q
-        Q = np.kron(Q1, np.eye(3))
-        P = F @ tr.cov[slot] @ F.T + Q
-        sigma = noise.sigma_m
-        if v is None:
-            Hm = np.hstack([np.eye(3), np.zeros((3, 3))])
-            meas = y
-            R = np.eye(3) * sigma**2
-        else:
-            Hm = np.eye(6)
-            meas = np.concatenate([y, v])
-            R = np.diag([sigma**2] * 3 + [noise.sigma_v_mps**2] * 3)
+        _, P = self._predict_cov(z_pred, tr.cov[slot], dt)
+        Hm, meas, R = self._measurement(y, v, noise)
         S = Hm @ P @ Hm.T + R
         # Whitened position innovation, for the learning gate's bias test.
         S_pos = S[:3, :3]
@@ -482,11 +580,31 @@ class EstimatorBank:
         tr.sd[slot] = _block_sd(tr.cov[slot])
         return z_new
 
+    def _predict_cov(self, z: Arr, cov: Arr, dt: float) -> tuple[Arr, Arr]:
+        """Constant-velocity prediction of state z (6,) and covariance (6, 6) over dt (either
+        sign), with white-noise-acceleration Q of PSD `kalman_accel_psd` over |dt|."""
+        F = np.eye(6)
+        F[:3, 3:] = dt * np.eye(3)
+        a = abs(dt)
+        Q1 = np.array([[a**3 / 3, a**2 / 2], [a**2 / 2, a]]) * self.cfg.kalman_accel_psd
+        return F @ z, F @ cov @ F.T + np.kron(Q1, np.eye(3))
+
+    @staticmethod
+    def _measurement(y: Arr, v: Arr | None, noise: _Noise) -> tuple[Arr, Arr, Arr]:
+        """(H, measurement, R) of a report: position y (centred), velocity v if valid; R the
+        stated 95 % radii as σ per axis."""
+        sigma = noise.sigma_m
+        if v is None:
+            return np.hstack([np.eye(3), np.zeros((3, 3))]), y, np.eye(3) * sigma**2
+        R = np.diag([sigma**2] * 3 + [noise.sigma_v_mps**2] * 3)
+        return np.eye(6), np.concatenate([y, v]), R
+
     def predict_position(self, ident: str, t_s: float) -> Arr | None:
         """Position of track `ident` predicted from its last report to t_s (no state change)."""
         slot = self._tr.ids.get(ident)
-        if slot is None:
-            return None
+        return None if slot is None else self._predicted_position(slot, t_s)
+
+    def _predicted_position(self, slot: int, t_s: float) -> Arr:
         tr = self._tr
         z = self._propagate(tr.z_meas[slot][None, :], [slot], t_s - tr.t_meas[slot])
         out: Arr = z[0, :3] + tr.origin[slot]
@@ -504,6 +622,7 @@ class EstimatorBank:
                 tracks.is_split(ident) and tr.n_reports[slot] <= 1 and age > _SPLIT_CONFIRM_S
             ):
                 del tr.ids[ident]
+                self.assoc.forget(ident)
                 tr.active[slot] = False
                 tr.free.append(slot)
                 self.retired += 1
@@ -564,8 +683,7 @@ class EstimatorBank:
             a = np.zeros_like(v)
             drift_v = drift_a = np.zeros(rows.size)
         age = np.maximum(t_s - both["t_meas"][rows], 0.0)
-        innov_p = both["innov"][rows]
-        innov = np.sqrt((innov_p * innov_p).sum(axis=1)) / math.sqrt(self.cfg.gamma)
+        innov = both["innov_m"][rows] / math.sqrt(self.cfg.gamma)
         b_ddot = np.zeros(rows.size)
         if self.cfg.bound == "none":
             b = np.zeros(rows.size)
@@ -578,7 +696,7 @@ class EstimatorBank:
             k = self.cfg.bound_sigmas
             eps_v = np.maximum(self.eps_v, k * sd[:, 1]) + drift_v
             acc = self.a_max + drift_a
-            b0 = np.maximum(innov, k * sd[:, 0]) + both["hidden_m"][rows]
+            b0 = np.maximum(innov, k * sd[:, 0]) + both["hidden_m"][rows] + both["merge_m"][rows]
             b = b0 + eps_v * age + 0.5 * acc * age**2
             b_dot = eps_v + acc * age
             b_ddot = acc

@@ -7,8 +7,9 @@ reads and sends happen here only.
 Decoding turns datagrams into typed events with every refusal counted by reason: own state
 (LOCAL_POSITION_NED), the NED origin (GPS_GLOBAL_ORIGIN, else HOME_POSITION), vehicle
 status (HEARTBEAT: PX4 or ArduPilot, EXTENDED_SYS_STATE), neighbor reports (ADSB_VEHICLE;
-OPEN_DRONE_ID_LOCATION; GLOBAL_POSITION_INT of other systems) and upstream velocity
-setpoints. Encoding builds what the companion sends.
+OPEN_DRONE_ID_LOCATION; UTM_GLOBAL_POSITION; GLOBAL_POSITION_INT of other systems),
+neighbor identities (OPEN_DRONE_ID_BASIC_ID) and upstream velocity setpoints. Encoding
+builds what the companion sends.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from pymavlink.dialects.v20 import common as M
 
 from companion.config import LinkConfig, TrafficConfig
 from companion.core import tracks
-from companion.core.observer import NeighborReport
+from companion.core.observer import SIGMAS_PER_ACCURACY, NeighborReport
 from companion.geodesy import LocalFrame
 from companion.link import px4
 from companion.link.ardupilot import CopterMode
@@ -53,6 +54,11 @@ ODID_SPEED_ACC_MPS = {1: 10.0, 2: 3.0, 3: 1.0, 4: 0.3}
 _ODID_ALT_UNKNOWN = -1000.0  # "if unknown: -1000 m"
 _UTC_SANE_US = (1_577_836_800_000_000, 4_102_444_800_000_000)  # 2020-01-01 … 2100-01-01
 _ODID_FUTURE_TOLERANCE_S = 2.0  # clocks (GNSS time at both ends) agree better than this
+_UTM_POSITION: int = M.UTM_DATA_AVAIL_FLAGS_POSITION_AVAILABLE
+_UTM_ALTITUDE: int = M.UTM_DATA_AVAIL_FLAGS_ALTITUDE_AVAILABLE
+# UTM's time is in µs, but the companion's UTC (SYSTEM_TIME) is known only to its link
+# latency: the time half-width stated for every dated UTM report.
+_UTM_TIME_HALF_S = 0.05
 
 
 def _course_velocity(course_cdeg: float, speed_cmps: float, climb_cmps: float) -> Arr:
@@ -148,8 +154,25 @@ class CommandAck:
     result: int
 
 
+@dataclass(frozen=True)
+class Identity:
+    """A Remote ID track's declared UAS ID (OPEN_DRONE_ID_BASIC_ID), as text."""
+
+    track_id: str
+    uas_id: str
+    id_type: int = 0  # MAV_ODID_ID_TYPE (0: none stated, e.g. UTM)
+    ua_type: int = 0  # MAV_ODID_UA_TYPE
+
+
 Event = (
-    OwnState | Origin | VehicleStatus | LandedState | NeighborReport | UpstreamSetpoint | CommandAck
+    OwnState
+    | Origin
+    | VehicleStatus
+    | LandedState
+    | NeighborReport
+    | Identity
+    | UpstreamSetpoint
+    | CommandAck
 )
 
 
@@ -298,6 +321,10 @@ class Decoder:
             return self._cooperative(msg, t) if self.traffic.cooperative else None
         if kind == "OPEN_DRONE_ID_LOCATION":
             return self._remote_id(msg, t) if self.traffic.remote_id else None
+        if kind == "OPEN_DRONE_ID_BASIC_ID":
+            return self._basic_id(msg) if self.traffic.remote_id else None
+        if kind == "UTM_GLOBAL_POSITION":
+            return self._utm(msg, t) if self.traffic.utm else None
         if not from_vehicle:
             return None
         if kind == "LOCAL_POSITION_NED":
@@ -474,6 +501,59 @@ class Decoder:
         return NeighborReport(
             tracks.remote_id(ident), t - age_s, p, v, accuracy, "remote_id", speed_acc, half_s
         )
+
+    def _basic_id(self, msg: MavMessage) -> Identity | None:
+        """OPEN_DRONE_ID_BASIC_ID: the UAS ID (serial number, registration) of a Remote ID
+        transmitter, named by its id_or_mac like its LOCATION messages."""
+        ident = bytes(msg.id_or_mac).rstrip(b"\0")
+        uas = bytes(msg.uas_id).rstrip(b"\0")
+        if not ident or not uas or msg.id_type == M.MAV_ODID_ID_TYPE_NONE:
+            self._reject("remote ID: basic ID without id_or_mac or UAS ID")
+            return None
+        if tracks.remote_id(ident) == self._own_rid:
+            return None
+        return Identity(
+            tracks.remote_id(ident), tracks.text_id(uas), int(msg.id_type), int(msg.ua_type)
+        )
+
+    def _utm(self, msg: MavMessage, t: float) -> NeighborReport | None:
+        """UTM_GLOBAL_POSITION: position (WGS-84 ellipsoid height), velocity and their 1-σ
+        accuracies (as 95 % radii), the time of applicability (UNIX µs) as an age. The next
+        waypoint (intent) is not used: the prediction assumes only bounded acceleration."""
+        flags = int(msg.flags)
+        need = _UTM_POSITION | _UTM_ALTITUDE | M.UTM_DATA_AVAIL_FLAGS_UAS_ID_AVAILABLE
+        if flags & need != need:
+            self._reject("UTM: position, altitude or UAS ID not available")
+            return None
+        uas = bytes(msg.uas_id).rstrip(b"\0")
+        if not uas:
+            self._reject("UTM: empty UAS ID")
+            return None
+        tr = self.traffic
+        p = self.locate(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3 - tr.geoid_height_m)
+        if isinstance(p, str):
+            self._reject(p)
+            return None
+        sigma_m = max(int(msg.h_acc), int(msg.v_acc)) * 1e-3
+        accuracy = SIGMAS_PER_ACCURACY * sigma_m if msg.h_acc > 0 else tr.utm_accuracy_m
+        v = None
+        if flags & M.UTM_DATA_AVAIL_FLAGS_HORIZONTAL_VELO_AVAILABLE:
+            vz = msg.vz if flags & M.UTM_DATA_AVAIL_FLAGS_VERTICAL_VELO_AVAILABLE else 0
+            v = np.array([msg.vx, msg.vy, vz], dtype=float) / 100.0
+        v_acc = (
+            SIGMAS_PER_ACCURACY * msg.vel_acc / 100.0
+            if msg.vel_acc > 0
+            else tr.utm_velocity_accuracy_mps
+        )
+        if flags & M.UTM_DATA_AVAIL_FLAGS_TIME_VALID and self.utc_offset_s is not None:
+            age_s = t + self.utc_offset_s - int(msg.time) * 1e-6
+            if age_s < -_ODID_FUTURE_TOLERANCE_S:
+                self._reject("UTM: time in the future")
+                return None
+            age_s, half_s = max(age_s, 0.0), _UTM_TIME_HALF_S
+        else:
+            age_s = half_s = tr.remote_id_unknown_age_s
+        return NeighborReport(tracks.utm(uas), t - age_s, p, v, accuracy, "utm", v_acc, half_s)
 
     def _odid_age(self, timestamp_s: float, accuracy: int, t: float) -> tuple[float, float] | None:
         """(age, half-width of its uncertainty) of a Remote ID timestamp received at t. The

@@ -38,6 +38,10 @@ class NeighborRecord(TypedDict):
 
     id: Annotated[str, "track id: icao:XXXXXX, sys:N, fleet:NAME or rid:ID (companion.core.tracks)"]
     source: Annotated[str, "the source that last updated the track"]
+    heard_as: Annotated[
+        list[str], "identities whose reports the track fuses, its id first (one aircraft)"
+    ]
+    uas_id: Annotated[str, "declared UAS ID (Remote ID BASIC_ID, UTM); '' if none"]
     p_est_ned_m: Annotated[Vec3, "estimated position, local NED, m"]
     v_est_ned_mps: Annotated[Vec3, "estimated velocity, local NED, m/s"]
     bound_m: Annotated[float, "position-error bound b_i, m"]
