@@ -255,7 +255,8 @@ class Daemon:
                         "timestamps until the wall clock passes them",
                         clock.store,
                     )
-            self._send(self.core.heartbeat())
+            for pkt in self.core.housekeeping(self._now()):
+                self._send(pkt)
             await asyncio.sleep(period)
 
     async def _control(self) -> None:

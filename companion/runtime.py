@@ -33,7 +33,7 @@ from companion.core.filter import Action, FilterResult, SafetyFilter
 from companion.core.nominal import goal_velocity
 from companion.core.observer import EstimatorBank, NeighborReport
 from companion.fleet.feed import FleetReport
-from companion.link.ardupilot import COPTER_TYPES
+from companion.link.ardupilot import COPTER_TYPES, MESSAGE_RATES_HZ, STREAMS_HZ
 from companion.link.codec import (
     SEVERITY_CRITICAL,
     SEVERITY_INFO,
@@ -156,6 +156,7 @@ class CompanionCore:
         self.fallback = False
         self.rejected_fleet: Counter[str] = Counter()
         self._events: list[TickEvent] = []
+        self._asked = False  # the ArduPilot streams were requested
 
     # -- input ------------------------------------------------------------------------------
     def handle_vehicle(self, data: bytes, t_rx_s: float) -> bool:
@@ -221,8 +222,23 @@ class CompanionCore:
                 self.upstream = ev
         return self.upstream_decoder.from_peer
 
-    def heartbeat(self) -> bytes:
-        return self.encoder.heartbeat()
+    def housekeeping(self, t_s: float) -> list[bytes]:
+        """What the companion sends at the heartbeat rate: its HEARTBEAT, and the requests
+        that get the vehicle's data flowing — the NED origin (MAV_CMD_REQUEST_MESSAGE for
+        GPS_GLOBAL_ORIGIN and HOME_POSITION) while there is none, and on ArduPilot, which
+        streams nothing until asked, its streams (`companion.link.ardupilot.STREAMS_HZ`,
+        `MESSAGE_RATES_HZ`) once the autopilot is known and again whenever the own state
+        has stopped (a rebooted autopilot forgets them)."""
+        enc = self.encoder
+        out = [enc.heartbeat()]
+        if self.decoder.frame is None:
+            out += enc.request_origin()
+        own_stale = self.own is None or t_s - self.own.t_s > self.cfg.daemon.own_state_timeout_s
+        if self.status is not None and self.status.ardupilot and (own_stale or not self._asked):
+            out += [enc.data_stream(s, hz) for s, hz in STREAMS_HZ]
+            out += [enc.message_interval(m, hz) for m, hz in MESSAGE_RATES_HZ]
+            self._asked = True
+        return out
 
     def counters(self) -> dict[str, Any]:
         """What was received, used and refused, by reason (for logs and status)."""

@@ -88,6 +88,19 @@ DEFAULT_RATES_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_ALTITUDE: 2.0,
     M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
 }
+# ArduCopter streams only HEARTBEAT until asked (its SRn_* rates default to 0); it pushes
+# HOME_POSITION and GPS_GLOBAL_ORIGIN once when its EKF has an origin. REQUEST_DATA_STREAM's
+# groups as ArduPilot defines them, for the messages simulated here (MAV_DATA_STREAM id →
+# members); EXTENDED_SYS_STATE and ALTITUDE only by SET_MESSAGE_INTERVAL (a simplification).
+_COPTER_STREAMS: dict[int, tuple[int, ...]] = {
+    M.MAV_DATA_STREAM_EXTENDED_STATUS: (M.MAVLINK_MSG_ID_SYS_STATUS,),
+    M.MAV_DATA_STREAM_POSITION: (
+        M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        M.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    ),
+    M.MAV_DATA_STREAM_EXTRA1: (M.MAVLINK_MSG_ID_ATTITUDE,),
+    M.MAV_DATA_STREAM_EXTRA3: (M.MAVLINK_MSG_ID_SYSTEM_TIME,),
+}
 
 
 @dataclass
@@ -184,9 +197,15 @@ class SimBridge:
         self._signing_key = signing_key
         if signing_key is not None:
             self._setup_signing(self.mav, signing_key)
-        self.rates_hz = dict(DEFAULT_RATES_HZ)
+        copter = self.sim.autopilot == "ardupilot"
+        self.rates_hz = {M.MAVLINK_MSG_ID_HEARTBEAT: 1.0} if copter else dict(DEFAULT_RATES_HZ)
         self._next_due: dict[int, float] = {mid: 0.0 for mid in self.rates_hz}
+        # ADSB_VEHICLE: PX4 forwards its traffic; Copter sends it once its ADSB rate is set.
+        self.adsb_out = not copter
         self._pending: list[bytes] = []
+        if copter:  # the EKF's origin is set at start: pushed once
+            for mid in (M.MAVLINK_MSG_ID_HOME_POSITION, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN):
+                self._send(self._encode(mid))
         self.neighbors = [
             _Neighbor(
                 spec,
@@ -362,7 +381,9 @@ class SimBridge:
         if msg_id not in DEFAULT_RATES_HZ and msg_id != M.MAVLINK_MSG_ID_ADSB_VEHICLE:
             return M.MAV_RESULT_UNSUPPORTED
         if msg_id == M.MAVLINK_MSG_ID_ADSB_VEHICLE:
-            return M.MAV_RESULT_ACCEPTED  # intruder rates come from the scenario's report model
+            # Forwarded or not; intruder rates come from the scenario's report model.
+            self.adsb_out = interval_us >= 0 if self.sim.autopilot == "ardupilot" else True
+            return M.MAV_RESULT_ACCEPTED
         if interval_us == -1:
             self.rates_hz.pop(msg_id, None)
         elif interval_us == 0:
@@ -373,6 +394,27 @@ class SimBridge:
             return M.MAV_RESULT_DENIED
         self._next_due[msg_id] = self.t_s
         return M.MAV_RESULT_ACCEPTED
+
+    def _on_request_data_stream(self, msg: MavMessage) -> None:
+        """REQUEST_DATA_STREAM (ArduPilot only; PX4 ignores it): start (at req_message_rate
+        Hz) or stop a stream group's messages; ALL includes the ADS-B traffic. No ack."""
+        if self.sim.autopilot != "ardupilot" or not self._for_us(msg):
+            return
+        if msg.start_stop not in (0, 1):
+            return
+        rate = float(msg.req_message_rate) if msg.start_stop == 1 else 0.0
+        sid = int(msg.req_stream_id)
+        if sid == M.MAV_DATA_STREAM_ALL:
+            members = tuple(m for group in _COPTER_STREAMS.values() for m in group)
+            self.adsb_out = rate > 0
+        else:
+            members = _COPTER_STREAMS.get(sid, ())
+        for mid in members:
+            if rate > 0:
+                self.rates_hz[mid] = rate
+                self._next_due[mid] = self.t_s
+            else:
+                self.rates_hz.pop(mid, None)
 
     def _request_message(self, msg_id: int) -> int:
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
@@ -536,7 +578,6 @@ class SimBridge:
             self._send(self._utm(nb, gen, rep, lat, lon, alt))
             self.counters.utm_sent += 1
             return
-        tslc = int(min(max(t_s - rep.t_s, 0.0), 255.0))
         if announce == "mavlink":
             v = rep.v_ned_mps if rep.v_ned_mps is not None else np.zeros(3)
             msg = nb.mav.global_position_int_encode(
@@ -550,6 +591,9 @@ class SimBridge:
             )
             self._send(msg, nb.mav)
             return
+        if not self.adsb_out:
+            return  # ArduCopter before its ADSB rate is set: the traffic is not sent
+        tslc = int(min(max(t_s - rep.t_s, 0.0), 255.0))
         flags = (
             M.ADSB_FLAGS_VALID_COORDS
             | M.ADSB_FLAGS_VALID_ALTITUDE
@@ -783,4 +827,5 @@ _HANDLERS: dict[str, Callable[[SimBridge, MavMessage], None]] = {
     "COMMAND_LONG": SimBridge._on_command,
     "COMMAND_INT": SimBridge._on_command,
     "SET_POSITION_TARGET_LOCAL_NED": SimBridge._on_setpoint,
+    "REQUEST_DATA_STREAM": SimBridge._on_request_data_stream,
 }

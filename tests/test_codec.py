@@ -10,8 +10,8 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import LinkConfig, TrafficConfig
-from companion.core.observer import NeighborReport
-from companion.link.codec import Decoder, Origin, OwnState
+from companion.core.observer import SIGMAS_PER_ACCURACY, NeighborReport
+from companion.link.codec import Decoder, Identity, Origin, OwnState
 
 HOME = (47.397742, 8.545594, 488.0)
 VALID = M.ADSB_FLAGS_VALID_COORDS | M.ADSB_FLAGS_VALID_ALTITUDE
@@ -221,3 +221,105 @@ def test_the_autopilots_system_time_is_the_remote_id_clock() -> None:
     dec.decode(bytes(ap.system_time_encode(10**9, 0).pack(ap)), t_rx)  # 1970: refused
     assert dec.rejected["SYSTEM_TIME out of range"] == 1
     assert dec.utc_offset_s == pytest.approx(UTC0 + 20.0)
+
+
+def _utm(ap: M.MAVLink, **kw: Any) -> bytes:
+    flags = (
+        M.UTM_DATA_AVAIL_FLAGS_TIME_VALID
+        | M.UTM_DATA_AVAIL_FLAGS_UAS_ID_AVAILABLE
+        | M.UTM_DATA_AVAIL_FLAGS_POSITION_AVAILABLE
+        | M.UTM_DATA_AVAIL_FLAGS_ALTITUDE_AVAILABLE
+        | M.UTM_DATA_AVAIL_FLAGS_HORIZONTAL_VELO_AVAILABLE
+        | M.UTM_DATA_AVAIL_FLAGS_VERTICAL_VELO_AVAILABLE
+    )
+    f: dict[str, Any] = {
+        "time": round((UTC0 + 118.5) * 1e6),
+        "uas_id": list(b"UTM-TEST".ljust(18, b"\0")),
+        "lat": round((HOME[0] + 0.001) * 1e7),
+        "lon": round(HOME[1] * 1e7),
+        "alt": round((538.0 + 47.0) * 1000),  # WGS-84 ellipsoid height
+        "relative_alt": 50_000,
+        "vx": 0,
+        "vy": 1200,
+        "vz": 150,  # down, cm/s
+        "h_acc": 4000,  # 1 σ, mm
+        "v_acc": 2000,
+        "vel_acc": 50,  # 1 σ, cm/s
+        "next_lat": 0,
+        "next_lon": 0,
+        "next_alt": 0,
+        "update_rate": 100,
+        "flight_state": M.UTM_FLIGHT_STATE_AIRBORNE,
+        "flags": flags,
+    } | kw
+    return bytes(ap.utm_global_position_encode(*f.values()).pack(ap))
+
+
+def test_utm_global_position_becomes_a_report_with_its_accuracy_and_age() -> None:
+    """UTM's 1-σ accuracies become 95 % radii, its UNIX time an age on the companion's UTC
+    (SYSTEM_TIME), its ellipsoidal height AMSL with the site's geoid height."""
+    dec, ap = _decoder(geoid_height_m=47.0)
+    dec.utc_offset_s = UTC0
+    [rep] = dec.decode(_utm(ap), 120.0)
+    assert isinstance(rep, NeighborReport)
+    assert rep.id == "utm:UTM-TEST" and rep.source == "utm"
+    assert rep.t_s == pytest.approx(118.5)
+    assert rep.time_uncertainty_s == pytest.approx(0.05)
+    assert rep.p_ned_m[0] == pytest.approx(111.2, abs=0.5)
+    assert rep.p_ned_m[2] == pytest.approx(-50.0, abs=0.01)
+    assert rep.v_ned_mps == pytest.approx([0.0, 12.0, 1.5], abs=1e-9)
+    assert rep.accuracy_m == pytest.approx(SIGMAS_PER_ACCURACY * 4.0)
+    assert rep.velocity_accuracy_mps == pytest.approx(SIGMAS_PER_ACCURACY * 0.5)
+    [no_time] = dec.decode(
+        _utm(ap, flags=_utm_flags_without(M.UTM_DATA_AVAIL_FLAGS_TIME_VALID)), 50.0
+    )
+    assert isinstance(no_time, NeighborReport)
+    assert no_time.t_s == pytest.approx(49.5) and no_time.time_uncertainty_s == pytest.approx(0.5)
+    [defaults] = dec.decode(_utm(ap, h_acc=0, vel_acc=0), 120.0)
+    assert isinstance(defaults, NeighborReport)
+    assert defaults.accuracy_m == 30.0 and defaults.velocity_accuracy_mps == 3.0
+    [still] = dec.decode(
+        _utm(ap, flags=_utm_flags_without(M.UTM_DATA_AVAIL_FLAGS_HORIZONTAL_VELO_AVAILABLE)), 120.0
+    )
+    assert isinstance(still, NeighborReport) and still.v_ned_mps is None
+
+
+def _utm_flags_without(bit: int) -> int:
+    return 0xFF & ~bit & ~int(M.UTM_DATA_AVAIL_FLAGS_NEXT_WAYPOINT_AVAILABLE)
+
+
+def test_utm_refusals_are_named_and_counted() -> None:
+    dec, ap = _decoder()
+    dec.utc_offset_s = UTC0
+    refused = {
+        "UTM: position, altitude or UAS ID not available": _utm(
+            ap, flags=_utm_flags_without(M.UTM_DATA_AVAIL_FLAGS_POSITION_AVAILABLE)
+        ),
+        "UTM: empty UAS ID": _utm(ap, uas_id=[0] * 18),
+        "UTM: time in the future": _utm(ap, time=round((UTC0 + 130.0) * 1e6)),
+        "lat/lon out of range": _utm(ap, lat=95 * 10**7),
+    }
+    for reason, frame in refused.items():
+        assert dec.decode(frame, 120.0) == [], reason
+        assert dec.rejected[reason] == 1, (reason, dec.rejected)
+    off, ap2 = _decoder(utm=False)
+    assert off.decode(_utm(ap2), 120.0) == [] and off.received["UTM_GLOBAL_POSITION"] == 1
+
+
+def test_basic_id_names_the_remote_id_track() -> None:
+    dec, ap = _decoder()
+    rid = list(b"RID-TEST".ljust(20, b"\0"))
+    serial = list(b"1581F5FJD2280".ljust(20, b"\0"))
+    msg = ap.open_drone_id_basic_id_encode(
+        0,
+        0,
+        rid,
+        M.MAV_ODID_ID_TYPE_SERIAL_NUMBER,
+        M.MAV_ODID_UA_TYPE_HELICOPTER_OR_MULTIROTOR,
+        serial,
+    )
+    [ident] = dec.decode(bytes(msg.pack(ap)), 1.0)
+    assert ident == Identity("rid:RID-TEST", "1581F5FJD2280", 1, 2)
+    none = ap.open_drone_id_basic_id_encode(0, 0, rid, M.MAV_ODID_ID_TYPE_NONE, 0, serial)
+    assert dec.decode(bytes(none.pack(ap)), 1.0) == []
+    assert dec.rejected["remote ID: basic ID without id_or_mac or UAS ID"] == 1

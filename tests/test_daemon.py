@@ -20,6 +20,7 @@ from companion.config import CompanionConfig, load_config
 from companion.link.ardupilot import GUID_TIMEOUT_S, CopterMode
 from companion.link.px4 import Mode
 from companion.logs.flightlog import iter_log, read_ticks
+from companion.runtime import CompanionCore
 from sim_bridge.scenario import load_scenario, parse_scenario, with_autopilot
 from tests.conftest import ROOT, SCENARIOS, run_sitl_processes
 from tools.sitl import LinkFaults, Lockstep, free_udp_port, run_realtime, write_toml
@@ -507,3 +508,49 @@ def test_an_ardupilot_vehicle_other_than_a_copter_is_not_commanded() -> None:
         assert (out.record["u_cmd_ned_mps"] is not None) is commanding
         if not commanding:
             assert h.core.not_ready_reason.startswith("ArduPilot vehicle type 1")
+
+
+def test_housekeeping_asks_ardupilot_for_its_streams_and_any_vehicle_for_its_origin() -> None:
+    """ArduCopter streams nothing until asked: once its HEARTBEAT is seen, the companion
+    requests the stream groups and message rates it reads, and asks again when the own state
+    stops (a rebooted autopilot); without an origin it requests GPS_GLOBAL_ORIGIN and
+    HOME_POSITION; PX4 gets no stream requests."""
+
+    def sent(core: CompanionCore, t: float) -> list[tuple[str, object]]:
+        rx = M.MAVLink(None)
+        out: list[tuple[str, object]] = []
+        for pkt in core.housekeeping(t):
+            [msg] = rx.parse_buffer(pkt)
+            kind = msg.get_type()
+            key: object = 0
+            if kind == "REQUEST_DATA_STREAM":
+                key = msg.req_stream_id
+            elif kind == "COMMAND_LONG":
+                key = (msg.command, int(msg.param1))
+            out.append((kind, key))
+        return out
+
+    ap = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    for autopilot, streams in ((M.MAV_AUTOPILOT_ARDUPILOTMEGA, True), (M.MAV_AUTOPILOT_PX4, False)):
+        core = CompanionCore(CFG)
+        first = sent(core, 0.0)
+        origin = [
+            ("COMMAND_LONG", (M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)),
+            ("COMMAND_LONG", (M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)),
+        ]
+        assert first == [("HEARTBEAT", 0), *origin]
+        hb = ap.heartbeat_encode(M.MAV_TYPE_QUADROTOR, autopilot, 0, 0, M.MAV_STATE_ACTIVE)
+        org = ap.gps_global_origin_encode(473977420, 85455940, 488000, 0)
+        core.handle_vehicle(bytes(hb.pack(ap)) + bytes(org.pack(ap)), 0.5)
+        asked = [
+            ("REQUEST_DATA_STREAM", M.MAV_DATA_STREAM_POSITION),
+            ("REQUEST_DATA_STREAM", M.MAV_DATA_STREAM_EXTENDED_STATUS),
+            ("REQUEST_DATA_STREAM", M.MAV_DATA_STREAM_EXTRA3),
+            ("COMMAND_LONG", (M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ADSB_VEHICLE)),
+            ("COMMAND_LONG", (M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)),
+        ]
+        assert sent(core, 1.0) == [("HEARTBEAT", 0), *(asked if streams else [])]
+        pos = ap.local_position_ned_encode(0, 0.0, 0.0, -50.0, 0.0, 0.0, 0.0)
+        core.handle_vehicle(bytes(pos.pack(ap)), 1.9)
+        assert sent(core, 2.0) == [("HEARTBEAT", 0)]  # streams flowing: asked once only
+        assert sent(core, 5.0) == [("HEARTBEAT", 0), *(asked if streams else [])]  # stopped

@@ -101,6 +101,43 @@ def test_remote_id_field_values(
         assert h.core.reports_used == used and after > before  # refused, and counted
 
 
+@FUZZ
+@given(
+    st.integers(0, 2**64 - 1),
+    st.binary(max_size=18),
+    int32,
+    int32,
+    int32,
+    int16,
+    int16,
+    int16,
+    uint16,
+    uint16,
+    uint16,
+    uint8,
+)
+@pytest.mark.slow
+def test_utm_field_values(
+    time_us: int, uas: bytes, lat: int, lon: int, alt: int, vx: int, vy: int, vz: int,
+    h_acc: int, v_acc: int, vel_acc: int, flags: int,
+) -> None:  # fmt: skip
+    """UTM_GLOBAL_POSITION with hostile fields: never a crash or a bad setpoint; a report
+    without a UAS ID, a position or an altitude is refused and counted."""
+    h = Harness(CFG, 6)
+    h.core.set_utc_offset(1_800_000_000.0)
+    msg = h.other.utm_global_position_encode(
+        time_us, list(uas.ljust(18, b"\0")), lat, lon, alt, 0, vx, vy, vz, h_acc, v_acc,
+        vel_acc, 0, 0, 0, 0, 3, flags,
+    )  # fmt: skip
+    before = sum(h.core.decoder.rejected.values()) + sum(h.core.bank.rejected.values())
+    used = h.core.reports_used
+    _clean(h, [bytes(msg.pack(h.other))])
+    after = sum(h.core.decoder.rejected.values()) + sum(h.core.bank.rejected.values())
+    need = 0b1110  # UAS ID, position, altitude available
+    if not uas.strip(b"\0") or flags & need != need:
+        assert h.core.reports_used == used and after > before  # refused, and counted
+
+
 @pytest.mark.slow
 @FUZZ
 @given(st.lists(floats, min_size=6, max_size=6), uint32)

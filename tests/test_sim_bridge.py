@@ -145,6 +145,41 @@ def test_ardupilot_personality_guided_and_its_timeout() -> None:
     assert c.command(M.MAV_CMD_DO_SET_MODE, 1.0, 99.0) == M.MAV_RESULT_UNSUPPORTED
 
 
+def test_ardupilot_streams_nothing_until_asked() -> None:
+    """ArduCopter's links start with every stream rate 0: HEARTBEAT only (and HOME_POSITION,
+    GPS_GLOBAL_ORIGIN pushed once), no traffic; REQUEST_DATA_STREAM starts a group at its
+    rate, start_stop 0 stops it, and ADSB_VEHICLE flows once its interval is set. PX4
+    streams by default and ignores REQUEST_DATA_STREAM."""
+    sc = _scenario(report={"rate_hz": 2.0})
+    sim = SimBridge(dataclasses.replace(sc, sim=dataclasses.replace(sc.sim, autopilot="ardupilot")))
+    c = Client(sim)
+    c.run(3.0)
+    kinds = {m.get_type() for m in c.msgs}
+    assert kinds == {"HEARTBEAT", "HOME_POSITION", "GPS_GLOBAL_ORIGIN"}, kinds
+    assert len(c.of("GPS_GLOBAL_ORIGIN")) == 1
+    c.send(c.mav.request_data_stream_encode(1, 1, M.MAV_DATA_STREAM_POSITION, 10, 1))
+    c.msgs.clear()
+    c.run(2.0)
+    assert len(c.of("LOCAL_POSITION_NED")) == pytest.approx(20, abs=1)
+    assert len(c.of("GLOBAL_POSITION_INT")) == pytest.approx(20, abs=1)
+    assert not c.of("SYS_STATUS") and not c.of("ADSB_VEHICLE")
+    rate_hz = 1e6 / 50_000
+    assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 246.0, 1e6 / rate_hz) == M.MAV_RESULT_ACCEPTED
+    c.msgs.clear()
+    c.run(2.0)
+    assert len(c.of("ADSB_VEHICLE")) == pytest.approx(4, abs=1)  # the report model's 2 Hz
+    c.send(c.mav.request_data_stream_encode(1, 1, M.MAV_DATA_STREAM_POSITION, 10, 0))
+    c.run(0.1)
+    c.msgs.clear()
+    c.run(1.0)
+    assert not c.of("LOCAL_POSITION_NED")
+    px4 = Client(SimBridge(sc))
+    px4.send(px4.mav.request_data_stream_encode(1, 1, M.MAV_DATA_STREAM_ALL, 0, 0))
+    px4.run(1.0)
+    assert len(px4.of("LOCAL_POSITION_NED")) == pytest.approx(30, abs=1)
+    assert px4.of("ADSB_VEHICLE")
+
+
 def test_commands_and_streams() -> None:
     sim = SimBridge(
         parse_scenario(

@@ -44,8 +44,8 @@ _U16 = [0, 1, 65535, 36000, 32767]
 _I16 = [-32768, 32767, 0, -1]
 _U8 = [0, 1, 255, 19, 127]
 KINDS = (
-    "bytes", "mutated", "adsb", "adsb", "remote_id", "local", "global", "origin", "heartbeat",
-    "forged", "backwards", "flood",
+    "bytes", "mutated", "adsb", "adsb", "remote_id", "utm", "local", "global", "origin",
+    "heartbeat", "forged", "backwards", "flood",
 )  # fmt: skip
 
 
@@ -153,6 +153,35 @@ class HostileInputs:
         )
         return self._packet(msg, self.other)
 
+    def _utm(self) -> list[bytes]:
+        """UTM_GLOBAL_POSITION with hostile fields, and a BASIC_ID naming a Remote ID track."""
+        r = self.rng
+        ident = list(r.choice([bytes(20), b"FUZZ".ljust(20, b"\0"), r.randbytes(20)]))
+        msg = self.other.utm_global_position_encode(
+            r.choice([0, 2**64 - 1, 1_800_000_000 * 10**6, r.randrange(2**64)]),
+            ident[:18],
+            r.choice([*_I32, 473977420 + r.randrange(-100000, 100000)]),
+            r.choice([*_I32, 85455940 + r.randrange(-100000, 100000)]),
+            r.choice([*_I32, 538_000]),
+            r.choice(_I32),
+            r.choice(_I16),
+            r.choice(_I16),
+            r.choice(_I16),
+            r.choice(_U16),
+            r.choice(_U16),
+            r.choice(_U16),
+            r.choice(_I32),
+            r.choice(_I32),
+            r.choice(_I32),
+            r.choice(_U16),
+            r.choice(_U8),
+            r.choice([*_U8, 0x7F, 0x0F]),
+        )
+        basic = self.other.open_drone_id_basic_id_encode(
+            0, 0, ident, r.choice(_U8), r.choice(_U8), list(r.randbytes(20))
+        )
+        return [self._packet(msg, self.other), self._packet(basic, self.other)]
+
     def _local(self) -> bytes:
         r = self.rng
         vals = [r.choice([*_F, r.uniform(-1e3, 1e3)]) for _ in range(6)]
@@ -223,6 +252,8 @@ class HostileInputs:
             return kind, [self._adsb()], 0.02
         if kind == "remote_id":
             return kind, [self._remote_id()], 0.02
+        if kind == "utm":
+            return kind, self._utm(), 0.02
         if kind == "local":
             return kind, [self._local()], 0.02
         if kind == "global":

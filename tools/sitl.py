@@ -132,7 +132,7 @@ class Lockstep:
         outp = self.core.tick(t_c)
         self.last_record = outp.record
         if self.sim.t_s >= self._next_hb:
-            outp.packets.append(self.core.heartbeat())
+            outp.packets.extend(self.core.housekeeping(t_c))
             self._next_hb += 1.0 / self.cfg.daemon.heartbeat_hz
         if self.log is not None and outp.record["commanding"]:  # kept with the logs only
             self.sent_setpoints.append((self.sim.t_s, outp.record))
@@ -252,6 +252,9 @@ def run_realtime(
                     "--non-interactive",
                     "--no-state",
                     "--default-modules=",
+                    # The companion asks the vehicle for its streams; MAVProxy's own
+                    # requests (4 Hz by default) would slow them on ArduPilot.
+                    "--streamrate=-1",
                 ],
                 stdin=subprocess.DEVNULL,
                 stdout=router_log,

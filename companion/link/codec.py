@@ -644,6 +644,52 @@ class Encoder:
         )
         return bytes(msg.pack(self.mav))
 
+    def request_origin(self) -> list[bytes]:
+        """GPS_GLOBAL_ORIGIN and HOME_POSITION, once each (MAV_CMD_REQUEST_MESSAGE)."""
+        ids = (M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, M.MAVLINK_MSG_ID_HOME_POSITION)
+        return [self.request_message(i) for i in ids]
+
+    def request_message(self, msg_id: int) -> bytes:
+        """MAV_CMD_REQUEST_MESSAGE: the vehicle sends message `msg_id` once."""
+        msg = self.mav.command_long_encode(
+            self.link.vehicle_sysid,
+            self.link.vehicle_compid,
+            M.MAV_CMD_REQUEST_MESSAGE,
+            0,
+            float(msg_id),
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+        return bytes(msg.pack(self.mav))
+
+    def message_interval(self, msg_id: int, rate_hz: float) -> bytes:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: message `msg_id` at `rate_hz`."""
+        msg = self.mav.command_long_encode(
+            self.link.vehicle_sysid,
+            self.link.vehicle_compid,
+            M.MAV_CMD_SET_MESSAGE_INTERVAL,
+            0,
+            float(msg_id),
+            1e6 / rate_hz,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+        return bytes(msg.pack(self.mav))
+
+    def data_stream(self, stream_id: int, rate_hz: float) -> bytes:
+        """REQUEST_DATA_STREAM (ArduPilot's stream groups): start stream `stream_id`."""
+        msg = self.mav.request_data_stream_encode(
+            self.link.vehicle_sysid, self.link.vehicle_compid, stream_id, round(rate_hz), 1
+        )
+        return bytes(msg.pack(self.mav))
+
     def collision(
         self, track_id: str, threat_level: int, t_cpa_s: float, d_hor_m: float, d_alt_m: float
     ) -> bytes:
