@@ -404,7 +404,11 @@ class CompanionCore:
         self.last_collision_s = t_s
         return [
             self.encoder.collision(
-                threat.id, threat.level, threat.t_cpa_s, threat.d_cpa_hor_m, threat.d_cpa_alt_m
+                self.bank.heard_as(threat.id),
+                threat.level,
+                threat.t_cpa_s,
+                threat.d_cpa_hor_m,
+                threat.d_cpa_alt_m,
             )
         ]
 

@@ -506,8 +506,14 @@ def test_collision_message_names_fleet_tracks_by_crc32() -> None:
 
     from companion.link.codec import THREAT_HIGH, Encoder
 
-    pkt = Encoder(CFG.link).collision("fleet:companion-2", THREAT_HIGH, 3.0, 12.0, 1.0)
+    pkt = Encoder(CFG.link).collision(["fleet:companion-2"], THREAT_HIGH, 3.0, 12.0, 1.0)
     msg = M.MAVLink(None).parse_char(pkt)
     assert msg.get_type() == "COLLISION"
     assert msg.src == M.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT
     assert msg.id == zlib.crc32(b"companion-2")
+    # One aircraft on several sources: named by its ICAO address, as ArduPilot's GCSes match.
+    both = Encoder(CFG.link).collision(
+        ["fleet:companion-2", "rid:X", "icao:ABCDEF"], THREAT_HIGH, 3.0, 12.0, 1.0
+    )
+    msg = M.MAVLink(None).parse_char(both)
+    assert (msg.src, msg.id) == (M.MAV_COLLISION_SRC_ADSB, 0xABCDEF)

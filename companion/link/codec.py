@@ -691,11 +691,20 @@ class Encoder:
         return bytes(msg.pack(self.mav))
 
     def collision(
-        self, track_id: str, threat_level: int, t_cpa_s: float, d_hor_m: float, d_alt_m: float
+        self,
+        heard_as: list[str],
+        threat_level: int,
+        t_cpa_s: float,
+        d_hor_m: float,
+        d_alt_m: float,
     ) -> bytes:
-        """COLLISION for a track: ADS-B tracks by ICAO address (src ADSB), cooperative ones
-        by system id, fleet (MQTT) ones by the CRC-32 of their name (src GLOBAL_POSITION_INT,
-        the nearest MAV_COLLISION_SRC there is)."""
+        """COLLISION for a track heard under the identities `heard_as`: by ICAO address (src
+        ADSB) if one is ADS-B — ArduPilot's ground stations match COLLISION to the ADS-B
+        marker of that address, as AP_Avoidance's own — else a cooperative one by system id,
+        else by the CRC-32 of the first identity's name (src GLOBAL_POSITION_INT, the
+        nearest MAV_COLLISION_SRC there is; Remote ID, UTM and fleet tracks)."""
+        order = {"icao": 0, "sys": 1}
+        track_id = min(heard_as, key=lambda i: order.get(tracks.parse(i)[0], 2))
         kind, name = tracks.parse(track_id)  # a split track reports its address
         if kind == "icao":
             src, ident = M.MAV_COLLISION_SRC_ADSB, int(name, 16)
