@@ -77,6 +77,33 @@ def test_scenario_errors_name_the_key(tmp_path: Path) -> None:
         parse_scenario(base | {"durration_s": 3})
     with pytest.raises(ConfigError, match=r"own\.start_ned_m must have 3 elements"):
         parse_scenario(base | {"own": {"start_ned_m": [0, 0], "goal_ned_m": [1, 0, 0]}})
+    motion = {"kind": "straight", "p0_ned_m": [0, 0, 0], "v_ned_mps": [1, 0, 0]}
+    other_sources = {
+        r"intruder\[0\]\.also\[0\]\.announce = 'adsb': the aircraft is already heard on it": [
+            {"announce": "adsb"}
+        ],
+        r"intruder\[0\]\.also\[0\]\.announce = 'radar' is not one of": [{"announce": "radar"}],
+        r"unknown key intruder\[0\]\.also\[0\]\.'rate_hz'": [{"announce": "utm", "rate_hz": 1}],
+        r"intruder\[0\]\.also\[0\]\.sysid must be in \[2, 255\]": [{"announce": "mavlink"}],
+        r"intruder\[0\]\.also\[1\]\.announce = 'utm': the aircraft is already heard on it": [
+            {"announce": "utm"},
+            {"announce": "utm"},
+        ],
+        r"intruder\[0\]\.also\[0\]\.report\.rate_hz": [
+            {"announce": "remote_id", "report": {"rate_hz": -1.0}}
+        ],
+    }
+    for match, also in other_sources.items():
+        with pytest.raises(ConfigError, match=match):
+            parse_scenario(
+                base | {"intruder": [{"id": "a", "icao": 1, "motion": motion, "also": also}]}
+            )
+    ok = parse_scenario(
+        base
+        | {"intruder": [{"id": "a", "icao": 1, "motion": motion, "also": [{"announce": "utm"}]}]}
+    )
+    assert ok.intruders[0].track_ids == ("icao:000001", "utm:a")
+    assert ok.intruders[0].also[0][1].seed == ok.intruders[0].report.seed + 1
     broken = tmp_path / "broken.toml"
     broken.write_text("name = \n")
     with pytest.raises(ConfigError, match="invalid TOML"):

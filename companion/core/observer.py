@@ -174,6 +174,7 @@ class _Tracks:
         self.W = np.zeros((cap, hidden, 6))
         self.active = np.zeros(cap, dtype=bool)
         self.source: dict[int, str] = {}
+        self.kind: dict[int, str] = {}  # the identity kind of the track's name (tracks.parse)
         # The track as it was before its last report (predicted on), for the barrier's
         # max over the two uncertainty balls (companion.core.barrier).
         self.prev_ok = np.zeros(cap, dtype=bool)
@@ -341,7 +342,7 @@ class EstimatorBank:
             self.rejected["split track (duplicated address?)"] += 1
             return self._new_track(free, rep, p, v, noise)
         slot = best[1]
-        self._correct(slot, rep.id, rep.t_s, p, v, noise, rep.t_s - tr.t_meas[slot])
+        self._correct(slot, rep.t_s, p, v, noise, rep.t_s - tr.t_meas[slot])
         tr.source[slot] = rep.source
         self.accepted += 1
         if slot == tr.ids[rep.id]:
@@ -377,7 +378,12 @@ class EstimatorBank:
         ident = rep.id
         if any(tracks.split(ident, k) in tr.ids for k in range(2, _SPLITS + 2)):
             return  # an identity carrying two aircraft is no one's alias
-        names = [n for n in tr.ids if self.assoc.may_merge(ident, n)]
+        kind = tracks.parse(ident)[0]
+        names = [
+            n
+            for n, s in tr.ids.items()
+            if tr.kind[s] != kind and self.assoc.may_merge(ident, n)  # kind: a quick no
+        ]
         if not names:
             self.assoc.observe(ident, [], rep.t_s)
             return
@@ -419,7 +425,7 @@ class EstimatorBank:
             if g is None:
                 self.assoc.undo(rep.id, "association undone (report outside the gate)")
             return self._new_track(rep.id, rep, p, v, noise)
-        self._correct(slot, rep.id, rep.t_s, p, v, noise, dt)
+        self._correct(slot, rep.t_s, p, v, noise, dt)
         tr.source[slot] = rep.source
         self.accepted += 1
         return IngestResult(True)
@@ -433,6 +439,7 @@ class EstimatorBank:
         slot = tr.free.pop()
         tr.ids[name] = slot
         tr.source[slot] = rep.source
+        tr.kind[slot] = tracks.parse(name)[0]
         tr.merge_m[[slot, slot + tr.cap]] = 0.0
         tr.active[slot] = True
         tr.origin[slot] = p
@@ -461,7 +468,7 @@ class EstimatorBank:
         return IngestResult(True)
 
     def _correct(
-        self, slot: int, ident: str, t_m: float, p: Arr, v: Arr | None, noise: _Noise, dt: float
+        self, slot: int, t_m: float, p: Arr, v: Arr | None, noise: _Noise, dt: float
     ) -> None:
         tr = self._tr
         tr.prev_ok[slot] = True
@@ -602,9 +609,8 @@ class EstimatorBank:
     def predict_position(self, ident: str, t_s: float) -> Arr | None:
         """Position of track `ident` predicted from its last report to t_s (no state change)."""
         slot = self._tr.ids.get(ident)
-        return None if slot is None else self._predicted_position(slot, t_s)
-
-    def _predicted_position(self, slot: int, t_s: float) -> Arr:
+        if slot is None:
+            return None
         tr = self._tr
         z = self._propagate(tr.z_meas[slot][None, :], [slot], t_s - tr.t_meas[slot])
         out: Arr = z[0, :3] + tr.origin[slot]
