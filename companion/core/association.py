@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,12 +72,14 @@ class Associations:
         self.labels: dict[str, str] = {}  # identity → its declared UAS ID (BASIC_ID, UTM)
         self.counts: Counter[str] = Counter()
         self._pending: dict[str, _Pairing] = {}
+        self._groups: dict[str, list[str]] = {}  # track → its merged identities, sorted
         self._barred: set[tuple[str, str]] = set()  # (identity, track) shown to be two aircraft
         self._nu_mean: dict[str, Arr] = {}
 
     def heard_as(self, track: str) -> list[str]:
-        """Every identity whose reports feed `track`, itself first."""
-        return [track, *sorted(i for i, t in self.alias.items() if t == track)]
+        """Every identity whose reports feed `track`, itself first (read every tick)."""
+        merged = self._groups.get(track)
+        return [track, *merged] if merged else [track]
 
     def may_merge(self, ident: str, track: str) -> bool:
         """Whether identity `ident` (with a track of its own) may ever join `track`."""
@@ -89,8 +92,9 @@ class Associations:
 
     def label(self, ident: str) -> str | None:
         """The UAS ID `ident` declared (a UTM identity is its UAS ID), if any."""
-        kind, name = tracks.parse(ident)
-        return name if kind == "utm" else self.labels.get(ident)
+        if ident.startswith("utm:"):
+            return tracks.parse(ident)[1]
+        return self.labels.get(ident)
 
     def declared_same(self, ident: str, track: str) -> bool:
         """Whether a declared identity ties `ident` to `track` (same UAS ID)."""
@@ -131,6 +135,7 @@ class Associations:
             return None
         del self._pending[ident]
         self.alias[ident] = target
+        self._groups[target] = sorted([*self._groups.get(target, []), ident])
         # Start the EWMA from the window's mean, shrunk so that its spread under a right
         # association (1/n per axis) is no larger than the EWMA's own (λ/(2−λ)).
         self._nu_mean[ident] = mean * min(1.0, math.sqrt(pairing.n * _FORGET / (2.0 - _FORGET)))
@@ -151,19 +156,26 @@ class Associations:
 
     def undo(self, ident: str, reason: str) -> None:
         """Unmerge `ident`: the pair was shown to be two aircraft and is never merged again."""
-        self._barred.add((ident, self.alias[ident]))
-        del self.alias[ident]
+        track = self.alias.pop(ident)
+        self._barred.add((ident, track))
+        self._groups[track].remove(ident)
         self._nu_mean.pop(ident, None)
         self.counts[reason] += 1
 
-    def declare(self, ident: str, uas_id: str, cap: int) -> None:
-        """Identity `ident` says it is UAS `uas_id` (at most `cap` identities are kept)."""
-        if ident in self.labels or len(self.labels) < cap:
-            self.labels[ident] = uas_id
+    def declare(self, ident: str, uas_id: str, cap: int, heard: Callable[[str], bool]) -> None:
+        """Identity `ident` says it is UAS `uas_id`. At most `cap` are kept: when full, the
+        labels of identities no longer heard (`heard` false) make room (a flood of made-up
+        identities cannot crowd out real ones for long); else this one is not kept."""
+        if ident not in self.labels and len(self.labels) >= cap:
+            self.labels = {i: u for i, u in self.labels.items() if heard(i)}
+            if len(self.labels) >= cap:
+                self.counts["identity not kept (too many)"] += 1
+                return
+        self.labels[ident] = uas_id
 
     def forget(self, track: str) -> None:
         """`track` was retired: the identities it fed and its pairings go with it."""
-        for ident in [i for i, t in self.alias.items() if t == track]:
+        for ident in self._groups.pop(track, []):
             del self.alias[ident]
             self._nu_mean.pop(ident, None)
             self.labels.pop(ident, None)

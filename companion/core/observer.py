@@ -235,7 +235,10 @@ class EstimatorBank:
     def declare_identity(self, ident: str, uas_id: str) -> None:
         """Identity `ident` states it is UAS `uas_id` (Remote ID BASIC_ID, UTM): a second
         source declaring the same UAS ID is merged after one gated report."""
-        self.assoc.declare(ident, uas_id, self.cfg.max_tracks)
+        tr = self._tr
+        self.assoc.declare(
+            ident, uas_id, self.cfg.max_tracks, lambda i: i in tr.ids or i in self.assoc.alias
+        )
 
     # -- dynamics ---------------------------------------------------------------------------
     def _features(self, z: Arr) -> Arr:
