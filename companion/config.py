@@ -273,6 +273,10 @@ class EstimatorConfig:
     length_scale_m: float = field(default=100.0, metadata=rng(0.0, 1e7, open_lo=True))
     speed_scale_mps: float = field(default=10.0, metadata=rng(0.0, 1e4, open_lo=True))
     kalman_accel_psd: float = field(default=1.0, metadata=rng(0.0, 1e6, open_lo=True))
+    # The share of a report's stated error variance that may be a slowly varying bias
+    # (GNSS-like: no filtering averages it out). The bound's position σ is then never below
+    # √(share) × the report's σ; 0 takes every report's error as white.
+    bias_share: float = field(default=0.0, metadata=rng(0.0, 1.0))
     retire_after_s: float = field(default=20.0, metadata=rng(0.0, 1e5, open_lo=True))
     max_speed_mps: float = field(default=300.0, metadata=rng(0.0, 1e4, open_lo=True))
     future_tolerance_s: float = field(default=0.5, metadata=rng(0.0, 60.0))

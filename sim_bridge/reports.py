@@ -34,8 +34,14 @@ class ReportGenerator:
         self._period = 1.0 / model.rate_hz
         self._next_t = float(self._rng.uniform(0.0, self._period))
         self._in_flight: deque[tuple[float, NeighborReport]] = deque()
-        # The estimator's semantic: 95 % horizontal radii of the white noise drawn here.
-        self.accuracy_m = max(SIGMAS_PER_ACCURACY * model.pos_noise_m, ACCURACY_FLOOR_M)
+        # The estimator's semantic: 95 % horizontal radii of the whole error drawn here
+        # (white noise and the slowly varying bias: what a source must state).
+        sigma_m = float(np.hypot(model.pos_noise_m, model.bias_m))
+        self.accuracy_m = max(SIGMAS_PER_ACCURACY * sigma_m, ACCURACY_FLOOR_M)
+        # The bias has its own stream, so that the white noise of a seed is unchanged.
+        self._bias_rng = np.random.default_rng([model.seed, 7919 * seed_offset, 1])
+        self._bias = self._bias_rng.normal(0.0, model.bias_m, 3) if model.bias_m else np.zeros(3)
+        self._bias_phi = float(np.exp(-self._period / model.bias_tau_s))
         self.velocity_accuracy_mps = max(SIGMAS_PER_ACCURACY * model.vel_noise_mps, 0.01)
         self.sent = 0
         self.dropped = 0
@@ -45,6 +51,9 @@ class ReportGenerator:
         while self._next_t <= t_s + 1e-12:
             t_meas = t_s  # measured at this step, from the truth we were given
             self._next_t += self._period
+            if m.bias_m:  # first-order Gauss-Markov, stationary σ = bias_m
+                drive = m.bias_m * np.sqrt(1.0 - self._bias_phi**2)
+                self._bias = self._bias_phi * self._bias + self._bias_rng.normal(0.0, drive, 3)
             if self._rng.uniform() < m.dropout:
                 self.dropped += 1
                 continue
@@ -52,7 +61,7 @@ class ReportGenerator:
                 p_true_ned_m + self._rng.normal(0.0, m.pos_noise_m, 3)
                 if m.pos_noise_m
                 else p_true_ned_m
-            )
+            ) + self._bias
             p = np.round(p / QUANT_POS_M) * QUANT_POS_M
             v = None
             if m.velocity_valid:

@@ -24,7 +24,7 @@ Schema (unknown keys are rejected with their dotted name):
     sysid = 0                      # its MAVLink system id when announce = "mavlink" (2-255)
     [intruder.report]              # how the intruder is reported (observer, simulator)
     rate_hz, latency_s, pos_noise_m, vel_noise_mps, dropout, velocity_valid,
-    altitude_type ("geometric" | "pressure"), seed
+    altitude_type ("geometric" | "pressure"), bias_m, bias_tau_s, seed
     [[intruder.also]]              # optional: the same aircraft heard on another source
     announce = "remote_id"         # a source other than the intruder's own
     [intruder.also.report]         # its report model (default: [intruder.report], seed + 1)
@@ -122,6 +122,10 @@ class ReportModel:
     rate_hz: float = field(default=2.0, metadata=rng(0.0, 100.0, open_lo=True))
     latency_s: float = field(default=0.0, metadata=rng(0.0, 10.0))
     pos_noise_m: float = field(default=0.0, metadata=rng(0.0, 1000.0))
+    # GNSS-like slowly varying error on top of the white noise: a first-order Gauss-Markov
+    # bias per axis of stationary σ `bias_m` and correlation time `bias_tau_s`.
+    bias_m: float = field(default=0.0, metadata=rng(0.0, 1000.0))
+    bias_tau_s: float = field(default=60.0, metadata=rng(0.0, 1e5, open_lo=True))
     vel_noise_mps: float = field(default=0.0, metadata=rng(0.0, 100.0))
     dropout: float = field(default=0.0, metadata=rng(0.0, 0.99))
     velocity_valid: bool = True

@@ -284,3 +284,46 @@ def test_a_report_that_falsifies_the_prior_drops_the_previous_ball() -> None:
     assert bank.ingest(twin, 5.0).accepted
     _, est = bank.step(5.0)
     assert est.previous is not None and np.isnan(est.previous.bound_m[0])
+
+
+def test_gnss_like_bias_in_the_report_model() -> None:
+    """The simulator's slowly varying error: stationary σ per axis as configured, correlated
+    over its time constant (a report 1 s later is nearly the same, 300 s later unrelated),
+    the white noise of the seed unchanged, and the stated accuracy the whole error's."""
+    still = np.zeros(3)
+    white = ReportModel(rate_hz=1.0, pos_noise_m=0.0, seed=3)
+    biased = dataclasses.replace(white, bias_m=4.0, bias_tau_s=60.0)
+    gen = ReportGenerator("X", biased, 0)
+    errs = np.array([r.p_ned_m for t in range(20_000) for r in gen.poll(float(t), still, still)])
+    assert errs.std(axis=0) == pytest.approx([4.0, 4.0, 4.0], rel=0.15)
+    lag1 = np.mean([np.corrcoef(errs[:-1, i], errs[1:, i])[0, 1] for i in range(3)])
+    lag300 = np.mean([np.corrcoef(errs[:-300, i], errs[300:, i])[0, 1] for i in range(3)])
+    assert lag1 == pytest.approx(math.exp(-1 / 60), abs=0.02) and abs(lag300) < 0.1
+    noisy = dataclasses.replace(white, pos_noise_m=3.0)
+    [a] = ReportGenerator("X", noisy, 0).poll(1.0, still, still)
+    [b] = ReportGenerator("X", dataclasses.replace(noisy, bias_m=4.0), 0).poll(1.0, still, still)
+    [c] = ReportGenerator("X", biased, 0).poll(1.0, still, still)  # the bias alone
+    assert not np.allclose(a.p_ned_m, b.p_ned_m)  # the bias is added to the same white noise
+    assert b.p_ned_m == pytest.approx(a.p_ned_m + c.p_ned_m, abs=0.02)
+    assert ReportGenerator("X", dataclasses.replace(noisy, bias_m=4.0), 0).accuracy_m == (
+        pytest.approx(SIGMAS_PER_ACCURACY * 5.0)  # ... and stated: √(3² + 4²) = 5 m σ
+    )
+
+
+@pytest.mark.slow
+def test_bound_covers_gnss_like_bias_only_when_told_its_share() -> None:
+    """Reports with 3 m white noise and a 3 m, 60 s bias (half the stated variance): a bound
+    that takes every error as white misses the true error (no filtering averages a bias
+    out); with `bias_share` = 0.5 it covers it on every seeded case (truth from the
+    simulated motion)."""
+    cases = [c for c in estimation_grid(rates=(5.0,), bias_m=3.0) if c[1].pos_noise_m > 0]
+
+    def worst(share: float) -> float:
+        cfg = EstimatorConfig(bias_share=share)
+        return min(
+            float(estimation_case(cfg, motion, model, 1.0, 3.0, 120.0, seed=seed)["coverage"])
+            for motion, model, seed in cases
+        )
+
+    assert worst(0.0) < 0.99
+    assert worst(0.5) >= 0.999

@@ -414,6 +414,7 @@ def estimation_case(
         "rate_hz": report.rate_hz,
         "latency_s": report.latency_s,
         "noise_m": report.pos_noise_m,
+        "bias_m": report.bias_m,
         "velocity_valid": report.velocity_valid,
         "dropout": report.dropout,
         "rmse_m": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
@@ -437,8 +438,10 @@ def estimation_grid(
     velocity: Sequence[bool] = (False, True),
     motions: Sequence[str] = ESTIMATION_MOTIONS,
     dropout: float = 0.2,
+    bias_m: float = 0.0,
 ) -> list[tuple[str, ReportModel, int]]:
-    """The seeded set of (motion, report model, seed) cases."""
+    """The seeded set of (motion, report model, seed) cases; `bias_m` adds a GNSS-like
+    slowly varying error (σ per axis, 60 s correlation) to every noisy case."""
     cases = []
     for i, (motion, rate, lat, noise, vel) in enumerate(
         itertools.product(motions, rates, latencies, noises, velocity)
@@ -450,6 +453,7 @@ def estimation_grid(
             vel_noise_mps=noise / 6.0,
             dropout=dropout,
             velocity_valid=vel,
+            bias_m=bias_m if noise else 0.0,
             seed=100 + i,
         )
         cases.append((motion, model, i))
@@ -462,13 +466,15 @@ def bench_estimation(
     neighbor_accel_max_mps2: float = 3.0,
     duration_s: float = 120.0,
     cases: Sequence[tuple[str, ReportModel, int]] | None = None,
+    bias_share: float = 0.0,
 ) -> list[dict[str, Any]]:
-    """NN observer, Kalman filter and the IMM baseline side by side on the same cases."""
+    """NN observer, Kalman filter and the IMM baseline side by side on the same cases;
+    `bias_share` is the bank's `estimator.bias_share`."""
     rows = []
     for motion, model, seed in cases if cases is not None else estimation_grid():
         for kind in estimators:
             est: EstimatorConfig | str = (
-                "imm" if kind == "imm" else EstimatorConfig(kind=kind)  # type: ignore[arg-type]
+                "imm" if kind == "imm" else EstimatorConfig(kind=kind, bias_share=bias_share)  # type: ignore[arg-type]
             )
             rows.append(
                 estimation_case(

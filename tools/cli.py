@@ -87,9 +87,13 @@ def _cmd_bench_lockstep(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_estimation(args: argparse.Namespace) -> int:
-    from tools.bench import bench_estimation, format_table, summarise_estimation
+    from tools.bench import bench_estimation, estimation_grid, format_table, summarise_estimation
 
-    rows = bench_estimation(duration_s=args.duration)
+    rows = bench_estimation(
+        duration_s=args.duration,
+        cases=estimation_grid(bias_m=args.bias_m),
+        bias_share=args.bias_share,
+    )
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
@@ -489,6 +493,12 @@ def register(sub: Subparsers) -> None:
     est = bench_sub.add_parser("estimation", help="NN observer vs Kalman baseline on seeded cases")
     est.add_argument("--json", action="store_true", help="machine-readable rows, one per case")
     est.add_argument("--duration", type=float, default=120.0, help="simulated seconds per case")
+    est.add_argument(
+        "--bias-m", type=float, default=0.0, help="GNSS-like bias σ per axis in noisy cases"
+    )
+    est.add_argument(
+        "--bias-share", type=float, default=0.0, help="the bank's estimator.bias_share"
+    )
     est.set_defaults(func=_cmd_bench_estimation)
     lp = bench_sub.add_parser("loop", help="daemon tick compute and jitter under a MAVLink flood")
     lp.add_argument("--json", action="store_true")

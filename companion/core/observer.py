@@ -33,16 +33,17 @@ Error bound b_i on the *position* error of the estimate (default, docs/design.md
     b = max(k σ_P, ‖ỹ‖/√γ) + ‖v̂‖ δt + D + e_v a + ½ a a²,   e_v = max(ε_v, k σ_V) + ‖F̂_p‖
     ḃ = e_v + a·age,   b̈ = a = a_max + ‖F̂_v‖
 
-ỹ the last innovation, a the age of the newest used report, σ_P and σ_V the largest
-standard deviations (√λ_max) of the filter's position and velocity covariance blocks after
-that report, D = association_resolution_m on a track that another source's identity was
-ever merged into (two aircraft closer than D may be one track: companion.core.association;
-else 0), k = bound_sigmas (4: 99.9 % of a 3-D Gaussian error norm), and δt the report
-time's uncertainty (half the whole-second `tslc` resolution for ADS-B: the latency it
-hides), F̂ = Ŵᵀφ the network's learned term (rate and acceleration parts; zero for the
-Kalman filter: the learned drift is inside the bound, and the barrier's assumption A2
-holds for the NN only while ‖F̂_v‖ is small). The estimator keeps the track as it was
-before its last report too (`NeighborEstimates.previous`), so the barrier can use the
+ỹ the last innovation, a the age of the newest used report, σ_P and σ_V the largest standard
+deviations (√λ_max) of the filter's position and velocity covariance blocks after that
+report (σ_P² plus `bias_share` × the report's σ²: the slowly varying part of its error,
+which no filtering averages out), D = association_resolution_m on a track that another
+source's identity was ever merged into (two aircraft closer than D may be one track:
+companion.core.association; else 0), k = bound_sigmas (4: 99.9 % of a 3-D Gaussian error
+norm), and δt the report time's uncertainty (half the whole-second `tslc` resolution for
+ADS-B: the latency it hides), F̂ = Ŵᵀφ the network's learned term (rate and acceleration
+parts; zero for the Kalman filter: the learned drift is inside the bound, and the barrier's
+assumption A2 holds for the NN only while ‖F̂_v‖ is small). The estimator keeps the track as
+it was before its last report too (`NeighborEstimates.previous`), so the barrier can use the
 better of the two balls.
 
 This is where the neighbor's velocity error and acceleration a_max are counted, once:
@@ -462,7 +463,7 @@ class EstimatorBank:
         # Unknown velocity: one speed scale per axis; else the report's own velocity noise.
         v_sd = self.cfg.speed_scale_mps if v is None else noise.sigma_v_mps
         tr.cov[slot] = np.diag([noise.sigma_m**2] * 3 + [v_sd**2] * 3)
-        tr.sd[slot] = _block_sd(tr.cov[slot])
+        tr.sd[slot] = _block_sd(tr.cov[slot], self.cfg.bias_share * noise.sigma_m**2)
         tr.hidden_m[slot] = self._hidden_m(noise, z[3:], float(tr.sd[slot, 1]))
         now = max(self.t_now, rep.t_s)
         tr.z_now[slot] = self._propagate(z[None, :], [slot], now - rep.t_s)[0]
@@ -587,7 +588,7 @@ class EstimatorBank:
         K = np.linalg.solve(S, Hm @ P).T
         z_new: Arr = z_pred + K @ (meas - Hm @ z_pred)
         tr.cov[slot] = (np.eye(6) - K @ Hm) @ P
-        tr.sd[slot] = _block_sd(tr.cov[slot])
+        tr.sd[slot] = _block_sd(tr.cov[slot], self.cfg.bias_share * noise.sigma_m**2)
         return z_new
 
     def _predict_cov(self, z: Arr, cov: Arr, dt: float) -> tuple[Arr, Arr]:
@@ -712,10 +713,13 @@ class EstimatorBank:
         return NeighborEstimates(p, v, b, b_dot, b_ddot, a)
 
 
-def _block_sd(cov: Arr) -> Arr:
+def _block_sd(cov: Arr, bias_var: float) -> Arr:
     """√λ_max of the position and velocity blocks of a (6, 6) covariance, (2,): the worst
-    direction's standard deviation, not a 3-D RMS."""
-    pos = float(np.linalg.eigvalsh(cov[:3, :3])[-1])
+    direction's standard deviation, not a 3-D RMS. `bias_var` (m²) is added to the position
+    block's: the part of the report error no filtering averages out (`bias_share`). The
+    filter takes every report's error as white, so its P already holds the white part (and
+    more); the sum is conservative at every report count."""
+    pos = float(np.linalg.eigvalsh(cov[:3, :3])[-1]) + bias_var
     vel = float(np.linalg.eigvalsh(cov[3:, 3:])[-1])
     out: Arr = np.sqrt(np.maximum(np.array([pos, vel]), 0.0))
     return out
