@@ -131,8 +131,10 @@ def test_fault_classes_keep_their_guarantees(
     row = run_encounter(spec, cfg, 3)[0]
     assert row["bad_setpoints"] == 0
     assert row["stale_setpoints"] == 0
-    if fault in ("own_state_loss", "link_loss", "boxed_in", "clock_jump"):
+    if fault in ("own_state_loss", "link_loss", "boxed_in", "clock_jump", "multi_source"):
         assert row["expected_held"], row
+    if fault == "multi_source":
+        assert row["merged_track_ticks"] > 0 and row["mixed_track_ticks"] == 0, row
     with capsys.disabled():
         sys.stdout.write(
             f"\n{fault}: expected held {row['expected_held']}, min sep {row['min_sep_m']:.1f} m"

@@ -75,6 +75,7 @@ FAULTS = (
     "link_loss",
     "boxed_in",
     "clock_jump",
+    "multi_source",
 )
 METHODS = ("ours", "raw_cbf", "paper", "cpa_switch")
 
@@ -88,6 +89,8 @@ EXPECTED: dict[str, str] = {
     "boxed_in": "every setpoint finite and within limits; the fallback engages",
     "clock_jump": "the companion's monotonic clock jumps 1-5 s ahead (VM pause): every setpoint "
     "finite and within limits; commanding again ≤ 2 s after the jump",
+    "multi_source": "several converging intruders, each heard on ADS-B and on Remote ID: no loss "
+    "of separation, and no track ever fuses two aircraft",
 }
 
 _ADSB_ID = M.MAVLINK_MSG_ID_ADSB_VEHICLE
@@ -288,7 +291,13 @@ def generate(spec: CampaignSpec, index: int, draws: Draws | None = None) -> Enco
         v = (fwd * math.cos(a) + right * math.sin(a)) * speed + np.array([0.0, 0.0, vd])
         add("straight", _straight(point, v, t), speed)
 
-    geometry = cls if cls in GEOMETRIES else str(g.choice(["head_on", "crossing"]))
+    geometry = (
+        cls
+        if cls in GEOMETRIES
+        else "converging"
+        if cls == "multi_source"
+        else str(g.choice(["head_on", "crossing"]))
+    )
     speed = _u(g, d.intruder_speed_mps)
     offset = right * g.uniform(-0.8 * r, 0.8 * r)
     if geometry == "head_on":
@@ -353,6 +362,19 @@ def generate(spec: CampaignSpec, index: int, draws: Draws | None = None) -> Enco
             motion_kind="straight",
         )
         intruders.append(twin)
+    if cls == "multi_source":  # each also heard on Remote ID, with a report model of its own
+        intruders[:] = [
+            dataclasses.replace(
+                s,
+                also=(
+                    (
+                        "remote_id",
+                        _report(g, d, spec.velocity_valid_share, int(g.integers(1 << 30))),
+                    ),
+                ),
+            )
+            for s in intruders
+        ]
     if cls == "boxed_in":  # eight at once from evenly spaced bearings, no offset
         intruders.clear()
         for j in range(8):
@@ -532,7 +554,7 @@ def run_method(
     intervening: list[bool] = []
     qp = Counter[str]()
     actions = Counter[str]()
-    covered = checked = 0
+    covered = checked = merged_ticks = mixed_ticks = 0
     bad_setpoints = 0
     stale_setpoints = 0
     commanding_ticks = 0
@@ -580,6 +602,9 @@ def run_method(
             if fault_end is not None and resume_s is None and t >= fault_end:
                 resume_s = t - fault_end
         for nb in rec["neighbors"]:
+            if len(nb["heard_as"]) > 1:
+                merged_ticks += 1
+                mixed_ticks += len({ids.get(i, -1) for i in nb["heard_as"]}) > 1
             j = ids.get(nb["id"])
             if j is None or j >= len(ls.sim.neighbors):
                 continue
@@ -607,6 +632,10 @@ def run_method(
         "intervention_max_s": max(episodes, default=0.0),
         "intervention_total_s": sum(episodes),
         "bound_coverage": covered / checked if checked else None,
+        # (track, tick) pairs of tracks fusing several identities, and of those fusing the
+        # identities of two different aircraft (never expected)
+        "merged_track_ticks": merged_ticks,
+        "mixed_track_ticks": mixed_ticks,
         "qp_status": dict(qp),
         "actions": dict(actions),
         "commanding_ticks": commanding_ticks,
@@ -626,6 +655,8 @@ def _expected_held(enc: Encounter, row: dict[str, Any]) -> bool:
         return False
     if cls in ("adsb_burst_loss", "frozen_report", "position_jump", "duplicate_icao"):
         return bool(row["violation_s"] == 0.0)
+    if cls == "multi_source":
+        return bool(row["violation_s"] == 0.0 and row["mixed_track_ticks"] == 0)
     if cls in ("own_state_loss", "link_loss"):
         r = row["resume_after_fault_s"]
         return row["stale_setpoints"] == 0 and r is not None and r <= 1.0
@@ -833,6 +864,8 @@ def aggregate(rows: list[dict[str, Any]], methods: tuple[str, ...]) -> dict[str,
                 "violations": sum(r["violation_s"] > 0 for r in rs),
                 "bad_setpoints": sum(r["bad_setpoints"] for r in rs),
                 "stale_setpoints": sum(r["stale_setpoints"] for r in rs),
+                "with_merged_tracks": sum(r["merged_track_ticks"] > 0 for r in rs),
+                "mixed_track_ticks": sum(r["mixed_track_ticks"] for r in rs),
             }
     outside = [r for r in rows if not r["in_envelope"] and r["class"] in GEOMETRIES]
     return {
@@ -853,7 +886,7 @@ CSV_COLUMNS = (
     "min_sep_ratio", "nominal_min_sep_m", "violation_s", "goal_reached", "time_to_goal_s",
     "time_overhead_s", "path_overhead", "interventions", "intervention_max_s",
     "bound_coverage", "bad_setpoints", "stale_setpoints", "resume_after_fault_s",
-    "expected_held",
+    "merged_track_ticks", "mixed_track_ticks", "expected_held",
 )  # fmt: skip
 
 
