@@ -59,6 +59,7 @@ Arr = NDArray[np.float64]
 _STREAM_BEFORE_OFFBOARD_S = 1.0
 _OFFBOARD_RETRY_S = 2.0
 _COLLISION_PERIOD_S = 1.0
+_ORIGIN_REQUEST_S = 5.0  # while there is no NED origin, ask for one this often
 
 
 @dataclass
@@ -157,6 +158,7 @@ class CompanionCore:
         self.rejected_fleet: Counter[str] = Counter()
         self._events: list[TickEvent] = []
         self._asked = False  # the ArduPilot streams were requested
+        self._origin_asked_s = -math.inf
 
     # -- input ------------------------------------------------------------------------------
     def handle_vehicle(self, data: bytes, t_rx_s: float) -> bool:
@@ -225,14 +227,15 @@ class CompanionCore:
     def housekeeping(self, t_s: float) -> list[bytes]:
         """What the companion sends at the heartbeat rate: its HEARTBEAT, and the requests
         that get the vehicle's data flowing — the NED origin (MAV_CMD_REQUEST_MESSAGE for
-        GPS_GLOBAL_ORIGIN and HOME_POSITION) while there is none, and on ArduPilot, which
+        GPS_GLOBAL_ORIGIN and HOME_POSITION) every 5 s while there is none, and on ArduPilot, which
         streams nothing until asked, its streams (`companion.link.ardupilot.STREAMS_HZ`,
         `MESSAGE_RATES_HZ`) once the autopilot is known and again whenever the own state
         has stopped (a rebooted autopilot forgets them)."""
         enc = self.encoder
         out = [enc.heartbeat()]
-        if self.decoder.frame is None:
+        if self.decoder.frame is None and t_s - self._origin_asked_s >= _ORIGIN_REQUEST_S:
             out += enc.request_origin()
+            self._origin_asked_s = t_s
         own_stale = self.own is None or t_s - self.own.t_s > self.cfg.daemon.own_state_timeout_s
         if self.status is not None and self.status.ardupilot and (own_stale or not self._asked):
             out += [enc.data_stream(s, hz) for s, hz in STREAMS_HZ]

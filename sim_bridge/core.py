@@ -49,6 +49,7 @@ MavMessage = Any  # pymavlink messages are untyped
 SYSID = 1
 UTC0_S = 1_800_000_000.0  # 2027-01-15T08:00:00Z: lockstep's fixed UTC at t = 0
 COMPID = 1
+UTM_RELAY_SYSID = 251  # the UTM client that relays other aircraft's UTM_GLOBAL_POSITION
 _TAKEOFF_DEFAULT_M = 2.5
 _CLIMB_MPS = 1.5
 _LAND_MPS = 1.0
@@ -87,6 +88,7 @@ DEFAULT_RATES_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 0.5,
     M.MAVLINK_MSG_ID_ALTITUDE: 2.0,
     M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    M.MAVLINK_MSG_ID_UTM_GLOBAL_POSITION: 1.0,  # PX4 streams its own (onboard link: 1 Hz)
 }
 # ArduCopter streams only HEARTBEAT until asked (its SRn_* rates default to 0); it pushes
 # HOME_POSITION and GPS_GLOBAL_ORIGIN once when its EKF has an origin. REQUEST_DATA_STREAM's
@@ -197,6 +199,9 @@ class SimBridge:
         self._signing_key = signing_key
         if signing_key is not None:
             self._setup_signing(self.mav, signing_key)
+        self._utm_relay = M.MAVLink(None, srcSystem=UTM_RELAY_SYSID, srcComponent=1)
+        if signing_key is not None:
+            self._setup_signing(self._utm_relay, signing_key)
         copter = self.sim.autopilot == "ardupilot"
         self.rates_hz = {M.MAVLINK_MSG_ID_HEARTBEAT: 1.0} if copter else dict(DEFAULT_RATES_HZ)
         self._next_due: dict[int, float] = {mid: 0.0 for mid in self.rates_hz}
@@ -530,6 +535,34 @@ class SimBridge:
             )
         if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
             return mav.gps_global_origin_encode(lat0, lon0, home_mm, int(self.t_s * 1e6))
+        if msg_id == M.MAVLINK_MSG_ID_UTM_GLOBAL_POSITION:  # its own, as PX4 sends it
+            lat, lon, alt = self.geodetic(p)
+            flags = (
+                M.UTM_DATA_AVAIL_FLAGS_TIME_VALID
+                | M.UTM_DATA_AVAIL_FLAGS_UAS_ID_AVAILABLE
+                | M.UTM_DATA_AVAIL_FLAGS_POSITION_AVAILABLE
+                | M.UTM_DATA_AVAIL_FLAGS_ALTITUDE_AVAILABLE
+                | M.UTM_DATA_AVAIL_FLAGS_HORIZONTAL_VELO_AVAILABLE
+                | M.UTM_DATA_AVAIL_FLAGS_VERTICAL_VELO_AVAILABLE
+            )
+            return mav.utm_global_position_encode(
+                round((self.utc0_s + self.t_s) * 1e6),
+                list(b"SIM-VEHICLE".ljust(18, b"\0")),
+                round(lat * 1e7),
+                round(lon * 1e7),
+                round((alt + s.geoid_height_m) * 1000),
+                round(-float(p[2]) * 1000),
+                *(max(-32767, min(32767, round(float(x) * 100))) for x in v),
+                1000,
+                1500,
+                20,
+                0,
+                0,
+                0,
+                100,
+                M.UTM_FLIGHT_STATE_AIRBORNE if self.airborne else M.UTM_FLIGHT_STATE_GROUND,
+                flags,
+            )
         if msg_id == M.MAVLINK_MSG_ID_SYSTEM_TIME:  # the autopilot's GNSS time (UTC)
             return mav.system_time_encode(
                 round((self.utc0_s + self.t_s) * 1e6), round(self.t_s * 1e3) & 0xFFFFFFFF
@@ -575,7 +608,7 @@ class SimBridge:
             self.counters.remote_id_sent += 1
             return
         if announce == "utm":
-            self._send(self._utm(nb, gen, rep, lat, lon, alt))
+            self._send(self._utm(nb, gen, rep, lat, lon, alt), self._utm_relay)
             self.counters.utm_sent += 1
             return
         if announce == "mavlink":

@@ -4,6 +4,8 @@ Reports are drawn with the sources' stated noise (sim_bridge's report model); co
 measured against the true positions: every true aircraft must be inside some track's ball.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -106,14 +108,18 @@ def test_two_aircraft_closer_than_the_resolution_stay_covered() -> None:
     assert coverage >= 0.999
 
 
-def test_a_merge_is_undone_when_the_aircraft_part() -> None:
-    """Two aircraft fly together (merged), then one turns away: two tracks again."""
+@pytest.mark.parametrize("rid_latency_s", [0.0, 0.8])
+def test_a_merge_is_undone_when_the_aircraft_part(rid_latency_s: float) -> None:
+    """Two aircraft fly together (merged), then one turns away: two tracks again, also when
+    the Remote ID reports are older than the track's newest ADS-B one (2 Hz, no latency)."""
     v = np.array([15.0, 0.0, 0.0])
     a = im.Straight(np.array([0.0, 0.0, -100.0]), v)
     path = np.array([[0.0, 2.0, -100.0], [900.0, 2.0, -100.0], [900.0, 900.0, -100.0]])
     b = im.Waypoints(path, 15.0, accel_max_mps2=2.0, loop=False)
+    adsb = dataclasses.replace(ADSB, rate_hz=2.0)
+    rid = dataclasses.replace(RID, latency_s=rid_latency_s)
     bank, counts, coverage, _ = _fly(
-        [(a, [("icao:ABC123", ADSB)]), (b, [("rid:DRONE2", RID)])], duration_s=120.0
+        [(a, [("icao:ABC123", adsb)]), (b, [("rid:DRONE2", rid)])], duration_s=120.0
     )
     assert bank.assoc.counts["associated"] >= 1
     assert any(k.startswith("association undone") for k in bank.assoc.counts)
@@ -139,3 +145,17 @@ def test_association_off_keeps_one_track_per_identity() -> None:
     )
     assert counts[-1] == 2
     assert coverage >= 0.999
+
+
+def test_two_aircraft_passing_each_other_slowly_stay_covered() -> None:
+    """A position-only Remote ID drone overtakes an ADS-B one at 4 m/s, passing through
+    it: the innovations drift rather than sit at an offset (the trend test's case). Every
+    true position stays inside a ball, and once apart they are two tracks."""
+    a = im.Straight(np.array([0.0, 0.0, -100.0]), np.array([15.0, 0.0, 0.0]))
+    b = im.Straight(np.array([-120.0, 3.0, -100.0]), np.array([19.0, 0.0, 0.0]))
+    rid = dataclasses.replace(RID, velocity_valid=False)
+    bank, counts, coverage, _ = _fly(
+        [(a, [("icao:ABC123", ADSB)]), (b, [("rid:DRONE2", rid)])], duration_s=90.0
+    )
+    assert coverage >= 0.999
+    assert counts[-1] == 2  # 240 m apart at the end

@@ -223,7 +223,10 @@ def test_the_autopilots_system_time_is_the_remote_id_clock() -> None:
     assert dec.utc_offset_s == pytest.approx(UTC0 + 20.0)
 
 
-def _utm(ap: M.MAVLink, **kw: Any) -> bytes:
+RELAY = M.MAVLink(None, srcSystem=251, srcComponent=1)  # a UTM client beside the vehicle
+
+
+def _utm(ap: M.MAVLink = RELAY, **kw: Any) -> bytes:
     flags = (
         M.UTM_DATA_AVAIL_FLAGS_TIME_VALID
         | M.UTM_DATA_AVAIL_FLAGS_UAS_ID_AVAILABLE
@@ -260,7 +263,7 @@ def test_utm_global_position_becomes_a_report_with_its_accuracy_and_age() -> Non
     (SYSTEM_TIME), its ellipsoidal height AMSL with the site's geoid height."""
     dec, ap = _decoder(geoid_height_m=47.0)
     dec.utc_offset_s = UTC0
-    [rep] = dec.decode(_utm(ap), 120.0)
+    [rep] = dec.decode(_utm(), 120.0)
     assert isinstance(rep, NeighborReport)
     assert rep.id == "utm:UTM-TEST" and rep.source == "utm"
     assert rep.t_s == pytest.approx(118.5)
@@ -270,16 +273,14 @@ def test_utm_global_position_becomes_a_report_with_its_accuracy_and_age() -> Non
     assert rep.v_ned_mps == pytest.approx([0.0, 12.0, 1.5], abs=1e-9)
     assert rep.accuracy_m == pytest.approx(SIGMAS_PER_ACCURACY * 4.0)
     assert rep.velocity_accuracy_mps == pytest.approx(SIGMAS_PER_ACCURACY * 0.5)
-    [no_time] = dec.decode(
-        _utm(ap, flags=_utm_flags_without(M.UTM_DATA_AVAIL_FLAGS_TIME_VALID)), 50.0
-    )
+    [no_time] = dec.decode(_utm(flags=_utm_flags_without(M.UTM_DATA_AVAIL_FLAGS_TIME_VALID)), 50.0)
     assert isinstance(no_time, NeighborReport)
     assert no_time.t_s == pytest.approx(49.5) and no_time.time_uncertainty_s == pytest.approx(0.5)
-    [defaults] = dec.decode(_utm(ap, h_acc=0, vel_acc=0), 120.0)
+    [defaults] = dec.decode(_utm(h_acc=0, vel_acc=0), 120.0)
     assert isinstance(defaults, NeighborReport)
     assert defaults.accuracy_m == 30.0 and defaults.velocity_accuracy_mps == 3.0
     [still] = dec.decode(
-        _utm(ap, flags=_utm_flags_without(M.UTM_DATA_AVAIL_FLAGS_HORIZONTAL_VELO_AVAILABLE)), 120.0
+        _utm(flags=_utm_flags_without(M.UTM_DATA_AVAIL_FLAGS_HORIZONTAL_VELO_AVAILABLE)), 120.0
     )
     assert isinstance(still, NeighborReport) and still.v_ned_mps is None
 
@@ -293,17 +294,19 @@ def test_utm_refusals_are_named_and_counted() -> None:
     dec.utc_offset_s = UTC0
     refused = {
         "UTM: position, altitude or UAS ID not available": _utm(
-            ap, flags=_utm_flags_without(M.UTM_DATA_AVAIL_FLAGS_POSITION_AVAILABLE)
+            flags=_utm_flags_without(M.UTM_DATA_AVAIL_FLAGS_POSITION_AVAILABLE)
         ),
-        "UTM: empty UAS ID": _utm(ap, uas_id=[0] * 18),
-        "UTM: time in the future": _utm(ap, time=round((UTC0 + 130.0) * 1e6)),
-        "lat/lon out of range": _utm(ap, lat=95 * 10**7),
+        "UTM: empty UAS ID": _utm(uas_id=[0] * 18),
+        "UTM: time in the future": _utm(time=round((UTC0 + 130.0) * 1e6)),
+        "lat/lon out of range": _utm(lat=95 * 10**7),
     }
     for reason, frame in refused.items():
         assert dec.decode(frame, 120.0) == [], reason
         assert dec.rejected[reason] == 1, (reason, dec.rejected)
+    # from the vehicle's system: its own (PX4 streams UTM_GLOBAL_POSITION of itself)
+    assert dec.decode(_utm(ap), 120.0) == [] and dec.rejected["UTM: own vehicle"] == 1
     off, ap2 = _decoder(utm=False)
-    assert off.decode(_utm(ap2), 120.0) == [] and off.received["UTM_GLOBAL_POSITION"] == 1
+    assert off.decode(_utm(), 120.0) == [] and off.received["UTM_GLOBAL_POSITION"] == 1
 
 
 def test_basic_id_names_the_remote_id_track() -> None:

@@ -201,6 +201,8 @@ def test_bad_reports_rejected_with_reasons() -> None:
         res = bank.ingest(rep, 11.0)
         assert not res.accepted and res.reason == reason
         assert bank.rejected[reason] == 1
+    huge = NeighborReport("a", 11.0, np.zeros(3), None, 1e160)  # finite, but σ² overflows
+    assert bank.ingest(huge, 11.0).reason == "invalid accuracy"
     dup = NeighborReport("a", 10.0, np.array([0.0, 0.0, -50.0]))  # same id, same time
     assert bank.ingest(dup, 11.0).reason == "out of order or duplicate"
     ids, est = bank.step(11.0)

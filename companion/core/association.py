@@ -59,6 +59,10 @@ class _Pairing:
     n: int = 0
     nu_sum: Arr = field(default_factory=lambda: np.zeros(3))
     sigma_m: float = 0.0  # the largest innovation standard deviation of the window
+    # for the trend test: Σt, Σt², Σtν (t from the window's first report)
+    t_sum: float = 0.0
+    tt_sum: float = 0.0
+    tnu_sum: Arr = field(default_factory=lambda: np.zeros(3))
 
 
 class Associations:
@@ -69,7 +73,7 @@ class Associations:
         self.min_span_s = min_span_s
         self.resolution_m = resolution_m
         self.alias: dict[str, str] = {}  # merged identity → the track its reports feed
-        self.labels: dict[str, str] = {}  # identity → its declared UAS ID (BASIC_ID, UTM)
+        self.labels: dict[str, set[str]] = {}  # identity → its declared UAS IDs (BASIC_ID)
         self.counts: Counter[str] = Counter()
         self._pending: dict[str, _Pairing] = {}
         self._groups: dict[str, list[str]] = {}  # track → its merged identities, sorted
@@ -85,21 +89,22 @@ class Associations:
         """Whether identity `ident` (with a track of its own) may ever join `track`."""
         if ident == track or tracks.is_split(ident) or tracks.is_split(track):
             return False
-        if ident in self.alias.values() or {(ident, track), (track, ident)} & self._barred:
+        if self._groups.get(ident) or {(ident, track), (track, ident)} & self._barred:
             return False  # a track with identities of its own stays the one they feed
         kinds = {tracks.parse(i)[0] for i in self.heard_as(track)}
         return tracks.parse(ident)[0] not in kinds
 
-    def label(self, ident: str) -> str | None:
-        """The UAS ID `ident` declared (a UTM identity is its UAS ID), if any."""
+    def label(self, ident: str) -> set[str]:
+        """The UAS IDs `ident` declared (a UTM identity is its UAS ID; a Remote ID one may
+        state a serial number and a registration)."""
         if ident.startswith("utm:"):
-            return tracks.parse(ident)[1]
-        return self.labels.get(ident)
+            return {tracks.parse(ident)[1]}
+        return self.labels.get(ident, set())
 
     def declared_same(self, ident: str, track: str) -> bool:
-        """Whether a declared identity ties `ident` to `track` (same UAS ID)."""
-        label = self.label(ident)
-        return label is not None and any(self.label(i) == label for i in self.heard_as(track))
+        """Whether a declared identity ties `ident` to `track` (a UAS ID in common)."""
+        mine = self.label(ident)
+        return bool(mine) and any(mine & self.label(i) for i in self.heard_as(track))
 
     def reports_needed(self, sigma_m: float) -> int:
         """Window length that detects a constant offset of `resolution_m` with 99 % power
@@ -120,21 +125,29 @@ class Associations:
         pairing.n += 1
         pairing.nu_sum = pairing.nu_sum + nu
         pairing.sigma_m = max(pairing.sigma_m, sigma_m)
+        t = t_s - pairing.t_first_s
+        pairing.t_sum += t
+        pairing.tt_sum += t * t
+        pairing.tnu_sum = pairing.tnu_sum + t * nu
         mean = pairing.nu_sum / pairing.n
-        if pairing.n * float(mean @ mean) > CHI2_3:
-            # A constant offset: another aircraft beside this one. Start the window again.
+        if pairing.n * float(mean @ mean) > CHI2_3 or self._trend(pairing) > CHI2_3:
+            # A constant offset (another aircraft beside this one) or a drift (one passing
+            # it): two aircraft. Start the window again.
             self.counts["association refused (biased innovations)"] += 1
             del self._pending[ident]
             return None
-        declared = self.declared_same(ident, target)
-        confirmed = (
-            pairing.n >= self.reports_needed(pairing.sigma_m)
-            and t_s - pairing.t_first_s >= self.min_span_s
+        # A declared identity needs no resolution count, but the minimum window all the same
+        # (BASIC_ID is not authenticated: one report must not fuse a spoof into a track).
+        need = (
+            self.min_reports
+            if self.declared_same(ident, target)
+            else self.reports_needed(pairing.sigma_m)
         )
-        if not (declared or confirmed):
+        if pairing.n < need or t < self.min_span_s:
             return None
         del self._pending[ident]
         self.alias[ident] = target
+        self._groups.pop(ident, None)
         self._groups[target] = sorted([*self._groups.get(target, []), ident])
         # Start the EWMA from the window's mean, shrunk so that its spread under a right
         # association (1/n per axis) is no larger than the EWMA's own (λ/(2−λ)).
@@ -143,6 +156,16 @@ class Associations:
             del self._pending[other]
         self.counts["associated"] += 1
         return target
+
+    @staticmethod
+    def _trend(p: _Pairing) -> float:
+        """‖β̂‖² Σ(t − t̄)², β̂ the least-squares slope of the whitened innovations over time:
+        χ²(3) under a right association (unit-variance innovations)."""
+        s_tt = p.tt_sum - p.t_sum**2 / p.n
+        if p.n < 3 or s_tt <= 1e-9:
+            return 0.0
+        s_tnu = p.tnu_sum - p.t_sum * p.nu_sum / p.n
+        return float(s_tnu @ s_tnu) / s_tt
 
     def still_same(self, ident: str, nu: Arr) -> bool:
         """A merged identity's report fitted its track with whitened innovation `nu`;
@@ -162,25 +185,48 @@ class Associations:
         self._nu_mean.pop(ident, None)
         self.counts[reason] += 1
 
+    def merged(self, track: str) -> bool:
+        """Whether other identities feed `track`."""
+        return bool(self._groups.get(track))
+
+    def hand_over(self, track: str) -> str:
+        """`track`'s own identity no longer fits it (its aircraft left the others): the
+        track, as estimated, goes on under its first merged identity, which the others keep
+        feeding; the pair is barred. Returns the track's new name."""
+        new, *rest = self._groups.pop(track)
+        del self.alias[new]
+        self._nu_mean.pop(new, None)
+        for ident in rest:
+            self.alias[ident] = new
+        if rest:
+            self._groups[new] = rest
+        self._barred.add((track, new))
+        self.counts["association undone (the track's own identity left it)"] += 1
+        return new
+
     def declare(self, ident: str, uas_id: str, cap: int, heard: Callable[[str], bool]) -> None:
-        """Identity `ident` says it is UAS `uas_id`. At most `cap` are kept: when full, the
-        labels of identities no longer heard (`heard` false) make room (a flood of made-up
-        identities cannot crowd out real ones for long); else this one is not kept."""
+        """Identity `ident` says it is UAS `uas_id` (up to two: a serial number and a
+        registration). At most `cap` identities are kept: when full, those no longer heard
+        (`heard` false) make room, so a flood of made-up identities cannot crowd out real
+        ones for long; else this one is not kept."""
         if ident not in self.labels and len(self.labels) >= cap:
             self.labels = {i: u for i, u in self.labels.items() if heard(i)}
             if len(self.labels) >= cap:
                 self.counts["identity not kept (too many)"] += 1
                 return
-        self.labels[ident] = uas_id
+        ids = self.labels.setdefault(ident, set())
+        if uas_id in ids or len(ids) < 2:
+            ids.add(uas_id)
 
     def forget(self, track: str) -> None:
         """`track` was retired: the identities it fed and its pairings go with it."""
-        for ident in self._groups.pop(track, []):
+        gone = {track, *self._groups.pop(track, [])}
+        for ident in gone - {track}:
             del self.alias[ident]
             self._nu_mean.pop(ident, None)
+        for ident in gone:
             self.labels.pop(ident, None)
-        self.labels.pop(track, None)
-        self._barred = {pair for pair in self._barred if track not in pair}
+        self._barred = {pair for pair in self._barred if not gone & set(pair)}
         self._pending.pop(track, None)
         for ident in [i for i, p in self._pending.items() if p.target == track]:
             del self._pending[ident]

@@ -84,6 +84,8 @@ _GATE_FORGET = 0.1  # EWMA weight of the innovation-bias test (≈ 19 reports)
 _GATE_CHI2 = CHI2_3  # a bias this significant switches learning on
 _SPLITS = 2  # extra tracks one address may carry (duplicated ICAO)
 _SPLIT_CONFIRM_S = 3.0  # a split track without a second report by then was a glitch
+_ASSOC_CANDIDATES = 16  # more tracks than this within a report's pre-gate: ambiguous
+_ACCURACY_MAX_M = 1e5  # a stated accuracy (m, m/s) above this is refused as invalid
 
 
 @dataclass(frozen=True)
@@ -176,6 +178,8 @@ class _Tracks:
         self.active = np.zeros(cap, dtype=bool)
         self.source: dict[int, str] = {}
         self.kind: dict[int, str] = {}  # the identity kind of the track's name (tracks.parse)
+        # identity → (hidden-latency term m, σ² m²) of its last report, for the bound
+        self.last_noise: dict[int, dict[str, tuple[float, float]]] = {}
         # The track as it was before its last report (predicted on), for the barrier's
         # max over the two uncertainty balls (companion.core.barrier).
         self.prev_ok = np.zeros(cap, dtype=bool)
@@ -230,8 +234,11 @@ class EstimatorBank:
         return self.assoc.heard_as(ident)
 
     def uas_id(self, ident: str) -> str:
-        """The UAS ID one of track `ident`'s identities declared ('' if none)."""
-        return next(filter(None, map(self.assoc.label, self.heard_as(ident))), "")
+        """The UAS IDs track `ident`'s identities declared, comma-separated ('' if none)."""
+        heard = self.heard_as(ident)
+        if len(heard) == 1 and ident not in self.assoc.labels and not ident.startswith("utm:"):
+            return ""  # the common case, read every tick
+        return ",".join(sorted(set().union(*map(self.assoc.label, heard))))
 
     def declare_identity(self, ident: str, uas_id: str) -> None:
         """Identity `ident` states it is UAS `uas_id` (Remote ID BASIC_ID, UTM): a second
@@ -294,7 +301,7 @@ class EstimatorBank:
         if v is not None and not np.all(np.isfinite(v)):
             return self._reject("non-finite velocity")
         acc = self.cfg.default_accuracy_m if rep.accuracy_m is None else float(rep.accuracy_m)
-        if not (math.isfinite(acc) and acc > 0.0):
+        if not 0.0 < acc <= _ACCURACY_MAX_M:  # NaN fails too; huge ones overflow σ²
             return self._reject("invalid accuracy")
         v_acc = (
             self.cfg.default_velocity_accuracy_mps
@@ -302,7 +309,7 @@ class EstimatorBank:
             else float(rep.velocity_accuracy_mps)
         )
         dt_unc = float(rep.time_uncertainty_s)
-        if not (math.isfinite(v_acc) and v_acc > 0.0 and math.isfinite(dt_unc) and dt_unc >= 0.0):
+        if not (0.0 < v_acc <= _ACCURACY_MAX_M and 0.0 <= dt_unc <= self.cfg.max_report_age_s):
             return self._reject("invalid accuracy")
         noise = _Noise(acc, v_acc, dt_unc)
         if not rep.t_s <= t_rx_s + self.cfg.future_tolerance_s:
@@ -318,6 +325,8 @@ class EstimatorBank:
             if res.accepted:
                 self._try_merge(rep, p, v, noise)
             return res
+        if self.assoc.merged(rep.id):
+            return self._ingest_merged(rep, rep.id, p, v, noise)
         # One address may carry several aircraft (duplicated ICAO): each has its own track
         # (id, id~2, id~3); a report goes to the one it fits, or starts the next.
         names = [rep.id, *(tracks.split(rep.id, k) for k in range(2, _SPLITS + 2))]
@@ -346,11 +355,13 @@ class EstimatorBank:
             self.rejected["split track (duplicated address?)"] += 1
             return self._new_track(free, rep, p, v, noise)
         slot = best[1]
-        self._correct(slot, rep.t_s, p, v, noise, rep.t_s - tr.t_meas[slot])
+        self._correct(slot, rep.id, rep.t_s, p, v, noise, rep.t_s - tr.t_meas[slot])
         tr.source[slot] = rep.source
         self.accepted += 1
         if slot == tr.ids[rep.id]:
             self._try_merge(rep, p, v, noise)
+        else:  # the report was another aircraft's under the same identity
+            self.assoc.observe(rep.id, [], rep.t_s)
         return IngestResult(True)
 
     # -- one aircraft, one track (companion.core.association) -------------------------------
@@ -381,6 +392,7 @@ class EstimatorBank:
         tr = self._tr
         ident = rep.id
         if any(tracks.split(ident, k) in tr.ids for k in range(2, _SPLITS + 2)):
+            self.assoc.observe(ident, [], rep.t_s)  # breaks any window
             return  # an identity carrying two aircraft is no one's alias
         kind = tracks.parse(ident)[0]
         names = [
@@ -392,20 +404,31 @@ class EstimatorBank:
             self.assoc.observe(ident, [], rep.t_s)
             return
         slots = np.array([tr.ids[n] for n in names], dtype=np.intp)
-        # Coarse pre-gate on all candidates at once (the exact gate is per track): 10 σ of
-        # both positions plus the hidden latency, with a constant-velocity prediction.
+        # Pre-gate on all candidates at once, a superset of the exact gate (`_gate`): the
+        # position part of a χ²(6) Mahalanobis test is at most χ²(6) · tr S_pp, and tr S_pp
+        # ≤ 3 [(σ_P + |Δ| σ_V)² + q|Δ|³/3 + σ_R² + hidden²] (same prediction, same terms).
         dt = rep.t_s - tr.t_meas[slots]
-        pred = tr.origin[slots] + tr.z_meas[slots, :3] + dt[:, None] * tr.z_meas[slots, 3:]
-        reach = 10.0 * (noise.sigma_m + tr.sd[slots, 0] + np.abs(dt) * tr.sd[slots, 1])
-        reach += tr.hidden_m[slots] + noise.time_uncertainty_s * np.linalg.norm(
-            tr.z_meas[slots, 3:], axis=1
-        )
-        near = np.flatnonzero(np.linalg.norm(pred - p, axis=1) <= reach + self.a_max * dt**2)
-        fits = []
+        vel = tr.z_meas[slots, 3:]
+        pred = tr.origin[slots] + tr.z_meas[slots, :3] + dt[:, None] * vel
+        sd = tr.sd[slots]
+        speed = np.linalg.norm(vel, axis=1) + self.cfg.bound_sigmas * sd[:, 1]
+        hidden = (noise.time_uncertainty_s * speed) ** 2 + tr.hidden_m[slots] ** 2
+        q = self.cfg.kalman_accel_psd * np.abs(dt) ** 3 / 3.0
+        trace = 3.0 * ((sd[:, 0] + np.abs(dt) * sd[:, 1]) ** 2 + q + noise.sigma_m**2 + hidden)
+        near = np.flatnonzero(np.linalg.norm(pred - p, axis=1) ** 2 <= CHI2_6 * trace)
+        fits: list[tuple[str, Arr, float]] = []
+        if near.size > _ASSOC_CANDIDATES:  # a crowd: ambiguous whatever the exact gates say
+            self.assoc.counts["association: too many candidates"] += 1
+            near = near[:0]
+            fits = [("", np.zeros(3), 0.0)] * 2
         for i in near:
+            if any(tracks.split(names[i], k) in tr.ids for k in range(2, _SPLITS + 2)):
+                continue  # it carries two aircraft: no one's alias target
             g = self._gate(int(slots[i]), rep.t_s, p, v, noise)
             if g is not None:
                 fits.append((names[i], *g))
+                if len(fits) > 1:
+                    break  # two fit: ambiguous, never merged on a guess
         target = self.assoc.observe(ident, fits, rep.t_s)
         if target is None:
             return
@@ -414,22 +437,35 @@ class EstimatorBank:
         tr.free.append(own)
         slot = tr.ids[target]
         tr.merge_m[[slot, slot + tr.cap]] = self.cfg.association_resolution_m
+        last = tr.last_noise[slot]
+        last[ident] = tr.last_noise.pop(own)[ident]
+        tr.hidden_m[slot] = max(h for h, _ in last.values())
 
     def _ingest_merged(
         self, rep: NeighborReport, target: str, p: Arr, v: Arr | None, noise: _Noise
     ) -> IngestResult:
-        """A report of an identity merged into track `target`: used there while it fits."""
+        """A report of an identity of merged track `target` (one merged into it, or its own):
+        used there while it fits. Tested whatever its time (the gate predicts either way): a
+        report older than the track's newest still shows whether it is the same aircraft;
+        only its update waits. The track's own identity that no longer fits hands the track
+        to its merged identities and starts again from this report."""
         tr = self._tr
         slot = tr.ids[target]
         dt = rep.t_s - tr.t_meas[slot]
+        g = self._gate(slot, rep.t_s, p, v, noise)
+        own = rep.id == target
+        if g is None or not (own or self.assoc.still_same(rep.id, g[0])):
+            if own:
+                new = self.assoc.hand_over(target)
+                tr.ids[new] = tr.ids.pop(target)
+                tr.kind[slot] = tracks.parse(new)[0]
+            elif g is None:
+                self.assoc.undo(rep.id, "association undone (report outside the gate)")
+            tr.last_noise[slot].pop(rep.id, None)
+            return self._new_track(rep.id, rep, p, v, noise)
         if dt <= 0.0:
             return self._reject("older than the merged track's newest report")
-        g = self._gate(slot, rep.t_s, p, v, noise)
-        if g is None or not self.assoc.still_same(rep.id, g[0]):
-            if g is None:
-                self.assoc.undo(rep.id, "association undone (report outside the gate)")
-            return self._new_track(rep.id, rep, p, v, noise)
-        self._correct(slot, rep.t_s, p, v, noise, dt)
+        self._correct(slot, rep.id, rep.t_s, p, v, noise, dt)
         tr.source[slot] = rep.source
         self.accepted += 1
         return IngestResult(True)
@@ -465,6 +501,7 @@ class EstimatorBank:
         tr.cov[slot] = np.diag([noise.sigma_m**2] * 3 + [v_sd**2] * 3)
         tr.sd[slot] = _block_sd(tr.cov[slot], self.cfg.bias_share * noise.sigma_m**2)
         tr.hidden_m[slot] = self._hidden_m(noise, z[3:], float(tr.sd[slot, 1]))
+        tr.last_noise[slot] = {name: (float(tr.hidden_m[slot]), noise.sigma_m**2)}
         now = max(self.t_now, rep.t_s)
         tr.z_now[slot] = self._propagate(z[None, :], [slot], now - rep.t_s)[0]
         tr.t_state[slot] = now
@@ -472,8 +509,11 @@ class EstimatorBank:
         return IngestResult(True)
 
     def _correct(
-        self, slot: int, t_m: float, p: Arr, v: Arr | None, noise: _Noise, dt: float
+        self, slot: int, ident: str, t_m: float, p: Arr, v: Arr | None, noise: _Noise, dt: float
     ) -> None:
+        """Update track `slot` with a report of identity `ident`. On a merged track the
+        bound's hidden-latency and bias terms are the largest over its identities' last
+        reports: the estimate still carries what the other sources' reports left in it."""
         tr = self._tr
         tr.prev_ok[slot] = True
         tr.prev_origin[slot] = tr.origin[slot]
@@ -501,7 +541,11 @@ class EstimatorBank:
         tr.z_meas[slot] = z_new
         tr.t_meas[slot] = t_m
         tr.accuracy[slot] = noise.accuracy_m
-        tr.hidden_m[slot] = self._hidden_m(noise, z_new[3:], float(tr.sd[slot, 1]))
+        last = tr.last_noise[slot]
+        last[ident] = (self._hidden_m(noise, z_new[3:], float(tr.sd[slot, 1])), noise.sigma_m**2)
+        tr.hidden_m[slot] = max(h for h, _ in last.values())
+        bias_var = self.cfg.bias_share * max(s2 for _, s2 in last.values())
+        tr.sd[slot] = _block_sd(tr.cov[slot], bias_var)
         tr.has_vel[slot] = v is not None
         tr.n_reports[slot] += 1
         now = max(self.t_now, t_m)
@@ -588,7 +632,7 @@ class EstimatorBank:
         K = np.linalg.solve(S, Hm @ P).T
         z_new: Arr = z_pred + K @ (meas - Hm @ z_pred)
         tr.cov[slot] = (np.eye(6) - K @ Hm) @ P
-        tr.sd[slot] = _block_sd(tr.cov[slot], self.cfg.bias_share * noise.sigma_m**2)
+        tr.sd[slot] = _block_sd(tr.cov[slot], 0.0)  # `_correct` adds the bias term
         return z_new
 
     def _predict_cov(self, z: Arr, cov: Arr, dt: float) -> tuple[Arr, Arr]:
@@ -632,6 +676,7 @@ class EstimatorBank:
                 tracks.is_split(ident) and tr.n_reports[slot] <= 1 and age > _SPLIT_CONFIRM_S
             ):
                 del tr.ids[ident]
+                del tr.last_noise[slot]
                 self.assoc.forget(ident)
                 tr.active[slot] = False
                 tr.free.append(slot)

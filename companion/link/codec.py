@@ -324,6 +324,9 @@ class Decoder:
         if kind == "OPEN_DRONE_ID_BASIC_ID":
             return self._basic_id(msg) if self.traffic.remote_id else None
         if kind == "UTM_GLOBAL_POSITION":
+            if src == self.link.vehicle_sysid:  # PX4 streams its own (UAS ID: its GUID)
+                self._reject("UTM: own vehicle")
+                return None
             return self._utm(msg, t) if self.traffic.utm else None
         if not from_vehicle:
             return None
