@@ -154,7 +154,7 @@ def test_two_aircraft_passing_each_other_slowly_stay_covered() -> None:
     a = im.Straight(np.array([0.0, 0.0, -100.0]), np.array([15.0, 0.0, 0.0]))
     b = im.Straight(np.array([-120.0, 3.0, -100.0]), np.array([19.0, 0.0, 0.0]))
     rid = dataclasses.replace(RID, velocity_valid=False)
-    bank, counts, coverage, _ = _fly(
+    _, counts, coverage, _ = _fly(
         [(a, [("icao:ABC123", ADSB)]), (b, [("rid:DRONE2", rid)])], duration_s=90.0
     )
     assert coverage >= 0.999

@@ -261,7 +261,7 @@ def _utm(ap: M.MAVLink = RELAY, **kw: Any) -> bytes:
 def test_utm_global_position_becomes_a_report_with_its_accuracy_and_age() -> None:
     """UTM's 1-σ accuracies become 95 % radii, its UNIX time an age on the companion's UTC
     (SYSTEM_TIME), its ellipsoidal height AMSL with the site's geoid height."""
-    dec, ap = _decoder(geoid_height_m=47.0)
+    dec, _ = _decoder(geoid_height_m=47.0)
     dec.utc_offset_s = UTC0
     [rep] = dec.decode(_utm(), 120.0)
     assert isinstance(rep, NeighborReport)
@@ -305,7 +305,7 @@ def test_utm_refusals_are_named_and_counted() -> None:
         assert dec.rejected[reason] == 1, (reason, dec.rejected)
     # from the vehicle's system: its own (PX4 streams UTM_GLOBAL_POSITION of itself)
     assert dec.decode(_utm(ap), 120.0) == [] and dec.rejected["UTM: own vehicle"] == 1
-    off, ap2 = _decoder(utm=False)
+    off, _ = _decoder(utm=False)
     assert off.decode(_utm(), 120.0) == [] and off.received["UTM_GLOBAL_POSITION"] == 1
 
 
