@@ -106,7 +106,7 @@ def test_one_aircraft_on_several_sources_is_one_track(tmp_path: Path, autopilot:
                 assert nb["uas_id"] == "UTM-B"
     s = ls.finish()
     assert groups[("rid:UAV-A", "icao:A1B2C3")] < 30.0, groups
-    assert groups[("rid:UTM-B", "utm:UTM-B")] < 5.0, groups  # declared identity: at once
+    assert groups[("rid:UTM-B", "utm:UTM-B")] < 8.0, groups  # declared: the minimum window
     assert checked > 10_000 and covered == checked, (covered, checked)
     assert s["violations"] == 0 and s["reached_goal"], s
     assert s["counters"]["received"]["UTM_GLOBAL_POSITION"] > 60

@@ -30,7 +30,7 @@ that σ as its measurement noise.
 
 Error bound b_i on the *position* error of the estimate (default, docs/design.md §4.3):
 
-    b = max(k σ_P, ‖ỹ‖/√γ) + ‖v̂‖ δt + D + e_v a + ½ a a²,   e_v = max(ε_v, k σ_V) + ‖F̂_p‖
+    b = max(k σ_P, ‖ỹ‖/√γ) + δt (‖v̂‖ + k σ_V) + D + e_v a + ½ a a²,   e_v = max(ε_v, k σ_V) + ‖F̂_p‖
     ḃ = e_v + a·age,   b̈ = a = a_max + ‖F̂_v‖
 
 ỹ the last innovation, a the age of the newest used report, σ_P and σ_V the largest standard

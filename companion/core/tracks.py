@@ -4,9 +4,10 @@ A track is named by the source that identifies the aircraft: `icao:XXXXXX` (ADS-
 24-bit address in hex), `sys:N` (a cooperative vehicle's MAVLink system id), `fleet:NAME`
 (an MQTT fleet sender), `rid:ID` (Remote ID: the transmitter's `id_or_mac`), `utm:ID` (a
 UTM participant's `uas_id`); IDs as printable text as they are, anything else in hex.
-One aircraft heard under several identities is one track, named by the first
-(companion.core.association). When one identity carries several aircraft (a duplicated ICAO
-address), the estimator splits it into `ID~2`, `ID~3`, …; `base` gives the identity back.
+One aircraft heard under several identities is one track, named by the identity whose
+track the others joined (companion.core.association). When one identity carries several
+aircraft (a duplicated ICAO address), the estimator splits it into `ID~2`, `ID~3`, …;
+`base` gives the identity back.
 """
 
 from __future__ import annotations

@@ -36,7 +36,9 @@ class TickEvent(TypedDict):
 class NeighborRecord(TypedDict):
     """One neighbor's estimate as the filter used it."""
 
-    id: Annotated[str, "track id: icao:XXXXXX, sys:N, fleet:NAME or rid:ID (companion.core.tracks)"]
+    id: Annotated[
+        str, "track id: icao:XXXXXX, sys:N, fleet:NAME, rid:ID or utm:ID (companion.core.tracks)"
+    ]
     source: Annotated[str, "the source that last updated the track"]
     heard_as: Annotated[
         list[str], "identities whose reports the track fuses, its id first (one aircraft)"
