@@ -287,7 +287,7 @@ class EstimatorConfig:
     # One aircraft heard on several sources is one track (companion.core.association):
     # merged after at least this many consecutive gated, unbiased reports spanning this
     # long, and enough of them to tell apart two aircraft `association_resolution_m` apart;
-    # a merged track's bound grows by that resolution.
+    # a merged track's bound grows by that resolution. Not for kind "raw" (the baseline).
     associate: bool = True
     association_min_reports: int = field(default=5, metadata=rng(2, 1000))
     association_min_span_s: float = field(default=3.0, metadata=rng(0.0, 600.0))

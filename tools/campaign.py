@@ -430,9 +430,12 @@ def method_config(base: CompanionConfig, method: str, enc: Encounter) -> Compani
     )
     goal = dataclasses.replace(base.goal, cruise_mps=enc.cruise_mps)
     cfg = dataclasses.replace(base, vehicle=vehicle, goal=goal)
-    if method == "nominal":
+    if method == "nominal":  # deaf: hears no traffic source at all
         return dataclasses.replace(
-            cfg, traffic=dataclasses.replace(cfg.traffic, adsb=False, cooperative=False)
+            cfg,
+            traffic=dataclasses.replace(
+                cfg.traffic, adsb=False, cooperative=False, remote_id=False, utm=False
+            ),
         )
     if method == "raw_cbf":
         return dataclasses.replace(

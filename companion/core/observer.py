@@ -387,8 +387,8 @@ class EstimatorBank:
     def _try_merge(self, rep: NeighborReport, p: Arr, v: Arr | None, noise: _Noise) -> None:
         """Test a report of identity `rep.id` (its own track) against the tracks of other
         sources; merge the identity into the one it is confirmed to be."""
-        if not self.cfg.associate:
-            return
+        if not self.cfg.associate or self.cfg.kind == "raw":
+            return  # the raw baseline holds each identity's last report: nothing to fuse
         tr = self._tr
         ident = rep.id
         if any(tracks.split(ident, k) in tr.ids for k in range(2, _SPLITS + 2)):
