@@ -536,33 +536,7 @@ class SimBridge:
         if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
             return mav.gps_global_origin_encode(lat0, lon0, home_mm, int(self.t_s * 1e6))
         if msg_id == M.MAVLINK_MSG_ID_UTM_GLOBAL_POSITION:  # its own, as PX4 sends it
-            lat, lon, alt = self.geodetic(p)
-            flags = (
-                M.UTM_DATA_AVAIL_FLAGS_TIME_VALID
-                | M.UTM_DATA_AVAIL_FLAGS_UAS_ID_AVAILABLE
-                | M.UTM_DATA_AVAIL_FLAGS_POSITION_AVAILABLE
-                | M.UTM_DATA_AVAIL_FLAGS_ALTITUDE_AVAILABLE
-                | M.UTM_DATA_AVAIL_FLAGS_HORIZONTAL_VELO_AVAILABLE
-                | M.UTM_DATA_AVAIL_FLAGS_VERTICAL_VELO_AVAILABLE
-            )
-            return mav.utm_global_position_encode(
-                round((self.utc0_s + self.t_s) * 1e6),
-                list(b"SIM-VEHICLE".ljust(18, b"\0")),
-                round(lat * 1e7),
-                round(lon * 1e7),
-                round((alt + s.geoid_height_m) * 1000),
-                round(-float(p[2]) * 1000),
-                *(max(-32767, min(32767, round(float(x) * 100))) for x in v),
-                1000,
-                1500,
-                20,
-                0,
-                0,
-                0,
-                100,
-                M.UTM_FLIGHT_STATE_AIRBORNE if self.airborne else M.UTM_FLIGHT_STATE_GROUND,
-                flags,
-            )
+            return self._utm_position(b"SIM-VEHICLE", self.t_s, p, v, 1.0, 0.2, 1.0)
         if msg_id == M.MAVLINK_MSG_ID_SYSTEM_TIME:  # the autopilot's GNSS time (UTC)
             return mav.system_time_encode(
                 round((self.utc0_s + self.t_s) * 1e6), round(self.t_s * 1e3) & 0xFFFFFFFF
@@ -608,7 +582,7 @@ class SimBridge:
             self.counters.remote_id_sent += 1
             return
         if announce == "utm":
-            self._send(self._utm(nb, gen, rep, lat, lon, alt), self._utm_relay)
+            self._send(self._utm(nb, gen, rep), self._utm_relay)
             self.counters.utm_sent += 1
             return
         if announce == "mavlink":
@@ -718,17 +692,28 @@ class SimBridge:
             list(nb.spec.id.encode()[:20].ljust(20, b"\0")),
         )
 
-    def _utm(
+    def _utm(self, nb: _Neighbor, gen: ReportGenerator, rep: NeighborReport) -> Any:
+        """UTM_GLOBAL_POSITION as a UTM service relays a neighbor's: the report model's
+        noise as its 1-σ accuracies."""
+        sigma_m = gen.accuracy_m / SIGMAS_PER_ACCURACY
+        vel_sigma_mps = gen.velocity_accuracy_mps / SIGMAS_PER_ACCURACY
+        return self._utm_position(
+            nb.spec.id.encode(), rep.t_s, rep.p_ned_m, rep.v_ned_mps, sigma_m, vel_sigma_mps,
+            gen.model.rate_hz,
+        )  # fmt: skip
+
+    def _utm_position(
         self,
-        nb: _Neighbor,
-        gen: ReportGenerator,
-        rep: NeighborReport,
-        lat: float,
-        lon: float,
-        alt_amsl: float,
+        uas_id: bytes,
+        t_s: float,
+        p_ned_m: Arr,
+        v_ned_mps: Arr | None,
+        sigma_m: float,
+        vel_sigma_mps: float,
+        rate_hz: float,
     ) -> Any:
-        """UTM_GLOBAL_POSITION as a UTM service relays it: the measurement's UTC time (µs),
-        the ellipsoidal height, the report model's noise as 1-σ accuracies; no intent."""
+        """UTM_GLOBAL_POSITION of a position measured at simulator time t_s: UTC time (µs),
+        the ellipsoidal height, 1-σ accuracies, airborne, no intent."""
         flags = (
             M.UTM_DATA_AVAIL_FLAGS_TIME_VALID
             | M.UTM_DATA_AVAIL_FLAGS_UAS_ID_AVAILABLE
@@ -737,26 +722,27 @@ class SimBridge:
             | M.UTM_DATA_AVAIL_FLAGS_RELATIVE_ALTITUDE_AVAILABLE
         )
         v = np.zeros(3)
-        if rep.v_ned_mps is not None:
-            v = rep.v_ned_mps
+        if v_ned_mps is not None:
+            v = v_ned_mps
             flags |= M.UTM_DATA_AVAIL_FLAGS_HORIZONTAL_VELO_AVAILABLE
             flags |= M.UTM_DATA_AVAIL_FLAGS_VERTICAL_VELO_AVAILABLE
-        sigma_mm = min(round(gen.accuracy_m / SIGMAS_PER_ACCURACY * 1000), 65535)
+        lat, lon, alt_amsl = self.geodetic(p_ned_m)
+        sigma_mm = min(round(sigma_m * 1000), 65535)
         return self.mav.utm_global_position_encode(
-            round((self.utc0_s + rep.t_s) * 1e6),
-            list(nb.spec.id.encode()[:18].ljust(18, b"\0")),
+            round((self.utc0_s + t_s) * 1e6),
+            list(uas_id[:18].ljust(18, b"\0")),
             round(lat * 1e7),
             round(lon * 1e7),
             round((alt_amsl + self.sim.geoid_height_m) * 1000),
-            round(-float(rep.p_ned_m[2]) * 1000),
+            round(-float(p_ned_m[2]) * 1000),
             *(max(-32767, min(32767, round(float(x) * 100))) for x in v),
             sigma_mm,
             sigma_mm,
-            round(gen.velocity_accuracy_mps / SIGMAS_PER_ACCURACY * 100),
+            min(round(vel_sigma_mps * 100), 65535),
             0,
             0,
             0,
-            round(100.0 / gen.model.rate_hz),
+            min(round(100.0 / rate_hz), 65535),
             M.UTM_FLIGHT_STATE_AIRBORNE,
             flags,
         )
