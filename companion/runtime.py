@@ -458,12 +458,13 @@ class CompanionCore:
             active = res.active.tolist() if res is not None else None
             for i, ident in enumerate(ids):
                 h_i = None if h is None or not math.isfinite(h[i]) else h[i]
+                heard = self.bank.heard_as(ident)
                 neighbors.append(
                     {
                         "id": ident,
                         "source": self.bank.source_of(ident),
-                        "heard_as": self.bank.heard_as(ident),
-                        "uas_id": self.bank.uas_id(ident),
+                        "heard_as": heard,
+                        "uas_id": self.bank.uas_id(heard),
                         "p_est_ned_m": p_est[i],
                         "v_est_ned_mps": v_est[i],
                         "bound_m": bounds[i],

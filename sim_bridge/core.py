@@ -146,6 +146,11 @@ def _course(v_ned_mps: Arr) -> tuple[int, int, int]:
     return course, round(math.hypot(vn, ve) * 100), round(-vd * 100)
 
 
+def _padded(raw: bytes, n: int) -> list[int]:
+    """An identity as a MAVLink uint8[n] field: cut to n bytes, NUL-padded."""
+    return list(raw[:n].ljust(n, b"\0"))
+
+
 def _enum_covering(bounds: dict[int, float], value: float) -> int:
     """The Remote ID accuracy enum with the smallest bound ≥ value (0, "unknown", if none)."""
     return min((k for k, m in bounds.items() if m >= value), key=bounds.__getitem__, default=0)
@@ -576,14 +581,14 @@ class SimBridge:
         self, nb: _Neighbor, announce: str, gen: ReportGenerator, rep: NeighborReport, t_s: float
     ) -> None:
         """Send one report of a neighbor as its source `announce` would."""
+        if announce == "utm":
+            self._send(self._utm(nb, gen, rep), self._utm_relay)
+            self.counters.utm_sent += 1
+            return
         lat, lon, alt = self.geodetic(rep.p_ned_m)
         if announce == "remote_id":
             self._send(self._remote_id(nb, gen, rep, lat, lon, alt))
             self.counters.remote_id_sent += 1
-            return
-        if announce == "utm":
-            self._send(self._utm(nb, gen, rep), self._utm_relay)
-            self.counters.utm_sent += 1
             return
         if announce == "mavlink":
             v = rep.v_ned_mps if rep.v_ned_mps is not None else np.zeros(3)
@@ -661,7 +666,7 @@ class SimBridge:
         return self.mav.open_drone_id_location_encode(
             0,
             0,
-            list(nb.spec.id.encode()[:20].ljust(20, b"\0")),
+            _padded(nb.spec.id.encode(), 20),
             M.MAV_ODID_STATUS_AIRBORNE,
             direction,
             speed,
@@ -686,10 +691,10 @@ class SimBridge:
         return self.mav.open_drone_id_basic_id_encode(
             0,
             0,
-            list(nb.spec.id.encode()[:20].ljust(20, b"\0")),
+            _padded(nb.spec.id.encode(), 20),
             M.MAV_ODID_ID_TYPE_SERIAL_NUMBER,
             M.MAV_ODID_UA_TYPE_HELICOPTER_OR_MULTIROTOR,
-            list(nb.spec.id.encode()[:20].ljust(20, b"\0")),
+            _padded(nb.spec.id.encode(), 20),
         )
 
     def _utm(self, nb: _Neighbor, gen: ReportGenerator, rep: NeighborReport) -> Any:
@@ -730,7 +735,7 @@ class SimBridge:
         sigma_mm = min(round(sigma_m * 1000), 65535)
         return self.mav.utm_global_position_encode(
             round((self.utc0_s + t_s) * 1e6),
-            list(uas_id[:18].ljust(18, b"\0")),
+            _padded(uas_id, 18),
             round(lat * 1e7),
             round(lon * 1e7),
             round((alt_amsl + self.sim.geoid_height_m) * 1000),

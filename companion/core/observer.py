@@ -233,12 +233,11 @@ class EstimatorBank:
         """The identities whose reports track `ident` fuses, itself first."""
         return self.assoc.heard_as(ident)
 
-    def uas_id(self, ident: str) -> str:
-        """The UAS IDs track `ident`'s identities declared, comma-separated ('' if none)."""
-        heard = self.heard_as(ident)
-        if len(heard) == 1 and ident not in self.assoc.labels and not ident.startswith("utm:"):
-            return ""  # the common case, read every tick
-        return ",".join(sorted(set().union(*map(self.assoc.label, heard))))
+    def uas_id(self, heard_as: list[str]) -> str:
+        """The UAS IDs that a track's identities (`heard_as`) declared, comma-separated
+        ('' if none: the common case, read every tick)."""
+        found = [label for label in map(self.assoc.label, heard_as) if label]
+        return ",".join(sorted(set().union(*found))) if found else ""
 
     def declare_identity(self, ident: str, uas_id: str) -> None:
         """Identity `ident` states it is UAS `uas_id` (Remote ID BASIC_ID, UTM): a second
@@ -374,8 +373,8 @@ class EstimatorBank:
         dt = t_s - tr.t_meas[slot]
         z_pred, P = self._predict_cov(tr.z_meas[slot], tr.cov[slot], dt)
         Hm, meas, R = self._measurement(p - tr.origin[slot], v, noise)
-        speed = float(np.linalg.norm(z_pred[3:])) + self.cfg.bound_sigmas * float(tr.sd[slot, 1])
-        hidden = (noise.time_uncertainty_s * speed) ** 2 + float(tr.hidden_m[slot]) ** 2
+        mine = self._hidden_m(noise, z_pred[3:], float(tr.sd[slot, 1]))
+        hidden = mine**2 + float(tr.hidden_m[slot]) ** 2  # m²: both reports' hidden latency
         S = Hm @ P @ Hm.T + R
         S[:3, :3] += hidden * np.eye(3)
         innov = meas - Hm @ z_pred
@@ -391,7 +390,7 @@ class EstimatorBank:
             return  # the raw baseline holds each identity's last report: nothing to fuse
         tr = self._tr
         ident = rep.id
-        if any(tracks.split(ident, k) in tr.ids for k in range(2, _SPLITS + 2)):
+        if self._has_splits(ident):
             self.assoc.observe(ident, [], rep.t_s)  # breaks any window
             return  # an identity carrying two aircraft is no one's alias
         kind = tracks.parse(ident)[0]
@@ -422,7 +421,7 @@ class EstimatorBank:
             near = near[:0]
             fits = [("", np.zeros(3), 0.0)] * 2
         for i in near:
-            if any(tracks.split(names[i], k) in tr.ids for k in range(2, _SPLITS + 2)):
+            if self._has_splits(names[i]):
                 continue  # it carries two aircraft: no one's alias target
             g = self._gate(int(slots[i]), rep.t_s, p, v, noise)
             if g is not None:
@@ -437,9 +436,8 @@ class EstimatorBank:
         tr.free.append(own)
         slot = tr.ids[target]
         tr.merge_m[[slot, slot + tr.cap]] = self.cfg.association_resolution_m
-        last = tr.last_noise[slot]
-        last[ident] = tr.last_noise.pop(own)[ident]
-        tr.hidden_m[slot] = max(h for h, _ in last.values())
+        tr.last_noise[slot][ident] = tr.last_noise.pop(own)[ident]
+        self._merged_noise(slot)
 
     def _ingest_merged(
         self, rep: NeighborReport, target: str, p: Arr, v: Arr | None, noise: _Noise
@@ -499,9 +497,10 @@ class EstimatorBank:
         # Unknown velocity: one speed scale per axis; else the report's own velocity noise.
         v_sd = self.cfg.speed_scale_mps if v is None else noise.sigma_v_mps
         tr.cov[slot] = np.diag([noise.sigma_m**2] * 3 + [v_sd**2] * 3)
-        tr.sd[slot] = _block_sd(tr.cov[slot], self.cfg.bias_share * noise.sigma_m**2)
-        tr.hidden_m[slot] = self._hidden_m(noise, z[3:], float(tr.sd[slot, 1]))
-        tr.last_noise[slot] = {name: (float(tr.hidden_m[slot]), noise.sigma_m**2)}
+        tr.sd[slot] = _block_sd(tr.cov[slot], 0.0)
+        hidden = self._hidden_m(noise, z[3:], float(tr.sd[slot, 1]))
+        tr.last_noise[slot] = {name: (hidden, noise.sigma_m**2)}
+        self._merged_noise(slot)
         now = max(self.t_now, rep.t_s)
         tr.z_now[slot] = self._propagate(z[None, :], [slot], now - rep.t_s)[0]
         tr.t_state[slot] = now
@@ -541,16 +540,26 @@ class EstimatorBank:
         tr.z_meas[slot] = z_new
         tr.t_meas[slot] = t_m
         tr.accuracy[slot] = noise.accuracy_m
-        last = tr.last_noise[slot]
-        last[ident] = (self._hidden_m(noise, z_new[3:], float(tr.sd[slot, 1])), noise.sigma_m**2)
-        tr.hidden_m[slot] = max(h for h, _ in last.values())
-        bias_var = self.cfg.bias_share * max(s2 for _, s2 in last.values())
-        tr.sd[slot] = _block_sd(tr.cov[slot], bias_var)
+        hidden = self._hidden_m(noise, z_new[3:], float(tr.sd[slot, 1]))
+        tr.last_noise[slot][ident] = (hidden, noise.sigma_m**2)
+        self._merged_noise(slot)
         tr.has_vel[slot] = v is not None
         tr.n_reports[slot] += 1
         now = max(self.t_now, t_m)
         tr.z_now[slot] = self._propagate(z_new[None, :], [slot], now - t_m)[0]
         tr.t_state[slot] = now
+
+    def _merged_noise(self, slot: int) -> None:
+        """The bound's hidden-latency term and σ_P (with its bias part) of track `slot`
+        from its identities' last reports: the largest of each (one identity: its own)."""
+        tr = self._tr
+        last = tr.last_noise[slot].values()
+        tr.hidden_m[slot] = max(h for h, _ in last)
+        tr.sd[slot] = _block_sd(tr.cov[slot], self.cfg.bias_share * max(s2 for _, s2 in last))
+
+    def _has_splits(self, ident: str) -> bool:
+        """Whether identity `ident` carries more than one aircraft (split tracks alive)."""
+        return any(tracks.split(ident, k) in self._tr.ids for k in range(2, _SPLITS + 2))
 
     def _hidden_m(self, noise: _Noise, v_ned_mps: Arr, vel_sd: float) -> float:
         """Position error from the report's time uncertainty: δt (‖v̂‖ + k σ_V)."""

@@ -54,8 +54,11 @@ ODID_SPEED_ACC_MPS = {1: 10.0, 2: 3.0, 3: 1.0, 4: 0.3}
 _ODID_ALT_UNKNOWN = -1000.0  # "if unknown: -1000 m"
 _UTC_SANE_US = (1_577_836_800_000_000, 4_102_444_800_000_000)  # 2020-01-01 … 2100-01-01
 _ODID_FUTURE_TOLERANCE_S = 2.0  # clocks (GNSS time at both ends) agree better than this
-_UTM_POSITION: int = M.UTM_DATA_AVAIL_FLAGS_POSITION_AVAILABLE
-_UTM_ALTITUDE: int = M.UTM_DATA_AVAIL_FLAGS_ALTITUDE_AVAILABLE
+_UTM_NEEDED: int = (
+    M.UTM_DATA_AVAIL_FLAGS_POSITION_AVAILABLE
+    | M.UTM_DATA_AVAIL_FLAGS_ALTITUDE_AVAILABLE
+    | M.UTM_DATA_AVAIL_FLAGS_UAS_ID_AVAILABLE
+)
 # UTM's time is in µs, but the companion's UTC (SYSTEM_TIME) is known only to its link
 # latency: the time half-width stated for every dated UTM report.
 _UTM_TIME_HALF_S = 0.05
@@ -160,7 +163,7 @@ class Identity:
 
     track_id: str
     uas_id: str
-    id_type: int = 0  # MAV_ODID_ID_TYPE (0: none stated, e.g. UTM)
+    id_type: int = 0  # MAV_ODID_ID_TYPE
     ua_type: int = 0  # MAV_ODID_UA_TYPE
 
 
@@ -524,8 +527,7 @@ class Decoder:
         accuracies (as 95 % radii), the time of applicability (UNIX µs) as an age. The next
         waypoint (intent) is not used: the prediction assumes only bounded acceleration."""
         flags = int(msg.flags)
-        need = _UTM_POSITION | _UTM_ALTITUDE | M.UTM_DATA_AVAIL_FLAGS_UAS_ID_AVAILABLE
-        if flags & need != need:
+        if flags & _UTM_NEEDED != _UTM_NEEDED:
             self._reject("UTM: position, altitude or UAS ID not available")
             return None
         uas = bytes(msg.uas_id).rstrip(b"\0")
@@ -630,61 +632,28 @@ class Encoder:
     def statustext(self, severity: int, text: str) -> bytes:
         return bytes(self.mav.statustext_encode(severity, text.encode()[:50]).pack(self.mav))
 
-    def set_mode(self, param2: int, param3: int = 0) -> bytes:
-        """MAV_CMD_DO_SET_MODE with a custom mode (`VehicleStatus.mode_request`)."""
+    def _command(self, command: int, *params: float) -> bytes:
+        """COMMAND_LONG `command` to the vehicle, its params after the given ones 0."""
+        p = [*params, *[0.0] * (7 - len(params))]
         msg = self.mav.command_long_encode(
-            self.link.vehicle_sysid,
-            self.link.vehicle_compid,
-            M.MAV_CMD_DO_SET_MODE,
-            0,
-            M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-            param2,
-            param3,
-            0,
-            0,
-            0,
-            0,
+            self.link.vehicle_sysid, self.link.vehicle_compid, command, 0, *p
         )
         return bytes(msg.pack(self.mav))
+
+    def set_mode(self, param2: int, param3: int = 0) -> bytes:
+        """MAV_CMD_DO_SET_MODE with a custom mode (`VehicleStatus.mode_request`)."""
+        return self._command(
+            M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2, param3
+        )
 
     def request_origin(self) -> list[bytes]:
         """GPS_GLOBAL_ORIGIN and HOME_POSITION, once each (MAV_CMD_REQUEST_MESSAGE)."""
         ids = (M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, M.MAVLINK_MSG_ID_HOME_POSITION)
-        return [self.request_message(i) for i in ids]
-
-    def request_message(self, msg_id: int) -> bytes:
-        """MAV_CMD_REQUEST_MESSAGE: the vehicle sends message `msg_id` once."""
-        msg = self.mav.command_long_encode(
-            self.link.vehicle_sysid,
-            self.link.vehicle_compid,
-            M.MAV_CMD_REQUEST_MESSAGE,
-            0,
-            float(msg_id),
-            0,
-            0,
-            0,
-            0,
-            0,
-            0,
-        )
-        return bytes(msg.pack(self.mav))
+        return [self._command(M.MAV_CMD_REQUEST_MESSAGE, float(i)) for i in ids]
 
     def message_interval(self, msg_id: int, rate_hz: float) -> bytes:
         """MAV_CMD_SET_MESSAGE_INTERVAL: message `msg_id` at `rate_hz`."""
-        msg = self.mav.command_long_encode(
-            self.link.vehicle_sysid,
-            self.link.vehicle_compid,
-            M.MAV_CMD_SET_MESSAGE_INTERVAL,
-            0,
-            float(msg_id),
-            1e6 / rate_hz,
-            0,
-            0,
-            0,
-            0,
-            0,
-        )
-        return bytes(msg.pack(self.mav))
+        return self._command(M.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / rate_hz)
 
     def data_stream(self, stream_id: int, rate_hz: float) -> bytes:
         """REQUEST_DATA_STREAM (ArduPilot's stream groups): start stream `stream_id`."""
