@@ -350,6 +350,8 @@ class TrafficConfig:
     # The latency `tslc` cannot show (its whole-second resolution): reports are dated at
     # its middle and the bound covers ± half of it (‖v̂‖ × half).
     adsb_hidden_latency_s: float = field(default=1.0, metadata=rng(0.0, 10.0))
+    # A pressure (QNH) altitude's largest offset from the geometric height: the bound holds
+    # it vertically only, and the barrier also certifies by horizontal separation without it.
     pressure_altitude_extra_m: float = field(default=30.0, metadata=rng(0.0, 1e4))
     cooperative_accuracy_m: float = field(default=5.0, metadata=rng(0.0, 1e4, open_lo=True))
     cooperative_velocity_accuracy_mps: float = field(
@@ -365,7 +367,7 @@ class TrafficConfig:
     # Zurich): Remote ID's geodetic altitude is ellipsoidal, the NED origin's is AMSL.
     geoid_height_m: float = field(default=0.0, metadata=rng(-120.0, 100.0))
     # Remote ID's barometric altitude is against 1013.25 hPa, not QNH: when it is the only
-    # altitude, the bound widens by this much (≈ 8 m per hPa of QNH deviation).
+    # altitude, it may be off by this much, vertically only (≈ 8 m per hPa of QNH deviation).
     remote_id_baro_extra_m: float = field(default=150.0, metadata=rng(0.0, 1e4))
     # When the message's timestamp is unknown: dated this much before receipt, ± the same
     # (Remote ID requires a position no older than 1 s).

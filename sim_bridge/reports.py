@@ -42,6 +42,7 @@ class ReportGenerator:
         self._bias_rng = np.random.default_rng([model.seed, 7919 * seed_offset, 1])
         self._bias = self._bias_rng.normal(0.0, model.bias_m, 3) if model.bias_m else np.zeros(3)
         self._bias_phi = float(np.exp(-self._period / model.bias_tau_s))
+        self._offset = np.array([0.0, 0.0, -model.altitude_offset_m])  # NED: up is −z
         self.velocity_accuracy_mps = max(SIGMAS_PER_ACCURACY * model.vel_noise_mps, 0.01)
         self.sent = 0
         self.dropped = 0
@@ -61,7 +62,7 @@ class ReportGenerator:
                 p_true_ned_m + self._rng.normal(0.0, m.pos_noise_m, 3)
                 if m.pos_noise_m
                 else p_true_ned_m
-            ) + self._bias
+            ) + (self._bias + self._offset)
             p = np.round(p / QUANT_POS_M) * QUANT_POS_M
             v = None
             if m.velocity_valid:
@@ -69,8 +70,17 @@ class ReportGenerator:
                     self._rng.normal(0.0, m.vel_noise_mps, 3) if m.vel_noise_mps else 0.0
                 )
                 v = np.round(v / QUANT_VEL_MPS) * QUANT_VEL_MPS
+            # In memory the offset's bound is stated exactly; over MAVLink the companion
+            # applies its configured `traffic.pressure_altitude_extra_m` instead.
             rep = NeighborReport(
-                self.ident, t_meas, p, v, self.accuracy_m, "sim", self.velocity_accuracy_mps
+                self.ident,
+                t_meas,
+                p,
+                v,
+                self.accuracy_m,
+                "sim",
+                self.velocity_accuracy_mps,
+                altitude_error_m=abs(m.altitude_offset_m),
             )
             self._in_flight.append((t_meas + m.latency_s, rep))
             self.sent += 1

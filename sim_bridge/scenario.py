@@ -24,7 +24,7 @@ Schema (unknown keys are rejected with their dotted name):
     sysid = 0                      # its MAVLink system id when announce = "mavlink" (2-255)
     [intruder.report]              # how the intruder is reported (observer, simulator)
     rate_hz, latency_s, pos_noise_m, vel_noise_mps, dropout, velocity_valid,
-    altitude_type ("geometric" | "pressure"), bias_m, bias_tau_s, seed
+    altitude_type ("geometric" | "pressure"), altitude_offset_m, bias_m, bias_tau_s, seed
     [[intruder.also]]              # optional: the same aircraft heard on another source
     announce = "remote_id"         # a source other than the intruder's own
     [intruder.also.report]         # its report model (default: [intruder.report], seed + 1)
@@ -130,7 +130,14 @@ class ReportModel:
     dropout: float = field(default=0.0, metadata=rng(0.0, 0.99))
     velocity_valid: bool = True
     altitude_type: Literal["geometric", "pressure"] = "geometric"
+    # A pressure altitude's constant offset from the true height (m, up positive; a QNH
+    # off by 1 hPa is ≈ 8 m): the reported altitude is the true one plus this.
+    altitude_offset_m: float = field(default=0.0, metadata=rng(-1e4, 1e4))
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.altitude_offset_m and self.altitude_type != "pressure":  # load_section names it
+            raise ValueError("altitude_offset_m needs altitude_type = 'pressure'")
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,7 @@
 """Barrier rows against finite differences of h along the modelled (worst-case) motion."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from numpy.typing import NDArray
@@ -145,3 +147,55 @@ def test_invalid_and_coincident_inputs_stay_finite() -> None:
     assert np.all(np.isfinite(rows.coef)) and np.all(np.isfinite(rows.rhs))
     assert np.isfinite(rows.h[1]) and rows.h[1] < 0
     assert np.linalg.norm(rows.coef[1]) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("lag", [False, True])
+def test_horizontal_candidate_is_exact_and_taken_only_when_larger(lag: bool) -> None:
+    """A bound with a vertical-only part b_v (pressure altitude): beside the 3-D ball of
+    radius b the row may certify by horizontal separation against b − b_v. Where that h is
+    the larger it is the row, and it is exact ḣ + α h along the worst-case motion of the
+    horizontal barrier (Q = diag(1, 1, 0), the neighbor on the cylinder's side); without
+    b_v nothing changes."""
+    cfg = BarrierConfig(lag_model=lag, r_h_m=5.0, r_v_m=5.0, alpha_per_s=0.7)
+    hor = dataclasses.replace(cfg, r_v_m=1e9)  # Q = diag(1, 1, ~0): the candidate alone
+    rng = np.random.default_rng(11)
+    taken = kept = 0
+    while taken < 30 or kept < 10:
+        p, v = rng.normal(0, 20, 3), rng.normal(0, 4, 3)
+        p_hat = p + rng.normal(0, 40, 3)
+        v_hat, a_hat = rng.normal(0, 4, 3), np.zeros(3)
+        vert = float(rng.uniform(0.0, 40.0))
+        b = (vert + 1.5, float(rng.uniform(0, 2)), float(rng.uniform(0, 3)))
+        est = NeighborEstimates(
+            p_hat[None, :], v_hat[None, :], np.array([b[0]]), np.array([b[1]]),
+            np.array([b[2]]), a_hat[None, :], np.array([vert]),
+        )  # fmt: skip
+        plain = barrier_rows(p, v, dataclasses.replace(est, vertical_m=None), cfg, VEH)
+        rows = barrier_rows(p, v, est, cfg, VEH)
+        wide = (b[0] - vert, b[1], b[2])
+        h_hor = _h_along(0.0, (p, v, np.zeros(3)), (p_hat, v_hat, a_hat), wide, hor)
+        assert rows.h[0] == pytest.approx(max(plain.h[0], h_hor), abs=1e-6)
+        if h_hor <= plain.h[0]:
+            assert rows.coef[0] == pytest.approx(plain.coef[0]) and rows.rhs[0] == pytest.approx(
+                plain.rhs[0]
+            )
+            kept += 1
+            continue
+        if np.hypot(*(p - p_hat)[:2]) < cfg.r_h_m or not np.any(rows.coef[0]):
+            continue
+        u = rng.normal(0, 5, 3)
+        own = (p, v, (u - v) / VEH.tau_s) if lag else (p, u, np.zeros(3))
+        nb = (p_hat, v_hat, a_hat)
+        eps = 1e-5
+        h_dot = (_h_along(eps, own, nb, wide, hor) - _h_along(-eps, own, nb, wide, hor)) / (2 * eps)
+        lhs = float(rows.coef[0] @ u - rows.rhs[0])
+        u2 = rng.normal(0, 5, 3)
+        own2 = (p, v, (u2 - v) / VEH.tau_s) if lag else (p, u2, np.zeros(3))
+        h_dot2 = (_h_along(eps, own2, nb, wide, hor) - _h_along(-eps, own2, nb, wide, hor)) / (
+            2 * eps
+        )
+        lhs2 = float(rows.coef[0] @ u2 - rows.rhs[0])
+        r1, r2 = lhs / (h_dot + cfg.alpha_per_s * h_hor), lhs2 / (h_dot2 + cfg.alpha_per_s * h_hor)
+        assert r1 > 0 and r1 == pytest.approx(r2, rel=1e-4)
+        assert rows.coef[0][2] == 0.0  # horizontal: the vertical command is free
+        taken += 1

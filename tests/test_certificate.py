@@ -117,6 +117,67 @@ def test_some_admissible_command_satisfies_the_row_at_h_zero(
     assert margin >= -1e-9
 
 
+@pytest.mark.parametrize("name", sorted(BUNDLED))
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(
+    az=st.floats(-math.pi, math.pi),
+    dz_frac=st.floats(-3.0, 3.0),
+    v_az=st.floats(-math.pi, math.pi),
+    v_frac=st.floats(0.0, 1.0),
+    vz_frac=st.floats(-1.0, 1.0),
+    nb_az=st.floats(-math.pi, math.pi),
+    nb_el=st.floats(-0.3, 0.3),
+    nb_frac=st.floats(0.0, 1.5),
+    b_frac=st.floats(0.0, 3.0),
+    b_dot_frac=st.floats(0.0, 3.0),
+    vert_frac=st.floats(0.5, 10.0),
+)
+def test_the_horizontal_candidate_is_satisfiable_at_h_zero(
+    name: str,
+    az: float,
+    dz_frac: float,
+    v_az: float,
+    v_frac: float,
+    vz_frac: float,
+    nb_az: float,
+    nb_el: float,
+    nb_frac: float,
+    b_frac: float,
+    b_dot_frac: float,
+    vert_frac: float,
+) -> None:
+    """A pressure-altitude neighbor (bound b + b_v, b_v vertical only) placed so that its
+    horizontal-separation barrier is 0 and the larger: some u ∈ U(v) satisfies the row
+    under (A4) with s = 1 along the horizontal n (the 3-D ball's row is the other test)."""
+    cfg = BUNDLED[name]
+    veh, bar = cfg.vehicle, cfg.barrier
+    assume(bar.form == "distance" and bar.lag_model)
+    v_max = veh.speed_hor_max_mps * math.cos(math.pi / 8)
+    v = np.array(
+        [v_frac * v_max * math.cos(v_az), v_frac * v_max * math.sin(v_az), 0.0]
+    ) + np.array([0.0, 0.0, vz_frac * veh.speed_vert_max_mps])
+    v_hat = nb_frac * veh.speed_hor_max_mps * _unit(nb_az, nb_el)
+    b = b_frac * bar.r_h_m
+    b_dot = bar.velocity_error_mps + b_dot_frac * bar.neighbor_accel_max_mps2
+    vert = vert_frac * bar.r_h_m
+    n = _unit(az, 0.0)
+    c_pos = max(-float(n @ (v - v_hat)) + b_dot, 0.0)
+    rho = bar.r_h_m + b + veh.tau_s * c_pos + c_pos**2 / (2 * bar.brake_accel_mps2)
+    p_hat = -rho * n + np.array([0.0, 0.0, dz_frac * bar.r_h_m])
+    est = NeighborEstimates(
+        p_hat[None, :], v_hat[None, :], np.array([b + vert]), np.array([b_dot]),
+        np.array([bar.neighbor_accel_max_mps2]), np.zeros((1, 3)), np.array([vert]),
+    )  # fmt: skip
+    rows = barrier_rows(np.zeros(3), v, est, bar, veh)
+    assume(abs(rows.h[0]) <= 1e-9 * (1 + bar.r_h_m))  # the horizontal candidate is the row
+    assert rows.coef[0][2] == 0.0
+    filt = SafetyFilter(cfg)
+    need = veh.tau_s * (bar.brake_accel_mps2 + bar.neighbor_accel_max_mps2)
+    assume(_lp_max(filt, v, n) - float(n @ v) >= need)  # (A4) along the horizontal n, s = 1
+    margin = _lp_max(filt, v, rows.coef[0]) - float(rows.rhs[0])
+    assert margin >= -1e-9
+
+
 @pytest.mark.parametrize("closing", [2.0, 6.0, 10.0, 14.0, 18.0, 22.0])
 def test_head_on_on_the_boundary_is_filtered_not_softened(closing: float) -> None:
     """Finding 1 as a flight: the flight configuration, a head-on at h = 0 with the bound an

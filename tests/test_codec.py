@@ -69,7 +69,9 @@ def test_adsb_report_position_time_and_accuracy() -> None:
     assert rep.v_ned_mps is None  # velocity not flagged valid
     [rep_p] = dec.decode(_adsb(ap, alt_type=0), 10.0)
     assert isinstance(rep_p, NeighborReport)
-    assert rep_p.accuracy_m == pytest.approx(15.0 + 30.0)  # pressure altitude: wider
+    # pressure altitude: its offset is vertical only, the horizontal accuracy unchanged
+    assert rep_p.accuracy_m == pytest.approx(15.0) and rep.altitude_error_m == 0.0
+    assert rep_p.altitude_error_m == pytest.approx(30.0)
 
 
 def test_adsb_filtering_reasons() -> None:
@@ -180,7 +182,8 @@ def test_remote_id_unknowns_widen_or_refuse_with_named_reasons() -> None:
         50.0,
     )
     assert isinstance(baro, NeighborReport)
-    assert baro.accuracy_m == pytest.approx(30.0 + 150.0)  # default + standard-pressure term
+    assert baro.accuracy_m == pytest.approx(30.0)  # default horizontal accuracy
+    assert baro.altitude_error_m == pytest.approx(150.0)  # standard pressure: vertical only
     [still] = dec.decode(_rid(ap, speed_horizontal=25500), 50.0)
     assert isinstance(still, NeighborReport) and still.v_ned_mps is None
     dec.utc_offset_s = UTC0

@@ -92,6 +92,9 @@ def test_scenario_errors_name_the_key(tmp_path: Path) -> None:
         r"intruder\[0\]\.also\[0\]\.report\.rate_hz": [
             {"announce": "remote_id", "report": {"rate_hz": -1.0}}
         ],
+        r"intruder\[0\]\.also\[0\]\.report: altitude_offset_m needs altitude_type = 'pressure'": [
+            {"announce": "remote_id", "report": {"altitude_offset_m": 8.0}}
+        ],
     }
     for match, also in other_sources.items():
         with pytest.raises(ConfigError, match=match):

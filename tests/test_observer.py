@@ -329,3 +329,38 @@ def test_bound_covers_gnss_like_bias_only_when_told_its_share() -> None:
 
     assert worst(0.0) < 0.99
     assert worst(0.5) >= 0.999
+
+
+@pytest.mark.parametrize("kind", ["kalman", "nn"])
+def test_pressure_altitude_offset_is_covered_vertically_only(kind: str) -> None:
+    """A pressure altitude 25 m above the truth (a QNH error), stated as at most 30 m: the
+    whole bound b covers the 3-D error and b − b_v the horizontal error on every tick (truth
+    from the simulated motion, a 300 m turn at 1 Hz with 3 m noise); stated as nothing,
+    the offset is outside the bound (no filtering averages it out)."""
+    truth = im.Turning(np.array([0.0, 0.0, -100.0]), 300.0, 15.0)
+    model = ReportModel(
+        rate_hz=1.0, pos_noise_m=3.0, vel_noise_mps=0.3, altitude_type="pressure",
+        altitude_offset_m=25.0, seed=5,
+    )  # fmt: skip
+
+    def run(stated_m: float) -> tuple[float, float, float]:
+        bank, gen = _bank(kind=kind), ReportGenerator("P", model, 0)
+        motion = im.Turning(truth.p_ned_m.copy(), 300.0, 15.0)
+        full, hor, vert = [], [], []
+        for k in range(1201):
+            t = k * 0.05
+            for rep in gen.poll(t, motion.p_ned_m, motion.v_ned_mps):
+                bank.ingest(dataclasses.replace(rep, altitude_error_m=stated_m), t)
+            ids, est = bank.step(t)
+            if ids and t > 3.0:
+                e = est.p_ned_m[0] - motion.p_ned_m
+                b_v = 0.0 if est.vertical_m is None else float(est.vertical_m[0])
+                full.append(float(np.linalg.norm(e)) <= est.bound_m[0])
+                hor.append(float(np.linalg.norm(e[:2])) <= est.bound_m[0] - b_v)
+                vert.append(b_v)
+            motion.step(0.05)
+        return float(np.mean(full)), float(np.mean(hor)), float(np.mean(vert))
+
+    full, hor, vert = run(30.0)
+    assert full == 1.0 and hor == 1.0 and vert == pytest.approx(30.0)
+    assert run(0.0)[0] < 0.5

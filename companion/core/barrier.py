@@ -75,6 +75,10 @@ class NeighborEstimates:
     bound_rate_mps: Arr  # (N,)  ḃ_i
     bound_accel_mps2: Arr  # (N,)  b̈_i
     a_ned_mps2: Arr  # (N, 3)  dv̂/dt, the estimate's own acceleration between reports
+    # (N,) the part of bound_m that is an error of the altitude alone (a pressure altitude's
+    # offset from the geometric height), constant between reports; None: none. The barrier
+    # then also certifies by horizontal separation, against the bound without it.
+    vertical_m: Arr | None = None
     # The same neighbors as estimated before their last report (NaN rows: none): the row
     # uses whichever of the two uncertainty balls gives the larger h.
     previous: NeighborEstimates | None = None
@@ -96,6 +100,7 @@ class NeighborEstimates:
                 both.bound_rate_mps[rows],
                 both.bound_accel_mps2[rows],
                 both.a_ned_mps2[rows],
+                None if both.vertical_m is None else both.vertical_m[rows],
             )
 
         return dataclasses.replace(part(head), previous=part(tail), both=both)
@@ -161,6 +166,7 @@ class NeighborEstimates:
             pick(self.bound_rate_mps),
             pick(self.bound_accel_mps2),
             pick(self.a_ned_mps2),
+            None if self.vertical_m is None else pick(self.vertical_m),
             None if self.previous is None else self.previous.select(idx),
         )
 
@@ -203,16 +209,24 @@ def barrier_rows(
     neighbor lies in both, so either certifies, and h no longer drops at a report whose
     correction moves the estimate towards us (h after ≥ h of the ball before). Both balls
     are assembled in one pass over 2N rows (numpy's cost is per call, not per row).
+
+    A neighbor whose bound holds a vertical-only part (`est.vertical_m`, distance form) has
+    one more candidate per ball: the same barrier on the horizontal plane (Q = diag(1, 1, 0),
+    s = 1) against the bound without that part. Its error lies in the cylinder ‖e_h‖ ≤
+    b − b_vert, |e_z| ≤ b, and a horizontal separation of r_h is outside the protection
+    ellipsoid, so h_hor ≥ 0 certifies too; the larger h of the candidates is taken.
     """
     prev = est.previous
     if prev is None or est.n == 0:
-        return _rows(
-            p_ned_m, v_ned_mps, est.p_ned_m, est.v_ned_mps, est.a_ned_mps2,
-            est.bound_m, est.bound_rate_mps, est.bound_accel_mps2, cfg, vehicle,
-        )  # fmt: skip
+        return _with_horizontal(p_ned_m, v_ned_mps, est, cfg, vehicle)
     n = est.n
     two = est.both
     if two is None:
+        vert = (
+            None
+            if est.vertical_m is None and prev.vertical_m is None
+            else np.concatenate([_vertical(e) for e in (est, prev)])
+        )
         two = NeighborEstimates(
             np.concatenate((est.p_ned_m, prev.p_ned_m)),
             np.concatenate((est.v_ned_mps, prev.v_ned_mps)),
@@ -220,11 +234,9 @@ def barrier_rows(
             np.concatenate((est.bound_rate_mps, prev.bound_rate_mps)),
             np.concatenate((est.bound_accel_mps2, prev.bound_accel_mps2)),
             np.concatenate((est.a_ned_mps2, prev.a_ned_mps2)),
+            vert,
         )
-    both = _rows(
-        p_ned_m, v_ned_mps, two.p_ned_m, two.v_ned_mps, two.a_ned_mps2,
-        two.bound_m, two.bound_rate_mps, two.bound_accel_mps2, cfg, vehicle,
-    )  # fmt: skip
+    both = _with_horizontal(p_ned_m, v_ned_mps, two, cfg, vehicle)
     h_now, h_alt = both.h[:n], both.h[n:]
     use = h_alt > h_now  # False where either is NaN (invalid)
     valid = both.valid[:n]
@@ -235,6 +247,42 @@ def barrier_rows(
         rhs=np.where(use, both.rhs[n:], both.rhs[:n]),
         h=np.where(use, h_alt, h_now),
         valid=valid,
+    )
+
+
+_HORIZONTAL = np.array([1.0, 1.0, 0.0])  # Q of the horizontal-separation candidate
+
+
+def _vertical(est: NeighborEstimates) -> Arr:
+    return np.zeros(est.n) if est.vertical_m is None else est.vertical_m
+
+
+def _with_horizontal(
+    p_ned_m: Arr, v_ned_mps: Arr, e: NeighborEstimates, cfg: BarrierConfig, vehicle: VehicleConfig
+) -> BarrierRows:
+    """Rows of the balls `e`, each replaced by its horizontal candidate where that has the
+    larger h (only rows with a vertical-only bound part; see `barrier_rows`)."""
+    rows = _rows(
+        p_ned_m, v_ned_mps, e.p_ned_m, e.v_ned_mps, e.a_ned_mps2, e.bound_m,
+        e.bound_rate_mps, e.bound_accel_mps2, cfg, vehicle, q_weights(cfg), cfg.bound_scale,
+    )  # fmt: skip
+    vert = e.vertical_m
+    if vert is None or cfg.form != "distance":
+        return rows
+    with np.errstate(invalid="ignore"):
+        has = vert > 0.0  # False for NaN rows
+    if not has.any():
+        return rows
+    hor = _rows(
+        p_ned_m, v_ned_mps, e.p_ned_m, e.v_ned_mps, e.a_ned_mps2, e.bound_m - vert,
+        e.bound_rate_mps, e.bound_accel_mps2, cfg, vehicle, _HORIZONTAL, 1.0,
+    )  # fmt: skip
+    use = has & (hor.h > rows.h) & rows.valid
+    return BarrierRows(
+        coef=np.where(use[:, None], hor.coef, rows.coef),
+        rhs=np.where(use, hor.rhs, rows.rhs),
+        h=np.where(use, hor.h, rows.h),
+        valid=rows.valid,
     )
 
 
@@ -249,8 +297,12 @@ def _rows(
     b_ddot: Arr,
     cfg: BarrierConfig,
     vehicle: VehicleConfig,
+    qw: Arr,
+    s: float,
 ) -> BarrierRows:
-    """Rows for neighbors given as arrays (N, 3) and (N,); see the module docstring.
+    """Rows for neighbors given as arrays (N, 3) and (N,); see the module docstring. `qw` is
+    the diagonal of Q and `s` the Q-length of a unit Euclidean error (`cfg.bound_scale` for
+    the protection ellipsoid's Q).
 
     An estimate is valid when every input is finite and b ≥ 0 (tested through one sum: a
     sum of finite values that overflows marks the row invalid too, which only stops the
@@ -267,11 +319,9 @@ def _rows(
         keep = valid[:, None]
         p_hat, v_hat, a_hat = (np.where(keep, x, 0.0) for x in (p_hat, v_hat, a_hat))
         b, b_dot, b_ddot = (np.where(valid, x, 0.0) for x in (b, b_dot, b_ddot))
-    s = cfg.bound_scale
     if s != 1.0:
         b, b_dot, b_ddot = s * b, s * b_dot, s * b_ddot
 
-    qw = q_weights(cfg)
     d = p_ned_m - p_hat
     rho = np.sqrt((d * d) @ qw)
     coincident = rho < _EPS_DIST_M

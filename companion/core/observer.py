@@ -97,7 +97,9 @@ class NeighborReport:
     velocity valid. `accuracy_m` and `velocity_accuracy_mps` are 95 % horizontal radii of
     the position and velocity errors (NACp's EPU for ADS-B); None: the configured default.
     `time_uncertainty_s` is the half-width of what `t_s` may be off by (a latency the source
-    cannot state, e.g. below `tslc`'s whole second).
+    cannot state, e.g. below `tslc`'s whole second). `altitude_error_m` bounds an error of
+    the altitude alone that no filtering averages out (a pressure altitude's offset from the
+    geometric height: QNH or standard pressure); the bound carries it as a vertical-only part.
     """
 
     id: str
@@ -108,15 +110,18 @@ class NeighborReport:
     source: str = "adsb"
     velocity_accuracy_mps: float | None = None
     time_uncertainty_s: float = 0.0
+    altitude_error_m: float = 0.0
 
 
 @dataclass(frozen=True)
 class _Noise:
-    """A report's stated uncertainty: 95 % radii (m, m/s) and time half-width (s)."""
+    """A report's stated uncertainty: 95 % radii (m, m/s), time half-width (s) and the
+    bound on its altitude's offset (m)."""
 
     accuracy_m: float
     velocity_accuracy_mps: float
     time_uncertainty_s: float
+    altitude_error_m: float = 0.0
 
     @property
     def sigma_m(self) -> float:
@@ -151,6 +156,7 @@ class _Tracks:
             # aircraft closer than that may be one track, and its ball must hold both.
             "merge_m": np.zeros(2 * cap),
             "hidden_m": np.zeros(2 * cap),  # ‖v̂‖·δt at the last report: hidden latency
+            "vert_m": np.zeros(2 * cap),  # the altitude's offset bound (vertical only)
             # √λ_max of the position and velocity blocks of `cov`, for the bound: they
             # change only at a report, so they are computed there and not every tick.
             "sd": np.zeros((2 * cap, 2)),
@@ -162,6 +168,7 @@ class _Tracks:
         self.innov_m, self.prev_innov_m = both["innov_m"][:cap], both["innov_m"][cap:]
         self.merge_m = both["merge_m"]
         self.hidden_m, self.prev_hidden_m = both["hidden_m"][:cap], both["hidden_m"][cap:]
+        self.vert_m, self.prev_vert_m = both["vert_m"][:cap], both["vert_m"][cap:]
         self.sd, self.prev_sd = both["sd"][:cap], both["sd"][cap:]
         self.cap = cap
         self.z_meas = np.zeros((cap, 6))  # state at the last used report (centred)
@@ -178,8 +185,9 @@ class _Tracks:
         self.active = np.zeros(cap, dtype=bool)
         self.source: dict[int, str] = {}
         self.kind: dict[int, str] = {}  # the identity kind of the track's name (tracks.parse)
-        # identity → (hidden-latency term m, σ² m²) of its last report, for the bound
-        self.last_noise: dict[int, dict[str, tuple[float, float]]] = {}
+        # identity → (hidden-latency term m, σ² m², altitude offset bound m) of its last
+        # report, for the bound
+        self.last_noise: dict[int, dict[str, tuple[float, float, float]]] = {}
         # The track as it was before its last report (predicted on), for the barrier's
         # max over the two uncertainty balls (companion.core.barrier).
         self.prev_ok = np.zeros(cap, dtype=bool)
@@ -308,9 +316,14 @@ class EstimatorBank:
             else float(rep.velocity_accuracy_mps)
         )
         dt_unc = float(rep.time_uncertainty_s)
-        if not (0.0 < v_acc <= _ACCURACY_MAX_M and 0.0 <= dt_unc <= self.cfg.max_report_age_s):
+        alt_err = float(rep.altitude_error_m)
+        if not (
+            0.0 < v_acc <= _ACCURACY_MAX_M
+            and 0.0 <= dt_unc <= self.cfg.max_report_age_s
+            and 0.0 <= alt_err <= _ACCURACY_MAX_M
+        ):
             return self._reject("invalid accuracy")
-        noise = _Noise(acc, v_acc, dt_unc)
+        noise = _Noise(acc, v_acc, dt_unc, alt_err)
         if not rep.t_s <= t_rx_s + self.cfg.future_tolerance_s:
             return self._reject("future time stamp")
         if max(t_rx_s, self.t_now) - rep.t_s > self.cfg.max_report_age_s:
@@ -499,7 +512,7 @@ class EstimatorBank:
         tr.cov[slot] = np.diag([noise.sigma_m**2] * 3 + [v_sd**2] * 3)
         tr.sd[slot] = _block_sd(tr.cov[slot], 0.0)
         hidden = self._hidden_m(noise, z[3:], float(tr.sd[slot, 1]))
-        tr.last_noise[slot] = {name: (hidden, noise.sigma_m**2)}
+        tr.last_noise[slot] = {name: (hidden, noise.sigma_m**2, noise.altitude_error_m)}
         self._merged_noise(slot)
         now = max(self.t_now, rep.t_s)
         tr.z_now[slot] = self._propagate(z[None, :], [slot], now - rep.t_s)[0]
@@ -521,6 +534,7 @@ class EstimatorBank:
         tr.prev_t_meas[slot] = tr.t_meas[slot]
         tr.prev_innov_m[slot] = tr.innov_m[slot]
         tr.prev_hidden_m[slot] = tr.hidden_m[slot]
+        tr.prev_vert_m[slot] = tr.vert_m[slot]
         tr.prev_sd[slot] = tr.sd[slot]
         z0 = tr.z_meas[slot]
         z_pred = self._propagate(z0[None, :], [slot], dt)[0]
@@ -541,7 +555,7 @@ class EstimatorBank:
         tr.t_meas[slot] = t_m
         tr.accuracy[slot] = noise.accuracy_m
         hidden = self._hidden_m(noise, z_new[3:], float(tr.sd[slot, 1]))
-        tr.last_noise[slot][ident] = (hidden, noise.sigma_m**2)
+        tr.last_noise[slot][ident] = (hidden, noise.sigma_m**2, noise.altitude_error_m)
         self._merged_noise(slot)
         tr.has_vel[slot] = v is not None
         tr.n_reports[slot] += 1
@@ -550,12 +564,14 @@ class EstimatorBank:
         tr.t_state[slot] = now
 
     def _merged_noise(self, slot: int) -> None:
-        """The bound's hidden-latency term and σ_P (with its bias part) of track `slot`
-        from its identities' last reports: the largest of each (one identity: its own)."""
+        """The bound's hidden-latency term, σ_P (with its bias part) and altitude offset of
+        track `slot` from its identities' last reports: the largest of each (one identity:
+        its own)."""
         tr = self._tr
         last = tr.last_noise[slot].values()
-        tr.hidden_m[slot] = max(h for h, _ in last)
-        tr.sd[slot] = _block_sd(tr.cov[slot], self.cfg.bias_share * max(s2 for _, s2 in last))
+        tr.hidden_m[slot] = max(h for h, _, _ in last)
+        tr.vert_m[slot] = max(a for _, _, a in last)
+        tr.sd[slot] = _block_sd(tr.cov[slot], self.cfg.bias_share * max(s2 for _, s2, _ in last))
 
     def _has_splits(self, ident: str) -> bool:
         """Whether identity `ident` carries more than one aircraft (split tracks alive)."""
@@ -718,6 +734,8 @@ class EstimatorBank:
                 a[rows] = np.nan
             for b in (both.bound_m, both.bound_rate_mps, both.bound_accel_mps2):
                 b[rows] = np.nan
+            if both.vertical_m is not None:
+                both.vertical_m[rows] = np.nan
         return NeighborEstimates.stacked(both)
 
     def _ball(
@@ -749,6 +767,7 @@ class EstimatorBank:
         age = np.maximum(t_s - both["t_meas"][rows], 0.0)
         innov = both["innov_m"][rows] / math.sqrt(self.cfg.gamma)
         b_ddot = np.zeros(rows.size)
+        vert = None
         if self.cfg.bound == "none":
             b = np.zeros(rows.size)
             b_dot = np.zeros_like(b)
@@ -761,10 +780,15 @@ class EstimatorBank:
             eps_v = np.maximum(self.eps_v, k * sd[:, 1]) + drift_v
             acc = self.a_max + drift_a
             b0 = np.maximum(innov, k * sd[:, 0]) + both["hidden_m"][rows] + both["merge_m"][rows]
-            b = b0 + eps_v * age + 0.5 * acc * age**2
+            # An altitude offset passes through the filter unchanged (a constant position
+            # offset is a solution of the CV model): it adds to the bound, vertically only.
+            vert = both["vert_m"][rows]
+            b = b0 + vert + eps_v * age + 0.5 * acc * age**2
             b_dot = eps_v + acc * age
             b_ddot = acc
-        return NeighborEstimates(p, v, b, b_dot, b_ddot, a)
+            if not vert.any():
+                vert = None
+        return NeighborEstimates(p, v, b, b_dot, b_ddot, a, vert)
 
 
 def _block_sd(cov: Arr, bias_var: float) -> Arr:

@@ -429,9 +429,12 @@ class Decoder:
         if msg.flags & M.ADSB_FLAGS_VALID_VELOCITY and msg.flags & M.ADSB_FLAGS_VALID_HEADING:
             climb = msg.ver_velocity if msg.flags & M.ADSB_FLAGS_VERTICAL_VELOCITY_VALID else 0
             v = _course_velocity(msg.heading, msg.hor_velocity, climb)
-        accuracy = self.traffic.adsb_accuracy_m
-        if msg.altitude_type == M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH:
-            accuracy += self.traffic.pressure_altitude_extra_m
+        # A pressure altitude may be off the geometric height by the QNH error: vertically only.
+        alt_err = (
+            self.traffic.pressure_altitude_extra_m
+            if msg.altitude_type == M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH
+            else 0.0
+        )
         # tslc counts whole seconds: up to adsb_hidden_latency_s more is invisible. Date the
         # report in the middle of that and let the bound cover the other half.
         half = 0.5 * self.traffic.adsb_hidden_latency_s
@@ -441,10 +444,11 @@ class Decoder:
             t_meas,
             p,
             v,
-            accuracy,
+            self.traffic.adsb_accuracy_m,
             "adsb",
             self.traffic.adsb_velocity_accuracy_mps,
             half,
+            alt_err,
         )
 
     def _cooperative(self, msg: MavMessage, t: float) -> NeighborReport | None:
@@ -479,13 +483,14 @@ class Decoder:
         tr = self.traffic
         geo, baro = float(msg.altitude_geodetic), float(msg.altitude_barometric)
         accuracy = ODID_HOR_ACC_M.get(int(msg.horizontal_accuracy)) or tr.remote_id_accuracy_m
+        alt_err = 0.0
         if math.isfinite(geo) and geo > _ODID_ALT_UNKNOWN:
             alt_amsl = geo - tr.geoid_height_m
             vertical = ODID_VER_ACC_M.get(int(msg.vertical_accuracy), tr.remote_id_accuracy_m)
             accuracy = max(accuracy, vertical)
         elif math.isfinite(baro) and baro > _ODID_ALT_UNKNOWN:
             alt_amsl = baro
-            accuracy += tr.remote_id_baro_extra_m
+            alt_err = tr.remote_id_baro_extra_m  # against 1013.25 hPa: vertically only
         else:
             self._reject("remote ID: altitude unknown")
             return None
@@ -505,8 +510,9 @@ class Decoder:
             return None
         age_s, half_s = age
         return NeighborReport(
-            tracks.remote_id(ident), t - age_s, p, v, accuracy, "remote_id", speed_acc, half_s
-        )
+            tracks.remote_id(ident), t - age_s, p, v, accuracy, "remote_id", speed_acc, half_s,
+            alt_err,
+        )  # fmt: skip
 
     def _basic_id(self, msg: MavMessage) -> Identity | None:
         """OPEN_DRONE_ID_BASIC_ID: the UAS ID (serial number, registration) of a Remote ID
