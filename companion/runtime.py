@@ -454,6 +454,7 @@ class CompanionCore:
         if ids:
             p_est, v_est = est.p_ned_m.tolist(), est.v_ned_mps.tolist()
             bounds = est.bound_m.tolist()
+            vert = [0.0] * len(ids) if est.vertical_m is None else est.vertical_m.tolist()
             h = res.h.tolist() if res is not None else None
             active = res.active.tolist() if res is not None else None
             for i, ident in enumerate(ids):
@@ -468,6 +469,7 @@ class CompanionCore:
                         "p_est_ned_m": p_est[i],
                         "v_est_ned_mps": v_est[i],
                         "bound_m": bounds[i],
+                        "bound_vertical_m": vert[i],
                         "h": h_i,
                         "active": active[i] if active is not None else False,
                     }

@@ -80,6 +80,35 @@ def test_remote_id_tracks_bound_their_true_error(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+def test_pressure_altitudes_are_bounded_vertically_only(tmp_path: Path) -> None:
+    """pressure_altitude.toml: an ADS-B crosser whose QNH altitude reads 24 m high and a
+    Remote ID drone whose standard-pressure altitude reads 60 m low, both truly at our
+    altitude. On every tick the whole bound covers the 3-D error of the estimate and the
+    bound less its vertical part (the configured 30 and 150 m) the horizontal error (the
+    simulator's ground truth); both are avoided. Before, the offsets were taken as white
+    noise: the Remote ID bound covered 34 % of ticks."""
+    sc = load_scenario(SCENARIOS / "pressure_altitude.toml")
+    ls = Lockstep(sc, CFG, tmp_path)
+    truth = {s.track_id: j for j, s in enumerate(sc.intruders)}
+    checked = covered = 0
+    vertical: dict[str, set[float]] = {}
+    for _ in range(round(sc.duration_s / sc.dt_s)):
+        ls.step()
+        assert ls.last_record is not None
+        for nb in ls.last_record["neighbors"]:
+            e = np.subtract(nb["p_est_ned_m"], ls.sim.neighbors[truth[nb["id"]]].motion.p_ned_m)
+            b, b_v = nb["bound_m"], nb["bound_vertical_m"]
+            vertical.setdefault(nb["id"], set()).add(b_v)
+            checked += 1
+            covered += float(np.linalg.norm(e)) <= b and float(np.hypot(*e[:2])) <= b - b_v
+    s = ls.finish()
+    assert vertical == {"icao:C20001": {30.0}, "rid:RID-BARO": {150.0}}
+    assert checked > 7000 and covered == checked, (covered, checked)
+    assert s["violations"] == 0 and s["reached_goal"], s
+    assert s["min_true_separation_m"] >= s["r_min_m"]
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_one_aircraft_on_several_sources_is_one_track(tmp_path: Path, autopilot: str) -> None:
     """multi_source.toml: a drone on ADS-B and Remote ID, one on UTM and Remote ID (the same

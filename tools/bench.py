@@ -704,6 +704,7 @@ def bench_analyze(
                     "p_est_ned_m": [500 * math.cos(t / 60 + i), 500 * math.sin(t / 60 + i), -50.0],
                     "v_est_ned_mps": [1.0, 2.0, 0.0],
                     "bound_m": 12.0,
+                    "bound_vertical_m": 0.0,
                     "h": 400.0 + i,
                     "active": False,
                 }

@@ -47,6 +47,9 @@ class NeighborRecord(TypedDict):
     p_est_ned_m: Annotated[Vec3, "estimated position, local NED, m"]
     v_est_ned_mps: Annotated[Vec3, "estimated velocity, local NED, m/s"]
     bound_m: Annotated[float, "position-error bound b_i, m"]
+    bound_vertical_m: Annotated[
+        float, "the part of b_i that is vertical only (a pressure altitude's offset), m"
+    ]
     h: Annotated[float | None, "AI-CBF value h_i (None: the row was not valid)"]
     active: Annotated[bool, "its row binds the QP"]
 
