@@ -86,7 +86,7 @@ def test_pressure_altitudes_are_bounded_vertically_only(tmp_path: Path) -> None:
     altitude. On every tick the whole bound covers the 3-D error of the estimate and the
     bound less its vertical part (the configured 30 and 150 m) the horizontal error (the
     simulator's ground truth); both are avoided. Before, the offsets were taken as white
-    noise: the Remote ID bound covered 34 % of ticks."""
+    noise: the Remote ID bound covered 35 % of ticks."""
     sc = load_scenario(SCENARIOS / "pressure_altitude.toml")
     ls = Lockstep(sc, CFG, tmp_path)
     truth = {s.track_id: j for j, s in enumerate(sc.intruders)}
