@@ -174,6 +174,10 @@ class BarrierConfig:
     alpha_per_s: float = field(default=1.0, metadata=rng(0.0, 100.0, open_lo=True))
     lag_model: bool = True
     brake_accel_mps2: float = field(default=2.0, metadata=rng(0.0, 30.0, open_lo=True))
+    # The planned deceleration of the horizontal-separation candidate (core.barrier): its
+    # normal is horizontal, so only the horizontal limit bounds it (A5: this +
+    # neighbor_accel_max ≤ vehicle.accel_hor_max cos 22.5°). None: brake_accel_mps2.
+    brake_accel_hor_mps2: float | None = field(default=None, metadata=rng(0.0, 30.0, open_lo=True))
     neighbor_accel_max_mps2: float = field(default=0.5, metadata=rng(0.0, 30.0))
     velocity_error_mps: float = field(default=0.5, metadata=rng(0.0, 50.0))
     max_neighbors: int = field(default=200, metadata=rng(1, 5000))
@@ -184,6 +188,12 @@ class BarrierConfig:
     def __post_init__(self) -> None:
         if self.form == "paper" and self.lag_model:
             raise ConfigError("barrier.lag_model = true needs barrier.form = 'distance'")
+
+    @property
+    def brake_hor_mps2(self) -> float:
+        """a_b of the horizontal-separation candidate."""
+        hor = self.brake_accel_hor_mps2
+        return self.brake_accel_mps2 if hor is None else hor
 
     @property
     def bound_scale(self) -> float:
@@ -245,6 +255,16 @@ class FilterConfig:
                 f"exceeds what the vehicle always delivers, {have:.3f} m/s² = "
                 "min(vehicle.accel_hor_max_mps2 × cos 22.5°, "
                 "vehicle.accel_vert_max_mps2 × barrier.r_h_m / barrier.r_v_m)"
+            )
+        need_h = bar.brake_hor_mps2 + bar.neighbor_accel_max_mps2
+        have_h = self.vehicle.accel_hor_max_mps2 * math.cos(math.pi / 8)
+        if need_h > have_h + 1e-9:
+            raise ConfigError(
+                "the horizontal-separation barrier is not a valid CBF with this configuration: "
+                f"barrier.brake_accel_hor_mps2 ({bar.brake_hor_mps2}) + "
+                f"barrier.neighbor_accel_max_mps2 ({bar.neighbor_accel_max_mps2}) = "
+                f"{need_h:.3f} m/s² exceeds vehicle.accel_hor_max_mps2 × cos 22.5° = "
+                f"{have_h:.3f} m/s²"
             )
 
 

@@ -112,8 +112,12 @@ def test_distance_form_values_and_ellipsoid() -> None:
         -d, np.zeros((2, 3)), np.array([1.0, 0.0]), np.zeros(2), np.zeros(2)
     )
     rows = barrier_rows(np.zeros(3), np.zeros(3), est, cfg, VEH)
-    # A Euclidean bound of 1 m is up to 2 m in Q-distance when r_h/r_v = 2.
-    assert rows.h == pytest.approx([-2.0, 0.0])
+    # A Euclidean bound of 1 m is up to 2 m in Q-distance when r_h/r_v = 2: the 3-D ball's
+    # h is −2 for the first; its horizontal-separation candidate (s = 1) gives −1, the row's.
+    assert rows.h == pytest.approx([-1.0, 0.0])
+    paper = dataclasses.replace(cfg, form="paper")
+    only_3d = barrier_rows(np.zeros(3), np.zeros(3), est, paper, VEH)
+    assert only_3d.h[0] == pytest.approx(10.0**2 - 2.0 - 10.0)  # paper form: no candidate
 
 
 def test_lag_form_is_more_conservative_when_closing() -> None:
@@ -151,13 +155,17 @@ def test_invalid_and_coincident_inputs_stay_finite() -> None:
 
 @pytest.mark.parametrize("lag", [False, True])
 def test_horizontal_candidate_is_exact_and_taken_only_when_larger(lag: bool) -> None:
-    """A bound with a vertical-only part b_v (pressure altitude): beside the 3-D ball of
-    radius b the row may certify by horizontal separation against b − b_v. Where that h is
-    the larger it is the row, and it is exact ḣ + α h along the worst-case motion of the
-    horizontal barrier (Q = diag(1, 1, 0), the neighbor on the cylinder's side); without
-    b_v nothing changes."""
-    cfg = BarrierConfig(lag_model=lag, r_h_m=5.0, r_v_m=5.0, alpha_per_s=0.7)
-    hor = dataclasses.replace(cfg, r_v_m=1e9)  # Q = diag(1, 1, ~0): the candidate alone
+    """Beside the 3-D ball of radius b (Q-radius s·b) the row may certify by horizontal
+    separation (Q = diag(1, 1, 0), s = 1, its own deceleration) against b − b_v, where b_v
+    is the bound's vertical-only part (pressure altitude). Where that h is the larger it is
+    the row, and it is exact ḣ + α h along the worst-case motion of the horizontal barrier
+    (the neighbor on the cylinder's side, the bound growing at ḃ, b̈); elsewhere the row is
+    what it would be without b_v."""
+    cfg = BarrierConfig(
+        lag_model=lag, r_h_m=5.0, r_v_m=2.5, alpha_per_s=0.7, brake_accel_hor_mps2=3.0
+    )
+    # Q = diag(1, 1, ~0), its own deceleration: the candidate alone
+    hor = dataclasses.replace(cfg, r_v_m=1e9, brake_accel_mps2=3.0)
     rng = np.random.default_rng(11)
     taken = kept = 0
     while taken < 30 or kept < 10:

@@ -2,6 +2,7 @@
 h = 0 under the stated assumptions, every command verified, no fallback that ignores the
 rows, and no deadlock in symmetric conflicts (ground-truth separation in the closed loop)."""
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -110,7 +111,8 @@ def test_some_admissible_command_satisfies_the_row_at_h_zero(
     b_dot = bar.velocity_error_mps + b_dot_frac * bar.neighbor_accel_max_mps2
     n, est = _at_h_zero(cfg, v, _unit(az, el), v_hat, b, b_dot)
     rows = barrier_rows(np.zeros(3), v, est, bar, veh)
-    assert rows.h[0] == pytest.approx(0.0, abs=1e-9 * (1 + bar.r_h_m))
+    assert rows.h[0] >= -1e-9 * (1 + bar.r_h_m)  # the 3-D ball's h = 0, a candidate's ≥ 0
+    assume(abs(rows.h[0]) <= 1e-9 * (1 + bar.r_h_m))  # the ball's row (else the next test's)
     need = veh.tau_s * (bar.brake_accel_mps2 + bar.bound_scale * bar.neighbor_accel_max_mps2)
     assume(_lp_max(filt, v, n) - float(n @ v) >= need)  # (A4): speed leaves room along n
     margin = _lp_max(filt, v, rows.coef[0]) - float(rows.rhs[0])
@@ -162,7 +164,7 @@ def test_the_horizontal_candidate_is_satisfiable_at_h_zero(
     vert = vert_frac * bar.r_h_m
     n = _unit(az, 0.0)
     c_pos = max(-float(n @ (v - v_hat)) + b_dot, 0.0)
-    rho = bar.r_h_m + b + veh.tau_s * c_pos + c_pos**2 / (2 * bar.brake_accel_mps2)
+    rho = bar.r_h_m + b + veh.tau_s * c_pos + c_pos**2 / (2 * bar.brake_hor_mps2)
     p_hat = -rho * n + np.array([0.0, 0.0, dz_frac * bar.r_h_m])
     est = NeighborEstimates(
         p_hat[None, :], v_hat[None, :], np.array([b + vert]), np.array([b_dot]),
@@ -172,7 +174,7 @@ def test_the_horizontal_candidate_is_satisfiable_at_h_zero(
     assume(abs(rows.h[0]) <= 1e-9 * (1 + bar.r_h_m))  # the horizontal candidate is the row
     assert rows.coef[0][2] == 0.0
     filt = SafetyFilter(cfg)
-    need = veh.tau_s * (bar.brake_accel_mps2 + bar.neighbor_accel_max_mps2)
+    need = veh.tau_s * (bar.brake_hor_mps2 + bar.neighbor_accel_max_mps2)
     assume(_lp_max(filt, v, n) - float(n @ v) >= need)  # (A4) along the horizontal n, s = 1
     margin = _lp_max(filt, v, rows.coef[0]) - float(rows.rhs[0])
     assert margin >= -1e-9
@@ -206,6 +208,19 @@ def test_config_refuses_an_invalid_barrier_and_names_the_keys() -> None:
         "vehicle.accel_vert_max_mps2",
     ):
         assert key in str(err.value)
+    # The horizontal candidate brakes at its own rate, bounded by the horizontal limit only:
+    # 3.2 + 1.5 > 5 cos 22.5° = 4.62.
+    bar = FLIGHT.barrier.__class__(brake_accel_hor_mps2=3.2, neighbor_accel_max_mps2=1.5)
+    with pytest.raises(ConfigError) as err:
+        FilterConfig(barrier=dataclasses.replace(bar, brake_accel_mps2=1.5), vehicle=FLIGHT.vehicle)
+    for key in (
+        "barrier.brake_accel_hor_mps2",
+        "barrier.neighbor_accel_max_mps2",
+        "vehicle.accel_hor_max_mps2",
+    ):
+        assert key in str(err.value)
+    ok = dataclasses.replace(bar, brake_accel_mps2=1.5, brake_accel_hor_mps2=3.1)
+    assert FilterConfig(barrier=ok, vehicle=FLIGHT.vehicle).barrier.brake_hor_mps2 == 3.1
 
 
 def _independent_violation(

@@ -205,51 +205,73 @@ def barrier_rows(
     cfg: BarrierConfig,
     vehicle: VehicleConfig,
 ) -> BarrierRows:
-    """One AI-CBF row per neighbor for own position p, velocity v (both (3,)).
+    """One AI-CBF row per neighbor for own position p, velocity v (both (3,)): that of the
+    candidate barrier with the largest h. Each candidate certifies on its own, so their
+    maximum does, and the row of the largest keeps it from falling below zero.
 
-    With `est.previous`, each neighbor's row is that of the ball with the larger h: the
-    neighbor lies in both, so either certifies, and h no longer drops at a report whose
-    correction moves the estimate towards us (h after ≥ h of the ball before). Both balls
-    are assembled in one pass over 2N rows (numpy's cost is per call, not per row).
+    * With `est.previous`, the ball before the last report is a candidate too: the neighbor
+      lies in both, and h no longer drops at a report whose correction moves the estimate
+      towards us (h after ≥ h of the ball before).
+    * Distance form: each ball has a horizontal-separation candidate, the same barrier with
+      Q = diag(1, 1, 0) and s = 1 against the bound less its vertical-only part
+      (`est.vertical_m`, a pressure altitude's offset) and braking at
+      `cfg.brake_hor_mps2`. The error lies in the cylinder ‖e_h‖ ≤ b − b_v, |e_z| ≤ b; a
+      horizontal separation of r_h is outside the protection ellipsoid; and along a
+      horizontal normal the vehicle delivers A_h cos 22.5° whatever its vertical limit
+      (A5 for this candidate: a_b,h + a_max ≤ A_h cos 22.5°, `FilterConfig` refuses others).
 
-    A neighbor whose bound holds a vertical-only part (`est.vertical_m`, distance form) has
-    one more candidate per ball: the same barrier on the horizontal plane (Q = diag(1, 1, 0),
-    s = 1) against the bound without that part. Its error lies in the cylinder ‖e_h‖ ≤
-    b − b_vert, |e_z| ≤ b, and a horizontal separation of r_h is outside the protection
-    ellipsoid, so h_hor ≥ 0 certifies too; the larger h of the candidates is taken.
+    All candidates are assembled in one pass (numpy's cost is per call, not per row).
     """
-    prev = est.previous
-    if prev is None or est.n == 0:
-        return _with_horizontal(p_ned_m, v_ned_mps, est, cfg, vehicle)
     n = est.n
-    two = est.both
-    if two is None:
-        vert = (
-            None
-            if est.vertical_m is None and prev.vertical_m is None
-            else np.concatenate([_vertical(e) for e in (est, prev)])
-        )
-        two = NeighborEstimates(
+    prev = est.previous
+    if n == 0:
+        return _rows(
+            p_ned_m, v_ned_mps, est.p_ned_m, est.v_ned_mps, est.a_ned_mps2, est.bound_m,
+            est.bound_rate_mps, est.bound_accel_mps2, cfg, vehicle, q_weights(cfg),
+            cfg.bound_scale, cfg.brake_accel_mps2,
+        )  # fmt: skip
+    balls = est if prev is None else est.both
+    if balls is None:
+        assert prev is not None
+        balls = NeighborEstimates(
             np.concatenate((est.p_ned_m, prev.p_ned_m)),
             np.concatenate((est.v_ned_mps, prev.v_ned_mps)),
             np.concatenate((est.bound_m, prev.bound_m)),
             np.concatenate((est.bound_rate_mps, prev.bound_rate_mps)),
             np.concatenate((est.bound_accel_mps2, prev.bound_accel_mps2)),
             np.concatenate((est.a_ned_mps2, prev.a_ned_mps2)),
-            vert,
+            None
+            if est.vertical_m is None and prev.vertical_m is None
+            else np.concatenate([_vertical(e) for e in (est, prev)]),
         )
-    both = _with_horizontal(p_ned_m, v_ned_mps, two, cfg, vehicle)
-    h_now, h_alt = both.h[:n], both.h[n:]
-    use = h_alt > h_now  # False where either is NaN (invalid)
-    valid = both.valid[:n]
-    if not use.any():
-        return BarrierRows(both.coef[:n], both.rhs[:n], h_now, valid)
-    return BarrierRows(
-        coef=np.where(use[:, None], both.coef[n:], both.coef[:n]),
-        rhs=np.where(use, both.rhs[n:], both.rhs[:n]),
-        h=np.where(use, h_alt, h_now),
-        valid=valid,
-    )
+    m = balls.n
+    qw: Arr = q_weights(cfg)
+    s: float | Arr = cfg.bound_scale
+    a_b: float | Arr = cfg.brake_accel_mps2
+    b = balls.bound_m
+    twice = cfg.form == "distance"
+    if twice:  # [the balls in 3-D; the same balls' horizontal candidates]
+        vert = balls.vertical_m
+        b = np.concatenate((b, b if vert is None else b - vert))
+        qw = np.repeat(np.stack((qw, _HORIZONTAL)), m, axis=0)
+        s = np.repeat([cfg.bound_scale, 1.0], m)
+        a_b = np.repeat([cfg.brake_accel_mps2, cfg.brake_hor_mps2], m)
+
+    def rep(x: Arr) -> Arr:
+        return np.concatenate((x, x)) if twice else x
+
+    rows = _rows(
+        p_ned_m, v_ned_mps, rep(balls.p_ned_m), rep(balls.v_ned_mps), rep(balls.a_ned_mps2),
+        b, rep(balls.bound_rate_mps), rep(balls.bound_accel_mps2), cfg, vehicle, qw, s, a_b,
+    )  # fmt: skip
+    k = rows.n // n
+    if k == 1:
+        return rows
+    h = rows.h.reshape(k, n)
+    with np.errstate(invalid="ignore"):
+        pick = np.argmax(np.where(np.isnan(h), -np.inf, h), axis=0)  # all NaN: the first
+    idx = pick * n + np.arange(n)
+    return BarrierRows(rows.coef[idx], rows.rhs[idx], rows.h[idx], rows.valid[:n])
 
 
 _HORIZONTAL = np.array([1.0, 1.0, 0.0])  # Q of the horizontal-separation candidate
@@ -257,35 +279,6 @@ _HORIZONTAL = np.array([1.0, 1.0, 0.0])  # Q of the horizontal-separation candid
 
 def _vertical(est: NeighborEstimates) -> Arr:
     return np.zeros(est.n) if est.vertical_m is None else est.vertical_m
-
-
-def _with_horizontal(
-    p_ned_m: Arr, v_ned_mps: Arr, e: NeighborEstimates, cfg: BarrierConfig, vehicle: VehicleConfig
-) -> BarrierRows:
-    """Rows of the balls `e`, each replaced by its horizontal candidate where that has the
-    larger h (only rows with a vertical-only bound part; see `barrier_rows`)."""
-    rows = _rows(
-        p_ned_m, v_ned_mps, e.p_ned_m, e.v_ned_mps, e.a_ned_mps2, e.bound_m,
-        e.bound_rate_mps, e.bound_accel_mps2, cfg, vehicle, q_weights(cfg), cfg.bound_scale,
-    )  # fmt: skip
-    vert = e.vertical_m
-    if vert is None or cfg.form != "distance":
-        return rows
-    with np.errstate(invalid="ignore"):
-        has = vert > 0.0  # False for NaN rows
-    if not has.any():
-        return rows
-    hor = _rows(
-        p_ned_m, v_ned_mps, e.p_ned_m, e.v_ned_mps, e.a_ned_mps2, e.bound_m - vert,
-        e.bound_rate_mps, e.bound_accel_mps2, cfg, vehicle, _HORIZONTAL, 1.0,
-    )  # fmt: skip
-    use = has & (hor.h > rows.h) & rows.valid
-    return BarrierRows(
-        coef=np.where(use[:, None], hor.coef, rows.coef),
-        rhs=np.where(use, hor.rhs, rows.rhs),
-        h=np.where(use, hor.h, rows.h),
-        valid=rows.valid,
-    )
 
 
 def _rows(
@@ -300,11 +293,13 @@ def _rows(
     cfg: BarrierConfig,
     vehicle: VehicleConfig,
     qw: Arr,
-    s: float,
+    s: float | Arr,
+    brake_mps2: float | Arr,
 ) -> BarrierRows:
-    """Rows for neighbors given as arrays (N, 3) and (N,); see the module docstring. `qw` is
-    the diagonal of Q and `s` the Q-length of a unit Euclidean error (`cfg.bound_scale` for
-    the protection ellipsoid's Q).
+    """Rows for neighbors given as arrays (N, 3) and (N,); see the module docstring. `qw`
+    is the diagonal of Q ((3,), or (N, 3) per row), `s` the Q-length of a unit Euclidean
+    error (`cfg.bound_scale` for the protection ellipsoid's Q) and `brake_mps2` the
+    planned deceleration a_b, each for all rows or per row.
 
     An estimate is valid when every input is finite and b ≥ 0 (tested through one sum: a
     sum of finite values that overflows marks the row invalid too, which only stops the
@@ -321,11 +316,11 @@ def _rows(
         keep = valid[:, None]
         p_hat, v_hat, a_hat = (np.where(keep, x, 0.0) for x in (p_hat, v_hat, a_hat))
         b, b_dot, b_ddot = (np.where(valid, x, 0.0) for x in (b, b_dot, b_ddot))
-    if s != 1.0:
+    if isinstance(s, np.ndarray) or s != 1.0:
         b, b_dot, b_ddot = s * b, s * b_dot, s * b_ddot
 
     d = p_ned_m - p_hat
-    rho = np.sqrt((d * d) @ qw)
+    rho = np.sqrt((d * d * qw).sum(axis=1))
     coincident = rho < _EPS_DIST_M
     if coincident.any():
         # Coincident positions have no gradient: push north (any unit direction is valid).
@@ -347,7 +342,7 @@ def _rows(
         rhs = (n_vec * v_hat).sum(axis=1) + b_dot - k * h
     else:
         tau = vehicle.tau_s
-        inv_ab = 1.0 / cfg.brake_accel_mps2
+        inv_ab = 1.0 / brake_mps2
         w = v_ned_mps - v_hat
         n_w = (n_vec * w).sum(axis=1)
         closing = b_dot - n_w
@@ -355,7 +350,7 @@ def _rows(
         h = rho - (cfg.r_h_m + b) - c_pos * (tau + (0.5 * inv_ab) * c_pos)
         # ṅ·w ≥ 0: turning the relative velocity away lowers the closing speed. Its 1/ρ is
         # bounded by 1/r_h so that the row stays meaningful near coincidence.
-        turn = np.maximum((w * w) @ qw - n_w * n_w, 0.0) / np.maximum(rho, cfg.r_h_m)
+        turn = np.maximum((w * w * qw).sum(axis=1) - n_w * n_w, 0.0) / np.maximum(rho, cfg.r_h_m)
         scale = tau / (tau + inv_ab * c_pos)  # τ/β'
         closing_row = closing > 0.0
         coef = n_vec * closing_row[:, None]
