@@ -55,6 +55,7 @@ printed, no lag model, kept as a baseline).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -253,9 +254,7 @@ def barrier_rows(
     if twice:  # [the balls in 3-D; the same balls' horizontal candidates]
         vert = balls.vertical_m
         b = np.concatenate((b, b if vert is None else b - vert))
-        qw = np.repeat(np.stack((qw, _HORIZONTAL)), m, axis=0)
-        s = np.repeat([cfg.bound_scale, 1.0], m)
-        a_b = np.repeat([cfg.brake_accel_mps2, cfg.brake_hor_mps2], m)
+        qw, s, a_b = _candidate_constants(cfg, m)
 
     def rep(x: Arr) -> Arr:
         return np.concatenate((x, x)) if twice else x
@@ -268,13 +267,34 @@ def barrier_rows(
     if k == 1:
         return rows
     h = rows.h.reshape(k, n)
-    with np.errstate(invalid="ignore"):
-        pick = np.argmax(np.where(np.isnan(h), -np.inf, h), axis=0)  # all NaN: the first
-    idx = pick * n + np.arange(n)
+    if not rows.valid.all():  # NaN rows are never picked; all NaN: the first (invalid)
+        h = np.where(rows.valid.reshape(k, n), h, -np.inf)
+    idx = h.argmax(axis=0) * n + np.arange(n)
     return BarrierRows(rows.coef[idx], rows.rhs[idx], rows.h[idx], rows.valid[:n])
 
 
+@functools.lru_cache(maxsize=64)
+def _candidate_constants(cfg: BarrierConfig, m: int) -> tuple[Arr, float | Arr, Arr]:
+    """Per-row Q diagonal (2m, 3), Q-scale s (2m,; 1.0 when it is 1 for all) and
+    deceleration a_b (2m,) of m balls in 3-D followed by their m horizontal candidates
+    (read-only: shared between ticks)."""
+    qw = np.repeat(np.stack((q_weights(cfg), _HORIZONTAL)), m, axis=0)
+    s = np.repeat([cfg.bound_scale, 1.0], m)
+    a_b = np.repeat([cfg.brake_accel_mps2, cfg.brake_hor_mps2], m)
+    for a in (qw, s, a_b):
+        a.flags.writeable = False
+    return qw, (1.0 if cfg.bound_scale == 1.0 else s), a_b
+
+
 _HORIZONTAL = np.array([1.0, 1.0, 0.0])  # Q of the horizontal-separation candidate
+_ONES = np.ones(3)
+
+
+def _dot(x: Arr, y: Arr) -> Arr:
+    """Row-wise x·y of (M, 3) arrays, y also (3,) (a matrix product: a fraction of the
+    cost of `(x * y).sum(axis=1)` or einsum on small arrays)."""
+    out: Arr = x @ y if y.ndim == 1 else (x * y) @ _ONES
+    return out
 
 
 def _vertical(est: NeighborEstimates) -> Arr:
@@ -309,7 +329,7 @@ def _rows(
     if n_nb == 0:
         return BarrierRows(np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))
     with np.errstate(invalid="ignore", over="ignore"):
-        total = p_hat.sum(axis=1) + v_hat.sum(axis=1) + a_hat.sum(axis=1) + b + b_dot + b_ddot
+        total = (p_hat + v_hat + a_hat) @ _ONES + b + b_dot + b_ddot
         valid = np.isfinite(total) & (b >= 0.0)
     all_valid = bool(valid.all())
     if not all_valid:
@@ -320,7 +340,7 @@ def _rows(
         b, b_dot, b_ddot = s * b, s * b_dot, s * b_ddot
 
     d = p_ned_m - p_hat
-    rho = np.sqrt((d * d * qw).sum(axis=1))
+    rho = np.sqrt(_dot(d * d, qw))
     coincident = rho < _EPS_DIST_M
     if coincident.any():
         # Coincident positions have no gradient: push north (any unit direction is valid).
@@ -339,18 +359,18 @@ def _rows(
     elif not cfg.lag_model:
         h = rho - (cfg.r_h_m + b)
         coef = n_vec
-        rhs = (n_vec * v_hat).sum(axis=1) + b_dot - k * h
+        rhs = _dot(n_vec, v_hat) + b_dot - k * h
     else:
         tau = vehicle.tau_s
         inv_ab = 1.0 / brake_mps2
         w = v_ned_mps - v_hat
-        n_w = (n_vec * w).sum(axis=1)
+        n_w = _dot(n_vec, w)
         closing = b_dot - n_w
         c_pos = np.maximum(closing, 0.0)
         h = rho - (cfg.r_h_m + b) - c_pos * (tau + (0.5 * inv_ab) * c_pos)
         # ṅ·w ≥ 0: turning the relative velocity away lowers the closing speed. Its 1/ρ is
         # bounded by 1/r_h so that the row stays meaningful near coincidence.
-        turn = np.maximum((w * w * qw).sum(axis=1) - n_w * n_w, 0.0) / np.maximum(rho, cfg.r_h_m)
+        turn = np.maximum(_dot(w * w, qw) - n_w * n_w, 0.0) / np.maximum(rho, cfg.r_h_m)
         scale = tau / (tau + inv_ab * c_pos)  # τ/β'
         closing_row = closing > 0.0
         coef = n_vec * closing_row[:, None]
@@ -358,7 +378,7 @@ def _rows(
             closing_row,
             n_vec @ v_ned_mps
             + scale * (closing - k * h)
-            + tau * ((n_vec * a_hat).sum(axis=1) + b_ddot - turn),
+            + tau * (_dot(n_vec, a_hat) + b_ddot - turn),
             0.0,
         )
     if all_valid:
