@@ -46,9 +46,10 @@ c ≤ 0 the row is empty. So h ≥ 0 is forward invariant
 between reports, and h ≥ 0 ⇒ ‖p − p_true‖_Q ≥ ρ − b_Q ≥ r_h + β(c) ≥ r_h: the true
 separation of the lagged vehicle holds. At a report p̂ and b jump; (A1) still gives the
 true separation wherever h ≥ 0, and a jump below 0 is recovered at rate α (the filter
-never passes the nominal command while any h < 0). The horizontal candidate of a bound with
-a vertical-only part (`barrier_rows`) is the case Q = diag(1, 1, 0), s = 1 of the same
-argument (A5 holds a fortiori: A_h cos 22.5° ≥ A_min). Paper form: h = ρ² − b − r_h (as
+never passes the nominal command while any h < 0). The horizontal-separation candidate
+(`barrier_rows`) is the case Q = diag(1, 1, 0), s = 1 of the same argument, braking at
+a_b,h with (A5) as a_b,h + a_max ≤ A_h cos 22.5° (a horizontal n needs no vertical
+acceleration). Paper form: h = ρ² − b − r_h (as
 printed, no lag model, kept as a baseline).
 """
 
