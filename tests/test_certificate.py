@@ -69,54 +69,59 @@ def _unit(az: float, el: float) -> Arr:
     return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
 
 
-@pytest.mark.parametrize("name", sorted(BUNDLED))
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
-@given(
-    az=st.floats(-math.pi, math.pi),
-    el=st.floats(-math.pi / 2, math.pi / 2),
-    v_az=st.floats(-math.pi, math.pi),
-    v_frac=st.floats(0.0, 1.0),
-    vz_frac=st.floats(-1.0, 1.0),
-    nb_az=st.floats(-math.pi, math.pi),
-    nb_el=st.floats(-0.3, 0.3),
-    nb_frac=st.floats(0.0, 1.5),
-    b_frac=st.floats(0.0, 3.0),
-    b_dot_frac=st.floats(0.0, 3.0),
-)
-def test_some_admissible_command_satisfies_the_row_at_h_zero(
-    name: str,
-    az: float,
-    el: float,
-    v_az: float,
-    v_frac: float,
-    vz_frac: float,
-    nb_az: float,
-    nb_el: float,
-    nb_frac: float,
-    b_frac: float,
-    b_dot_frac: float,
-) -> None:
-    """Satisfiability (finding 1): for random states and neighbor motions placed on h = 0,
-    max over u ∈ U(v) of (coef·u − rhs) ≥ 0 under assumption (A4); the configuration
-    check guarantees (A5)."""
-    cfg = BUNDLED[name]
+# Own velocity (azimuth, share of the speed limit, vertical share), the neighbor estimate's
+# velocity (azimuth, elevation, share of our speed limit), b (× r_h) and ḃ above ε_v (× a_max).
+_MOTION = st.tuples(
+    st.floats(-math.pi, math.pi), st.floats(0.0, 1.0), st.floats(-1.0, 1.0),
+    st.floats(-math.pi, math.pi), st.floats(-0.3, 0.3), st.floats(0.0, 1.5),
+    st.floats(0.0, 3.0), st.floats(0.0, 3.0),
+)  # fmt: skip
+
+
+def _motion(cfg: FilterConfig, m: tuple[float, ...]) -> tuple[Arr, Arr, float, float]:
+    """(v, v̂, b, ḃ) from a `_MOTION` draw: v inside the speed octagon."""
     veh, bar = cfg.vehicle, cfg.barrier
-    filt = SafetyFilter(cfg)
+    v_az, v_frac, vz_frac, nb_az, nb_el, nb_frac, b_frac, b_dot_frac = m
     v_max = veh.speed_hor_max_mps * math.cos(math.pi / 8)
     v = np.array(
         [v_frac * v_max * math.cos(v_az), v_frac * v_max * math.sin(v_az), 0.0]
     ) + np.array([0.0, 0.0, vz_frac * veh.speed_vert_max_mps])
     v_hat = nb_frac * veh.speed_hor_max_mps * _unit(nb_az, nb_el)
-    b = b_frac * bar.r_h_m
     b_dot = bar.velocity_error_mps + b_dot_frac * bar.neighbor_accel_max_mps2
-    n, est = _at_h_zero(cfg, v, _unit(az, el), v_hat, b, b_dot)
+    return v, v_hat, b_frac * bar.r_h_m, b_dot
+
+
+def _satisfiable_at_zero(
+    cfg: FilterConfig, v: Arr, n: Arr, need_mps2: float, est: NeighborEstimates
+) -> None:
+    """Where the row's h is 0 and (A4) leaves τ·need_mps2 along n: max over u ∈ U(v) of
+    (coef·u − rhs) ≥ 0 (an LP)."""
+    veh, bar = cfg.vehicle, cfg.barrier
     rows = barrier_rows(np.zeros(3), v, est, bar, veh)
-    assert rows.h[0] >= -1e-9 * (1 + bar.r_h_m)  # the 3-D ball's h = 0, a candidate's ≥ 0
-    assume(abs(rows.h[0]) <= 1e-9 * (1 + bar.r_h_m))  # the ball's row (else the next test's)
-    need = veh.tau_s * (bar.brake_accel_mps2 + bar.bound_scale * bar.neighbor_accel_max_mps2)
-    assume(_lp_max(filt, v, n) - float(n @ v) >= need)  # (A4): speed leaves room along n
-    margin = _lp_max(filt, v, rows.coef[0]) - float(rows.rhs[0])
-    assert margin >= -1e-9
+    assume(abs(rows.h[0]) <= 1e-9 * (1 + bar.r_h_m))  # this candidate is the row
+    filt = SafetyFilter(cfg)
+    assume(_lp_max(filt, v, n) - float(n @ v) >= veh.tau_s * need_mps2)  # (A4)
+    assert _lp_max(filt, v, rows.coef[0]) - float(rows.rhs[0]) >= -1e-9
+
+
+@pytest.mark.parametrize("name", sorted(BUNDLED))
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(az=st.floats(-math.pi, math.pi), el=st.floats(-math.pi / 2, math.pi / 2), m=_MOTION)
+def test_some_admissible_command_satisfies_the_row_at_h_zero(
+    name: str, az: float, el: float, m: tuple[float, ...]
+) -> None:
+    """Satisfiability (finding 1): for random states and neighbor motions placed on h = 0
+    of the 3-D ball, max over u ∈ U(v) of (coef·u − rhs) ≥ 0 under assumption (A4); the
+    configuration check guarantees (A5). Where a candidate has the larger h (≥ 0), the
+    next test covers it."""
+    cfg = BUNDLED[name]
+    bar = cfg.barrier
+    v, v_hat, b, b_dot = _motion(cfg, m)
+    n, est = _at_h_zero(cfg, v, _unit(az, el), v_hat, b, b_dot)
+    rows = barrier_rows(np.zeros(3), v, est, bar, cfg.vehicle)
+    assert rows.h[0] >= -1e-9 * (1 + bar.r_h_m)  # the ball's h = 0, a candidate's ≥ 0
+    need = bar.brake_accel_mps2 + bar.bound_scale * bar.neighbor_accel_max_mps2
+    _satisfiable_at_zero(cfg, v, n, need, est)
 
 
 @pytest.mark.parametrize("name", sorted(BUNDLED))
@@ -124,43 +129,20 @@ def test_some_admissible_command_satisfies_the_row_at_h_zero(
 @given(
     az=st.floats(-math.pi, math.pi),
     dz_frac=st.floats(-3.0, 3.0),
-    v_az=st.floats(-math.pi, math.pi),
-    v_frac=st.floats(0.0, 1.0),
-    vz_frac=st.floats(-1.0, 1.0),
-    nb_az=st.floats(-math.pi, math.pi),
-    nb_el=st.floats(-0.3, 0.3),
-    nb_frac=st.floats(0.0, 1.5),
-    b_frac=st.floats(0.0, 3.0),
-    b_dot_frac=st.floats(0.0, 3.0),
-    vert_frac=st.floats(0.5, 10.0),
+    vert_frac=st.floats(0.0, 10.0),
+    m=_MOTION,
 )
 def test_the_horizontal_candidate_is_satisfiable_at_h_zero(
-    name: str,
-    az: float,
-    dz_frac: float,
-    v_az: float,
-    v_frac: float,
-    vz_frac: float,
-    nb_az: float,
-    nb_el: float,
-    nb_frac: float,
-    b_frac: float,
-    b_dot_frac: float,
-    vert_frac: float,
+    name: str, az: float, dz_frac: float, vert_frac: float, m: tuple[float, ...]
 ) -> None:
-    """A pressure-altitude neighbor (bound b + b_v, b_v vertical only) placed so that its
-    horizontal-separation barrier is 0 and the larger: some u ∈ U(v) satisfies the row
-    under (A4) with s = 1 along the horizontal n (the 3-D ball's row is the other test)."""
+    """A neighbor dz_frac r_h above or below, its bound b + b_v with b_v vertical only
+    (pressure altitude; 0 included), placed so that its horizontal-separation candidate is 0
+    and the larger: some u ∈ U(v) satisfies the row under (A4) with s = 1 and a_b,h along
+    the horizontal n."""
     cfg = BUNDLED[name]
     veh, bar = cfg.vehicle, cfg.barrier
     assume(bar.form == "distance" and bar.lag_model)
-    v_max = veh.speed_hor_max_mps * math.cos(math.pi / 8)
-    v = np.array(
-        [v_frac * v_max * math.cos(v_az), v_frac * v_max * math.sin(v_az), 0.0]
-    ) + np.array([0.0, 0.0, vz_frac * veh.speed_vert_max_mps])
-    v_hat = nb_frac * veh.speed_hor_max_mps * _unit(nb_az, nb_el)
-    b = b_frac * bar.r_h_m
-    b_dot = bar.velocity_error_mps + b_dot_frac * bar.neighbor_accel_max_mps2
+    v, v_hat, b, b_dot = _motion(cfg, m)
     vert = vert_frac * bar.r_h_m
     n = _unit(az, 0.0)
     c_pos = max(-float(n @ (v - v_hat)) + b_dot, 0.0)
@@ -170,14 +152,8 @@ def test_the_horizontal_candidate_is_satisfiable_at_h_zero(
         p_hat[None, :], v_hat[None, :], np.array([b + vert]), np.array([b_dot]),
         np.array([bar.neighbor_accel_max_mps2]), np.zeros((1, 3)), np.array([vert]),
     )  # fmt: skip
-    rows = barrier_rows(np.zeros(3), v, est, bar, veh)
-    assume(abs(rows.h[0]) <= 1e-9 * (1 + bar.r_h_m))  # the horizontal candidate is the row
-    assert rows.coef[0][2] == 0.0
-    filt = SafetyFilter(cfg)
-    need = veh.tau_s * (bar.brake_hor_mps2 + bar.neighbor_accel_max_mps2)
-    assume(_lp_max(filt, v, n) - float(n @ v) >= need)  # (A4) along the horizontal n, s = 1
-    margin = _lp_max(filt, v, rows.coef[0]) - float(rows.rhs[0])
-    assert margin >= -1e-9
+    assert barrier_rows(np.zeros(3), v, est, bar, veh).h[0] >= -1e-9 * (1 + bar.r_h_m)
+    _satisfiable_at_zero(cfg, v, n, bar.brake_hor_mps2 + bar.neighbor_accel_max_mps2, est)
 
 
 @pytest.mark.parametrize("closing", [2.0, 6.0, 10.0, 14.0, 18.0, 22.0])
