@@ -12,6 +12,7 @@ from collections import deque
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.config import TrafficConfig
 from companion.core.barrier import NeighborEstimates
 from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
 from sim_bridge.scenario import ReportModel, Scenario
@@ -22,6 +23,7 @@ Arr = NDArray[np.float64]
 QUANT_POS_M = np.array([0.0111, 0.0111, 0.001])
 QUANT_VEL_MPS = 0.01
 ACCURACY_FLOOR_M = 0.05
+_PRESSURE_BOUND_M = TrafficConfig().pressure_altitude_extra_m
 
 
 class ReportGenerator:
@@ -70,8 +72,8 @@ class ReportGenerator:
                     self._rng.normal(0.0, m.vel_noise_mps, 3) if m.vel_noise_mps else 0.0
                 )
                 v = np.round(v / QUANT_VEL_MPS) * QUANT_VEL_MPS
-            # In memory the offset's bound is stated exactly; over MAVLink the companion
-            # applies its configured `traffic.pressure_altitude_extra_m` instead.
+            # A pressure altitude states the default `traffic.pressure_altitude_extra_m` as its
+            # offset bound, as the decoder does for ADS-B (never the drawn offset).
             rep = NeighborReport(
                 self.ident,
                 t_meas,
@@ -80,7 +82,7 @@ class ReportGenerator:
                 self.accuracy_m,
                 "sim",
                 self.velocity_accuracy_mps,
-                altitude_error_m=abs(m.altitude_offset_m),
+                altitude_error_m=_PRESSURE_BOUND_M if m.altitude_type == "pressure" else 0.0,
             )
             self._in_flight.append((t_meas + m.latency_s, rep))
             self.sent += 1

@@ -346,6 +346,7 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
             )
         motion: Any = load_section(_MOTION_KINDS[kind], motion_raw, prefix=f"{prefix}.motion")
         report = load_section(ReportModel, raw.get("report", {}), prefix=f"{prefix}.report")
+        _check_altitude_type(report, announce, f"{prefix}.report")
         also = _also(raw.get("also", []), prefix, report, (announce,), ident, icao, sysid)
         specs.append(
             IntruderSpec(
@@ -401,13 +402,26 @@ def _also(
             )
         used = (*used, announce)
         given = entry.get("report")
-        model = (
-            load_section(ReportModel, given, prefix=f"{where}.report")
-            if given is not None
-            else dataclasses.replace(report, seed=report.seed + 1 + j)
-        )
+        if given is not None:
+            model = load_section(ReportModel, given, prefix=f"{where}.report")
+            _check_altitude_type(model, announce, f"{where}.report")
+        else:  # the parent's report model; a source without pressure altitude reports height
+            model = dataclasses.replace(report, seed=report.seed + 1 + j)
+            if announce not in _PRESSURE_SOURCES:
+                model = dataclasses.replace(model, altitude_type="geometric", altitude_offset_m=0.0)
         out.append((announce, model))
     return tuple(out)
+
+
+_PRESSURE_SOURCES = ("adsb", "remote_id")  # the messages that can carry a pressure altitude
+
+
+def _check_altitude_type(model: ReportModel, announce: str, where: str) -> None:
+    if model.altitude_type == "pressure" and announce not in _PRESSURE_SOURCES:
+        raise ConfigError(
+            f"{where}.altitude_type = 'pressure': announce = {announce!r} sends a geometric "
+            f"height (only {list(_PRESSURE_SOURCES)} carry a pressure altitude)"
+        )
 
 
 def with_autopilot(scenario: Scenario, autopilot: str) -> Scenario:

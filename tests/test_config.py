@@ -95,6 +95,9 @@ def test_scenario_errors_name_the_key(tmp_path: Path) -> None:
         r"intruder\[0\]\.also\[0\]\.report: altitude_offset_m needs altitude_type = 'pressure'": [
             {"announce": "remote_id", "report": {"altitude_offset_m": 8.0}}
         ],
+        r"also\[0\]\.report\.altitude_type = 'pressure': announce = 'utm' sends a geometric": [
+            {"announce": "utm", "report": {"altitude_type": "pressure"}}
+        ],
     }
     for match, also in other_sources.items():
         with pytest.raises(ConfigError, match=match):
@@ -107,6 +110,19 @@ def test_scenario_errors_name_the_key(tmp_path: Path) -> None:
     )
     assert ok.intruders[0].track_ids == ("icao:000001", "utm:a")
     assert ok.intruders[0].also[0][1].seed == ok.intruders[0].report.seed + 1
+    # A pressure altitude is the ADS-B source's; the same aircraft on UTM reports a height.
+    qnh = {"altitude_type": "pressure", "altitude_offset_m": 24.0}
+    both = parse_scenario(base | {"intruder": [{
+        "id": "a", "icao": 1, "motion": motion, "report": qnh,
+        "also": [{"announce": "utm"}, {"announce": "remote_id"}],
+    }]})  # fmt: skip
+    [(_, utm), (_, rid)] = both.intruders[0].also
+    assert (utm.altitude_type, utm.altitude_offset_m) == ("geometric", 0.0)
+    assert (rid.altitude_type, rid.altitude_offset_m) == ("pressure", 24.0)  # its barometer
+    with pytest.raises(ConfigError, match=r"intruder\[0\]\.report\.altitude_type = 'pressure'"):
+        parse_scenario(base | {"intruder": [
+            {"id": "a", "sysid": 7, "announce": "mavlink", "motion": motion, "report": qnh}
+        ]})  # fmt: skip
     broken = tmp_path / "broken.toml"
     broken.write_text("name = \n")
     with pytest.raises(ConfigError, match="invalid TOML"):

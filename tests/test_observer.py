@@ -364,3 +364,18 @@ def test_pressure_altitude_offset_is_covered_vertically_only(kind: str) -> None:
     full, hor, vert = run(30.0)
     assert full == 1.0 and hor == 1.0 and vert == pytest.approx(30.0)
     assert run(0.0)[0] < 0.5
+
+
+def test_an_altitude_offset_tilts_into_the_horizontal_with_distance() -> None:
+    """An altitude error lies along the neighbor's local vertical: D = 20 km from the origin
+    it has up to 150 m × D / R ≈ 0.47 m of horizontal part in the origin's NED frame, which
+    the horizontal bound b − b_v must hold; at the origin it has none."""
+    near, far = _bank(kind="kalman"), _bank(kind="kalman")
+    for bank, north in ((near, 0.0), (far, 20_000.0)):
+        rep = NeighborReport("r", 0.0, np.array([north, 0.0, -100.0]), np.zeros(3), 10.0)
+        bank.ingest(dataclasses.replace(rep, altitude_error_m=150.0), 0.0)
+    (_, e_near), (_, e_far) = near.step(0.0), far.step(0.0)
+    assert e_near.vertical_m is not None and e_far.vertical_m is not None
+    assert e_near.vertical_m[0] == e_far.vertical_m[0] == 150.0
+    tilt = (e_far.bound_m[0] - e_far.vertical_m[0]) - (e_near.bound_m[0] - e_near.vertical_m[0])
+    assert tilt == pytest.approx(150.0 * 20_000.0 / 6_335_439.0)  # sin θ ≤ θ = D / R_min

@@ -86,6 +86,10 @@ _SPLITS = 2  # extra tracks one address may carry (duplicated ICAO)
 _SPLIT_CONFIRM_S = 3.0  # a split track without a second report by then was a glitch
 _ASSOC_CANDIDATES = 16  # more tracks than this within a report's pre-gate: ambiguous
 _ACCURACY_MAX_M = 1e5  # a stated accuracy (m, m/s) above this is refused as invalid
+# The smallest radius of curvature of the WGS-84 ellipsoid (meridional, at the equator,
+# a(1 − e²)): an altitude error along a neighbor's local vertical, D metres away, has a
+# horizontal part of at most D / this in the local NED frame of the origin.
+_EARTH_RADIUS_MIN_M = 6_335_439.0
 
 
 @dataclass(frozen=True)
@@ -157,6 +161,7 @@ class _Tracks:
             "merge_m": np.zeros(2 * cap),
             "hidden_m": np.zeros(2 * cap),  # ‖v̂‖·δt at the last report: hidden latency
             "vert_m": np.zeros(2 * cap),  # the altitude's offset bound (vertical only)
+            "tilt_m": np.zeros(2 * cap),  # its horizontal part in the origin's frame (D/R)
             # √λ_max of the position and velocity blocks of `cov`, for the bound: they
             # change only at a report, so they are computed there and not every tick.
             "sd": np.zeros((2 * cap, 2)),
@@ -169,6 +174,7 @@ class _Tracks:
         self.merge_m = both["merge_m"]
         self.hidden_m, self.prev_hidden_m = both["hidden_m"][:cap], both["hidden_m"][cap:]
         self.vert_m, self.prev_vert_m = both["vert_m"][:cap], both["vert_m"][cap:]
+        self.tilt_m, self.prev_tilt_m = both["tilt_m"][:cap], both["tilt_m"][cap:]
         self.sd, self.prev_sd = both["sd"][:cap], both["sd"][cap:]
         self.cap = cap
         self.z_meas = np.zeros((cap, 6))  # state at the last used report (centred)
@@ -185,9 +191,9 @@ class _Tracks:
         self.active = np.zeros(cap, dtype=bool)
         self.source: dict[int, str] = {}
         self.kind: dict[int, str] = {}  # the identity kind of the track's name (tracks.parse)
-        # identity → (hidden-latency term m, σ² m², altitude offset bound m) of its last
-        # report, for the bound
-        self.last_noise: dict[int, dict[str, tuple[float, float, float]]] = {}
+        # identity → (hidden-latency term m, σ² m², altitude offset bound m, its horizontal
+        # part m) of its last report, for the bound
+        self.last_noise: dict[int, dict[str, tuple[float, float, float, float]]] = {}
         # The track as it was before its last report (predicted on), for the barrier's
         # max over the two uncertainty balls (companion.core.barrier).
         self.prev_ok = np.zeros(cap, dtype=bool)
@@ -512,7 +518,7 @@ class EstimatorBank:
         tr.cov[slot] = np.diag([noise.sigma_m**2] * 3 + [v_sd**2] * 3)
         tr.sd[slot] = _block_sd(tr.cov[slot], 0.0)
         hidden = self._hidden_m(noise, z[3:], float(tr.sd[slot, 1]))
-        tr.last_noise[slot] = {name: (hidden, noise.sigma_m**2, noise.altitude_error_m)}
+        tr.last_noise[slot] = {name: _noise_entry(hidden, noise, p)}
         self._merged_noise(slot)
         now = max(self.t_now, rep.t_s)
         tr.z_now[slot] = self._propagate(z[None, :], [slot], now - rep.t_s)[0]
@@ -535,6 +541,7 @@ class EstimatorBank:
         tr.prev_innov_m[slot] = tr.innov_m[slot]
         tr.prev_hidden_m[slot] = tr.hidden_m[slot]
         tr.prev_vert_m[slot] = tr.vert_m[slot]
+        tr.prev_tilt_m[slot] = tr.tilt_m[slot]
         tr.prev_sd[slot] = tr.sd[slot]
         z0 = tr.z_meas[slot]
         z_pred = self._propagate(z0[None, :], [slot], dt)[0]
@@ -555,7 +562,7 @@ class EstimatorBank:
         tr.t_meas[slot] = t_m
         tr.accuracy[slot] = noise.accuracy_m
         hidden = self._hidden_m(noise, z_new[3:], float(tr.sd[slot, 1]))
-        tr.last_noise[slot][ident] = (hidden, noise.sigma_m**2, noise.altitude_error_m)
+        tr.last_noise[slot][ident] = _noise_entry(hidden, noise, p)
         self._merged_noise(slot)
         tr.has_vel[slot] = v is not None
         tr.n_reports[slot] += 1
@@ -566,12 +573,16 @@ class EstimatorBank:
     def _merged_noise(self, slot: int) -> None:
         """The bound's hidden-latency term, σ_P (with its bias part) and altitude offset of
         track `slot` from its identities' last reports: the largest of each (one identity:
-        its own)."""
+        its own). A track ever merged keeps the largest altitude offset it has had: its
+        estimate may still carry a departed identity's (like its D term)."""
         tr = self._tr
         last = tr.last_noise[slot].values()
-        tr.hidden_m[slot] = max(h for h, _, _ in last)
-        tr.vert_m[slot] = max(a for _, _, a in last)
-        tr.sd[slot] = _block_sd(tr.cov[slot], self.cfg.bias_share * max(s2 for _, s2, _ in last))
+        tr.hidden_m[slot] = max(h for h, _, _, _ in last)
+        vert, tilt = max(a for _, _, a, _ in last), max(t for _, _, _, t in last)
+        if tr.merge_m[slot] > 0.0:
+            vert, tilt = max(vert, float(tr.vert_m[slot])), max(tilt, float(tr.tilt_m[slot]))
+        tr.vert_m[slot], tr.tilt_m[slot] = vert, tilt
+        tr.sd[slot] = _block_sd(tr.cov[slot], self.cfg.bias_share * max(s2 for _, s2, _, _ in last))
 
     def _has_splits(self, ident: str) -> bool:
         """Whether identity `ident` carries more than one aircraft (split tracks alive)."""
@@ -781,14 +792,22 @@ class EstimatorBank:
             acc = self.a_max + drift_a
             b0 = np.maximum(innov, k * sd[:, 0]) + both["hidden_m"][rows] + both["merge_m"][rows]
             # An altitude offset passes through the filter unchanged (a constant position
-            # offset is a solution of the CV model): it adds to the bound, vertically only.
+            # offset is a solution of the CV model): it adds to the bound, vertically only
+            # but for its tilt into the origin's horizontal plane (D/R, in b − b_v).
             vert = both["vert_m"][rows]
-            b = b0 + vert + eps_v * age + 0.5 * acc * age**2
+            b = b0 + vert + both["tilt_m"][rows] + eps_v * age + 0.5 * acc * age**2
             b_dot = eps_v + acc * age
             b_ddot = acc
             if not vert.any():
                 vert = None
         return NeighborEstimates(p, v, b, b_dot, b_ddot, a, vert)
+
+
+def _noise_entry(hidden_m: float, noise: _Noise, p_ned_m: Arr) -> tuple[float, float, float, float]:
+    """A report's terms of the bound (`_Tracks.last_noise`): hidden latency, σ², its
+    altitude offset bound, and that offset's horizontal part at the report's distance."""
+    tilt = noise.altitude_error_m * math.hypot(p_ned_m[0], p_ned_m[1]) / _EARTH_RADIUS_MIN_M
+    return hidden_m, noise.sigma_m**2, noise.altitude_error_m, tilt
 
 
 def _block_sd(cov: Arr, bias_var: float) -> Arr:

@@ -491,6 +491,8 @@ class Decoder:
         elif math.isfinite(baro) and baro > _ODID_ALT_UNKNOWN:
             alt_amsl = baro
             alt_err = tr.remote_id_baro_extra_m  # against 1013.25 hPa: vertically only
+            baro_acc = ODID_VER_ACC_M.get(int(msg.barometer_accuracy), tr.remote_id_accuracy_m)
+            accuracy = max(accuracy, baro_acc)  # the barometer's own noise, as for geodetic
         else:
             self._reject("remote ID: altitude unknown")
             return None
