@@ -74,6 +74,13 @@ def _index(record: Any) -> int:
     return int(record["t_s"])
 
 
+def _wait_until(done: Any, timeout_s: float = 10.0) -> None:
+    """Poll `done()` until true or `timeout_s` (the recorder's writer is a thread)."""
+    deadline = time.monotonic() + timeout_s
+    while not done() and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
 def _feed(rec: FlightRecorder, n: int, pace_s: float = 0.0) -> None:
     for i in range(n):
         rec.tick(time.time_ns(), _record(i))
@@ -147,10 +154,13 @@ def test_full_disk_suspends_logging_and_resumes(tmp_path: Path) -> None:
     rec.start()
     _feed(rec, 200, pace_s=0.0005)
     disk.free = 1000
-    time.sleep(0.1)
+    _wait_until(lambda: rec.state == "disk full")
     assert rec.state == "disk full"
     _feed(rec, 300, pace_s=0.0005)
     assert rec.notice() == "Companion log stopped: disk full"
+    # The writer thread takes the 300 ticks fed while the disk is full before it returns
+    # (under load it may lag the feed; ticks still queued when space returns are written).
+    _wait_until(lambda: rec.counters.ticks_dropped >= 300)
     disk.free = 10**9
     time.sleep(0.5)
     _feed(rec, 100, pace_s=0.0005)
