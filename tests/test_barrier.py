@@ -7,7 +7,7 @@ import pytest
 from numpy.typing import NDArray
 
 from companion.config import BarrierConfig, VehicleConfig
-from companion.core.barrier import NeighborEstimates, barrier_rows, q_distance
+from companion.core.barrier import BarrierRows, NeighborEstimates, barrier_rows, q_distance
 
 VEH = VehicleConfig(tau_s=0.3, accel_hor_max_mps2=5.0)
 
@@ -37,6 +37,26 @@ def _h_along(
     )
     p_s = p + s * v + 0.5 * s * s * v_dot
     return float(barrier_rows(p_s, v + s * v_dot, est, cfg, VEH).h[0])
+
+
+def _ratio(
+    rows: BarrierRows,
+    u: Arr,
+    own: tuple[Arr, Arr],
+    nb: tuple[Arr, Arr, Arr],
+    bound: tuple[float, float, float],
+    cfg: BarrierConfig,
+) -> tuple[float, float]:
+    """(coef·u − rhs) / (ḣ + α h) of the first row for command u, with ḣ the central
+    difference of h along the motion that u starts (lagged or kinematic as `cfg`), and h."""
+    p, v = own
+    motion = (p, v, (u - v) / VEH.tau_s) if cfg.lag_model else (p, u, np.zeros(3))
+    eps = 1e-5
+    h0 = _h_along(0.0, motion, nb, bound, cfg)
+    h_dot = (_h_along(eps, motion, nb, bound, cfg) - _h_along(-eps, motion, nb, bound, cfg)) / (
+        2 * eps
+    )
+    return float(rows.coef[0] @ u - rows.rhs[0]) / (h_dot + cfg.alpha_per_s * h0), h0
 
 
 @pytest.mark.parametrize("r_v", [5.0, 2.5, 12.0])
@@ -76,17 +96,9 @@ def test_row_is_exact_hdot_along_worst_case_motion(lag: bool, r_v: float) -> Non
             continue  # inside the volume the turn term is bounded; opening rows are empty
         ratios: list[float] = []
         for _ in range(4):
-            u = rng.normal(0, 5, 3)
-            eps = 1e-5
-            own = (p, v, (u - v) / VEH.tau_s) if lag else (p, u, np.zeros(3))
-            nb = (p_hat, v_hat, a_hat)
-            h0 = _h_along(0.0, own, nb, bound, cfg)
-            h_dot = (_h_along(eps, own, nb, bound, cfg) - _h_along(-eps, own, nb, bound, cfg)) / (
-                2 * eps
-            )
+            ratio, h0 = _ratio(rows, rng.normal(0, 5, 3), (p, v), (p_hat, v_hat, a_hat), bound, cfg)
             assert rows.h[0] == pytest.approx(h0)
-            lhs = float(rows.coef[0] @ u - rows.rhs[0])
-            ratios.append(lhs / (h_dot + cfg.alpha_per_s * h0))
+            ratios.append(ratio)
         assert min(ratios) > 0
         assert float(np.ptp(ratios)) < 1e-4 * max(1.0, abs(float(np.mean(ratios))))
         if not lag:
@@ -191,19 +203,8 @@ def test_horizontal_candidate_is_exact_and_taken_only_when_larger(lag: bool) -> 
             continue
         if np.hypot(*(p - p_hat)[:2]) < cfg.r_h_m or not np.any(rows.coef[0]):
             continue
-        u = rng.normal(0, 5, 3)
-        own = (p, v, (u - v) / VEH.tau_s) if lag else (p, u, np.zeros(3))
         nb = (p_hat, v_hat, a_hat)
-        eps = 1e-5
-        h_dot = (_h_along(eps, own, nb, wide, hor) - _h_along(-eps, own, nb, wide, hor)) / (2 * eps)
-        lhs = float(rows.coef[0] @ u - rows.rhs[0])
-        u2 = rng.normal(0, 5, 3)
-        own2 = (p, v, (u2 - v) / VEH.tau_s) if lag else (p, u2, np.zeros(3))
-        h_dot2 = (_h_along(eps, own2, nb, wide, hor) - _h_along(-eps, own2, nb, wide, hor)) / (
-            2 * eps
-        )
-        lhs2 = float(rows.coef[0] @ u2 - rows.rhs[0])
-        r1, r2 = lhs / (h_dot + cfg.alpha_per_s * h_hor), lhs2 / (h_dot2 + cfg.alpha_per_s * h_hor)
+        r1, r2 = (_ratio(rows, rng.normal(0, 5, 3), (p, v), nb, wide, hor)[0] for _ in range(2))
         assert r1 > 0 and r1 == pytest.approx(r2, rel=1e-4)
         assert rows.coef[0][2] == 0.0  # horizontal: the vertical command is free
         taken += 1

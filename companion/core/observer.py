@@ -68,6 +68,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -125,7 +126,7 @@ class _Noise:
     accuracy_m: float
     velocity_accuracy_mps: float
     time_uncertainty_s: float
-    altitude_error_m: float = 0.0
+    altitude_error_m: float
 
     @property
     def sigma_m(self) -> float:
@@ -134,6 +135,20 @@ class _Noise:
     @property
     def sigma_v_mps(self) -> float:
         return self.velocity_accuracy_mps / SIGMAS_PER_ACCURACY
+
+
+class _NoiseEntry(NamedTuple):
+    """One identity's last report, as the bound of its track reads it (`_Tracks.last_noise`)."""
+
+    hidden_m: float  # hidden-latency term
+    sigma2_m2: float  # σ² of its position error
+    alt_m: float  # its altitude offset bound
+    tilt_m: float  # that offset's horizontal part at the report's distance (D / R_min)
+
+    @staticmethod
+    def of(hidden_m: float, noise: _Noise, p_ned_m: Arr) -> _NoiseEntry:
+        tilt = noise.altitude_error_m * math.hypot(p_ned_m[0], p_ned_m[1]) / _EARTH_RADIUS_MIN_M
+        return _NoiseEntry(hidden_m, noise.sigma_m**2, noise.altitude_error_m, tilt)
 
 
 @dataclass(frozen=True)
@@ -191,9 +206,8 @@ class _Tracks:
         self.active = np.zeros(cap, dtype=bool)
         self.source: dict[int, str] = {}
         self.kind: dict[int, str] = {}  # the identity kind of the track's name (tracks.parse)
-        # identity → (hidden-latency term m, σ² m², altitude offset bound m, its horizontal
-        # part m) of its last report, for the bound
-        self.last_noise: dict[int, dict[str, tuple[float, float, float, float]]] = {}
+        # identity → its last report's terms of the bound
+        self.last_noise: dict[int, dict[str, _NoiseEntry]] = {}
         # The track as it was before its last report (predicted on), for the barrier's
         # max over the two uncertainty balls (companion.core.barrier).
         self.prev_ok = np.zeros(cap, dtype=bool)
@@ -518,7 +532,7 @@ class EstimatorBank:
         tr.cov[slot] = np.diag([noise.sigma_m**2] * 3 + [v_sd**2] * 3)
         tr.sd[slot] = _block_sd(tr.cov[slot], 0.0)
         hidden = self._hidden_m(noise, z[3:], float(tr.sd[slot, 1]))
-        tr.last_noise[slot] = {name: _noise_entry(hidden, noise, p)}
+        tr.last_noise[slot] = {name: _NoiseEntry.of(hidden, noise, p)}
         self._merged_noise(slot)
         now = max(self.t_now, rep.t_s)
         tr.z_now[slot] = self._propagate(z[None, :], [slot], now - rep.t_s)[0]
@@ -562,7 +576,7 @@ class EstimatorBank:
         tr.t_meas[slot] = t_m
         tr.accuracy[slot] = noise.accuracy_m
         hidden = self._hidden_m(noise, z_new[3:], float(tr.sd[slot, 1]))
-        tr.last_noise[slot][ident] = _noise_entry(hidden, noise, p)
+        tr.last_noise[slot][ident] = _NoiseEntry.of(hidden, noise, p)
         self._merged_noise(slot)
         tr.has_vel[slot] = v is not None
         tr.n_reports[slot] += 1
@@ -577,12 +591,13 @@ class EstimatorBank:
         estimate may still carry a departed identity's (like its D term)."""
         tr = self._tr
         last = tr.last_noise[slot].values()
-        tr.hidden_m[slot] = max(h for h, _, _, _ in last)
-        vert, tilt = max(a for _, _, a, _ in last), max(t for _, _, _, t in last)
+        tr.hidden_m[slot] = max(e.hidden_m for e in last)
+        vert, tilt = max(e.alt_m for e in last), max(e.tilt_m for e in last)
         if tr.merge_m[slot] > 0.0:
             vert, tilt = max(vert, float(tr.vert_m[slot])), max(tilt, float(tr.tilt_m[slot]))
         tr.vert_m[slot], tr.tilt_m[slot] = vert, tilt
-        tr.sd[slot] = _block_sd(tr.cov[slot], self.cfg.bias_share * max(s2 for _, s2, _, _ in last))
+        bias_var = self.cfg.bias_share * max(e.sigma2_m2 for e in last)
+        tr.sd[slot] = _block_sd(tr.cov[slot], bias_var)
 
     def _has_splits(self, ident: str) -> bool:
         """Whether identity `ident` carries more than one aircraft (split tracks alive)."""
@@ -801,13 +816,6 @@ class EstimatorBank:
             if not vert.any():
                 vert = None
         return NeighborEstimates(p, v, b, b_dot, b_ddot, a, vert)
-
-
-def _noise_entry(hidden_m: float, noise: _Noise, p_ned_m: Arr) -> tuple[float, float, float, float]:
-    """A report's terms of the bound (`_Tracks.last_noise`): hidden latency, σ², its
-    altitude offset bound, and that offset's horizontal part at the report's distance."""
-    tilt = noise.altitude_error_m * math.hypot(p_ned_m[0], p_ned_m[1]) / _EARTH_RADIUS_MIN_M
-    return hidden_m, noise.sigma_m**2, noise.altitude_error_m, tilt
 
 
 def _block_sd(cov: Arr, bias_var: float) -> Arr:
