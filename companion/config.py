@@ -277,7 +277,8 @@ class EstimatorConfig:
     barrier.neighbor_accel_max_mps2 (a_max), so barrier and bound assume the same envelope.
     """
 
-    kind: Literal["nn", "kalman", "raw"] = "kalman"  # raw: last report held (a baseline only)
+    # imm: CV + coordinated turns at ±imm_turn_rate_dps; raw: last report held (a baseline only)
+    kind: Literal["nn", "kalman", "imm", "raw"] = "kalman"
     bound: Literal["default", "paper", "none"] = "default"  # none: zero (a baseline only)
     gamma: float = field(default=1.5, metadata=rng(0.0, 1e6, open_lo=True))
     bound_sigmas: float = field(default=4.0, metadata=rng(0.0, 100.0))
@@ -293,6 +294,13 @@ class EstimatorConfig:
     length_scale_m: float = field(default=100.0, metadata=rng(0.0, 1e7, open_lo=True))
     speed_scale_mps: float = field(default=10.0, metadata=rng(0.0, 1e4, open_lo=True))
     kalman_accel_psd: float = field(default=1.0, metadata=rng(0.0, 1e6, open_lo=True))
+    # The IMM's turn models (kind "imm"): coordinated turns at ± this rate with white-noise
+    # acceleration of this PSD; its constant-velocity model uses `kalman_accel_psd`. Each
+    # model stays in force with `imm_stay_probability` per report, else switches to either
+    # other one alike.
+    imm_turn_rate_dps: float = field(default=4.0, metadata=rng(0.0, 90.0, open_lo=True))
+    imm_turn_accel_psd: float = field(default=0.3, metadata=rng(0.0, 1e6, open_lo=True))
+    imm_stay_probability: float = field(default=0.95, metadata=rng(0.0, 0.999, open_lo=True))
     # The share of a report's stated error variance that may be a slowly varying bias
     # (GNSS-like: no filtering averages it out). The bound's position σ is then never below
     # √(share) × the report's σ; 0 takes every report's error as white.

@@ -54,14 +54,14 @@ def test_bad_config_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixtu
 def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "estimation", "--json", "--duration", "20"]) == 0
     rows = json.loads(capsys.readouterr().out)
-    assert {r["estimator"] for r in rows} == {"nn", "kalman", "imm"}
+    assert {r["estimator"] for r in rows} == {"nn", "kalman", "imm", "filterpy_imm"}
     assert {r["motion"] for r in rows} == {
         "straight", "turning", "figure_eight", "random_accel", "switching"
     }  # fmt: skip
     assert {r["rate_hz"] for r in rows} == {1.0, 5.0}
     for r in rows:
         assert r["rmse_m"] >= 0.0 and r["pred_err_m"] >= 0.0 and r["baseline"]
-        if r["estimator"] == "imm":  # the library baseline states no error bound
+        if r["estimator"] == "filterpy_imm":  # the library baseline states no error bound
             assert all(math.isnan(r[k]) for k in ("coverage", "bound_mean_m", "tightness"))
             continue
         assert r["bound_mean_m"] > 0.0 and r["tightness"] > 0.0

@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ def _bank(**kw: object) -> EstimatorBank:
     return EstimatorBank(EstimatorConfig(**kw), velocity_error_mps=1.0, neighbor_accel_max_mps2=3.0)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize("kind", ["nn", "kalman"])
+@pytest.mark.parametrize("kind", ["nn", "kalman", "imm"])
 @pytest.mark.parametrize("velocity_valid", [True, False])
 def test_converges_on_noiseless_dense_reports(kind: str, velocity_valid: bool) -> None:
     """5 Hz noiseless reports (ADS-B quantisation ≈ 1 cm only). With velocity: a 20 m/s,
@@ -71,12 +72,14 @@ def test_weights_stay_bounded_under_noise_for_10000_s() -> None:
 
 
 @pytest.mark.slow
-def test_default_bound_coverage_floor_on_seeded_set() -> None:
+@pytest.mark.parametrize("kind", ["kalman", "imm"])
+def test_default_bound_coverage_floor_on_seeded_set(kind: str) -> None:
     """≥ 99.5 % of ticks have true error ≤ b in every case of the benchmark's seeded set
-    (default estimator; true error from the simulated truth)."""
+    (default bound; true error from the simulated truth, hidden latency included)."""
     worst = 1.0
     for motion, model, seed in estimation_grid():
-        row = estimation_case(EstimatorConfig(), motion, model, 1.0, 3.0, 60.0, seed=seed)
+        cfg = EstimatorConfig(kind=kind)  # type: ignore[arg-type]
+        row = estimation_case(cfg, motion, model, 1.0, 3.0, 60.0, seed=seed)
         worst = min(worst, row["coverage"])
     assert worst >= 0.995
 
@@ -331,7 +334,7 @@ def test_bound_covers_gnss_like_bias_only_when_told_its_share() -> None:
     assert worst(0.5) >= 0.999
 
 
-@pytest.mark.parametrize("kind", ["kalman", "nn"])
+@pytest.mark.parametrize("kind", ["kalman", "nn", "imm"])
 def test_pressure_altitude_offset_is_covered_vertically_only(kind: str) -> None:
     """A pressure altitude 25 m above the truth (a QNH error), stated as at most 30 m: the
     whole bound b covers the 3-D error and b − b_v the horizontal error on every tick (truth
@@ -379,3 +382,101 @@ def test_an_altitude_offset_tilts_into_the_horizontal_with_distance() -> None:
     assert e_near.vertical_m[0] == e_far.vertical_m[0] == 150.0
     tilt = (e_far.bound_m[0] - e_far.vertical_m[0]) - (e_near.bound_m[0] - e_near.vertical_m[0])
     assert tilt == pytest.approx(150.0 * 20_000.0 / 6_335_439.0)  # sin θ ≤ θ = D / R_min
+
+
+def _filterpy_imm(cfg: EstimatorConfig, sigma_m: float, sigma_v_mps: float, v0: np.ndarray) -> Any:
+    """filterpy's IMM with the bank's models (CV, turns at ±ω north to east, continuous
+    white-noise acceleration), R and first-report covariance: the yardstick written by
+    someone else."""
+    from filterpy.kalman import IMMEstimator, KalmanFilter
+
+    omega = math.radians(cfg.imm_turn_rate_dps)
+    filters = []
+    for _ in range(3):
+        kf = KalmanFilter(dim_x=6, dim_z=6)
+        kf.x = np.concatenate([np.zeros(3), v0])
+        kf.P = np.diag([sigma_m**2] * 3 + [sigma_v_mps**2] * 3)
+        kf.H, kf.R = np.eye(6), np.diag([sigma_m**2] * 3 + [sigma_v_mps**2] * 3)
+        filters.append(kf)
+    pi = np.full((3, 3), (1.0 - cfg.imm_stay_probability) / 2.0)
+    np.fill_diagonal(pi, cfg.imm_stay_probability)
+    imm = IMMEstimator(filters, np.array([0.8, 0.1, 0.1]), pi)
+    imm.omegas = (0.0, omega, -omega)
+    imm.psds = (cfg.kalman_accel_psd, cfg.imm_turn_accel_psd, cfg.imm_turn_accel_psd)
+    return imm
+
+
+def _imm_transition(omega: float, dt: float) -> np.ndarray:
+    F = np.eye(6)
+    F[:3, 3:] = dt * np.eye(3)
+    if omega:
+        s, c = math.sin(omega * dt), math.cos(omega * dt)
+        F[0, 3], F[0, 4], F[1, 3], F[1, 4] = s / omega, -(1 - c) / omega, (1 - c) / omega, s / omega
+        F[3:5, 3:5] = [[c, -s], [s, c]]
+    return F
+
+
+def test_the_imm_is_filterpys_imm_on_the_same_reports() -> None:
+    """Kind "imm" against filterpy's IMMEstimator given the same models, R and first
+    covariance, on one seeded turning track with noisy position and velocity at irregular
+    intervals: the combined state, covariance and model probabilities agree after every
+    report (to 1e-8: Joseph form both, summation order aside)."""
+    cfg = EstimatorConfig(kind="imm")
+    bank = EstimatorBank(cfg, 1.0, 3.0)
+    acc, v_acc = 15.0, 2.0
+    sigma, sigma_v = acc / SIGMAS_PER_ACCURACY, v_acc / SIGMAS_PER_ACCURACY
+    imm: Any = None
+    truth = im.Turning(np.array([0.0, 0.0, -100.0]), 300.0, 20.0)
+    gen = np.random.default_rng(7)
+    t_last, origin = 0.0, None
+    for k in range(80):
+        t = k + 0.3 * gen.uniform()
+        truth.step(t - t_last)
+        p = truth.p_ned_m + gen.normal(0.0, sigma, 3)
+        v = truth.v_ned_mps + gen.normal(0.0, sigma_v, 3)
+        assert bank.ingest(
+            NeighborReport("X", t, p, v, acc, velocity_accuracy_mps=v_acc), t
+        ).accepted
+        if origin is None:
+            origin, imm = p.copy(), _filterpy_imm(cfg, sigma, sigma_v, v)
+        else:
+            dt = t - t_last
+            q1 = np.kron(np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]), np.eye(3))
+            for kf, om, psd in zip(imm.filters, imm.omegas, imm.psds, strict=True):
+                kf.F, kf.Q = _imm_transition(om, dt), psd * q1
+            imm.predict()
+            imm.update(np.concatenate([p - origin, v]))
+        t_last = t
+        z, cov, mu = bank.imm_state("X")
+        z[:3] -= origin
+        np.testing.assert_allclose(z, imm.x, rtol=0.0, atol=1e-8)
+        np.testing.assert_allclose(cov, imm.P, rtol=0.0, atol=1e-8)
+        np.testing.assert_allclose(mu, imm.mu, rtol=0.0, atol=1e-10)
+
+
+@pytest.mark.parametrize("clockwise", [True, False])
+def test_the_imm_finds_the_turn_and_keeps_the_barriers_assumption(clockwise: bool) -> None:
+    """A 300 m turn at 20 m/s (3.8°/s), position-only reports with 3 m noise at 1 Hz: the
+    model turning the same way (ω > 0 is north to east, clockwise seen from above) carries
+    most of the probability, the estimate between reports has â = 0 and b̈ = a_max (the
+    barrier's A2 as for the Kalman filter), and the IMM's one-report-ahead prediction beats
+    the CV Kalman filter's by 20 % or more."""
+    truth = im.Turning(np.array([0.0, 0.0, -100.0]), 300.0, 20.0, clockwise=clockwise)
+    model = ReportModel(rate_hz=1.0, pos_noise_m=3.0, velocity_valid=False, seed=3)
+    gen = ReportGenerator("T", model, 0)
+    banks = {kind: _bank(kind=kind) for kind in ("imm", "kalman")}
+    pred_err: dict[str, list[float]] = {kind: [] for kind in banks}
+    for k in range(1201):
+        t = k * 0.1
+        for rep in gen.poll(t, truth.p_ned_m, truth.v_ned_mps):
+            for kind, bank in banks.items():
+                ahead = bank.predict_position("T", t)
+                if ahead is not None and t > 20.0:
+                    pred_err[kind].append(float(np.linalg.norm(ahead - truth.p_ned_m)))
+                assert bank.ingest(rep, t).accepted
+        _, est = banks["imm"].step(t)
+        assert np.all(est.a_ned_mps2 == 0.0) and np.all(est.bound_accel_mps2[:1] == 3.0)
+        truth.step(0.1)
+    mu = banks["imm"].imm_state("T")[2]
+    assert mu[1 if clockwise else 2] > 0.8
+    assert np.mean(pred_err["imm"]) < 0.8 * np.mean(pred_err["kalman"])

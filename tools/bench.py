@@ -219,8 +219,9 @@ def format_table(rows: list[dict[str, Any]], columns: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+FILTERPY_IMM = "filterpy_imm"  # the library baseline's name in the rows
 ESTIMATION_MOTIONS = ("straight", "turning", "figure_eight", "random_accel", "switching")
-ESTIMATORS = ("nn", "kalman", "imm")
+ESTIMATORS = ("nn", "kalman", "imm", FILTERPY_IMM)
 # ADS-B dating as the decoder does it: whole-second tslc, the hidden second's middle.
 _HIDDEN_S = 1.0
 
@@ -364,14 +365,14 @@ def estimation_case(
 ) -> dict[str, Any]:
     """One intruder, one report model: error, one-interval prediction error, bound coverage.
 
-    `estimator` is a bank configuration or "imm" (the filterpy baseline). Reports are dated
+    `estimator` is a bank configuration or FILTERPY_IMM (the library baseline). Reports are dated
     as the ADS-B decoder dates them: whole-second `tslc`, the hidden second's middle, so
     the report model's latency is partly hidden, as in flight."""
     truth = _bench_motion(motion, seed)
     gen = ReportGenerator("X", report, seed)
     tracker: _BankTracker | _ImmTracker = (
         _ImmTracker()
-        if estimator == "imm"
+        if estimator == FILTERPY_IMM
         else _BankTracker(
             estimator if isinstance(estimator, EstimatorConfig) else EstimatorConfig(),
             velocity_error_mps,
@@ -407,7 +408,7 @@ def estimation_case(
         truth.step(dt_s)
     pred_err = [float(np.linalg.norm(p - p_true[k])) for k, p in predictions if k < steps]
     e = np.asarray(errs)
-    has_bound = name != "imm" and bool(bounds)
+    has_bound = name != FILTERPY_IMM and bool(bounds)
     return {
         "estimator": name,
         "motion": motion,
@@ -426,7 +427,8 @@ def estimation_case(
         "baseline": {
             "nn": "the paper's observer (on the CV Kalman gain)",
             "kalman": "CV Kalman, true R, q = 1 (ours)",
-            "imm": "filterpy IMM: CV + CT ±4°/s, true R",
+            "imm": "IMM in the bank: CV + CT ±4°/s, true R, CV between reports (ours)",
+            FILTERPY_IMM: "filterpy IMM: CV + CT ±4°/s, true R",
         }[name],
     }
 
@@ -474,7 +476,7 @@ def bench_estimation(
     for motion, model, seed in cases if cases is not None else estimation_grid():
         for kind in estimators:
             est: EstimatorConfig | str = (
-                "imm" if kind == "imm" else EstimatorConfig(kind=kind, bias_share=bias_share)  # type: ignore[arg-type]
+                kind if kind == FILTERPY_IMM else EstimatorConfig(kind=kind, bias_share=bias_share)  # type: ignore[arg-type]
             )
             rows.append(
                 estimation_case(

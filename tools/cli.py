@@ -116,7 +116,7 @@ def _cmd_bench_estimation(args: argparse.Namespace) -> int:
     print(
         "(means over latency 0/0.9 s dated as the ADS-B decoder dates it, noise 0/3 m, "
         "position-only and with velocity, dropout 20 %; coverage is the worst case; "
-        "imm states no bound)"
+        "filterpy_imm states no bound)"
     )
     return 0
 

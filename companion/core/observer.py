@@ -1,6 +1,6 @@
 """Neighbor state estimation from sparse, late, noisy position reports (docs/design.md §4.2-4.3).
 
-One track per neighbor id. Two estimators share one interface (`EstimatorBank`):
+One track per neighbor id. Three estimators share one interface (`EstimatorBank`):
 
 * `nn` — the paper's NN adaptive observer (12), (18) with the corrections docs/design.md §4.2 asks
   for. Track-centred state z = [p − p₀, v] (6,), A = [[−a I, I], [0, −a I]] (Hurwitz, close
@@ -19,6 +19,13 @@ One track per neighbor id. Two estimators share one interface (`EstimatorBank`):
 * `kalman` — the same filter without the network (Ŵ ≡ 0): a constant-velocity Kalman
   filter on the same reports, the yardstick; the difference between the two is exactly
   what learning buys.
+* `imm` — an interacting multiple model filter (Blom & Bar-Shalom) on the same reports:
+  constant velocity and coordinated turns at ±`imm_turn_rate_dps`, each a linear Kalman
+  filter, mixed and reweighed at every report. Between reports the estimate is its combined
+  state extrapolated at constant velocity, as for `kalman`: â = 0, so the barrier's (A2)
+  holds as it does for the Kalman filter, and the turn models' curvature over the interval
+  is inside the bound's a_max term. Its covariance (the models' spread included) feeds σ_P
+  and σ_V.
 * `raw` — a baseline, not for flight: the last report's position and velocity, held
   until the next report (no observer). With `bound = "none"` (b ≡ 0) it is the raw-report
   CBF the paper improves on; `companion campaign` compares against it.
@@ -91,6 +98,8 @@ _ACCURACY_MAX_M = 1e5  # a stated accuracy (m, m/s) above this is refused as inv
 # a(1 − e²)): an altitude error along a neighbor's local vertical, D metres away, has a
 # horizontal part of at most D / this in the local NED frame of the origin.
 _EARTH_RADIUS_MIN_M = 6_335_439.0
+_IMM_MODELS = 3  # constant velocity, coordinated turn at +ω, at −ω
+_IMM_MU0 = np.array([0.8, 0.1, 0.1])  # a new track: most aircraft fly straight
 
 
 @dataclass(frozen=True)
@@ -203,6 +212,11 @@ class _Tracks:
         self.n_reports = np.zeros(cap, dtype=np.int64)
         self.cov = np.zeros((cap, 6, 6))
         self.W = np.zeros((cap, hidden, 6))
+        # The IMM's per-model states (centred), covariances and model probabilities after
+        # the last report (kind "imm"; models: constant velocity, turn +ω, turn −ω).
+        self.imm_x = np.zeros((cap, _IMM_MODELS, 6))
+        self.imm_P = np.zeros((cap, _IMM_MODELS, 6, 6))
+        self.imm_mu = np.zeros((cap, _IMM_MODELS))
         self.active = np.zeros(cap, dtype=bool)
         self.source: dict[int, str] = {}
         self.kind: dict[int, str] = {}  # the identity kind of the track's name (tracks.parse)
@@ -246,6 +260,12 @@ class EstimatorBank:
         c_full = np.eye(6)
         self._C = {False: c_pos, True: c_full}
         self._CACp = {k: c @ self._A @ np.linalg.pinv(c) for k, c in self._C.items()}
+        stay = cfg.imm_stay_probability
+        self._imm_pi = np.full((_IMM_MODELS, _IMM_MODELS), (1.0 - stay) / (_IMM_MODELS - 1))
+        np.fill_diagonal(self._imm_pi, stay)  # [i, j]: from model i to model j per report
+        w = math.radians(cfg.imm_turn_rate_dps)
+        self._imm_omega = np.array([0.0, w, -w])
+        self._imm_psd = np.array([cfg.kalman_accel_psd, *[cfg.imm_turn_accel_psd] * 2])
 
     # -- queries ----------------------------------------------------------------------------
     def n_tracks(self) -> int:
@@ -292,12 +312,14 @@ class EstimatorBank:
         """Prediction of states z (k, 6) of tracks `slots` over dt (scalar or (k,)); dt ≤ 0
         is no change.
 
-        Kalman: exact constant velocity. NN: RK2 on ż = A z + Ŵᵀφ(z), substeps ≤ 0.1 s.
+        Kalman and IMM: exact constant velocity (the IMM's combined state; its turn models
+        are used from report to report only, docs/design.md §4.2). NN: RK2 on
+        ż = A z + Ŵᵀφ(z), substeps ≤ 0.1 s.
         """
         if self.cfg.kind == "raw":
             return z  # baseline: the last report, held
         dt_k = np.maximum(np.asarray(dt, dtype=float), 0.0)
-        if self.cfg.kind == "kalman":
+        if self.cfg.kind in ("kalman", "imm"):
             out = z.copy()
             out[:, :3] += (dt_k[:, None] if dt_k.ndim else dt_k) * z[:, 3:]
             return out
@@ -531,6 +553,7 @@ class EstimatorBank:
         v_sd = self.cfg.speed_scale_mps if v is None else noise.sigma_v_mps
         tr.cov[slot] = np.diag([noise.sigma_m**2] * 3 + [v_sd**2] * 3)
         tr.sd[slot] = _block_sd(tr.cov[slot], 0.0)
+        tr.imm_x[slot], tr.imm_P[slot], tr.imm_mu[slot] = z, tr.cov[slot], _IMM_MU0
         hidden = self._hidden_m(noise, z[3:], float(tr.sd[slot, 1]))
         tr.last_noise[slot] = {name: _NoiseEntry.of(hidden, noise, p)}
         self._merged_noise(slot)
@@ -558,13 +581,16 @@ class EstimatorBank:
         tr.prev_tilt_m[slot] = tr.tilt_m[slot]
         tr.prev_sd[slot] = tr.sd[slot]
         z0 = tr.z_meas[slot]
-        z_pred = self._propagate(z0[None, :], [slot], dt)[0]
         y = p - tr.origin[slot]
-        innov_p = y - z_pred[:3]
-        if self.cfg.kind == "raw":
-            z_new = np.concatenate([y, np.zeros(3) if v is None else v])
+        if self.cfg.kind == "imm":
+            z_pred, z_new = self._imm_update(slot, y, v, noise, dt)
         else:
-            z_new = self._kalman_update(slot, z_pred, y, v, noise, dt)
+            z_pred = self._propagate(z0[None, :], [slot], dt)[0]
+            if self.cfg.kind == "raw":
+                z_new = np.concatenate([y, np.zeros(3) if v is None else v])
+            else:
+                z_new = self._kalman_update(slot, z_pred, y, v, noise, dt)
+        innov_p = y - z_pred[:3]
         if self.cfg.kind == "nn":
             self._learn(slot, z0, z_pred, innov_p, v, dt)
         tr.innov_m[slot] = float(np.linalg.norm(innov_p))
@@ -619,6 +645,14 @@ class EstimatorBank:
         out: Arr = self._tr.cov[self._tr.ids[ident]].copy()
         return out
 
+    def imm_state(self, ident: str) -> tuple[Arr, Arr, Arr]:
+        """Track `ident`'s combined state [p_ned_m, v_ned_mps] (6,), covariance (6, 6) and
+        model probabilities (CV, turn +ω, turn −ω) (3,) after its last report (kind "imm")."""
+        tr = self._tr
+        slot = tr.ids[ident]
+        z: Arr = tr.z_meas[slot] + np.concatenate([tr.origin[slot], np.zeros(3)])
+        return z, tr.cov[slot].copy(), tr.imm_mu[slot].copy()
+
     def learning(self, ident: str) -> bool:
         """Whether track `ident`'s innovation test currently lets the network learn."""
         return self.learning_on(self._tr.ids[ident])
@@ -669,9 +703,18 @@ class EstimatorBank:
         _, P = self._predict_cov(z_pred, tr.cov[slot], dt)
         Hm, meas, R = self._measurement(y, v, noise)
         S = Hm @ P @ Hm.T + R
-        # Whitened position innovation, for the learning gate's bias test.
-        S_pos = S[:3, :3]
-        nu = np.linalg.solve(np.linalg.cholesky(S_pos), y - z_pred[:3])
+        self._innovation_test(slot, S[:3, :3], y - z_pred[:3])
+        K = np.linalg.solve(S, Hm @ P).T
+        z_new: Arr = z_pred + K @ (meas - Hm @ z_pred)
+        tr.cov[slot] = (np.eye(6) - K @ Hm) @ P
+        tr.sd[slot] = _block_sd(tr.cov[slot], 0.0)  # `_correct` adds the bias term
+        return z_new
+
+    def _innovation_test(self, slot: int, S_pos: Arr, innov_p: Arr) -> None:
+        """The tests of a position innovation `innov_p` (3,) of covariance `S_pos` (3, 3):
+        the learning gate's windowed bias test, and whether the report falsifies the prior."""
+        tr = self._tr
+        nu = np.linalg.solve(np.linalg.cholesky(S_pos), innov_p)  # whitened
         tr.nu_mean[slot] = (1.0 - _GATE_FORGET) * tr.nu_mean[slot] + _GATE_FORGET * nu
         if float(nu @ nu) > _GATE_CHI2:
             # The report falsifies the prior (a manoeuvre beyond the model, or a second
@@ -680,11 +723,63 @@ class EstimatorBank:
             # fault campaign: the max picked the ball of the farther aircraft).
             tr.prev_ok[slot] = False
         tr.innov_sd[slot] = math.sqrt(float(np.linalg.eigvalsh(S_pos)[-1]))
-        K = np.linalg.solve(S, Hm @ P).T
-        z_new: Arr = z_pred + K @ (meas - Hm @ z_pred)
-        tr.cov[slot] = (np.eye(6) - K @ Hm) @ P
+
+    def _imm_update(
+        self, slot: int, y: Arr, v: Arr | None, noise: _Noise, dt: float
+    ) -> tuple[Arr, Arr]:
+        """One IMM cycle of track `slot` on a report dt after its last (Blom & Bar-Shalom:
+        mix, predict each model, update each with the report's true R, reweigh by the
+        likelihoods, combine). Returns the combined prediction and update (6,), centred;
+        stores the combined covariance (the models' spread included) for the bound.
+
+        Models: constant velocity (PSD `kalman_accel_psd`) and coordinated turns at
+        ±`imm_turn_rate_dps` (PSD `imm_turn_accel_psd`), each linear for its fixed rate.
+        """
+        tr = self._tr
+        x, P, mu = tr.imm_x[slot], tr.imm_P[slot], tr.imm_mu[slot]
+        c = mu @ self._imm_pi  # predicted model probabilities (M,)
+        w = self._imm_pi * mu[:, None] / c[None, :]  # [i, j]: P(was i | is j)
+        x0 = w.T @ x
+        d = x[:, None, :] - x0[None, :, :]
+        P0 = np.einsum("ij,iab->jab", w, P) + np.einsum("ij,ija,ijb->jab", w, d, d)
+        F, Q = self._imm_transition(dt)
+        xp = np.einsum("jab,jb->ja", F, x0)
+        Pp = F @ P0 @ F.transpose(0, 2, 1) + Q
+        Hm, meas, R = self._measurement(y, v, noise)
+        S = Hm @ Pp @ Hm.T + R
+        innov = meas - xp @ Hm.T
+        sol = np.linalg.solve(S, innov[..., None])[..., 0]
+        log_lik = -0.5 * (np.einsum("ja,ja->j", innov, sol) + np.linalg.slogdet(S)[1])
+        K = np.linalg.solve(S, Hm @ Pp).transpose(0, 2, 1)
+        x_new = xp + np.einsum("jam,jm->ja", K, innov)
+        I_KH = np.eye(6) - K @ Hm
+        P_new = I_KH @ Pp @ I_KH.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)  # Joseph
+        mu_new = c * np.exp(log_lik - log_lik.max())
+        mu_new /= mu_new.sum()
+        z_pred, P_pred = _mixture(c, xp, Pp)
+        self._innovation_test(slot, Hm[:3] @ P_pred @ Hm[:3].T + R[:3, :3], y - z_pred[:3])
+        z_new, tr.cov[slot] = _mixture(mu_new, x_new, P_new)
         tr.sd[slot] = _block_sd(tr.cov[slot], 0.0)  # `_correct` adds the bias term
-        return z_new
+        x_new[:, :3] -= y  # re-centred on the report, as `_correct` re-centres z
+        tr.imm_x[slot], tr.imm_P[slot], tr.imm_mu[slot] = x_new, P_new, mu_new
+        return z_pred, z_new
+
+    def _imm_transition(self, dt: float) -> tuple[Arr, Arr]:
+        """(F, Q) of the IMM's models over dt, (M, 6, 6) each: horizontal velocity turning at
+        ω (north to east for ω > 0), vertical at constant velocity; white-noise
+        acceleration of each model's PSD."""
+        F = np.tile(np.eye(6), (_IMM_MODELS, 1, 1))
+        F[:, :3, 3:] += dt * np.eye(3)
+        for j, om in enumerate(self._imm_omega):
+            if om == 0.0:
+                continue
+            s, co = math.sin(om * dt), math.cos(om * dt)
+            F[j, 0, 3], F[j, 0, 4] = s / om, -(1.0 - co) / om
+            F[j, 1, 3], F[j, 1, 4] = (1.0 - co) / om, s / om
+            F[j, 3, 3], F[j, 3, 4], F[j, 4, 3], F[j, 4, 4] = co, -s, s, co
+        a = abs(dt)
+        Q1 = np.kron(np.array([[a**3 / 3, a**2 / 2], [a**2 / 2, a]]), np.eye(3))
+        return F, self._imm_psd[:, None, None] * Q1
 
     def _predict_cov(self, z: Arr, cov: Arr, dt: float) -> tuple[Arr, Arr]:
         """Constant-velocity prediction of state z (6,) and covariance (6, 6) over dt (either
@@ -816,6 +911,16 @@ class EstimatorBank:
             if not vert.any():
                 vert = None
         return NeighborEstimates(p, v, b, b_dot, b_ddot, a, vert)
+
+
+def _mixture(mu: Arr, x: Arr, P: Arr) -> tuple[Arr, Arr]:
+    """Mean (6,) and covariance (6, 6) of a Gaussian mixture of weights mu (M,), means x
+    (M, 6) and covariances P (M, 6, 6): the spread of the means is part of the covariance."""
+    mean = mu @ x
+    d = x - mean
+    cov: Arr = np.einsum("j,jab->ab", mu, P) + np.einsum("j,ja,jb->ab", mu, d, d)
+    out: Arr = mean
+    return out, cov
 
 
 def _block_sd(cov: Arr, bias_var: float) -> Arr:
