@@ -470,7 +470,8 @@ def bench_estimation(
     cases: Sequence[tuple[str, ReportModel, int]] | None = None,
     bias_share: float = 0.0,
 ) -> list[dict[str, Any]]:
-    """NN observer, Kalman filter and the IMM baseline side by side on the same cases;
+    """The bank's estimators (NN observer, Kalman filter, IMM) and filterpy's IMM side by
+    side on the same cases;
     `bias_share` is the bank's `estimator.bias_share`."""
     rows = []
     for motion, model, seed in cases if cases is not None else estimation_grid():

@@ -916,11 +916,10 @@ class EstimatorBank:
 def _mixture(mu: Arr, x: Arr, P: Arr) -> tuple[Arr, Arr]:
     """Mean (6,) and covariance (6, 6) of a Gaussian mixture of weights mu (M,), means x
     (M, 6) and covariances P (M, 6, 6): the spread of the means is part of the covariance."""
-    mean = mu @ x
+    mean: Arr = mu @ x
     d = x - mean
     cov: Arr = np.einsum("j,jab->ab", mu, P) + np.einsum("j,ja,jb->ab", mu, d, d)
-    out: Arr = mean
-    return out, cov
+    return mean, cov
 
 
 def _block_sd(cov: Arr, bias_var: float) -> Arr:
