@@ -384,23 +384,25 @@ def test_an_altitude_offset_tilts_into_the_horizontal_with_distance() -> None:
     assert tilt == pytest.approx(150.0 * 20_000.0 / 6_335_439.0)  # sin θ ≤ θ = D / R_min
 
 
-def _filterpy_imm(cfg: EstimatorConfig, sigma_m: float, sigma_v_mps: float, v0: np.ndarray) -> Any:
+def _filterpy_imm(cfg: EstimatorConfig, sigma_m: float, sigma_v_mps: float, v0: Any) -> Any:
     """filterpy's IMM with the bank's models (CV, turns at ±ω north to east, continuous
-    white-noise acceleration), R and first-report covariance: the yardstick written by
-    someone else."""
+    white-noise acceleration), R and first-report covariance (velocity `v0`, or None for
+    position-only reports): the yardstick written by someone else."""
     from filterpy.kalman import IMMEstimator, KalmanFilter
 
     omega = math.radians(cfg.imm_turn_rate_dps)
     filters = []
     for _ in range(3):
-        kf = KalmanFilter(dim_x=6, dim_z=6)
-        kf.x = np.concatenate([np.zeros(3), v0])
-        kf.P = np.diag([sigma_m**2] * 3 + [sigma_v_mps**2] * 3)
-        kf.H, kf.R = np.eye(6), np.diag([sigma_m**2] * 3 + [sigma_v_mps**2] * 3)
+        kf = KalmanFilter(dim_x=6, dim_z=3 if v0 is None else 6)
+        kf.x = np.concatenate([np.zeros(3), np.zeros(3) if v0 is None else v0])
+        v_sd = cfg.speed_scale_mps if v0 is None else sigma_v_mps
+        kf.P = np.diag([sigma_m**2] * 3 + [v_sd**2] * 3)
+        if v0 is None:
+            kf.H, kf.R = np.hstack([np.eye(3), np.zeros((3, 3))]), np.eye(3) * sigma_m**2
+        else:
+            kf.H, kf.R = np.eye(6), np.diag([sigma_m**2] * 3 + [sigma_v_mps**2] * 3)
         filters.append(kf)
-    pi = np.full((3, 3), (1.0 - cfg.imm_stay_probability) / 2.0)
-    np.fill_diagonal(pi, cfg.imm_stay_probability)
-    imm = IMMEstimator(filters, np.array([0.8, 0.1, 0.1]), pi)
+    imm = IMMEstimator(filters, np.array([0.8, 0.1, 0.1]), np.eye(3))
     imm.omegas = (0.0, omega, -omega)
     imm.psds = (cfg.kalman_accel_psd, cfg.imm_turn_accel_psd, cfg.imm_turn_accel_psd)
     return imm
@@ -416,11 +418,14 @@ def _imm_transition(omega: float, dt: float) -> np.ndarray:
     return F
 
 
-def test_the_imm_is_filterpys_imm_on_the_same_reports() -> None:
-    """Kind "imm" against filterpy's IMMEstimator given the same models, R and first
-    covariance, on one seeded turning track with noisy position and velocity at irregular
-    intervals: the combined state, covariance and model probabilities agree after every
-    report (to 1e-8: Joseph form both, summation order aside)."""
+@pytest.mark.parametrize("velocity_valid", [True, False])
+def test_the_imm_is_filterpys_imm_on_the_same_reports(velocity_valid: bool) -> None:
+    """Kind "imm" against filterpy's IMMEstimator given the same models, switching, R and
+    first covariance, on one seeded turning track with noisy reports (position and
+    velocity, or position only) at irregular intervals: the combined state, covariance and
+    model probabilities agree after every report (to 1e-8: Joseph form both, summation
+    order aside). The switching is per second: over 0.7-1.3 s intervals it differs per
+    report, and filterpy is given the bank's."""
     cfg = EstimatorConfig(kind="imm")
     bank = EstimatorBank(cfg, 1.0, 3.0)
     acc, v_acc = 15.0, 2.0
@@ -433,10 +438,9 @@ def test_the_imm_is_filterpys_imm_on_the_same_reports() -> None:
         t = k + 0.3 * gen.uniform()
         truth.step(t - t_last)
         p = truth.p_ned_m + gen.normal(0.0, sigma, 3)
-        v = truth.v_ned_mps + gen.normal(0.0, sigma_v, 3)
-        assert bank.ingest(
-            NeighborReport("X", t, p, v, acc, velocity_accuracy_mps=v_acc), t
-        ).accepted
+        v = truth.v_ned_mps + gen.normal(0.0, sigma_v, 3) if velocity_valid else None
+        rep = NeighborReport("X", t, p, v, acc, velocity_accuracy_mps=v_acc)
+        assert bank.ingest(rep, t).accepted
         if origin is None:
             origin, imm = p.copy(), _filterpy_imm(cfg, sigma, sigma_v, v)
         else:
@@ -444,8 +448,10 @@ def test_the_imm_is_filterpys_imm_on_the_same_reports() -> None:
             q1 = np.kron(np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]), np.eye(3))
             for kf, om, psd in zip(imm.filters, imm.omegas, imm.psds, strict=True):
                 kf.F, kf.Q = _imm_transition(om, dt), psd * q1
+            imm.M = bank.imm_switching(dt)
+            imm._compute_mixing_probabilities()  # filterpy mixes with the M of the last update
             imm.predict()
-            imm.update(np.concatenate([p - origin, v]))
+            imm.update(p - origin if v is None else np.concatenate([p - origin, v]))
         t_last = t
         z, cov, mu = bank.imm_state("X")
         z[:3] -= origin
@@ -454,18 +460,31 @@ def test_the_imm_is_filterpys_imm_on_the_same_reports() -> None:
         np.testing.assert_allclose(mu, imm.mu, rtol=0.0, atol=1e-10)
 
 
+def test_the_imm_switches_per_second_not_per_report() -> None:
+    """Over one second a model stays in force with p = `imm_stay_per_s` whatever the report
+    rate: five 0.2 s switchings compose to one 1 s switching (a Markov chain's semigroup),
+    and a tiny interval still has every entry positive (no predicted probability of 0)."""
+    bank = _bank(kind="imm", imm_stay_per_s=0.9)
+    one = bank.imm_switching(1.0)
+    assert one[0, 0] == pytest.approx(0.9) and one[0, 1] == pytest.approx(0.05)
+    np.testing.assert_allclose(np.linalg.matrix_power(bank.imm_switching(0.2), 5), one)
+    tiny = bank.imm_switching(1e-12)
+    assert np.all(tiny > 0.0) and np.allclose(tiny.sum(axis=1), 1.0)
+
+
 @pytest.mark.parametrize("clockwise", [True, False])
 def test_the_imm_finds_the_turn_and_keeps_the_barriers_assumption(clockwise: bool) -> None:
     """A 300 m turn at 20 m/s (3.8°/s), position-only reports with 3 m noise at 1 Hz: the
     model turning the same way (ω > 0 is north to east, clockwise seen from above) carries
-    most of the probability, the estimate between reports has â = 0 and b̈ = a_max (the
-    barrier's A2 as for the Kalman filter), and the IMM's one-report-ahead prediction beats
-    the CV Kalman filter's by 20 % or more."""
+    most of the probability over the last minute, the estimate between reports has â = 0
+    and b̈ = a_max (the barrier's A2 as for the Kalman filter), and the IMM's
+    one-report-ahead prediction beats the CV Kalman filter's by 20 % or more."""
     truth = im.Turning(np.array([0.0, 0.0, -100.0]), 300.0, 20.0, clockwise=clockwise)
     model = ReportModel(rate_hz=1.0, pos_noise_m=3.0, velocity_valid=False, seed=3)
     gen = ReportGenerator("T", model, 0)
     banks = {kind: _bank(kind=kind) for kind in ("imm", "kalman")}
     pred_err: dict[str, list[float]] = {kind: [] for kind in banks}
+    mu_turn: list[float] = []
     for k in range(1201):
         t = k * 0.1
         for rep in gen.poll(t, truth.p_ned_m, truth.v_ned_mps):
@@ -474,9 +493,10 @@ def test_the_imm_finds_the_turn_and_keeps_the_barriers_assumption(clockwise: boo
                 if ahead is not None and t > 20.0:
                     pred_err[kind].append(float(np.linalg.norm(ahead - truth.p_ned_m)))
                 assert bank.ingest(rep, t).accepted
+            if t > 60.0:
+                mu_turn.append(float(banks["imm"].imm_state("T")[2][1 if clockwise else 2]))
         _, est = banks["imm"].step(t)
-        assert np.all(est.a_ned_mps2 == 0.0) and np.all(est.bound_accel_mps2[:1] == 3.0)
+        assert np.all(est.a_ned_mps2 == 0.0) and np.all(est.bound_accel_mps2 == 3.0)
         truth.step(0.1)
-    mu = banks["imm"].imm_state("T")[2]
-    assert mu[1 if clockwise else 2] > 0.8
+    assert np.mean(mu_turn) > 0.8
     assert np.mean(pred_err["imm"]) < 0.8 * np.mean(pred_err["kalman"])

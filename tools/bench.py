@@ -247,7 +247,7 @@ def _bench_motion(kind: str, seed: int) -> IntruderMotion:
 
 
 class _BankTracker:
-    """The companion's own estimator bank (NN observer or Kalman filter) on one intruder."""
+    """The companion's own estimator bank (any `estimator.kind`) on one intruder."""
 
     def __init__(self, cfg: EstimatorConfig, eps_v: float, a_max: float) -> None:
         self.bank = EstimatorBank(cfg, eps_v, a_max)

@@ -23,9 +23,10 @@ One track per neighbor id. Three estimators share one interface (`EstimatorBank`
   constant velocity and coordinated turns at ±`imm_turn_rate_dps`, each a linear Kalman
   filter, mixed and reweighed at every report. Between reports the estimate is its combined
   state extrapolated at constant velocity, as for `kalman`: â = 0, so the barrier's (A2)
-  holds as it does for the Kalman filter, and the turn models' curvature over the interval
-  is inside the bound's a_max term. Its covariance (the models' spread included) feeds σ_P
-  and σ_V.
+  holds as it does for the Kalman filter (the bound's growth rests on the true aircraft's
+  acceleration ≤ a_max, not on the models). Its covariance (the models' spread included)
+  feeds σ_P and σ_V; a report is tested against the constant-velocity prediction, as the
+  previous ball is.
 * `raw` — a baseline, not for flight: the last report's position and velocity, held
   until the next report (no observer). With `bound = "none"` (b ≡ 0) it is the raw-report
   CBF the paper improves on; `companion campaign` compares against it.
@@ -167,7 +168,7 @@ class IngestResult:
 
 
 class _Tracks:
-    """Slot storage shared by both estimators; arrays indexed by slot."""
+    """Slot storage shared by the estimators; arrays indexed by slot."""
 
     def __init__(self, cap: int, hidden: int) -> None:
         self.ids: dict[str, int] = {}
@@ -260,9 +261,10 @@ class EstimatorBank:
         c_full = np.eye(6)
         self._C = {False: c_pos, True: c_full}
         self._CACp = {k: c @ self._A @ np.linalg.pinv(c) for k, c in self._C.items()}
-        stay = cfg.imm_stay_probability
-        self._imm_pi = np.full((_IMM_MODELS, _IMM_MODELS), (1.0 - stay) / (_IMM_MODELS - 1))
-        np.fill_diagonal(self._imm_pi, stay)  # [i, j]: from model i to model j per report
+        # The switching chain in continuous time: each model is left at rate r, to either
+        # other alike, so P_stay(t) = 1/3 + 2/3 g^t with g = e^{−3r/2} = (3p − 1)/2 set by
+        # P_stay(1 s) = p = `imm_stay_per_s`.
+        self._imm_log_g = math.log((3.0 * cfg.imm_stay_per_s - 1.0) / 2.0)
         w = math.radians(cfg.imm_turn_rate_dps)
         self._imm_omega = np.array([0.0, w, -w])
         self._imm_psd = np.array([cfg.kalman_accel_psd, *[cfg.imm_turn_accel_psd] * 2])
@@ -582,15 +584,14 @@ class EstimatorBank:
         tr.prev_sd[slot] = tr.sd[slot]
         z0 = tr.z_meas[slot]
         y = p - tr.origin[slot]
-        if self.cfg.kind == "imm":
-            z_pred, z_new = self._imm_update(slot, y, v, noise, dt)
-        else:
-            z_pred = self._propagate(z0[None, :], [slot], dt)[0]
-            if self.cfg.kind == "raw":
-                z_new = np.concatenate([y, np.zeros(3) if v is None else v])
-            else:
-                z_new = self._kalman_update(slot, z_pred, y, v, noise, dt)
+        z_pred = self._propagate(z0[None, :], [slot], dt)[0]
         innov_p = y - z_pred[:3]
+        if self.cfg.kind == "raw":
+            z_new = np.concatenate([y, np.zeros(3) if v is None else v])
+        elif self.cfg.kind == "imm":
+            z_new = self._imm_update(slot, z_pred, y, v, noise, dt)
+        else:
+            z_new = self._kalman_update(slot, z_pred, y, v, noise, dt)
         if self.cfg.kind == "nn":
             self._learn(slot, z0, z_pred, innov_p, v, dt)
         tr.innov_m[slot] = float(np.linalg.norm(innov_p))
@@ -725,20 +726,22 @@ class EstimatorBank:
         tr.innov_sd[slot] = math.sqrt(float(np.linalg.eigvalsh(S_pos)[-1]))
 
     def _imm_update(
-        self, slot: int, y: Arr, v: Arr | None, noise: _Noise, dt: float
-    ) -> tuple[Arr, Arr]:
+        self, slot: int, z_pred: Arr, y: Arr, v: Arr | None, noise: _Noise, dt: float
+    ) -> Arr:
         """One IMM cycle of track `slot` on a report dt after its last (Blom & Bar-Shalom:
         mix, predict each model, update each with the report's true R, reweigh by the
-        likelihoods, combine). Returns the combined prediction and update (6,), centred;
-        stores the combined covariance (the models' spread included) for the bound.
+        likelihoods, combine). `z_pred` is the combined state's constant-velocity prediction.
+        Returns the combined state (6,), centred; stores the combined covariance (the
+        models' spread included) for the bound.
 
         Models: constant velocity (PSD `kalman_accel_psd`) and coordinated turns at
         ±`imm_turn_rate_dps` (PSD `imm_turn_accel_psd`), each linear for its fixed rate.
         """
         tr = self._tr
         x, P, mu = tr.imm_x[slot], tr.imm_P[slot], tr.imm_mu[slot]
-        c = mu @ self._imm_pi  # predicted model probabilities (M,)
-        w = self._imm_pi * mu[:, None] / c[None, :]  # [i, j]: P(was i | is j)
+        pi = self.imm_switching(dt)
+        c = mu @ pi  # predicted model probabilities (M,), each > 0 (pi's entries are)
+        w = pi * mu[:, None] / c[None, :]  # [i, j]: P(was i | is j)
         x0 = w.T @ x
         d = x[:, None, :] - x0[None, :, :]
         P0 = np.einsum("ij,iab->jab", w, P) + np.einsum("ij,ija,ijb->jab", w, d, d)
@@ -756,13 +759,26 @@ class EstimatorBank:
         P_new = I_KH @ Pp @ I_KH.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)  # Joseph
         mu_new = c * np.exp(log_lik - log_lik.max())
         mu_new /= mu_new.sum()
-        z_pred, P_pred = _mixture(c, xp, Pp)
-        self._innovation_test(slot, Hm[:3] @ P_pred @ Hm[:3].T + R[:3, :3], y - z_pred[:3])
+        # The report's tests run on the constant-velocity prediction z_pred of the combined
+        # state, as for `kalman`: that is what the previous ball holds between reports.
+        _, P_cv = self._predict_cov(z_pred, tr.cov[slot], dt)
+        self._innovation_test(slot, P_cv[:3, :3] + R[:3, :3], y - z_pred[:3])
         z_new, tr.cov[slot] = _mixture(mu_new, x_new, P_new)
         tr.sd[slot] = _block_sd(tr.cov[slot], 0.0)  # `_correct` adds the bias term
         x_new[:, :3] -= y  # re-centred on the report, as `_correct` re-centres z
         tr.imm_x[slot], tr.imm_P[slot], tr.imm_mu[slot] = x_new, P_new, mu_new
-        return z_pred, z_new
+        return z_new
+
+    def imm_switching(self, dt: float) -> Arr:
+        """The IMM's model switching over a report interval dt > 0 (s), (M, M), [i, j] from
+        model i to model j: the continuous-time chain's transition matrix, so intervals
+        compose (five of 0.2 s are one of 1 s) and a model stays in force over 1 s with
+        p = `imm_stay_per_s`. Every entry is positive for dt > 0 (expm1 keeps a tiny dt's
+        switching from rounding to zero), so no predicted model probability is zero."""
+        switch = -math.expm1(dt * self._imm_log_g) / _IMM_MODELS
+        pi = np.full((_IMM_MODELS, _IMM_MODELS), switch)
+        np.fill_diagonal(pi, 1.0 - (_IMM_MODELS - 1) * switch)
+        return pi
 
     def _imm_transition(self, dt: float) -> tuple[Arr, Arr]:
         """(F, Q) of the IMM's models over dt, (M, 6, 6) each: horizontal velocity turning at
