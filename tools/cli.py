@@ -87,9 +87,22 @@ def _cmd_bench_lockstep(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_estimation(args: argparse.Namespace) -> int:
-    from tools.bench import bench_estimation, estimation_grid, format_table, summarise_estimation
+    from tools.bench import (
+        ESTIMATORS,
+        bench_estimation,
+        estimation_grid,
+        format_table,
+        summarise_estimation,
+    )
 
+    estimators = args.estimators or ESTIMATORS
+    unknown = set(estimators) - set(ESTIMATORS)
+    if unknown:
+        raise ConfigError(
+            f"--estimators: unknown {', '.join(sorted(unknown))}; known: {', '.join(ESTIMATORS)}"
+        )
     rows = bench_estimation(
+        estimators=estimators,
         duration_s=args.duration,
         cases=estimation_grid(bias_m=args.bias_m),
         bias_share=args.bias_share,
@@ -490,7 +503,9 @@ def register(sub: Subparsers) -> None:
     ls.add_argument("--duration", type=float, default=60.0, help="simulated seconds per flight")
     ls.add_argument("--config", default=_FLIGHT_CONFIG)
     ls.set_defaults(func=_cmd_bench_lockstep)
-    est = bench_sub.add_parser("estimation", help="NN observer vs Kalman baseline on seeded cases")
+    est = bench_sub.add_parser(
+        "estimation", help="the bank's estimators and filterpy's IMM on seeded cases"
+    )
     est.add_argument("--json", action="store_true", help="machine-readable rows, one per case")
     est.add_argument("--duration", type=float, default=120.0, help="simulated seconds per case")
     est.add_argument(
@@ -498,6 +513,12 @@ def register(sub: Subparsers) -> None:
     )
     est.add_argument(
         "--bias-share", type=float, default=0.0, help="the bank's estimator.bias_share"
+    )
+    est.add_argument(
+        "--estimators",
+        type=lambda s: s.split(","),
+        default=None,
+        help="comma-separated bank kinds and filterpy_imm (default: all)",
     )
     est.set_defaults(func=_cmd_bench_estimation)
     lp = bench_sub.add_parser("loop", help="daemon tick compute and jitter under a MAVLink flood")
