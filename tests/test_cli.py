@@ -50,6 +50,11 @@ def test_bad_config_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "unknown key 'barrier.r_h_mm'" in capsys.readouterr().err
 
 
+def test_bench_estimation_refuses_an_unknown_estimator(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "estimation", "--estimators", "kalman,ekf"]) == 2
+    assert "unknown ekf; known: nn, kalman, imm, filterpy_imm" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "estimation", "--json", "--duration", "20"]) == 0
