@@ -365,21 +365,20 @@ def estimation_case(
 ) -> dict[str, Any]:
     """One intruder, one report model: error, one-interval prediction error, bound coverage.
 
-    `estimator` is a bank configuration or FILTERPY_IMM (the library baseline). Reports are dated
-    as the ADS-B decoder dates them: whole-second `tslc`, the hidden second's middle, so
-    the report model's latency is partly hidden, as in flight."""
+    `estimator` is a bank configuration, a bank kind, or FILTERPY_IMM (the library
+    baseline). Reports are dated as the ADS-B decoder dates them: whole-second `tslc`, the
+    hidden second's middle, so the report model's latency is partly hidden, as in flight."""
     truth = _bench_motion(motion, seed)
     gen = ReportGenerator("X", report, seed)
-    tracker: _BankTracker | _ImmTracker = (
-        _ImmTracker()
-        if estimator == FILTERPY_IMM
-        else _BankTracker(
-            estimator if isinstance(estimator, EstimatorConfig) else EstimatorConfig(),
-            velocity_error_mps,
-            neighbor_accel_max_mps2,
+    tracker: _BankTracker | _ImmTracker
+    if estimator == FILTERPY_IMM:
+        tracker, name = _ImmTracker(), FILTERPY_IMM
+    else:
+        cfg = (
+            estimator if isinstance(estimator, EstimatorConfig) else EstimatorConfig(kind=estimator)  # type: ignore[arg-type]
         )
-    )
-    name = estimator if isinstance(estimator, str) else estimator.kind
+        tracker = _BankTracker(cfg, velocity_error_mps, neighbor_accel_max_mps2)
+        name = cfg.kind
     steps = round(duration_s / dt_s) + 1
     p_true = np.zeros((steps, 3))
     errs: list[float] = []
