@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from companion.config import EstimatorConfig, load_config
-from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
+from companion.core.observer import (
+    SIGMAS_PER_ACCURACY,
+    EstimatorBank,
+    NeighborReport,
+    turn_transition,
+    white_noise_accel_q,
+)
 from sim_bridge import intruders as im
 from sim_bridge.reports import ReportGenerator
 from sim_bridge.scenario import ReportModel, load_scenario
@@ -408,16 +414,6 @@ def _filterpy_imm(cfg: EstimatorConfig, sigma_m: float, sigma_v_mps: float, v0: 
     return imm
 
 
-def _imm_transition(omega: float, dt: float) -> np.ndarray:
-    F = np.eye(6)
-    F[:3, 3:] = dt * np.eye(3)
-    if omega:
-        s, c = math.sin(omega * dt), math.cos(omega * dt)
-        F[0, 3], F[0, 4], F[1, 3], F[1, 4] = s / omega, -(1 - c) / omega, (1 - c) / omega, s / omega
-        F[3:5, 3:5] = [[c, -s], [s, c]]
-    return F
-
-
 @pytest.mark.parametrize("velocity_valid", [True, False])
 def test_the_imm_is_filterpys_imm_on_the_same_reports(velocity_valid: bool) -> None:
     """Kind "imm" against filterpy's IMMEstimator given the same models, switching, R and
@@ -445,9 +441,8 @@ def test_the_imm_is_filterpys_imm_on_the_same_reports(velocity_valid: bool) -> N
             origin, imm = p.copy(), _filterpy_imm(cfg, sigma, sigma_v, v)
         else:
             dt = t - t_last
-            q1 = np.kron(np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]), np.eye(3))
             for kf, om, psd in zip(imm.filters, imm.omegas, imm.psds, strict=True):
-                kf.F, kf.Q = _imm_transition(om, dt), psd * q1
+                kf.F, kf.Q = turn_transition(om, dt), psd * white_noise_accel_q(dt)
             imm.M = bank.imm_switching(dt)
             imm._compute_mixing_probabilities()  # filterpy mixes with the M of the last update
             imm.predict()

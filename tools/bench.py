@@ -19,7 +19,12 @@ from companion.config import CompanionConfig, EstimatorConfig, FilterConfig, QpC
 from companion.core import tracks
 from companion.core.barrier import NeighborEstimates, barrier_rows
 from companion.core.filter import Action, SafetyFilter
-from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
+from companion.core.observer import (
+    SIGMAS_PER_ACCURACY,
+    EstimatorBank,
+    NeighborReport,
+    turn_transition,
+)
 from companion.core.qp import make_backend
 from companion.errors import CompanionError
 from companion.logs.record import NeighborRecord, TickRecord
@@ -289,19 +294,6 @@ class _ImmTracker:
         self.t_last = 0.0
         self.origin = np.zeros(3)
 
-    @staticmethod
-    def _transition(omega: float, dt: float) -> Arr:
-        F = np.eye(6)
-        F[2, 5] = dt
-        if abs(omega) < 1e-9:
-            F[0, 3] = F[1, 4] = dt
-            return F
-        s, c = math.sin(omega * dt), math.cos(omega * dt)
-        F[0, 3], F[0, 4] = s / omega, -(1 - c) / omega
-        F[1, 3], F[1, 4] = (1 - c) / omega, s / omega
-        F[3, 3], F[3, 4], F[4, 3], F[4, 4] = c, -s, s, c
-        return F
-
     def ingest(self, rep: NeighborReport, t_s: float) -> bool:
         sigma = (rep.accuracy_m or 1.0) / SIGMAS_PER_ACCURACY
         z = rep.p_ned_m - self.origin
@@ -330,7 +322,7 @@ class _ImmTracker:
         if dt <= 0.0:
             return False
         for kf, w, q in zip(self.imm.filters, self._omegas, self._q, strict=True):
-            kf.F = self._transition(w, dt)
+            kf.F = turn_transition(w, dt)
             kf.Q = self._white_noise(dim=2, dt=dt, var=q, block_size=3, order_by_dim=False)
             kf.H, kf.R, kf.dim_z = H, R, H.shape[0]
         self.imm.predict()
@@ -343,7 +335,7 @@ class _ImmTracker:
             return None
         dt = max(t_s - self.t_last, 0.0)
         out = sum(
-            mu * (self._transition(w, dt) @ kf.x)[:3]
+            mu * (turn_transition(w, dt) @ kf.x)[:3]
             for mu, kf, w in zip(self.imm.mu, self.imm.filters, self._omegas, strict=True)
         )
         return np.asarray(out) + self.origin

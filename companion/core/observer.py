@@ -652,7 +652,7 @@ class EstimatorBank:
         tr = self._tr
         slot = tr.ids[ident]
         z: Arr = tr.z_meas[slot] + np.concatenate([tr.origin[slot], np.zeros(3)])
-        return z, tr.cov[slot].copy(), tr.imm_mu[slot].copy()
+        return z, self.covariance(ident), tr.imm_mu[slot].copy()
 
     def learning(self, ident: str) -> bool:
         """Whether track `ident`'s innovation test currently lets the network learn."""
@@ -781,30 +781,16 @@ class EstimatorBank:
         return pi
 
     def _imm_transition(self, dt: float) -> tuple[Arr, Arr]:
-        """(F, Q) of the IMM's models over dt, (M, 6, 6) each: horizontal velocity turning at
-        ω (north to east for ω > 0), vertical at constant velocity; white-noise
-        acceleration of each model's PSD."""
-        F = np.tile(np.eye(6), (_IMM_MODELS, 1, 1))
-        F[:, :3, 3:] += dt * np.eye(3)
-        for j, om in enumerate(self._imm_omega):
-            if om == 0.0:
-                continue
-            s, co = math.sin(om * dt), math.cos(om * dt)
-            F[j, 0, 3], F[j, 0, 4] = s / om, -(1.0 - co) / om
-            F[j, 1, 3], F[j, 1, 4] = (1.0 - co) / om, s / om
-            F[j, 3, 3], F[j, 3, 4], F[j, 4, 3], F[j, 4, 4] = co, -s, s, co
-        a = abs(dt)
-        Q1 = np.kron(np.array([[a**3 / 3, a**2 / 2], [a**2 / 2, a]]), np.eye(3))
-        return F, self._imm_psd[:, None, None] * Q1
+        """(F, Q) of the IMM's models over dt, (M, 6, 6) each (`turn_transition` at each
+        model's rate; white-noise acceleration of each model's PSD)."""
+        F = np.stack([turn_transition(om, dt) for om in self._imm_omega])
+        return F, self._imm_psd[:, None, None] * white_noise_accel_q(dt)
 
     def _predict_cov(self, z: Arr, cov: Arr, dt: float) -> tuple[Arr, Arr]:
         """Constant-velocity prediction of state z (6,) and covariance (6, 6) over dt (either
         sign), with white-noise-acceleration Q of PSD `kalman_accel_psd` over |dt|."""
-        F = np.eye(6)
-        F[:3, 3:] = dt * np.eye(3)
-        a = abs(dt)
-        Q1 = np.array([[a**3 / 3, a**2 / 2], [a**2 / 2, a]]) * self.cfg.kalman_accel_psd
-        return F @ z, F @ cov @ F.T + np.kron(Q1, np.eye(3))
+        F = turn_transition(0.0, dt)
+        return F @ z, F @ cov @ F.T + self.cfg.kalman_accel_psd * white_noise_accel_q(dt)
 
     @staticmethod
     def _measurement(y: Arr, v: Arr | None, noise: _Noise) -> tuple[Arr, Arr, Arr]:
@@ -927,6 +913,28 @@ class EstimatorBank:
             if not vert.any():
                 vert = None
         return NeighborEstimates(p, v, b, b_dot, b_ddot, a, vert)
+
+
+def turn_transition(omega_rps: float, dt_s: float) -> Arr:
+    """State transition (6, 6) of z = [p_ned_m, v_ned_mps] over dt_s (either sign) for a
+    coordinated turn at omega_rps: horizontal velocity rotating north to east for
+    omega_rps > 0, vertical at constant velocity; omega_rps = 0 is constant velocity."""
+    F = np.eye(6)
+    F[:3, 3:] = dt_s * np.eye(3)
+    if omega_rps != 0.0:
+        s, c = math.sin(omega_rps * dt_s), math.cos(omega_rps * dt_s)
+        F[0, 3], F[0, 4] = s / omega_rps, -(1.0 - c) / omega_rps
+        F[1, 3], F[1, 4] = (1.0 - c) / omega_rps, s / omega_rps
+        F[3, 3], F[3, 4], F[4, 3], F[4, 4] = c, -s, s, c
+    return F
+
+
+def white_noise_accel_q(dt_s: float) -> Arr:
+    """Process noise (6, 6) of z = [p, v] over |dt_s| for continuous white-noise
+    acceleration of unit PSD (m²/s³) per axis; scale by the PSD."""
+    a = abs(dt_s)
+    out: Arr = np.kron(np.array([[a**3 / 3, a**2 / 2], [a**2 / 2, a]]), np.eye(3))
+    return out
 
 
 def _mixture(mu: Arr, x: Arr, P: Arr) -> tuple[Arr, Arr]:
