@@ -108,6 +108,23 @@ def test_rotation_parts_each_read_back_and_together_hold_every_tick(tmp_path: Pa
     assert _compressions(parts[-1]) == set()  # ... the last one stays unchunked
 
 
+def test_the_closing_counters_are_written_when_the_last_write_fills_the_part(
+    tmp_path: Path,
+) -> None:
+    """Everything queued reaches the disk at close, past the part's limit: the writer never
+    cycles before (flush every hour), so the one cycle at close fills the part. Rotating
+    there would close it without the closing counters (a flaky failure under load before)."""
+    rec = FlightRecorder(tmp_path, "companion-20260101-000000", {}, _settings(
+        max_part_bytes=20_000), flush_s=3600.0)  # fmt: skip
+    rec.start()
+    _feed(rec, 1000)
+    rec.close({"ticks": 1000})
+    assert len(rec.parts) == 1 and rec.parts[0].stat().st_size > 20_000
+    assert [_index(r) for r in read_ticks(rec.parts[0])] == list(range(1000))
+    final = [r for topic, r in iter_log(rec.parts[0]) if topic == "/companion/meta"][-1]
+    assert final["ticks"] == 1000 and final["log"]["ticks_written"] == 1000
+
+
 def _compressions(path: Path) -> set[str]:
     from mcap.records import Chunk
     from mcap.stream_reader import StreamReader

@@ -298,7 +298,9 @@ class FlightRecorder:
     def _run(self) -> None:
         while not self._stop.wait(self._flush_s):
             self._cycle()
-        self._cycle()
+        # The last cycle never rotates: a part closed here would take the closing counters
+        # with it unwritten (the part may end up to one flush's worth over the limit).
+        self._cycle(rotate=False)
         closing = (self._closing or {}) | {"log": self.counters_dict()}
         if self._part is not None:
             try:
@@ -401,7 +403,7 @@ class FlightRecorder:
         except (OSError, McapError) as exc:
             self._fail(_kind(exc), f"closing {done.mcap_path.name}: {exc}")
 
-    def _cycle(self) -> None:
+    def _cycle(self, rotate: bool = True) -> None:
         if self._part is None and not self._open_part():
             self._discard()
             return
@@ -419,7 +421,7 @@ class FlightRecorder:
             if free < self.settings.min_free_bytes:
                 self._fail("disk full", f"{free / 1e6:.1f} MB free, below the floor")
                 return
-            if self._part.size_bytes() >= self.settings.max_part_bytes:
+            if rotate and self._part.size_bytes() >= self.settings.max_part_bytes:
                 self._rotate()
         except (OSError, ValueError) as exc:
             self._fail(_kind(exc), f"writing the log: {exc}")
