@@ -136,6 +136,7 @@ class _Neighbor:
     sources: list[tuple[str, ReportGenerator]]  # (announce, its reports), own source first
     mav: Any  # own MAVLink identity when announced as a cooperative system
     next_basic_id_s: float = 0.0  # Remote ID's BASIC_ID, once a second
+    next_event_s: float = 0.0  # nothing to send before this (`SimBridge._adsb`)
 
 
 def _course(v_ned_mps: Arr) -> tuple[int, int, int]:
@@ -451,7 +452,7 @@ class SimBridge:
         else:
             self.counters.rejected["setpoint without position or velocity"] += 1
             return
-        if not np.all(np.isfinite(vec)):
+        if not np.isfinite(vec).all():
             self.counters.rejected["non-finite setpoint"] += 1
             return
         self.setpoint = (kind, vec)
@@ -570,12 +571,20 @@ class SimBridge:
         )
 
     def _adsb(self, nb: _Neighbor, t_s: float) -> None:
+        """Send what the neighbor's sources have due at t_s (most steps: nothing)."""
+        if t_s + 1e-12 < nb.next_event_s:
+            return
+        next_s = math.inf
         for announce, gen in nb.sources:
-            if announce == "remote_id" and t_s >= nb.next_basic_id_s:
-                nb.next_basic_id_s = t_s + 1.0
-                self._send(self._basic_id(nb))
+            if announce == "remote_id":
+                if t_s >= nb.next_basic_id_s:
+                    nb.next_basic_id_s = t_s + 1.0
+                    self._send(self._basic_id(nb))
+                next_s = min(next_s, nb.next_basic_id_s)
             for rep in gen.poll(t_s, nb.motion.p_ned_m, nb.motion.v_ned_mps):
                 self._announce(nb, announce, gen, rep, t_s)
+            next_s = min(next_s, gen.next_event_s)
+        nb.next_event_s = next_s
 
     def _announce(
         self, nb: _Neighbor, announce: str, gen: ReportGenerator, rep: NeighborReport, t_s: float

@@ -91,6 +91,12 @@ class ReportGenerator:
             out.append(self._in_flight.popleft()[1])
         return out
 
+    @property
+    def next_event_s(self) -> float:
+        """When `poll` next has something to do (draw a report or deliver one): a poll
+        at t_s with t_s + 1e-12 below this changes nothing and returns nothing."""
+        return min(self._next_t, self._in_flight[0][0]) if self._in_flight else self._next_t
+
 
 class ObservedNeighbors:
     """`NeighborSource` for the offline loop: simulated reports → estimator bank.

@@ -55,7 +55,6 @@ printed, no lag model, kept as a baseline).
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from dataclasses import dataclass, field
 
@@ -95,8 +94,13 @@ class NeighborEstimates:
         """Current estimates (rows [0, N)) with `previous` (rows [N, 2N)) of `both`, as views."""
         n = both.n // 2
         head, tail = slice(0, n), slice(n, 2 * n)
+        vert = both.vertical_m
 
-        def part(rows: slice) -> NeighborEstimates:
+        def part(
+            rows: slice,
+            previous: NeighborEstimates | None = None,
+            whole: NeighborEstimates | None = None,
+        ) -> NeighborEstimates:
             return NeighborEstimates(
                 both.p_ned_m[rows],
                 both.v_ned_mps[rows],
@@ -104,10 +108,12 @@ class NeighborEstimates:
                 both.bound_rate_mps[rows],
                 both.bound_accel_mps2[rows],
                 both.a_ned_mps2[rows],
-                None if both.vertical_m is None else both.vertical_m[rows],
+                None if vert is None else vert[rows],
+                previous,
+                whole,
             )
 
-        return dataclasses.replace(part(head), previous=part(tail), both=both)
+        return part(head, part(tail), both)
 
     @property
     def n(self) -> int:
@@ -403,11 +409,11 @@ def floor_row(
     Valid at h = 0 because a_b ≤ A_min ≤ accel_vert_max (A5).
     """
     tau, a_b = vehicle.tau_s, cfg.brake_accel_mps2
-    n = np.array([0.0, 0.0, -1.0])
     closing = float(v_ned_mps[2])
     c_pos = max(closing, 0.0)
     h = float(-p_ned_m[2] - cfg.floor_alt_m) - (tau * c_pos + c_pos**2 / (2.0 * a_b))
     if closing <= 0.0:
         return np.zeros(3), 0.0, h
-    rhs = float(n @ v_ned_mps) + tau / (tau + c_pos / a_b) * (closing - cfg.alpha_per_s * h)
-    return n, rhs, h
+    # n·v = −v_d = −closing
+    rhs = -closing + tau / (tau + c_pos / a_b) * (closing - cfg.alpha_per_s * h)
+    return np.array((0.0, 0.0, -1.0)), rhs, h

@@ -212,7 +212,7 @@ class SafetyFilter:
         u_in = np.asarray(u_nom_ned_mps, dtype=float)
         own_ok = all(map(math.isfinite, p.tolist() + v.tolist()))
         nom_ok = all(map(math.isfinite, u_in.tolist()))
-        goal_ok = goal_ned_m is None or bool(np.all(np.isfinite(goal_ned_m)))
+        goal_ok = goal_ned_m is None or bool(np.isfinite(goal_ned_m).all())
         if not (own_ok and nom_ok and goal_ok):
             what = "own state" if not own_ok else ("nominal command" if not nom_ok else "goal")
             self._log.warning("safety filter braking: non-finite %s", what)
@@ -246,14 +246,15 @@ class SafetyFilter:
             keep = np.argsort(h_key, kind="stable")[: bar.max_neighbors]
             considered = np.zeros(n_all, dtype=bool)
             considered[keep] = True
-        idx = np.flatnonzero(considered)
-        n_used = idx.size
+        n_used = min(n_valid, bar.max_neighbors)
+        idx: NDArray[np.intp] | slice = slice(None)  # every row: the common case
         if n_used < n_all:
+            idx = np.flatnonzero(considered)
             coef, rhs, h_c = coef[idx], rhs[idx], h_c[idx]
         inside = bool((h_c < 0.0).any())
         if bar.floor_alt_m is not None:
             f_coef, f_rhs, f_h = floor_row(p, v, bar, veh)
-            coef, rhs = np.vstack([coef, f_coef]), np.append(rhs, f_rhs)
+            coef, rhs = np.concatenate((coef, f_coef[None])), np.concatenate((rhs, (f_rhs,)))
             inside = inside or f_h < 0.0
         n_invalid = n_all - n_valid
         target = u_nom

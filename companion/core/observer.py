@@ -167,6 +167,25 @@ class IngestResult:
     reason: str = ""
 
 
+# Columns of `_Tracks.both`: what the bound reads, per storage row.
+_BOTH: dict[str, int | slice] = {
+    "origin": slice(0, 3),
+    "z_now": slice(3, 9),  # state predicted to t_state (centred)
+    "t_meas": 9,
+    "innov_m": 10,  # ‖last position innovation‖
+    # association_resolution_m once another identity is merged in (else 0): two aircraft
+    # closer than that may be one track, and its ball must hold both.
+    "merge_m": 11,
+    "hidden_m": 12,  # ‖v̂‖·δt at the last report: hidden latency
+    "vert_m": 13,  # the altitude's offset bound (vertical only)
+    "tilt_m": 14,  # its horizontal part in the origin's frame (D/R)
+    # √λ_max of the position and velocity blocks of `cov`, for the bound: they change only
+    # at a report, so they are computed there and not every tick.
+    "sd": slice(15, 17),
+}
+_BOTH_COLUMNS = 17
+
+
 class _Tracks:
     """Slot storage shared by the estimators; arrays indexed by slot."""
 
@@ -174,33 +193,20 @@ class _Tracks:
         self.ids: dict[str, int] = {}
         self.free = list(range(cap - 1, -1, -1))
         # What the bound reads is stored for the current track (rows [0, cap)) and, right
-        # after it, for the track as it was before its last report (rows [cap, 2 cap)), so
-        # one tick computes both uncertainty balls in one pass; `x` and `prev_x` are views.
-        both = {
-            "origin": np.zeros((2 * cap, 3)),
-            "z_now": np.zeros((2 * cap, 6)),  # state predicted to t_state (centred)
-            "t_meas": np.zeros(2 * cap),
-            "innov_m": np.zeros(2 * cap),  # ‖last position innovation‖
-            # association_resolution_m once another identity is merged in (else 0): two
-            # aircraft closer than that may be one track, and its ball must hold both.
-            "merge_m": np.zeros(2 * cap),
-            "hidden_m": np.zeros(2 * cap),  # ‖v̂‖·δt at the last report: hidden latency
-            "vert_m": np.zeros(2 * cap),  # the altitude's offset bound (vertical only)
-            "tilt_m": np.zeros(2 * cap),  # its horizontal part in the origin's frame (D/R)
-            # √λ_max of the position and velocity blocks of `cov`, for the bound: they
-            # change only at a report, so they are computed there and not every tick.
-            "sd": np.zeros((2 * cap, 2)),
-        }
-        self.both = both
-        self.origin, self.prev_origin = both["origin"][:cap], both["origin"][cap:]
-        self.z_now, self.prev_z_now = both["z_now"][:cap], both["z_now"][cap:]
-        self.t_meas, self.prev_t_meas = both["t_meas"][:cap], both["t_meas"][cap:]
-        self.innov_m, self.prev_innov_m = both["innov_m"][:cap], both["innov_m"][cap:]
-        self.merge_m = both["merge_m"]
-        self.hidden_m, self.prev_hidden_m = both["hidden_m"][:cap], both["hidden_m"][cap:]
-        self.vert_m, self.prev_vert_m = both["vert_m"][:cap], both["vert_m"][cap:]
-        self.tilt_m, self.prev_tilt_m = both["tilt_m"][:cap], both["tilt_m"][cap:]
-        self.sd, self.prev_sd = both["sd"][:cap], both["sd"][cap:]
+        # after it, for the track as it was before its last report (rows [cap, 2 cap)), in
+        # one array whose columns are named below, so that one tick gathers both
+        # uncertainty balls with one index; `x` and `prev_x` are views.
+        self.both = both = np.zeros((2 * cap, _BOTH_COLUMNS))
+        cols = {name: both[:, c] for name, c in _BOTH.items()}
+        self.origin, self.prev_origin = cols["origin"][:cap], cols["origin"][cap:]
+        self.z_now, self.prev_z_now = cols["z_now"][:cap], cols["z_now"][cap:]
+        self.t_meas, self.prev_t_meas = cols["t_meas"][:cap], cols["t_meas"][cap:]
+        self.innov_m, self.prev_innov_m = cols["innov_m"][:cap], cols["innov_m"][cap:]
+        self.merge_m = cols["merge_m"]
+        self.hidden_m, self.prev_hidden_m = cols["hidden_m"][:cap], cols["hidden_m"][cap:]
+        self.vert_m, self.prev_vert_m = cols["vert_m"][:cap], cols["vert_m"][cap:]
+        self.tilt_m, self.prev_tilt_m = cols["tilt_m"][:cap], cols["tilt_m"][cap:]
+        self.sd, self.prev_sd = cols["sd"][:cap], cols["sd"][cap:]
         self.cap = cap
         self.z_meas = np.zeros((cap, 6))  # state at the last used report (centred)
         self.t_state = np.zeros(cap)
@@ -326,7 +332,7 @@ class EstimatorBank:
             out[:, :3] += (dt_k[:, None] if dt_k.ndim else dt_k) * z[:, 3:]
             return out
         dt_k = np.broadcast_to(dt_k, (z.shape[0],))
-        if not np.any(dt_k > 0.0):
+        if not (dt_k > 0.0).any():
             return z
         W = self._tr.W[slots]
         n_sub = max(1, math.ceil(float(np.max(dt_k)) / 0.1))
@@ -347,9 +353,9 @@ class EstimatorBank:
         v = None if rep.v_ned_mps is None else np.asarray(rep.v_ned_mps, dtype=float)
         if p.shape != (3,) or (v is not None and v.shape != (3,)):
             return self._reject("bad shape")
-        if not (math.isfinite(rep.t_s) and np.all(np.isfinite(p))):
+        if not (math.isfinite(rep.t_s) and np.isfinite(p).all()):
             return self._reject("non-finite position or time")
-        if v is not None and not np.all(np.isfinite(v)):
+        if v is not None and not np.isfinite(v).all():
             return self._reject("non-finite velocity")
         acc = self.cfg.default_accuracy_m if rep.accuracy_m is None else float(rep.accuracy_m)
         if not 0.0 < acc <= _ACCURACY_MAX_M:  # NaN fails too; huge ones overflow σ²
@@ -849,7 +855,9 @@ class EstimatorBank:
             return NeighborEstimates.empty()
         if self.cfg.bound != "default":
             return self._ball(slots, slots, t_s)
-        both = self._ball(np.concatenate((slots, slots + tr.cap)), np.tile(slots, 2), t_s)
+        both = self._ball(
+            np.concatenate((slots, slots + tr.cap)), np.concatenate((slots, slots)), t_s
+        )
         missing = ~tr.prev_ok[slots]
         if missing.any():  # no ball before the last report: NaN rows (the arrays are fresh)
             rows = n + np.flatnonzero(missing)
@@ -867,12 +875,13 @@ class EstimatorBank:
         """Estimates and bounds at t_s of storage rows `rows` (current track states are rows
         [0, cap), those before the last report [cap, 2 cap)) of tracks `slots`."""
         tr = self._tr
-        both = tr.both
-        z = both["z_now"][rows]
-        p = z[:, :3] + both["origin"][rows]
+        col = tr.both[rows]  # one gather of every column the bound reads (a fresh copy)
+        z = col[:, _BOTH["z_now"]]
+        p = z[:, :3] + col[:, _BOTH["origin"]]
         # Velocity estimate: ṗ̂ of the model (the network corrects the position rows too), and
         # its rate v̂̇ (zero for the constant-velocity filter and the held report).
         if self.cfg.kind == "nn":
+            z = np.ascontiguousarray(z)
             W = tr.W[slots]
             dz = self._f(z, W)
             v = dz[:, :3]
@@ -884,11 +893,11 @@ class EstimatorBank:
             drift_v = np.linalg.norm(learned[:, :3], axis=1)
             drift_a = np.linalg.norm(learned[:, 3:], axis=1)
         else:
-            v = z[:, 3:]  # z is a fresh copy (fancy index)
+            v = z[:, 3:]  # a view of the fresh copy
             a = np.zeros_like(v)
             drift_v = drift_a = np.zeros(rows.size)
-        age = np.maximum(t_s - both["t_meas"][rows], 0.0)
-        innov = both["innov_m"][rows] / math.sqrt(self.cfg.gamma)
+        age = np.maximum(t_s - col[:, _BOTH["t_meas"]], 0.0)
+        innov = col[:, _BOTH["innov_m"]] / math.sqrt(self.cfg.gamma)
         b_ddot = np.zeros(rows.size)
         vert = None
         if self.cfg.bound == "none":
@@ -898,16 +907,20 @@ class EstimatorBank:
             b = innov
             b_dot = np.zeros_like(b)
         else:
-            sd = both["sd"][rows]
+            sd = col[:, _BOTH["sd"]]
             k = self.cfg.bound_sigmas
             eps_v = np.maximum(self.eps_v, k * sd[:, 1]) + drift_v
             acc = self.a_max + drift_a
-            b0 = np.maximum(innov, k * sd[:, 0]) + both["hidden_m"][rows] + both["merge_m"][rows]
+            b0 = (
+                np.maximum(innov, k * sd[:, 0])
+                + col[:, _BOTH["hidden_m"]]
+                + col[:, _BOTH["merge_m"]]
+            )
             # An altitude offset passes through the filter unchanged (a constant position
             # offset is a solution of the CV model): it adds to the bound, vertically only
             # but for its tilt into the origin's horizontal plane (D/R, in b − b_v).
-            vert = both["vert_m"][rows]
-            b = b0 + vert + both["tilt_m"][rows] + eps_v * age + 0.5 * acc * age**2
+            vert = col[:, _BOTH["vert_m"]]
+            b = b0 + vert + col[:, _BOTH["tilt_m"]] + eps_v * age + 0.5 * acc * age**2
             b_dot = eps_v + acc * age
             b_ddot = acc
             if not vert.any():

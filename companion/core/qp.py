@@ -120,7 +120,7 @@ class PiqpBackend:
         status = _PIQP_STATUS.get(raw, QpStatus.NUMERICS)
         result = self._solver.result
         x = np.array(result.x, dtype=float, copy=True)
-        if status is QpStatus.SOLVED and not np.all(np.isfinite(x)):
+        if status is QpStatus.SOLVED and not np.isfinite(x).all():
             status = QpStatus.NUMERICS
         return QpSolution(x, status, int(result.info.iter), elapsed_us)
 
@@ -165,7 +165,7 @@ class DaqpBackend:
         elapsed_us = (time.perf_counter_ns() - t0) / 1e3
         status = _DAQP_STATUS.get(int(flag), QpStatus.NUMERICS)
         x = np.array(x, dtype=float, copy=True)
-        if status is QpStatus.SOLVED and not np.all(np.isfinite(x)):
+        if status is QpStatus.SOLVED and not np.isfinite(x).all():
             status = QpStatus.NUMERICS
         return QpSolution(x, status, int(info.get("iterations", 0)), elapsed_us)
 

@@ -336,7 +336,7 @@ class Decoder:
         if kind == "LOCAL_POSITION_NED":
             p = np.array([msg.x, msg.y, msg.z], dtype=float)
             v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-            if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+            if not (np.isfinite(p).all() and np.isfinite(v).all()):
                 self._reject("non-finite own state")
                 return None
             self.own_p_ned_m = p
@@ -594,7 +594,7 @@ class Decoder:
             self._reject("upstream setpoint is not a LOCAL_NED velocity")
             return None
         v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-        if not np.all(np.isfinite(v)):
+        if not np.isfinite(v).all():
             self._reject("non-finite upstream setpoint")
             return None
         return UpstreamSetpoint(t, v)
