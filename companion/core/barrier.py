@@ -195,9 +195,13 @@ class BarrierRows:
         return int(self.h.shape[0])
 
 
+@functools.lru_cache(maxsize=64)
 def q_weights(cfg: BarrierConfig) -> Arr:
-    """Diagonal of Q (3,): ellipsoid with horizontal radius r_h and vertical radius r_v."""
-    return np.array([1.0, 1.0, (cfg.r_h_m / cfg.r_v_m) ** 2])
+    """Diagonal of Q (3,): ellipsoid with horizontal radius r_h and vertical radius r_v
+    (read-only: shared between calls)."""
+    qw = np.array([1.0, 1.0, (cfg.r_h_m / cfg.r_v_m) ** 2])
+    qw.flags.writeable = False
+    return qw
 
 
 def q_distance(d_ned_m: Arr, cfg: BarrierConfig) -> Arr:

@@ -827,7 +827,7 @@ class EstimatorBank:
         for ident, slot in list(tr.ids.items()):
             age = t_s - tr.t_meas[slot]
             if age > self.cfg.retire_after_s or (
-                tracks.is_split(ident) and tr.n_reports[slot] <= 1 and age > _SPLIT_CONFIRM_S
+                age > _SPLIT_CONFIRM_S and tr.n_reports[slot] <= 1 and tracks.is_split(ident)
             ):
                 del tr.ids[ident]
                 del tr.last_noise[slot]
