@@ -173,3 +173,46 @@ def test_model_mismatch_is_applied_and_never_handed_to_the_companion(tmp_path: P
     before = generate(off, enc.index)
     assert before.scenario.sim.vehicle_tau_s is None and before.tau_s == enc.params["tau_s"]
     assert before.scenario.own == enc.scenario.own  # the same encounter either way
+
+
+PRESSURE = ROOT / "configs" / "campaigns" / "pressure.toml"
+
+
+def test_pressure_altitudes_are_drawn_on_their_own_stream_within_the_stated_bound(
+    tmp_path: Path,
+) -> None:
+    """The pressure spec flies the envelope spec's encounters, some intruders reporting a
+    pressure altitude off the true height by at most the decoder's stated bound; one heard
+    on a second source keeps its geometric height (the other source states a height)."""
+    spec, cfg = load_spec(PRESSURE)
+    plain = dataclasses.replace(spec, pressure_share=0.0)
+    offsets: list[float] = []
+    for i in range(60):
+        enc, ref = generate(spec, i), generate(plain, i)
+        assert [s.motion for s in enc.scenario.intruders] == [
+            s.motion for s in ref.scenario.intruders
+        ]
+        assert enc.scenario.sim == ref.scenario.sim and enc.cls == ref.cls
+        assert all(s.report.altitude_type == "geometric" for s in ref.scenario.intruders)
+        mine = [
+            s.report.altitude_offset_m
+            for s in enc.scenario.intruders
+            if s.report.altitude_type == "pressure"
+        ]
+        if mine:
+            assert enc.params["altitude_offset_m"] == max(map(abs, mine))
+        offsets += mine
+    assert len(offsets) > 20 and min(offsets) < -15.0 and max(offsets) > 15.0
+    assert max(map(abs, offsets)) <= cfg.traffic.pressure_altitude_extra_m
+    both = dataclasses.replace(spec, classes={"multi_source": 1.0})
+    heard_twice = [s for i in range(10) for s in generate(both, i).scenario.intruders]
+    assert heard_twice and all(s.report.altitude_type == "geometric" for s in heard_twice)
+    wide = tmp_path / "wide.toml"
+    flight_config = ROOT / "configs" / "companion.toml"
+    wide.write_text(
+        PRESSURE.read_text()
+        .replace('config = "../companion.toml"', f'config = "{flight_config}"')
+        .replace("altitude_offset_m = [0.0, 30.0]", "altitude_offset_m = [0.0, 45.0]")
+    )
+    with pytest.raises(ConfigError, match="pressure_altitude_extra_m"):
+        load_spec(wide)

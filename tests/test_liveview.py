@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
+import struct
 from pathlib import Path
 
 import pytest
@@ -83,3 +84,49 @@ def test_layout_shows_the_channels_the_live_view_serves() -> None:
     assert used and used <= served, (used, served)
     frames = set(re.findall(r'"(?:followTf|frameId)": "([a-z_]+)"', text))
     assert frames == {liveview.FRAME}
+
+
+def test_a_vertical_only_bound_is_drawn_as_the_cylinder_the_error_lies_in() -> None:
+    """A pressure altitude's offset (b_v of b) widens the region vertically only: the
+    scene shows the cylinder ‖e_h‖ ≤ b − b_v, |e_z| ≤ b, and the ball when b_v = 0."""
+    import logging
+
+    from companion.logs.liveview import LiveView, uncertainty_shape
+    from companion.logs.record import NeighborRecord
+
+    assert uncertainty_shape(12.0, 0.0) == ("sphere", 24.0, 24.0)
+    assert uncertainty_shape(42.0, 30.0) == ("cylinder", 24.0, 84.0)
+    view = LiveView(LiveViewConfig(enabled=True, port=0), 10.0, logging.getLogger("test"))
+    sent: list[object] = []
+
+    class Scene:  # the channel's log, kept instead of sent
+        def log(self, msg: object, log_time: int) -> None:
+            sent.append(msg)
+
+    view.scene = Scene()  # type: ignore[assignment]
+
+    def neighbor(ident: str, bound_m: float, vertical_m: float) -> NeighborRecord:
+        return {
+            "id": ident, "source": "adsb", "heard_as": [ident], "uas_id": "",
+            "p_est_ned_m": [100.0, 50.0, -60.0], "v_est_ned_mps": [0.0, 0.0, 0.0],
+            "bound_m": bound_m, "bound_vertical_m": vertical_m, "h": 30.0, "active": False,
+        }  # fmt: skip
+
+    record = {"own_p_ned_m": [0.0, 0.0, -50.0], "neighbors": [
+        neighbor("icao:a", 42.0, 30.0), neighbor("icao:b", 12.0, 0.0)]}  # fmt: skip
+    try:
+        view.publish(record, 0)  # type: ignore[arg-type]
+    finally:
+        view.close()
+    assert view.errors == 0 and len(sent) == 1
+    scene = sent[0].encode()  # type: ignore[attr-defined]
+
+    def size(x: float, y: float, z: float) -> bytes:  # a Vector3 as protobuf encodes it
+        return b"".join(
+            bytes([tag]) + struct.pack("<d", c)
+            for tag, c in zip(b"\x09\x11\x19", (x, y, z), strict=True)
+        )
+
+    assert size(24.0, 24.0, 84.0) in scene  # the pressure altitude's cylinder
+    assert size(84.0, 84.0, 84.0) not in scene  # not the ball of radius b
+    assert size(24.0, 24.0, 24.0) in scene  # the geometric neighbor's ball

@@ -114,6 +114,9 @@ class Envelope:
     wind_mps: Span = (0.0, 5.0)
     accel_scale: Span = (0.8, 1.2)  # simulated acceleration limits / the configured ones
     speed_scale: Span = (0.8, 1.2)  # simulated speed limits / the configured ones
+    # |offset| of a pressure altitude from the true height (`pressure_share`), within the
+    # bound the decoder states for it (the bundled `traffic.pressure_altitude_extra_m`)
+    altitude_offset_m: Span = (0.0, 30.0)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -149,6 +152,10 @@ class CampaignSpec:
     # With model mismatch: the share of encounters whose simulated vehicle is the PX4-like
     # cascaded velocity loop (sim_bridge.cascade) instead of a first-order lag.
     cascade_share: float = field(default=0.5, metadata=rng(0.0, 1.0))
+    # The share of ADS-B intruders (those heard on no other source) whose reports carry a
+    # pressure altitude, offset from the true height by ±`altitude_offset_m`. Drawn on a
+    # stream of its own: the encounters are those of the same seed without it.
+    pressure_share: float = field(default=0.0, metadata=rng(0.0, 1.0))
     envelope: Envelope = field(default_factory=Envelope)
     sample: Envelope | None = None
     classes: dict[str, float] = field(default_factory=lambda: dict.fromkeys(GEOMETRIES, 1.0))
@@ -185,7 +192,15 @@ def load_spec(path: Path) -> tuple[CampaignSpec, CompanionConfig]:
             weights[k] = float(w)
         spec = dataclasses.replace(spec, classes=weights)
     cfg_path = (path.parent / spec.config).resolve()
-    return spec, load_config(cfg_path)
+    cfg = load_config(cfg_path)
+    stated = cfg.traffic.pressure_altitude_extra_m
+    if spec.pressure_share > 0.0 and spec.envelope.altitude_offset_m[1] > stated:
+        raise ConfigError(
+            f"envelope.altitude_offset_m reaches {spec.envelope.altitude_offset_m[1]} m, past the "
+            f"pressure altitude's stated bound traffic.pressure_altitude_extra_m = {stated} m: "
+            "no claim can be made there"
+        )
+    return spec, cfg
 
 
 # -- encounters ----------------------------------------------------------------------------
@@ -380,6 +395,17 @@ def generate(spec: CampaignSpec, index: int, draws: Draws | None = None) -> Enco
         for j in range(8):
             crossing_at(meet, j * 45.0 + 22.5, max(speed, 4.0), t_meet)
         params["intruders"] = 8
+    if spec.pressure_share > 0.0:
+        gp: Draws = np.random.default_rng([spec.seed, index, 2]) if draws is None else draws
+        for k, one in enumerate(intruders):
+            if one.also or gp.uniform() >= spec.pressure_share:
+                continue
+            off = _u(gp, d.altitude_offset_m) * (1.0 if gp.uniform() < 0.5 else -1.0)
+            report = dataclasses.replace(
+                one.report, altitude_type="pressure", altitude_offset_m=off
+            )
+            intruders[k] = dataclasses.replace(one, report=report)
+            params["altitude_offset_m"] = max(params.get("altitude_offset_m", 0.0), abs(off))
     if cls in FAULTS:
         fault = _fault(cls, g, t_meet)
     sc = Scenario(

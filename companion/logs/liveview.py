@@ -5,8 +5,10 @@ record at `rate_hz`, outside the control tick (the SDK's server runs in its own 
 publishing only queues), on three channels:
 
 * `/companion/scene` (foxglove.SceneUpdate): the own vehicle with its protection sphere
-  (radius r_min), each neighbor's estimate with its uncertainty sphere (radius b_i, red
-  while its barrier row binds, amber when h_i < r_min, else blue);
+  (radius r_min), each neighbor's estimate with its uncertainty region (`uncertainty_shape`:
+  the ball of radius b_i, or the upright cylinder of radius b_i − b_v and half-height b_i
+  when b_v of it is vertical only, a pressure altitude's offset), red while its barrier row
+  binds, amber when h_i < r_min, else blue;
 * `/companion/tick` (JSON, schema `companion.Tick`): the whole record, for Plot panels
   (`/companion/tick.u_cmd_ned_mps[0]`, `/companion/tick.neighbors[:]{id=="icao:…"}.h`);
 * `/companion/status` (JSON): action, QP status, commanding and why not, threat.
@@ -27,6 +29,20 @@ from companion.errors import LiveViewError
 from companion.logs.record import TICK_SCHEMA, TickRecord
 
 FRAME = "local_enu"
+_MIN_SIZE_M = 0.2  # the smallest drawn diameter (a zero bound is still visible)
+
+
+def uncertainty_shape(bound_m: float, vertical_m: float) -> tuple[str, float, float]:
+    """(shape, horizontal diameter m, height m) of the region an estimate's error lies in
+    (barrier.barrier_rows): the ball ‖e‖ ≤ b, or, when b_v > 0 of b is vertical only, the
+    upright cylinder ‖e_h‖ ≤ b − b_v, |e_z| ≤ b."""
+    b = max(bound_m, 0.0)
+    if vertical_m <= 0.0:
+        d = max(2.0 * b, _MIN_SIZE_M)
+        return "sphere", d, d
+    return "cylinder", max(2.0 * (b - vertical_m), _MIN_SIZE_M), max(2.0 * b, _MIN_SIZE_M)
+
+
 _STATUS_SCHEMA = {
     "title": "companion.Status",
     "type": "object",
@@ -85,6 +101,27 @@ class LiveView:
     def port(self) -> int:
         return int(self.server.port)
 
+    def _region(self, p_ned_m: list[float], nb: Any, rgba: tuple[float, ...]) -> dict[str, Any]:
+        """The SceneEntity fields of a neighbor's uncertainty region."""
+        m = self._fg.messages
+        shape, diameter_m, height_m = uncertainty_shape(
+            float(nb["bound_m"]), float(nb.get("bound_vertical_m") or 0.0)
+        )
+        if shape == "sphere":
+            return {"spheres": [self._sphere(p_ned_m, 0.5 * diameter_m, rgba)]}
+        x, y, z = enu(p_ned_m)
+        return {
+            "cylinders": [
+                m.CylinderPrimitive(
+                    pose=m.Pose(position=m.Vector3(x=x, y=y, z=z), orientation=m.Quaternion(w=1.0)),
+                    size=m.Vector3(x=diameter_m, y=diameter_m, z=height_m),
+                    bottom_scale=1.0,
+                    top_scale=1.0,
+                    color=m.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]),
+                )
+            ]
+        }
+
     def _sphere(self, p_ned_m: list[float], radius_m: float, rgba: tuple[float, ...]) -> Any:
         m = self._fg.messages
         x, y, z = enu(p_ned_m)
@@ -120,16 +157,10 @@ class LiveView:
                     rgba = (1.0, 0.6, 0.0, 0.3)
                 else:
                     rgba = (0.2, 0.4, 1.0, 0.25)
-                entities.append(
-                    m.SceneEntity(
-                        frame_id=FRAME,
-                        id=str(nb["id"]),
-                        spheres=[
-                            self._sphere(nb["p_est_ned_m"], 0.5, (*rgba[:3], 1.0)),
-                            self._sphere(nb["p_est_ned_m"], float(nb["bound_m"]), rgba),
-                        ],
-                    )
-                )
+                region = self._region(nb["p_est_ned_m"], nb, rgba)
+                dot = self._sphere(nb["p_est_ned_m"], 0.5, (*rgba[:3], 1.0))
+                region["spheres"] = [dot, *region.get("spheres", [])]
+                entities.append(m.SceneEntity(frame_id=FRAME, id=str(nb["id"]), **region))
             self.scene.log(m.SceneUpdate(entities=entities), log_time=t_unix_ns)
             self.tick.log(json.dumps(record).encode(), log_time=t_unix_ns)
             status = {k: record.get(k) for k in _STATUS_KEYS}
