@@ -55,6 +55,25 @@ def test_bench_estimation_refuses_an_unknown_estimator(capsys: pytest.CaptureFix
     assert "unknown ekf; known: nn, kalman, imm, filterpy_imm" in capsys.readouterr().err
 
 
+def test_bench_estimation_takes_the_banks_settings_from_a_config(tmp_path: Path) -> None:
+    """`--config` sets the bank's [estimator] (here a stiffer Q, so the bound grows),
+    each row's kind still its own; no --config is the built-in settings."""
+    from companion.config import EstimatorConfig, load_config
+    from tools.bench import bench_estimation, estimation_grid
+
+    case = [c for c in estimation_grid(rates=(5.0,)) if c[1].pos_noise_m > 0][:1]
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[estimator]\nkind = 'nn'\nkalman_accel_psd = 50.0\n")
+    stiff = load_config(cfg).estimator
+    rows = {
+        name: bench_estimation(("kalman",), duration_s=20.0, cases=case, base=base)[0]
+        for name, base in (("none", None), ("default", EstimatorConfig()), ("stiff", stiff))
+    }
+    assert rows["none"] == rows["default"]
+    assert rows["stiff"]["estimator"] == "kalman"
+    assert rows["stiff"]["bound_mean_m"] > rows["default"]["bound_mean_m"]
+
+
 @pytest.mark.slow
 def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "estimation", "--json", "--duration", "20"]) == 0

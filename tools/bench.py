@@ -459,16 +459,20 @@ def bench_estimation(
     neighbor_accel_max_mps2: float = 3.0,
     duration_s: float = 120.0,
     cases: Sequence[tuple[str, ReportModel, int]] | None = None,
-    bias_share: float = 0.0,
+    bias_share: float | None = None,
+    base: EstimatorConfig | None = None,
 ) -> list[dict[str, Any]]:
     """The bank's estimators (NN observer, Kalman filter, IMM) and filterpy's IMM side by
-    side on the same cases;
-    `bias_share` is the bank's `estimator.bias_share`."""
+    side on the same cases. The bank's settings are `base` (default: the built-in ones)
+    with each row's kind and, if given, `bias_share`."""
+    bank = base or EstimatorConfig()
+    if bias_share is not None:
+        bank = dataclasses.replace(bank, bias_share=bias_share)
     rows = []
     for motion, model, seed in cases if cases is not None else estimation_grid():
         for kind in estimators:
             est: EstimatorConfig | str = (
-                kind if kind == FILTERPY_IMM else EstimatorConfig(kind=kind, bias_share=bias_share)  # type: ignore[arg-type]
+                kind if kind == FILTERPY_IMM else dataclasses.replace(bank, kind=kind)  # type: ignore[arg-type]
             )
             rows.append(
                 estimation_case(

@@ -87,6 +87,7 @@ def _cmd_bench_lockstep(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_estimation(args: argparse.Namespace) -> int:
+    from companion.config import load_config
     from tools.bench import (
         ESTIMATORS,
         bench_estimation,
@@ -106,6 +107,7 @@ def _cmd_bench_estimation(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         cases=estimation_grid(bias_m=args.bias_m),
         bias_share=args.bias_share,
+        base=load_config(Path(args.config)).estimator if args.config else None,
     )
     if args.json:
         print(json.dumps(rows, indent=2))
@@ -512,7 +514,15 @@ def register(sub: Subparsers) -> None:
         "--bias-m", type=float, default=0.0, help="GNSS-like bias σ per axis in noisy cases"
     )
     est.add_argument(
-        "--bias-share", type=float, default=0.0, help="the bank's estimator.bias_share"
+        "--bias-share",
+        type=float,
+        default=None,
+        help="the bank's estimator.bias_share (default: that of --config, else 0)",
+    )
+    est.add_argument(
+        "--config",
+        default=None,
+        help="the bank's [estimator] settings from this configuration (default: built-in)",
     )
     est.add_argument(
         "--estimators",
