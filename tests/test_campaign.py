@@ -216,3 +216,19 @@ def test_pressure_altitudes_are_drawn_on_their_own_stream_within_the_stated_boun
     )
     with pytest.raises(ConfigError, match="pressure_altitude_extra_m"):
         load_spec(wide)
+
+
+@pytest.mark.slow
+def test_a_drawn_pressure_altitude_encounter_keeps_the_true_separation() -> None:
+    """Encounter 71 of the pressure spec: a climbing or descending intruder on a collision
+    course (unmitigated: under r_min / 2) whose reports read 28.5 m off its true height,
+    near the stated 30 m. Separation is the simulator's truth; the bound covers the true
+    error at every tick and the mission still ends at its goal."""
+    spec, cfg = load_spec(PRESSURE)
+    (intruder,) = generate(spec, 71).scenario.intruders
+    assert intruder.report.altitude_type == "pressure"
+    assert abs(intruder.report.altitude_offset_m) > 25.0
+    row = run_encounter(spec, cfg, 71)[0]
+    assert row["conflict"] and row["nominal_min_sep_m"] < 0.5 * row["r_min_m"], row
+    assert row["violation_s"] == 0.0 and row["min_sep_m"] >= row["r_min_m"], row
+    assert row["bound_coverage"] == 1.0 and row["goal_reached"], row
