@@ -301,7 +301,7 @@ class EstimatorConfig:
     # report rate; above 1/3, which would be no memory at all).
     imm_turn_rate_dps: float = field(default=4.0, metadata=rng(0.0, 90.0, open_lo=True))
     imm_turn_accel_psd: float = field(default=0.3, metadata=rng(0.0, 1e6, open_lo=True))
-    imm_stay_per_s: float = field(default=0.95, metadata=rng(0.34, 0.999))
+    imm_stay_per_s: float = field(default=0.99, metadata=rng(0.34, 0.999))
     # The share of a report's stated error variance that may be a slowly varying bias
     # (GNSS-like: no filtering averages it out). The bound's position σ is then never below
     # √(share) × the report's σ; 0 takes every report's error as white.

@@ -1,8 +1,9 @@
 """Simulated neighbor reports: rate, latency, noise, dropout and ADS-B quantisation.
 
-Pure and seeded. `ReportGenerator.poll(t, p, v)` is called every simulation step with the
-intruder's true state; it returns the reports that *arrive* at t (measured earlier, at
-their own `t_s`, when latency > 0).
+Pure and seeded. `ReportGenerator.poll(t, p, v)` is called with the intruder's true state
+at every simulation step at or after `next_event_s` (calls before it change nothing); it
+returns the reports that *arrive* at t (measured earlier, at their own `t_s`, when
+latency > 0).
 """
 
 from __future__ import annotations

@@ -55,23 +55,25 @@ def test_bench_estimation_refuses_an_unknown_estimator(capsys: pytest.CaptureFix
     assert "unknown ekf; known: nn, kalman, imm, filterpy_imm" in capsys.readouterr().err
 
 
-def test_bench_estimation_takes_the_banks_settings_from_a_config(tmp_path: Path) -> None:
-    """`--config` sets the bank's [estimator] (here a stiffer Q, so the bound grows),
-    each row's kind still its own; no --config is the built-in settings."""
-    from companion.config import EstimatorConfig, load_config
-    from tools.bench import bench_estimation, estimation_grid
-
-    case = [c for c in estimation_grid(rates=(5.0,)) if c[1].pos_noise_m > 0][:1]
+def test_bench_estimation_takes_the_banks_settings_from_a_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`--config` sets the bank's [estimator] (here a stiffer Q: most bounds grow),
+    each row's kind still its own and its label naming the Q used."""
     cfg = tmp_path / "c.toml"
     cfg.write_text("[estimator]\nkind = 'nn'\nkalman_accel_psd = 50.0\n")
-    stiff = load_config(cfg).estimator
-    rows = {
-        name: bench_estimation(("kalman",), duration_s=20.0, cases=case, base=base)[0]
-        for name, base in (("none", None), ("default", EstimatorConfig()), ("stiff", stiff))
-    }
-    assert rows["none"] == rows["default"]
-    assert rows["stiff"]["estimator"] == "kalman"
-    assert rows["stiff"]["bound_mean_m"] > rows["default"]["bound_mean_m"]
+    runs = []
+    for extra in ([], ["--config", str(cfg)]):
+        argv = ["bench", "estimation", "--estimators", "kalman", "--duration", "3", "--json"]
+        assert main(argv + extra) == 0
+        runs.append(json.loads(capsys.readouterr().out))
+    built_in, stiff = runs
+    assert len(stiff) == len(built_in) > 0
+    assert {r["estimator"] for r in stiff} == {"kalman"}
+    assert {r["baseline"] for r in built_in} == {"CV Kalman, true R, q = 1 (ours)"}
+    assert {r["baseline"] for r in stiff} == {"CV Kalman, true R, q = 50 (ours)"}
+    pairs = list(zip(stiff, built_in, strict=True))
+    assert sum(s["bound_mean_m"] > b["bound_mean_m"] + 0.1 for s, b in pairs) > len(pairs) / 2
 
 
 @pytest.mark.slow

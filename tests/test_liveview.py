@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
+import logging
 import struct
 from pathlib import Path
 
@@ -89,8 +90,6 @@ def test_layout_shows_the_channels_the_live_view_serves() -> None:
 def test_a_vertical_only_bound_is_drawn_as_the_cylinder_the_error_lies_in() -> None:
     """A pressure altitude's offset (b_v of b) widens the region vertically only: the
     scene shows the cylinder ‖e_h‖ ≤ b − b_v, |e_z| ≤ b, and the ball when b_v = 0."""
-    import logging
-
     from companion.logs.liveview import LiveView, uncertainty_shape
     from companion.logs.record import NeighborRecord
 

@@ -440,3 +440,32 @@ def test_mavsdk_client_over_udp(sim_process: SimProcess) -> None:
             assert await tel.flight_mode() == FlightMode.HOLD
 
     asyncio.run(asyncio.wait_for(scenario(), 40))
+
+
+def test_a_report_generator_has_nothing_to_do_before_its_next_event() -> None:
+    """What the simulator's skip rests on: a poll before `next_event_s` returns nothing and
+    changes nothing (the same reports follow, at the same times, as from a generator polled
+    every step); one at or after it is where reports are drawn and delivered."""
+    from sim_bridge.reports import ReportGenerator
+    from sim_bridge.scenario import ReportModel
+
+    model = ReportModel(rate_hz=2.0, latency_s=0.3, pos_noise_m=2.0, dropout=0.2, seed=5)
+    every, skipping = ReportGenerator("X", model), ReportGenerator("X", model)
+    got_every: list[tuple[float, list[float]]] = []
+    got_skipping: list[tuple[float, list[float]]] = []
+    skipped = 0
+    for k in range(1, 3001):  # 30 s at 100 Hz, a straight truth
+        t = k * 0.01
+        p, v = np.array([5.0 * t, 0.0, -50.0]), np.array([5.0, 0.0, 0.0])
+        idle = t + 1e-12 < every.next_event_s
+        before = every.next_event_s
+        out = every.poll(t, p, v)
+        if idle:
+            assert out == [] and every.next_event_s == before
+        got_every += [(r.t_s, r.p_ned_m.tolist()) for r in out]
+        if t + 1e-12 < skipping.next_event_s:
+            skipped += 1  # never polled
+            continue
+        got_skipping += [(r.t_s, r.p_ned_m.tolist()) for r in skipping.poll(t, p, v)]
+    assert len(got_every) > 40 and got_skipping == got_every
+    assert skipped > 2500  # most steps have nothing to do

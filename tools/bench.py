@@ -365,12 +365,19 @@ def estimation_case(
     tracker: _BankTracker | _ImmTracker
     if estimator == FILTERPY_IMM:
         tracker, name = _ImmTracker(), FILTERPY_IMM
+        baseline = "filterpy IMM: CV + CT ±4°/s, true R"
     else:
         cfg = (
             estimator if isinstance(estimator, EstimatorConfig) else EstimatorConfig(kind=estimator)  # type: ignore[arg-type]
         )
         tracker = _BankTracker(cfg, velocity_error_mps, neighbor_accel_max_mps2)
         name = cfg.kind
+        baseline = {
+            "nn": "the paper's observer (on the CV Kalman gain)",
+            "kalman": f"CV Kalman, true R, q = {cfg.kalman_accel_psd:g} (ours)",
+            "imm": f"IMM in the bank: CV + CT ±{cfg.imm_turn_rate_dps:g}°/s, true R, CV between "
+            "reports (ours)",
+        }.get(name, name)
     steps = round(duration_s / dt_s) + 1
     p_true = np.zeros((steps, 3))
     errs: list[float] = []
@@ -415,12 +422,7 @@ def estimation_case(
         "bound_mean_m": float(np.mean(bounds)) if has_bound else float("nan"),
         # mean bound over the p99 true error: 1 would be a bound exactly as wide as needed
         "tightness": float(np.mean(bounds) / np.percentile(e, 99)) if has_bound else float("nan"),
-        "baseline": {
-            "nn": "the paper's observer (on the CV Kalman gain)",
-            "kalman": "CV Kalman, true R, q = 1 (ours)",
-            "imm": "IMM in the bank: CV + CT ±4°/s, true R, CV between reports (ours)",
-            FILTERPY_IMM: "filterpy IMM: CV + CT ±4°/s, true R",
-        }[name],
+        "baseline": baseline,
     }
 
 

@@ -36,7 +36,14 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as M
 
-from companion.config import CompanionConfig, load_config, load_section, read_toml, rng
+from companion.config import (
+    CompanionConfig,
+    TrafficConfig,
+    load_config,
+    load_section,
+    read_toml,
+    rng,
+)
 from companion.core.barrier import q_distance
 from companion.errors import ConfigError
 from companion.geodesy import LocalFrame
@@ -114,15 +121,19 @@ class Envelope:
     wind_mps: Span = (0.0, 5.0)
     accel_scale: Span = (0.8, 1.2)  # simulated acceleration limits / the configured ones
     speed_scale: Span = (0.8, 1.2)  # simulated speed limits / the configured ones
-    # |offset| of a pressure altitude from the true height (`pressure_share`), within the
-    # bound the decoder states for it (the bundled `traffic.pressure_altitude_extra_m`)
-    altitude_offset_m: Span = (0.0, 30.0)
+    # |offset| of a pressure altitude from the true height (`pressure_share`); as the
+    # envelope, within the bound the decoder states for it (`load_spec` checks)
+    altitude_offset_m: Span = (0.0, TrafficConfig().pressure_altitude_extra_m)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             lo, hi = getattr(self, f.name)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise ConfigError(f"{f.name} = [{lo}, {hi}] must be finite with lo ≤ hi")
+        if self.altitude_offset_m[0] < 0.0:
+            raise ConfigError(
+                f"altitude_offset_m = {list(self.altitude_offset_m)}: a magnitude, ≥ 0"
+            )
 
     def contains(self, params: dict[str, float]) -> bool:
         for key, value in params.items():
@@ -153,8 +164,9 @@ class CampaignSpec:
     # cascaded velocity loop (sim_bridge.cascade) instead of a first-order lag.
     cascade_share: float = field(default=0.5, metadata=rng(0.0, 1.0))
     # The share of ADS-B intruders (those heard on no other source) whose reports carry a
-    # pressure altitude, offset from the true height by ±`altitude_offset_m`. Drawn on a
-    # stream of its own: the encounters are those of the same seed without it.
+    # pressure altitude, offset from the true height by ±`altitude_offset_m` of the draw
+    # box (`[sample]`, else `[envelope]`). Drawn on a stream of its own: the encounters are
+    # those of the same seed without it.
     pressure_share: float = field(default=0.0, metadata=rng(0.0, 1.0))
     envelope: Envelope = field(default_factory=Envelope)
     sample: Envelope | None = None

@@ -301,7 +301,7 @@ _HORIZONTAL = np.array([1.0, 1.0, 0.0])  # Q of the horizontal-separation candid
 _ONES = np.ones(3)
 
 
-def _dot(x: Arr, y: Arr) -> Arr:
+def row_dot(x: Arr, y: Arr) -> Arr:
     """Row-wise x·y of (M, 3) arrays, y also (3,) (a matrix product: a fraction of the
     cost of `(x * y).sum(axis=1)` or einsum on small arrays)."""
     out: Arr = x @ y if y.ndim == 1 else (x * y) @ _ONES
@@ -351,7 +351,7 @@ def _rows(
         b, b_dot, b_ddot = s * b, s * b_dot, s * b_ddot
 
     d = p_ned_m - p_hat
-    rho = np.sqrt(_dot(d * d, qw))
+    rho = np.sqrt(row_dot(d * d, qw))
     coincident = rho < _EPS_DIST_M
     if coincident.any():
         # Coincident positions have no gradient: push north (any unit direction is valid).
@@ -370,18 +370,18 @@ def _rows(
     elif not cfg.lag_model:
         h = rho - (cfg.r_h_m + b)
         coef = n_vec
-        rhs = _dot(n_vec, v_hat) + b_dot - k * h
+        rhs = row_dot(n_vec, v_hat) + b_dot - k * h
     else:
         tau = vehicle.tau_s
         inv_ab = 1.0 / brake_mps2
         w = v_ned_mps - v_hat
-        n_w = _dot(n_vec, w)
+        n_w = row_dot(n_vec, w)
         closing = b_dot - n_w
         c_pos = np.maximum(closing, 0.0)
         h = rho - (cfg.r_h_m + b) - c_pos * (tau + (0.5 * inv_ab) * c_pos)
         # ṅ·w ≥ 0: turning the relative velocity away lowers the closing speed. Its 1/ρ is
         # bounded by 1/r_h so that the row stays meaningful near coincidence.
-        turn = np.maximum(_dot(w * w, qw) - n_w * n_w, 0.0) / np.maximum(rho, cfg.r_h_m)
+        turn = np.maximum(row_dot(w * w, qw) - n_w * n_w, 0.0) / np.maximum(rho, cfg.r_h_m)
         scale = tau / (tau + inv_ab * c_pos)  # τ/β'
         closing_row = closing > 0.0
         coef = n_vec * closing_row[:, None]
@@ -389,7 +389,7 @@ def _rows(
             closing_row,
             n_vec @ v_ned_mps
             + scale * (closing - k * h)
-            + tau * (_dot(n_vec, a_hat) + b_ddot - turn),
+            + tau * (row_dot(n_vec, a_hat) + b_ddot - turn),
             0.0,
         )
     if all_valid:

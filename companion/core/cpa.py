@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import FilterConfig
-from companion.core.barrier import NeighborEstimates, q_distance
+from companion.core.barrier import NeighborEstimates, q_distance, row_dot
 from companion.core.filter import Action, FilterResult
 from companion.core.qp import QpStatus
 from companion.core.vehicle import clip_setpoint
@@ -46,15 +46,12 @@ class ClosestApproach:
         return (self.t_cpa_s < horizon_s) & (self.d_hor_m < d_hor_m) & (self.d_alt_m < d_alt_m)
 
 
-_ONES = np.ones(3)
-
-
 def closest_approach(d_ned_m: Arr, w_ned_mps: Arr) -> ClosestApproach:
     """d (N, 3): neighbor minus own position; w (N, 3): neighbor minus own velocity."""
-    ww = (w_ned_mps * w_ned_mps) @ _ONES  # row sums as a matrix product (cheaper on few rows)
+    ww = row_dot(w_ned_mps, w_ned_mps)
     moving = ww > 1e-9
     t_cpa = np.where(
-        moving, np.maximum(0.0, -((d_ned_m * w_ned_mps) @ _ONES) / np.maximum(ww, 1e-9)), 0.0
+        moving, np.maximum(0.0, -row_dot(d_ned_m, w_ned_mps) / np.maximum(ww, 1e-9)), 0.0
     )
     cpa = d_ned_m + w_ned_mps * t_cpa[:, None]
     return ClosestApproach(t_cpa, np.hypot(cpa[:, 0], cpa[:, 1]), np.abs(cpa[:, 2]))

@@ -183,7 +183,7 @@ _BOTH: dict[str, int | slice] = {
     # at a report, so they are computed there and not every tick.
     "sd": slice(15, 17),
 }
-_BOTH_COLUMNS = 17
+_BOTH_COLUMNS = max(c.stop if isinstance(c, slice) else c + 1 for c in _BOTH.values())
 
 
 class _Tracks:

@@ -299,7 +299,8 @@ class FlightRecorder:
         while not self._stop.wait(self._flush_s):
             self._cycle()
         # The last cycle never rotates: a part closed here would take the closing counters
-        # with it unwritten (the part may end up to one flush's worth over the limit).
+        # with it unwritten. The last part may so end over the limit by what was queued at
+        # close (at most the queues' bounds, after a stall).
         self._cycle(rotate=False)
         closing = (self._closing or {}) | {"log": self.counters_dict()}
         if self._part is not None:

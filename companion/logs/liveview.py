@@ -26,10 +26,10 @@ from typing import Any
 
 from companion.config import LiveViewConfig
 from companion.errors import LiveViewError
-from companion.logs.record import TICK_SCHEMA, TickRecord
+from companion.logs.record import TICK_SCHEMA, NeighborRecord, TickRecord
 
 FRAME = "local_enu"
-_MIN_SIZE_M = 0.2  # the smallest drawn diameter (a zero bound is still visible)
+_MIN_SIZE_M = 0.2  # the smallest drawn diameter of a region
 
 
 def uncertainty_shape(bound_m: float, vertical_m: float) -> tuple[str, float, float]:
@@ -37,7 +37,7 @@ def uncertainty_shape(bound_m: float, vertical_m: float) -> tuple[str, float, fl
     (barrier.barrier_rows): the ball ‖e‖ ≤ b, or, when b_v > 0 of b is vertical only, the
     upright cylinder ‖e_h‖ ≤ b − b_v, |e_z| ≤ b."""
     b = max(bound_m, 0.0)
-    if vertical_m <= 0.0:
+    if not vertical_m > 0.0:  # none, or not a number: the ball
         d = max(2.0 * b, _MIN_SIZE_M)
         return "sphere", d, d
     return "cylinder", max(2.0 * (b - vertical_m), _MIN_SIZE_M), max(2.0 * b, _MIN_SIZE_M)
@@ -101,7 +101,9 @@ class LiveView:
     def port(self) -> int:
         return int(self.server.port)
 
-    def _region(self, p_ned_m: list[float], nb: Any, rgba: tuple[float, ...]) -> dict[str, Any]:
+    def _region(
+        self, p_ned_m: list[float], nb: NeighborRecord, rgba: tuple[float, ...]
+    ) -> dict[str, Any]:
         """The SceneEntity fields of a neighbor's uncertainty region."""
         m = self._fg.messages
         shape, diameter_m, height_m = uncertainty_shape(
