@@ -101,38 +101,41 @@ class LiveView:
     def port(self) -> int:
         return int(self.server.port)
 
-    def _region(
-        self, p_ned_m: list[float], nb: NeighborRecord, rgba: tuple[float, ...]
-    ) -> dict[str, Any]:
-        """The SceneEntity fields of a neighbor's uncertainty region."""
+    def _placed(self, p_ned_m: list[float], rgba: tuple[float, ...]) -> dict[str, Any]:
+        """The pose (upright, at p) and colour of a primitive."""
         m = self._fg.messages
-        shape, diameter_m, height_m = uncertainty_shape(
-            float(nb["bound_m"]), float(nb.get("bound_vertical_m") or 0.0)
-        )
-        if shape == "sphere":
-            return {"spheres": [self._sphere(p_ned_m, 0.5 * diameter_m, rgba)]}
         x, y, z = enu(p_ned_m)
         return {
-            "cylinders": [
-                m.CylinderPrimitive(
-                    pose=m.Pose(position=m.Vector3(x=x, y=y, z=z), orientation=m.Quaternion(w=1.0)),
-                    size=m.Vector3(x=diameter_m, y=diameter_m, z=height_m),
-                    bottom_scale=1.0,
-                    top_scale=1.0,
-                    color=m.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]),
-                )
-            ]
+            "pose": m.Pose(position=m.Vector3(x=x, y=y, z=z), orientation=m.Quaternion(w=1.0)),
+            "color": m.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]),
         }
 
     def _sphere(self, p_ned_m: list[float], radius_m: float, rgba: tuple[float, ...]) -> Any:
         m = self._fg.messages
-        x, y, z = enu(p_ned_m)
-        d = 2.0 * max(radius_m, 0.1)
-        return m.SpherePrimitive(
-            pose=m.Pose(position=m.Vector3(x=x, y=y, z=z), orientation=m.Quaternion(w=1.0)),
-            size=m.Vector3(x=d, y=d, z=d),
-            color=m.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]),
+        d = max(2.0 * radius_m, _MIN_SIZE_M)
+        return m.SpherePrimitive(size=m.Vector3(x=d, y=d, z=d), **self._placed(p_ned_m, rgba))
+
+    def _neighbor(self, nb: NeighborRecord, rgba: tuple[float, ...]) -> Any:
+        """A neighbor's entity: its estimate (a dot) and its uncertainty region."""
+        m = self._fg.messages
+        p = nb["p_est_ned_m"]
+        shape, diameter_m, height_m = uncertainty_shape(
+            float(nb["bound_m"]), float(nb.get("bound_vertical_m") or 0.0)
         )
+        spheres = [self._sphere(p, 0.5, (*rgba[:3], 1.0))]
+        cylinders = []
+        if shape == "sphere":
+            spheres.append(self._sphere(p, 0.5 * diameter_m, rgba))
+        else:
+            cylinders.append(
+                m.CylinderPrimitive(
+                    size=m.Vector3(x=diameter_m, y=diameter_m, z=height_m),
+                    bottom_scale=1.0,
+                    top_scale=1.0,
+                    **self._placed(p, rgba),
+                )
+            )
+        return m.SceneEntity(frame_id=FRAME, id=str(nb["id"]), spheres=spheres, cylinders=cylinders)
 
     def publish(self, record: TickRecord, t_unix_ns: int) -> None:
         """Send one tick record on every channel; errors are counted, never raised."""
@@ -159,10 +162,7 @@ class LiveView:
                     rgba = (1.0, 0.6, 0.0, 0.3)
                 else:
                     rgba = (0.2, 0.4, 1.0, 0.25)
-                region = self._region(nb["p_est_ned_m"], nb, rgba)
-                dot = self._sphere(nb["p_est_ned_m"], 0.5, (*rgba[:3], 1.0))
-                region["spheres"] = [dot, *region.get("spheres", [])]
-                entities.append(m.SceneEntity(frame_id=FRAME, id=str(nb["id"]), **region))
+                entities.append(self._neighbor(nb, rgba))
             self.scene.log(m.SceneUpdate(entities=entities), log_time=t_unix_ns)
             self.tick.log(json.dumps(record).encode(), log_time=t_unix_ns)
             status = {k: record.get(k) for k in _STATUS_KEYS}
