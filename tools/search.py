@@ -2,11 +2,12 @@
 
 The space is the campaign generator's own: every random quantity `tools.campaign.generate`
 draws (class, speeds, angles, offsets, meeting time, report model, vehicle lag and limits,
-pressure altitudes when the spec has `pressure_share`, wind) is one coordinate of a point x in [0, 1]^D, mapped linearly into the spec's draw
-ranges (`VectorDraws`); the noise seeds stay fixed, so a point is one deterministic
-encounter. CMA-ES (the `cma` package) minimises min true separation / r_min of one method
-over a budget of flights; an encounter drawn outside the design envelope scores
-`_OUTSIDE_PENALTY` higher, so what is found lies inside it. This is what adaptive stress
+pressure altitudes when the spec has `pressure_share`, wind) is one coordinate of a point
+x in [0, 1]^D, mapped linearly into the spec's draw ranges (`VectorDraws`); the noise seeds
+stay fixed, so a point is one deterministic encounter. CMA-ES (the `cma` package)
+minimises min true separation / r_min of one method over a budget of flights; an encounter
+drawn outside the design envelope scores `_OUTSIDE_PENALTY` higher, so what is found lies
+inside it. This is what adaptive stress
 testing did for ACAS X, with a plain evolution strategy instead of reinforcement learning.
 """
 
