@@ -278,7 +278,7 @@ class EstimatorConfig:
     """
 
     # imm: CV + coordinated turns at ±imm_turn_rate_dps; raw: last report held (a baseline only)
-    kind: Literal["nn", "kalman", "imm", "raw"] = "imm"
+    kind: Literal["nn", "kalman", "imm", "raw"] = "kalman"
     bound: Literal["default", "paper", "none"] = "default"  # none: zero (a baseline only)
     gamma: float = field(default=1.5, metadata=rng(0.0, 1e6, open_lo=True))
     bound_sigmas: float = field(default=4.0, metadata=rng(0.0, 100.0))

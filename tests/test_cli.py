@@ -94,6 +94,31 @@ def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
         assert 0.0 <= r["coverage"] <= 1.0
 
 
+def test_bench_loop_takes_the_daemons_estimator_from_a_config(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`--config` hands the file's [estimator] to the flood bench (without: the built-in
+    one); the flight itself is `test_bench_loop_json`'s."""
+    import tools.bench
+
+    seen: list[object] = []
+
+    def fake_loop(duration_s: float, estimator: object = None) -> list[dict[str, object]]:
+        seen.append(estimator)
+        return []
+
+    monkeypatch.setattr(tools.bench, "bench_loop", fake_loop)
+    monkeypatch.setattr(tools.bench, "bench_startup", lambda: {})
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[estimator]\nkind = 'imm'\nimm_stay_per_s = 0.9\n")
+    assert main(["bench", "loop", "--json", "--duration", "1", "--config", str(cfg)]) == 0
+    assert main(["bench", "loop", "--json", "--duration", "1"]) == 0
+    capsys.readouterr()
+    given, built_in = seen
+    assert getattr(given, "kind", None) == "imm" and getattr(given, "imm_stay_per_s", None) == 0.9
+    assert built_in is None
+
+
 @pytest.mark.slow
 def test_bench_loop_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "loop", "--json", "--duration", "4"]) == 0

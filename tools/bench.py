@@ -546,9 +546,13 @@ async def _bare_loop(duration_s: float, tick_hz: float) -> list[float]:
 
 
 def bench_loop(
-    duration_s: float = 20.0, n_intruders: int = 20, report_hz: float = 45.0
+    duration_s: float = 20.0,
+    n_intruders: int = 20,
+    report_hz: float = 45.0,
+    estimator: EstimatorConfig | None = None,
 ) -> list[dict[str, Any]]:
-    """The daemon at 50 Hz against sim_bridge (another process) flooding ~1000 msg/s."""
+    """The daemon at 50 Hz against sim_bridge (another process) flooding ~1000 msg/s, with
+    the `estimator` settings given (default: the built-in ones)."""
     import subprocess
     import sys
     import tempfile
@@ -584,6 +588,7 @@ def bench_loop(
             daemon=DaemonConfig(
                 tick_hz=50.0, destination_ned_m=(5000.0, 0.0, -50.0), log_dir=str(tmp_path)
             ),
+            estimator=estimator or EstimatorConfig(),
         )
 
         live_cfg = dataclasses.replace(

@@ -346,9 +346,13 @@ def _cmd_bench_soak(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_loop(args: argparse.Namespace) -> int:
+    from companion.config import load_config
     from tools.bench import bench_loop, bench_startup, format_table
 
-    rows = bench_loop(duration_s=args.duration)
+    rows = bench_loop(
+        duration_s=args.duration,
+        estimator=load_config(Path(args.config)).estimator if args.config else None,
+    )
     startup = bench_startup()
     if args.json:
         print(json.dumps({"rows": rows, "startup": startup}, indent=2))
@@ -534,6 +538,11 @@ def register(sub: Subparsers) -> None:
     lp = bench_sub.add_parser("loop", help="daemon tick compute and jitter under a MAVLink flood")
     lp.add_argument("--json", action="store_true")
     lp.add_argument("--duration", type=float, default=20.0, help="seconds of daemon run")
+    lp.add_argument(
+        "--config",
+        default=None,
+        help="the daemon's [estimator] settings from this configuration (default: built-in)",
+    )
     lp.set_defaults(func=_cmd_bench_loop)
     sk = bench_sub.add_parser("soak", help="hours of lockstep flight, traffic coming and going")
     sk.add_argument("--json", action="store_true")

@@ -100,6 +100,18 @@ _ACCURACY_MAX_M = 1e5  # a stated accuracy (m, m/s) above this is refused as inv
 # horizontal part of at most D / this in the local NED frame of the origin.
 _EARTH_RADIUS_MIN_M = 6_335_439.0
 _IMM_MODELS = 3  # constant velocity, coordinated turn at +ω, at −ω
+
+# Constants of the receive path (read-only: shared between reports).
+_EYE6 = np.eye(6)
+_H_POS = np.hstack([np.eye(3), np.zeros((3, 3))])  # a position-only report's H
+_POS_AXES, _VEL_AXES = np.arange(3), np.arange(3, 6)  # F's dt entries: p_i from v_i
+# white_noise_accel_q's blocks as disjoint 0/1 masks: position, cross and velocity terms.
+_Q_PP, _Q_PV, _Q_VV = (
+    np.kron(np.array(m, dtype=float), np.eye(3))
+    for m in ([[1, 0], [0, 0]], [[0, 1], [1, 0]], [[0, 0], [0, 1]])
+)
+for _a in (_EYE6, _H_POS, _Q_PP, _Q_PV, _Q_VV):
+    _a.flags.writeable = False
 _IMM_MU0 = np.array([0.8, 0.1, 0.1])  # a new track: most aircraft fly straight
 
 
@@ -272,7 +284,7 @@ class EstimatorBank:
         # P_stay(1 s) = p = `imm_stay_per_s`.
         self._imm_log_g = math.log((3.0 * cfg.imm_stay_per_s - 1.0) / 2.0)
         w = math.radians(cfg.imm_turn_rate_dps)
-        self._imm_omega = np.array([0.0, w, -w])
+        self._imm_omega_list = [0.0, w, -w]
         self._imm_psd = np.array([cfg.kalman_accel_psd, *[cfg.imm_turn_accel_psd] * 2])
 
     # -- queries ----------------------------------------------------------------------------
@@ -713,7 +725,7 @@ class EstimatorBank:
         self._innovation_test(slot, S[:3, :3], y - z_pred[:3])
         K = np.linalg.solve(S, Hm @ P).T
         z_new: Arr = z_pred + K @ (meas - Hm @ z_pred)
-        tr.cov[slot] = (np.eye(6) - K @ Hm) @ P
+        tr.cov[slot] = (_EYE6 - K @ Hm) @ P
         tr.sd[slot] = _block_sd(tr.cov[slot], 0.0)  # `_correct` adds the bias term
         return z_new
 
@@ -761,7 +773,7 @@ class EstimatorBank:
         log_lik = -0.5 * (np.einsum("ja,ja->j", innov, sol) + np.linalg.slogdet(S)[1])
         K = np.linalg.solve(S, Hm @ Pp).transpose(0, 2, 1)
         x_new = xp + np.einsum("jam,jm->ja", K, innov)
-        I_KH = np.eye(6) - K @ Hm
+        I_KH = _EYE6 - K @ Hm
         P_new = I_KH @ Pp @ I_KH.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)  # Joseph
         mu_new = c * np.exp(log_lik - log_lik.max())
         mu_new /= mu_new.sum()
@@ -788,8 +800,13 @@ class EstimatorBank:
 
     def _imm_transition(self, dt: float) -> tuple[Arr, Arr]:
         """(F, Q) of the IMM's models over dt, (M, 6, 6) each (`turn_transition` at each
-        model's rate; white-noise acceleration of each model's PSD)."""
-        F = np.stack([turn_transition(om, dt) for om in self._imm_omega])
+        model's rate, filled in place of M calls; white-noise acceleration of each model's
+        PSD)."""
+        F = np.tile(_EYE6, (_IMM_MODELS, 1, 1))
+        F[:, _POS_AXES, _VEL_AXES] = dt
+        for j, om in enumerate(self._imm_omega_list):
+            if om != 0.0:
+                _turn_entries(F[j], om, dt)
         return F, self._imm_psd[:, None, None] * white_noise_accel_q(dt)
 
     def _predict_cov(self, z: Arr, cov: Arr, dt: float) -> tuple[Arr, Arr]:
@@ -804,9 +821,9 @@ class EstimatorBank:
         stated 95 % radii as σ per axis."""
         sigma = noise.sigma_m
         if v is None:
-            return np.hstack([np.eye(3), np.zeros((3, 3))]), y, np.eye(3) * sigma**2
+            return _H_POS, y, np.eye(3) * sigma**2
         R = np.diag([sigma**2] * 3 + [noise.sigma_v_mps**2] * 3)
-        return np.eye(6), np.concatenate([y, v]), R
+        return _EYE6, np.concatenate([y, v]), R
 
     def predict_position(self, ident: str, t_s: float) -> Arr | None:
         """Position of track `ident` predicted from its last report to t_s (no state change)."""
@@ -935,18 +952,25 @@ def turn_transition(omega_rps: float, dt_s: float) -> Arr:
     F = np.eye(6)
     F[:3, 3:] = dt_s * np.eye(3)
     if omega_rps != 0.0:
-        s, c = math.sin(omega_rps * dt_s), math.cos(omega_rps * dt_s)
-        F[0, 3], F[0, 4] = s / omega_rps, -(1.0 - c) / omega_rps
-        F[1, 3], F[1, 4] = (1.0 - c) / omega_rps, s / omega_rps
-        F[3, 3], F[3, 4], F[4, 3], F[4, 4] = c, -s, s, c
+        _turn_entries(F, omega_rps, dt_s)
     return F
+
+
+def _turn_entries(F: Arr, omega_rps: float, dt_s: float) -> None:
+    """Write a coordinated turn's horizontal entries into a constant-velocity F (6, 6)."""
+    s, c = math.sin(omega_rps * dt_s), math.cos(omega_rps * dt_s)
+    F[0, 3], F[0, 4] = s / omega_rps, -(1.0 - c) / omega_rps
+    F[1, 3], F[1, 4] = (1.0 - c) / omega_rps, s / omega_rps
+    F[3, 3], F[3, 4], F[4, 3], F[4, 4] = c, -s, s, c
 
 
 def white_noise_accel_q(dt_s: float) -> Arr:
     """Process noise (6, 6) of z = [p, v] over |dt_s| for continuous white-noise
-    acceleration of unit PSD (m²/s³) per axis; scale by the PSD."""
+    acceleration of unit PSD (m²/s³) per axis; scale by the PSD. (The blocks' disjoint
+    0/1 masks scaled and summed: the entries of kron([[a³/3, a²/2], [a²/2, a]], I₃),
+    without kron's cost on the receive path.)"""
     a = abs(dt_s)
-    out: Arr = np.kron(np.array([[a**3 / 3, a**2 / 2], [a**2 / 2, a]]), np.eye(3))
+    out: Arr = (a**3 / 3) * _Q_PP + (a**2 / 2) * _Q_PV + a * _Q_VV
     return out
 
 
