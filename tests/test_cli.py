@@ -98,12 +98,12 @@ def test_bench_loop_takes_the_daemons_estimator_from_a_config(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """`--config` hands the file's [estimator] to the flood bench (without: the built-in
-    one); the flight itself is `test_bench_loop_json`'s."""
+    one). The bench's own use of it is flown only by `test_bench_loop_json` (default)."""
     import tools.bench
 
     seen: list[object] = []
 
-    def fake_loop(duration_s: float, estimator: object = None) -> list[dict[str, object]]:
+    def fake_loop(*, duration_s: float, estimator: object = None) -> list[dict[str, object]]:
         seen.append(estimator)
         return []
 

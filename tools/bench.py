@@ -588,7 +588,7 @@ def bench_loop(
             daemon=DaemonConfig(
                 tick_hz=50.0, destination_ned_m=(5000.0, 0.0, -50.0), log_dir=str(tmp_path)
             ),
-            estimator=estimator or EstimatorConfig(),
+            estimator=EstimatorConfig() if estimator is None else estimator,
         )
 
         live_cfg = dataclasses.replace(

@@ -110,8 +110,9 @@ _Q_PP, _Q_PV, _Q_VV = (
     np.kron(np.array(m, dtype=float), np.eye(3))
     for m in ([[1, 0], [0, 0]], [[0, 1], [1, 0]], [[0, 0], [0, 1]])
 )
-for _a in (_EYE6, _H_POS, _Q_PP, _Q_PV, _Q_VV):
+for _a in (_EYE6, _H_POS, _POS_AXES, _VEL_AXES, _Q_PP, _Q_PV, _Q_VV):
     _a.flags.writeable = False
+del _a
 _IMM_MU0 = np.array([0.8, 0.1, 0.1])  # a new track: most aircraft fly straight
 
 
@@ -800,8 +801,8 @@ class EstimatorBank:
 
     def _imm_transition(self, dt: float) -> tuple[Arr, Arr]:
         """(F, Q) of the IMM's models over dt, (M, 6, 6) each (`turn_transition` at each
-        model's rate, filled in place of M calls; white-noise acceleration of each model's
-        PSD)."""
+        model's rate; white-noise acceleration of each model's PSD)."""
+        # turn_transition's entries filled in one array (a call per model costs more).
         F = np.tile(_EYE6, (_IMM_MODELS, 1, 1))
         F[:, _POS_AXES, _VEL_AXES] = dt
         for j, om in enumerate(self._imm_omega_list):
@@ -966,9 +967,8 @@ def _turn_entries(F: Arr, omega_rps: float, dt_s: float) -> None:
 
 def white_noise_accel_q(dt_s: float) -> Arr:
     """Process noise (6, 6) of z = [p, v] over |dt_s| for continuous white-noise
-    acceleration of unit PSD (m²/s³) per axis; scale by the PSD. (The blocks' disjoint
-    0/1 masks scaled and summed: the entries of kron([[a³/3, a²/2], [a²/2, a]], I₃),
-    without kron's cost on the receive path.)"""
+    acceleration of unit PSD (m²/s³) per axis; scale by the PSD."""
+    # kron([[a³/3, a²/2], [a²/2, a]], I₃) as disjoint 0/1 masks scaled and summed (exact).
     a = abs(dt_s)
     out: Arr = (a**3 / 3) * _Q_PP + (a**2 / 2) * _Q_PV + a * _Q_VV
     return out
