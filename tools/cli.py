@@ -18,7 +18,7 @@ from companion.errors import ConfigError
 _FLIGHT_CONFIG = str(Path(__file__).parent.parent / "configs" / "companion.toml")
 
 if TYPE_CHECKING:
-    from companion.config import CompanionConfig
+    from companion.config import CompanionConfig, EstimatorConfig
     from tools.campaign import CampaignSpec
 
 
@@ -86,8 +86,14 @@ def _cmd_bench_lockstep(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_bench_estimation(args: argparse.Namespace) -> int:
+def _estimator_config(args: argparse.Namespace) -> EstimatorConfig | None:
+    """The [estimator] of `--config`, or None (the bench's built-in settings)."""
     from companion.config import load_config
+
+    return load_config(Path(args.config)).estimator if args.config else None
+
+
+def _cmd_bench_estimation(args: argparse.Namespace) -> int:
     from tools.bench import (
         ESTIMATORS,
         bench_estimation,
@@ -107,7 +113,7 @@ def _cmd_bench_estimation(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         cases=estimation_grid(bias_m=args.bias_m),
         bias_share=args.bias_share,
-        base=load_config(Path(args.config)).estimator if args.config else None,
+        base=_estimator_config(args),
     )
     if args.json:
         print(json.dumps(rows, indent=2))
@@ -346,12 +352,11 @@ def _cmd_bench_soak(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_loop(args: argparse.Namespace) -> int:
-    from companion.config import load_config
     from tools.bench import bench_loop, bench_startup, format_table
 
     rows = bench_loop(
         duration_s=args.duration,
-        estimator=load_config(Path(args.config)).estimator if args.config else None,
+        estimator=_estimator_config(args),
     )
     startup = bench_startup()
     if args.json:

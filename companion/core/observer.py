@@ -104,13 +104,12 @@ _IMM_MODELS = 3  # constant velocity, coordinated turn at +ω, at −ω
 # Constants of the receive path (read-only: shared between reports).
 _EYE6 = np.eye(6)
 _H_POS = np.hstack([np.eye(3), np.zeros((3, 3))])  # a position-only report's H
-_POS_AXES, _VEL_AXES = np.arange(3), np.arange(3, 6)  # F's dt entries: p_i from v_i
 # white_noise_accel_q's blocks as disjoint 0/1 masks: position, cross and velocity terms.
 _Q_PP, _Q_PV, _Q_VV = (
     np.kron(np.array(m, dtype=float), np.eye(3))
     for m in ([[1, 0], [0, 0]], [[0, 1], [1, 0]], [[0, 0], [0, 1]])
 )
-for _a in (_EYE6, _H_POS, _POS_AXES, _VEL_AXES, _Q_PP, _Q_PV, _Q_VV):
+for _a in (_EYE6, _H_POS, _Q_PP, _Q_PV, _Q_VV):
     _a.flags.writeable = False
 del _a
 _IMM_MU0 = np.array([0.8, 0.1, 0.1])  # a new track: most aircraft fly straight
@@ -285,7 +284,7 @@ class EstimatorBank:
         # P_stay(1 s) = p = `imm_stay_per_s`.
         self._imm_log_g = math.log((3.0 * cfg.imm_stay_per_s - 1.0) / 2.0)
         w = math.radians(cfg.imm_turn_rate_dps)
-        self._imm_omega_list = [0.0, w, -w]
+        self._imm_omega_rps = [0.0, w, -w]
         self._imm_psd = np.array([cfg.kalman_accel_psd, *[cfg.imm_turn_accel_psd] * 2])
 
     # -- queries ----------------------------------------------------------------------------
@@ -802,10 +801,9 @@ class EstimatorBank:
     def _imm_transition(self, dt: float) -> tuple[Arr, Arr]:
         """(F, Q) of the IMM's models over dt, (M, 6, 6) each (`turn_transition` at each
         model's rate; white-noise acceleration of each model's PSD)."""
-        # turn_transition's entries filled in one array (a call per model costs more).
-        F = np.tile(_EYE6, (_IMM_MODELS, 1, 1))
-        F[:, _POS_AXES, _VEL_AXES] = dt
-        for j, om in enumerate(self._imm_omega_list):
+        # One constant-velocity F copied per model, the turns' entries written in place.
+        F = np.repeat(turn_transition(0.0, dt)[None], _IMM_MODELS, axis=0)
+        for j, om in enumerate(self._imm_omega_rps):
             if om != 0.0:
                 _turn_entries(F[j], om, dt)
         return F, self._imm_psd[:, None, None] * white_noise_accel_q(dt)
