@@ -179,6 +179,10 @@ class BarrierConfig:
     # neighbor_accel_max ≤ vehicle.accel_hor_max cos 22.5°). None: brake_accel_mps2.
     brake_accel_hor_mps2: float | None = field(default=None, metadata=rng(0.0, 30.0, open_lo=True))
     neighbor_accel_max_mps2: float = field(default=0.5, metadata=rng(0.0, 30.0))
+    # Sideways escape (core.barrier): this many fixed horizontal directions, evenly spaced
+    # from north, each a half-plane candidate beside the line-of-sight ones; 0: none (the
+    # certificate credits braking along the line of sight only).
+    escape_directions: int = field(default=0, metadata=rng(0, 64))
     velocity_error_mps: float = field(default=0.5, metadata=rng(0.0, 50.0))
     max_neighbors: int = field(default=200, metadata=rng(1, 5000))
     # The floor: a barrier keeps the vehicle this far above the local origin (m, up

@@ -200,10 +200,11 @@ def test_config_refuses_an_invalid_barrier_and_names_the_keys() -> None:
 
 
 def _independent_violation(
-    cfg: FilterConfig, p: Arr, v: Arr, u: Arr, est: NeighborEstimates
+    cfg: FilterConfig, p: Arr, v: Arr, u: Arr, est: NeighborEstimates, u_ref: Arr
 ) -> float:
-    """max(rhs − coef·u_eff)₊ over every valid neighbor row and the floor row, if any."""
-    rows = barrier_rows(p, v, est, cfg.barrier, cfg.vehicle)
+    """max(rhs − coef·u_eff)₊ over every valid neighbor row and the floor row, if any, each
+    neighbor's row the certifying candidate that `u_ref` (as the rows see it) violates least."""
+    rows = barrier_rows(p, v, est, cfg.barrier, cfg.vehicle, u_ref)
     coef, rhs = rows.coef[rows.valid], rows.rhs[rows.valid]
     if cfg.barrier.floor_alt_m is not None:
         f_coef, f_rhs, _ = floor_row(p, v, cfg.barrier, cfg.vehicle)
@@ -219,10 +220,17 @@ def _check_leaving_command(
     assert np.all(np.isfinite(u))
     assert math.hypot(u[0], u[1]) <= cfg.vehicle.speed_hor_max_mps + 1e-9
     assert abs(u[2]) <= cfg.vehicle.speed_vert_max_mps + 1e-9
-    assert res.violation_mps == pytest.approx(_independent_violation(cfg, p, v, u, est), abs=1e-9)
+    # The rows the filter chose for its nominal (the least intrusive certifying candidates).
+    u_ref = effective_setpoint(res.u_nom_ned_mps, v, cfg.vehicle)
+    chosen = _independent_violation(cfg, p, v, u, est, u_ref)
+    assert res.violation_mps == pytest.approx(chosen, abs=1e-9)
     if res.action in (Action.PASS, Action.FILTER):
         rows = barrier_rows(p, v, est, cfg.barrier, cfg.vehicle)
-        assert res.violation_mps <= VERIFY_TOL * (1 + float(np.max(np.abs(rows.rhs), initial=0)))
+        tol = VERIFY_TOL * (1 + float(np.max(np.abs(rows.rhs), initial=0)))
+        assert res.violation_mps <= tol
+        # Whatever the choice: per neighbor, some candidate that certifies holds at u.
+        u_eff = effective_setpoint(u, v, cfg.vehicle)
+        assert _independent_violation(cfg, p, v, u, est, u_eff) <= tol
     if res.action is Action.PASS:
         assert np.all(res.h[res.valid] >= 0.0) and res.valid.all()
 

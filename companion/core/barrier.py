@@ -216,10 +216,15 @@ def barrier_rows(
     est: NeighborEstimates,
     cfg: BarrierConfig,
     vehicle: VehicleConfig,
+    u_ref_ned_mps: Arr | None = None,
 ) -> BarrierRows:
-    """One AI-CBF row per neighbor for own position p, velocity v (both (3,)): that of the
-    candidate barrier with the largest h. Each candidate certifies on its own, so their
-    maximum does, and the row of the largest keeps it from falling below zero.
+    """One AI-CBF row per neighbor for own position p, velocity v (both (3,)). Each
+    candidate barrier certifies on its own, so their maximum h (returned) does, and so does
+    the row of any candidate whose h ≥ 0: holding that h ≥ 0 holds the maximum ≥ 0. The row
+    is that of the largest h, or with `u_ref_ned_mps` (the command the filter would send
+    unchanged, as the rows see it: u_eff under the lag model) that of the candidate with
+    h ≥ r_h whose row it violates least (the largest h where there is none): the least
+    intrusive escape that still certifies.
 
     * With `est.previous`, the ball before the last report is a candidate too: the neighbor
       lies in both, and h no longer drops at a report whose correction moves the estimate
@@ -231,6 +236,9 @@ def barrier_rows(
       horizontal separation of r_h is outside the protection ellipsoid; and along a
       horizontal normal the vehicle delivers A_h cos 22.5° whatever its vertical limit
       (A5 for this candidate: a_b,h + a_max ≤ A_h cos 22.5°, `FilterConfig` refuses others).
+    * With `cfg.escape_directions` = K > 0 (distance form), each ball also has K half-plane
+      candidates, one per fixed horizontal direction (`_half_plane_rows`): they credit an
+      escape sideways, and a neighbor that will pass clear to the side.
 
     All candidates are assembled in one pass (numpy's cost is per call, not per row).
     """
@@ -275,13 +283,127 @@ def barrier_rows(
         b, rep(balls.bound_rate_mps), rep(balls.bound_accel_mps2), cfg, vehicle, qw, s, a_b,
     )  # fmt: skip
     k = rows.n // n
+    if twice and cfg.escape_directions:
+        hp = _half_plane_rows(
+            p_ned_m, v_ned_mps, balls, b[m:], rows.valid[:m], cfg, vehicle,
+            _escape_directions(cfg.escape_directions),
+        )  # fmt: skip
+        rows = BarrierRows(
+            np.concatenate((rows.coef, hp.coef)),
+            np.concatenate((rows.rhs, hp.rhs)),
+            np.concatenate((rows.h, hp.h)),
+            np.concatenate((rows.valid, hp.valid)),
+        )
+        k = rows.n // n
     if k == 1:
         return rows
     h = rows.h.reshape(k, n)
     if not rows.valid.all():  # NaN rows are never picked; all NaN: the first (invalid)
         h = np.where(rows.valid.reshape(k, n), h, -np.inf)
-    idx = h.argmax(axis=0) * n + np.arange(n)
-    return BarrierRows(rows.coef[idx], rows.rhs[idx], rows.h[idx], rows.valid[:n])
+    best = h.argmax(axis=0)
+    cols = np.arange(n)
+    pick = best
+    if u_ref_ned_mps is not None:
+        pick = _least_intrusive(rows, h, u_ref_ned_mps, best, cfg.r_h_m)
+    idx, top = pick * n + cols, best * n + cols
+    return BarrierRows(rows.coef[idx], rows.rhs[idx], rows.h[top], rows.valid[:n])
+
+
+def _least_intrusive(
+    rows: BarrierRows, h: Arr, u_ref: Arr, best: NDArray[np.intp], min_h_m: float
+) -> NDArray[np.intp]:
+    """Per neighbor, among the candidates with h ≥ `min_h_m`, the one whose row `u_ref`
+    violates least (violation over ‖coef‖: the distance to its half-space), the larger h on
+    ties; `best` (the largest h) where there is none.
+
+    `min_h_m` (r_h) keeps the choice off the boundary: at 0 it followed the nominal from
+    tick to tick, PASS and FILTER alternated at h ≈ 0 beside a neighbor static on the path
+    and the sampled loop lost 2 cm of separation; at 1 m two static neighbors 18 m apart on
+    the path held the vehicle in front of them for ever (the tie-break acted too late).
+    """
+    k, n = h.shape
+    gap = rows.rhs - rows.coef @ u_ref
+    norm = np.sqrt(row_dot(rows.coef * rows.coef, _ONES))
+    viol = np.where(gap > 0.0, gap / np.maximum(norm, 1e-12), 0.0).reshape(k, n)
+    ok = h >= min_h_m
+    key = np.where(ok, viol, np.inf)
+    least = key.min(axis=0)
+    chosen = ok & (key <= least + 1e-12)
+    pick = np.where(chosen, h, -np.inf).argmax(axis=0)
+    out: NDArray[np.intp] = np.where(ok.any(axis=0), pick, best)
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _escape_directions(count: int) -> Arr:
+    """`count` horizontal unit vectors (count, 3), evenly spaced clockwise from north
+    (read-only: shared between calls)."""
+    az = 2.0 * np.pi * np.arange(count) / count
+    dirs = np.stack((np.cos(az), np.sin(az), np.zeros(count)), axis=1)
+    dirs.flags.writeable = False
+    return dirs
+
+
+def _half_plane_rows(
+    p_ned_m: Arr,
+    v_ned_mps: Arr,
+    balls: NeighborEstimates,
+    b_hor: Arr,
+    valid: NDArray[np.bool_],
+    cfg: BarrierConfig,
+    vehicle: VehicleConfig,
+    dirs: Arr,
+) -> BarrierRows:
+    """Sideways-escape candidates: for each of the M balls and each fixed horizontal unit
+    direction m (K of them), the half-plane barrier
+
+        σ = m·d (d = p − p̂),   c = ḃ − m·w,   h = σ − r_h − b_h − β(c)
+
+    with b_h the bound less its vertical-only part and β, a_b,h as for the horizontal
+    candidate. h ≥ 0 puts the whole horizontal error disc on the far side of a line r_h
+    from us, so the true horizontal separation is ≥ r_h: the neighbor need not be escaped
+    along the line of sight, and one that will pass clear to the side needs nothing. As m is
+    fixed (ṁ = 0), ḣ = −c − β'(b̈ − m·(v̇ − â)) exactly, and the row ḣ + α h ≥ 0 is
+
+        c > 0:  m·u ≥ m·v + (τ/β')(c − α h) + τ (m·â + b̈)        (lagged)
+                m·u ≥ m·v̂ + ḃ − α h                               (kinematic, ṗ = u)
+
+    At h = 0 it asks at most m·(u − v) ≥ τ(a_b,h + a_max): (A4) along m, which a sideways
+    m provides where the line of sight's cannot (a neighbor faster than us from behind),
+    and (A5) of the horizontal candidate. Rows (K·M,) in the order [direction][ball]; an
+    invalid ball's rows are 0·u ≥ 0 with h = NaN.
+    """
+    k_dirs, m = dirs.shape[0], balls.n
+    with np.errstate(invalid="ignore", over="ignore"):
+        d = p_ned_m - balls.p_ned_m
+        w = v_ned_mps - balls.v_ned_mps
+        sigma = dirs @ d.T  # (K, M)
+        m_w = dirs @ w.T
+        b_dot, b_ddot = balls.bound_rate_mps, balls.bound_accel_mps2
+        closing = b_dot - m_w
+        k = cfg.alpha_per_s
+        if cfg.lag_model:
+            tau = vehicle.tau_s
+            inv_ab = 1.0 / cfg.brake_hor_mps2
+            c_pos = np.maximum(closing, 0.0)
+            h = sigma - (cfg.r_h_m + b_hor) - c_pos * (tau + (0.5 * inv_ab) * c_pos)
+            scale = tau / (tau + inv_ab * c_pos)
+            rhs = (dirs @ v_ned_mps)[:, None] + scale * (closing - k * h)
+            rhs = rhs + tau * (dirs @ balls.a_ned_mps2.T + b_ddot)
+            live = closing > 0.0
+        else:
+            h = sigma - (cfg.r_h_m + b_hor)
+            rhs = dirs @ balls.v_ned_mps.T + b_dot - k * h
+            live = np.ones((k_dirs, m), dtype=bool)
+    ok = np.broadcast_to(valid, (k_dirs, m))
+    live = live & ok
+    coef = np.where(live[..., None], dirs[:, None, :], 0.0)
+    return BarrierRows(
+        coef.reshape(k_dirs * m, 3),
+        np.where(live, rhs, 0.0).reshape(-1),
+        np.where(ok, h, np.nan).reshape(-1),
+        ok.reshape(-1).copy(),
+    )
 
 
 @functools.lru_cache(maxsize=64)

@@ -171,14 +171,15 @@ class SafetyFilter:
         return worst, bool((gap <= VERIFY_TOL * (1.0 + np.abs(rhs))).all())
 
     # -- tie-break ------------------------------------------------------------------------
-    def _pass_right(self, u: Arr, coef: Arr, violated: NDArray[np.bool_]) -> Arr:
+    def _pass_right(self, u: Arr, toward_ned_m: Arr, violated: NDArray[np.bool_]) -> Arr:
         """The nominal turned right by 35° when the neighbors marked (rows the nominal
-        violates) lie ahead within ±15° (each, or their mean bearing); otherwise u."""
+        violates; `toward_ned_m` from us to each) lie ahead within ±15° (each, or their mean
+        bearing); otherwise u."""
         ux, uy, _ = u.tolist()
         hor = math.hypot(ux, uy)
         if hor < 1e-3 or not violated.any():
             return u
-        toward = -coef[violated, :2]
+        toward = toward_ned_m[violated, :2]
         norms = np.hypot(toward[:, 0], toward[:, 1])
         unit = norms > 1e-9
         if not unit.any():
@@ -237,7 +238,9 @@ class SafetyFilter:
 
         veh, bar = self.cfg.vehicle, self.cfg.barrier
         u_nom = clip_setpoint(u_in, veh)
-        rows_all = barrier_rows(p, v, neighbors, bar, veh)
+        # Rows chosen for the nominal: of the candidates that certify, the least intrusive.
+        u_ref = effective_setpoint(u_nom, v, veh) if bar.lag_model else u_nom
+        rows_all = barrier_rows(p, v, neighbors, bar, veh, u_ref)
         n_valid = int(np.count_nonzero(rows_all.valid))
         considered = rows_all.valid
         coef, rhs, h_c = rows_all.coef, rows_all.rhs, rows_all.h
@@ -281,7 +284,8 @@ class SafetyFilter:
                 considered,
                 reason,
             )
-        target = self._pass_right(target, coef[:n_used], violated[:n_used])
+        toward = neighbors.p_ned_m[idx] - p  # the bearings, whatever candidate each row is
+        target = self._pass_right(target, toward, violated[:n_used])
         # Empty rows (0·u ≥ 0: opening neighbors) stay out of the solver: an interior-point
         # method reads a zero row with a tight bound as infeasible (piqp did, measured).
         live = np.any(coef != 0.0, axis=1) | (rhs > 0.0)
