@@ -14,7 +14,14 @@ from numpy.typing import NDArray
 from scipy.optimize import linprog
 
 from companion.config import FilterConfig, load_config
-from companion.core.barrier import NeighborEstimates, barrier_rows, floor_row, q_weights
+from companion.core.barrier import (
+    NeighborEstimates,
+    _escape_directions,
+    _half_plane_rows,
+    barrier_rows,
+    floor_row,
+    q_weights,
+)
 from companion.core.filter import VERIFY_TOL, Action, FilterResult, SafetyFilter
 from companion.core.qp import QpProblem, QpSolution, QpStatus
 from companion.core.vehicle import effective_setpoint
@@ -433,3 +440,136 @@ def test_escaping_a_descending_neighbor_never_goes_through_the_floor() -> None:
     assert s["violations"] == 0 and s["min_true_separation_m"] >= bar.r_h_m
     assert float(np.max(rec.p_own_ned_m[:, 2])) <= -bar.floor_alt_m + 1e-6
     assert s["reached_goal"]
+
+
+def _half_plane(
+    cfg: FilterConfig, p: Arr, v: Arr, est: NeighborEstimates, j: int
+) -> tuple[Arr, float, float]:
+    """(coef, rhs, h) of escape direction j's half-plane candidate for the one ball of `est`."""
+    bar = cfg.barrier
+    dirs = _escape_directions(bar.escape_directions)
+    valid = np.ones(est.n, dtype=bool)
+    rows = _half_plane_rows(p, v, est, est.bound_m, valid, bar, cfg.vehicle, dirs)
+    return rows.coef[j], float(rows.rhs[j]), float(rows.h[j])
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(j=st.integers(0, 15), side=st.floats(-60.0, 60.0), m=_MOTION)
+def test_the_sideways_candidate_is_satisfiable_at_h_zero(
+    j: int, side: float, m: tuple[float, ...]
+) -> None:
+    """The flight configuration's half-plane candidates (sideways escape): a neighbor placed
+    anywhere along the line that puts direction j's h at 0, with any motion and bound: some
+    u ∈ U(v) satisfies the row under (A4) along that direction, τ(a_b,h + a_max)."""
+    cfg = FLIGHT
+    veh, bar = cfg.vehicle, cfg.barrier
+    assert bar.escape_directions == 16
+    v, v_hat, b, b_dot = _motion(cfg, m)
+    mdir = _escape_directions(bar.escape_directions)[j]
+    c_pos = max(b_dot - float(mdir @ (v - v_hat)), 0.0)
+    sigma = bar.r_h_m + b + veh.tau_s * c_pos + c_pos**2 / (2 * bar.brake_hor_mps2)
+    across = np.array([-mdir[1], mdir[0], 0.0])
+    p_hat = -sigma * mdir + side * across + np.array([0.0, 0.0, 5.0])
+    est = NeighborEstimates.constant_velocity(
+        p_hat[None, :], v_hat[None, :], [b], [b_dot], [bar.neighbor_accel_max_mps2]
+    )
+    coef, rhs, h = _half_plane(cfg, np.zeros(3), v, est, j)
+    assert abs(h) <= 1e-9 * (1 + sigma)
+    filt = SafetyFilter(cfg)
+    need = bar.brake_hor_mps2 + bar.neighbor_accel_max_mps2
+    assume(_lp_max(filt, v, mdir) - float(mdir @ v) >= veh.tau_s * need)  # (A4) along m
+    assert _lp_max(filt, v, coef) - rhs >= -1e-9
+
+
+def _half_plane_along(
+    s: float, u: Arr, own: tuple[Arr, Arr], nb: tuple[Arr, Arr], b: tuple[float, ...], j: int
+) -> float:
+    """Direction j's half-plane h after s seconds of the lagged motion u starts, the estimate
+    at constant velocity and the bound b(s) = b + ḃ s + ½ b̈ s²."""
+    (p, v), (p_hat, v_hat) = own, nb
+    v_dot = (u - v) / FLIGHT.vehicle.tau_s
+    est = NeighborEstimates.constant_velocity(
+        (p_hat + s * v_hat)[None, :], v_hat[None, :],
+        [b[0] + s * b[1] + 0.5 * b[2] * s * s], [b[1] + s * b[2]], [b[2]],
+    )  # fmt: skip
+    return _half_plane(FLIGHT, p + s * v + 0.5 * s * s * v_dot, v + s * v_dot, est, j)[2]
+
+
+def test_the_sideways_row_is_exact_hdot_along_worst_case_motion() -> None:
+    """coef·u − rhs = λ(ḣ + α h), one λ > 0 for every u, for the half-plane candidates: ḣ
+    by central differences along the lagged motion u starts, the estimate at constant
+    velocity and the bound growing at ḃ, b̈ (nothing counted twice)."""
+    cfg = FLIGHT
+    rng = np.random.default_rng(7)
+    checked = 0
+    while checked < 40:
+        j = int(rng.integers(16))
+        p, v = rng.normal(0, 20, 3), rng.normal(0, 4, 3)
+        p_hat, v_hat = p + rng.normal(0, 40, 3), rng.normal(0, 4, 3)
+        b = (float(rng.uniform(0, 20)), float(rng.uniform(0, 3)), 1.5)
+
+        est0 = NeighborEstimates.constant_velocity(
+            p_hat[None, :], v_hat[None, :], [b[0]], [b[1]], [b[2]]
+        )
+        coef, rhs, h0 = _half_plane(cfg, p, v, est0, j)
+        if not np.any(coef):
+            continue  # opening: the row is empty and h cannot fall
+        ratios = []
+        for _ in range(4):
+            u = rng.normal(0, 5, 3)
+            eps = 1e-5
+            h_dot = (
+                _half_plane_along(eps, u, (p, v), (p_hat, v_hat), b, j)
+                - _half_plane_along(-eps, u, (p, v), (p_hat, v_hat), b, j)
+            ) / (2 * eps)
+            ratios.append(float(coef @ u - rhs) / (h_dot + cfg.barrier.alpha_per_s * h0))
+        assert min(ratios) > 0
+        assert float(np.ptp(ratios)) < 1e-4 * max(1.0, abs(float(np.mean(ratios))))
+        assert coef[2] == 0.0  # the vertical command stays free
+        checked += 1
+
+
+def _escape(cfg: FilterConfig, directions: int) -> FilterConfig:
+    return dataclasses.replace(
+        cfg, barrier=dataclasses.replace(cfg.barrier, escape_directions=directions)
+    )
+
+
+def test_a_neighbor_faster_than_us_from_behind_is_escaped_sideways() -> None:
+    """Issue 36, finding 3: overtaken on our own line at 14 m/s (our speed limit is 12), the
+    line of sight offers no escape (A4 fails) and braking alone lost separation (9.92 m,
+    119 ticks, measured); a half-plane to the side certifies, and ground truth stays
+    ≥ r_min."""
+    behind = [{
+        "id": "B", "icao": 0xABC321,
+        "motion": {"kind": "straight", "p0_ned_m": [-60, 0, -50], "v_ned_mps": [14, 0, 0]},
+    }]  # fmt: skip
+    old = run_closed_loop(_scenario("behind", behind), _escape(FLIGHT, 0)).summary()  # type: ignore[arg-type]
+    assert old["violations"] > 0
+    s = run_closed_loop(_scenario("behind", behind), FLIGHT).summary()  # type: ignore[arg-type]
+    assert s["violations"] == 0 and s["min_true_separation_m"] >= FLIGHT.barrier.r_h_m
+    assert s["reached_goal"]
+
+
+@pytest.mark.parametrize("offset_m", [20.0, 30.0])
+def test_traffic_that_passes_clear_to_the_side_is_left_alone(offset_m: float) -> None:
+    """Issue 36, finding 1: a head-on at 16 m/s closing that would pass 2-3 r_min to the
+    side (the neighbor's state known, its acceleration ≤ a_max): braking along the line of
+    sight deviated up to 10 m/s (measured); with sideways escape no tick deviates by
+    0.5 m/s or more, and ground truth keeps the offset."""
+    head_on = [{
+        "id": "X", "icao": 0xABC123,
+        "motion": {"kind": "head_on", "speed_mps": 8.0, "meet_time_s": 20.0,
+                   "own_speed_mps": 8.0, "lateral_offset_m": offset_m},
+    }]  # fmt: skip
+
+    def deviation(cfg: FilterConfig) -> tuple[int, float]:
+        r = run_closed_loop(_scenario("clear", head_on), cfg)  # type: ignore[arg-type]
+        dev = np.linalg.norm(r.u_cmd_ned_mps - r.u_nom_ned_mps, axis=1)
+        return int(np.count_nonzero(dev >= 0.5)), r.min_true_separation_m
+
+    old_ticks, _ = deviation(_escape(FLIGHT, 0))
+    assert old_ticks > 100
+    ticks, sep = deviation(FLIGHT)
+    assert ticks == 0
+    assert sep >= offset_m - 0.5
