@@ -49,7 +49,9 @@ true separation wherever h ≥ 0, and a jump below 0 is recovered at rate α (th
 never passes the nominal command while any h < 0). The horizontal-separation candidate
 (`barrier_rows`) is the case Q = diag(1, 1, 0), s = 1 of the same argument, braking at
 a_b,h with (A5) as a_b,h + a_max ≤ A_h cos 22.5° (a horizontal n needs no vertical
-acceleration). Paper form: h = ρ² − b − r_h (as
+acceleration). The sideways-escape candidates (`_half_plane_rows`) are the same argument
+along a fixed horizontal m (ṁ = 0, s = 1, a_b,h). The argument is continuous-time: the
+rows hold at each tick, not between ticks (docs/design.md §4.5). Paper form: h = ρ² − b − r_h (as
 printed, no lag model, kept as a baseline).
 """
 
