@@ -1,4 +1,5 @@
-"""Monte Carlo campaigns: the small in-envelope campaign, replay by index, Ray, faults."""
+"""Monte Carlo campaigns: the small in-envelope campaign, replay by index, Ray, faults, miss
+distances, the nuisance figure and lead time, encounters that can happen."""
 
 from __future__ import annotations
 
@@ -13,17 +14,30 @@ import pytest
 
 from companion.cli import main
 from companion.errors import ConfigError
+from sim_bridge.scenario import (
+    IntruderSpec,
+    OwnSpec,
+    ReportModel,
+    Scenario,
+    SimSpec,
+    StraightMotion,
+)
 from tests.conftest import ROOT
 from tools.campaign import (
     FAULTS,
     CampaignSpec,
+    Envelope,
+    aggregate,
+    deviation_episodes,
     generate,
     load_spec,
     method_config,
     run_campaign,
     run_encounter,
+    start_margins_m,
     write_outputs,
 )
+from tools.risk import clopper_pearson
 
 SMALL = ROOT / "configs" / "campaigns" / "small.toml"
 
@@ -232,3 +246,282 @@ def test_a_drawn_pressure_altitude_encounter_keeps_the_true_separation() -> None
     assert row["conflict"] and row["nominal_min_sep_m"] < 0.5 * row["r_min_m"], row
     assert row["violation_s"] == 0.0 and row["min_sep_m"] >= row["r_min_m"], row
     assert row["bound_coverage"] == 1.0 and row["goal_reached"], row
+
+
+# -- issue 36: miss distances, the nuisance figure and lead time, encounters that can happen
+ENVELOPE = ROOT / "configs" / "campaigns" / "envelope.toml"
+BACKGROUND = ROOT / "configs" / "campaigns" / "background.toml"
+
+
+def _flat(obj: Any) -> list[str]:
+    """Every number of `obj` (dataclasses, containers) exactly, as float.hex."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return [v for f in dataclasses.fields(obj) for v in _flat(getattr(obj, f.name))]
+    if isinstance(obj, dict):
+        return [v for k in sorted(obj) for v in [str(k), *_flat(obj[k])]]
+    if isinstance(obj, list | tuple):
+        return [v for x in obj for v in _flat(x)]
+    if isinstance(obj, bool | str) or obj is None:
+        return [str(obj)]
+    return [float(obj).hex()]
+
+
+def _fingerprint(encounters: list[Any]) -> str:
+    import hashlib
+
+    parts: list[str] = []
+    for e in encounters:
+        sc = e.scenario
+        parts += [e.cls, *_flat((sc.own.start_ned_m, sc.own.goal_ned_m, sc.sim.wind_ned_mps))]
+        parts += _flat((sc.sim.seed, e.params, e.meet_time_s, e.cruise_mps))
+        for s in sc.intruders:
+            r = s.report
+            parts += [s.id, s.motion_kind, *_flat(s.motion)]
+            parts += _flat((r.rate_hz, r.latency_s, r.pos_noise_m, r.dropout, r.velocity_valid))
+            parts += _flat(r.seed)
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
+def test_encounters_without_a_miss_distance_are_those_drawn_before_it() -> None:
+    """The first 30 encounters of the envelope spec, drawn unchecked, are bit for bit those
+    of the generator before miss distances and the start check (its fingerprint, taken
+    then); checked, an encounter whose first draw can happen is that same draw."""
+    spec, cfg = load_spec(ENVELOPE)
+    raw = [generate(spec, i) for i in range(30)]
+    assert _fingerprint(raw) == "42e11c1e67a4281ec371984768fad3b7302285ffbfa99fb4efbb2d5d260b8ec6"
+    checked = [generate(spec, i, cfg=cfg) for i in range(30)]
+    kept = [c for c, r in zip(checked, raw, strict=True) if not c.rejected_draws]
+    assert 20 < len(kept) < 30  # some are drawn again (overtaking from behind, mostly)
+    assert all(c == r for c, r in zip(checked, raw, strict=True) if not c.rejected_draws)
+    assert all("miss_distance_m" not in e.params for e in raw)
+
+
+def _unmitigated_cpa(enc: Any) -> tuple[float, float, float, bool]:
+    """Horizontal miss (m), its time (s), the vertical offset then (m) and the side (left
+    of the relative velocity) of the single straight intruder against the own vehicle
+    flying its mission straight at its speed, reaching the generator's meeting point
+    (cruise × (t_meet − 1.5 s) along the mission) at the meeting time."""
+    own = enc.scenario.own
+    start, goal = np.array(own.start_ned_m), np.array(own.goal_ned_m)
+    fwd = (goal - start) / np.linalg.norm(goal - start)
+    v_own = fwd * enc.cruise_mps
+    meet = start + v_own * max(enc.meet_time_s - 1.5, 1.0)
+    (intruder,) = enc.scenario.intruders
+    p0, v = np.array(intruder.motion.p0_ned_m), np.array(intruder.motion.v_ned_mps)
+    rel0 = p0 - (meet - v_own * enc.meet_time_s)  # relative position at t = 0
+    w = v - v_own
+    t_cpa = -float(rel0[:2] @ w[:2]) / float(w[:2] @ w[:2])
+    rel = rel0 + w * t_cpa
+    left = w[0] * rel[1] - w[1] * rel[0] > 0.0
+    return float(np.hypot(rel[0], rel[1])), t_cpa, float(rel[2]), bool(left)
+
+
+def test_a_drawn_miss_distance_is_the_unmitigated_closest_approach() -> None:
+    """With miss_distance_m, the straight intruder passes the own vehicle's straight path at
+    exactly the drawn horizontal miss, at the meeting time, on either side; every other
+    draw of the encounter is that of the same spec without the key (its own stream)."""
+    spec, cfg = load_spec(BACKGROUND)
+    assert spec.envelope.miss_distance_m == (20.0, 80.0)
+    assert set(spec.classes) == {"head_on", "crossing", "overtaking", "vertical"}
+    plain = dataclasses.replace(
+        spec, envelope=dataclasses.replace(spec.envelope, miss_distance_m=None)
+    )
+    misses, sides = [], set()
+    for i in range(60):
+        enc, ref = generate(spec, i), generate(plain, i)
+        miss, t_cpa, _, left = _unmitigated_cpa(enc)
+        assert miss == pytest.approx(enc.params["miss_distance_m"], abs=1e-6), i
+        assert t_cpa == pytest.approx(enc.meet_time_s, abs=1e-6), i
+        assert enc.in_envelope
+        misses.append(miss)
+        (a,), (b,) = enc.scenario.intruders, ref.scenario.intruders
+        assert a.motion.v_ned_mps == b.motion.v_ned_mps and a.report == b.report
+        assert (enc.cls, enc.scenario.own, enc.scenario.sim) == (
+            ref.cls,
+            ref.scenario.own,
+            ref.scenario.sim,
+        )
+        assert {k: v for k, v in enc.params.items() if k != "miss_distance_m"} == ref.params
+        sides.add(left)
+    assert min(misses) >= 20.0 and max(misses) <= 80.0
+    assert min(misses) < 30.0 and max(misses) > 70.0 and sides == {True, False}
+    # ... and without the key, the lateral offset of before: a miss under 0.8 r_min
+    assert all(_unmitigated_cpa(generate(plain, i))[0] < 8.0 + 1e-6 for i in range(20))
+    # every background encounter can happen; those refused were drawn again
+    assert all(
+        min(start_margins_m(generate(spec, i, cfg=cfg).scenario, cfg)) >= 0 for i in range(30)
+    )
+
+
+def test_a_drawn_vertical_miss_sets_the_height_difference_at_closest_approach() -> None:
+    spec, _ = load_spec(BACKGROUND)
+    both = dataclasses.replace(
+        spec, envelope=dataclasses.replace(spec.envelope, vertical_miss_m=(5.0, 15.0))
+    )
+    heights = []
+    for i in range(30):
+        enc = generate(both, i)
+        miss, _, dz, _ = _unmitigated_cpa(enc)
+        assert miss == pytest.approx(enc.params["miss_distance_m"], abs=1e-6)
+        assert abs(dz) == pytest.approx(enc.params["vertical_miss_m"], abs=1e-6)
+        heights.append(dz)
+        # the horizontal draw is that of the spec without the vertical key
+        assert enc.params["miss_distance_m"] == generate(spec, i).params["miss_distance_m"]
+    assert min(map(abs, heights)) >= 5.0 and max(map(abs, heights)) <= 15.0
+    assert min(heights) < 0.0 < max(heights)
+
+
+def test_the_envelope_bounds_a_miss_distance_only_when_it_states_one(tmp_path: Path) -> None:
+    assert Envelope().contains({"miss_distance_m": 500.0, "vertical_miss_m": 1.0})
+    box = Envelope(miss_distance_m=(20.0, 80.0))
+    assert box.contains({"miss_distance_m": 20.0}) and not box.contains({"miss_distance_m": 85.0})
+    with pytest.raises(ConfigError, match="miss_distance_m"):
+        Envelope(miss_distance_m=(-5.0, 10.0))
+    with pytest.raises(ConfigError, match="vertical_miss_m"):
+        Envelope(vertical_miss_m=(10.0, 5.0))
+    bad = tmp_path / "bad.toml"
+    bad.write_text(
+        f'config = "{ROOT / "configs" / "companion.toml"}"\n[envelope]\nmiss_distance_m = [1.0]\n'
+    )
+    with pytest.raises(ConfigError, match="miss_distance_m"):
+        load_spec(bad)
+
+
+def test_start_margin_is_distance_less_what_reacting_from_rest_needs() -> None:
+    """An intruder 100 m north closing at 5 m/s on ADS-B: c = 5 + ε_v; needed
+    r_h + adsb_accuracy + τ c + c²/(2 a_b). Also heard on MAVLink, its better accuracy
+    counts; one flying away closes at ε_v only."""
+    _, cfg = load_spec(ENVELOPE)
+    bar, tr = cfg.barrier, cfg.traffic
+    own = OwnSpec((0.0, 0.0, -50.0), (200.0, 0.0, -50.0))
+    report = ReportModel()
+
+    def scenario(v_north: float, also: tuple[Any, ...] = ()) -> Scenario:
+        motion = StraightMotion((100.0, 0.0, -50.0), (v_north, 0.0, 0.0))
+        return Scenario(
+            "t",
+            10.0,
+            0.02,
+            own,
+            (IntruderSpec("I0", "straight", motion, report, also=also),),
+            SimSpec(),
+        )
+
+    def need(c: float, b0: float) -> float:
+        return bar.r_h_m + b0 + cfg.vehicle.tau_s * c + c * c / (2.0 * bar.brake_hor_mps2)
+
+    c = 5.0 + bar.velocity_error_mps
+    (m,) = start_margins_m(scenario(-5.0), cfg)
+    assert m == pytest.approx(100.0 - need(c, tr.adsb_accuracy_m))
+    (m2,) = start_margins_m(scenario(-5.0, (("mavlink", report),)), cfg)
+    assert m2 == pytest.approx(100.0 - need(c, min(tr.adsb_accuracy_m, tr.cooperative_accuracy_m)))
+    (m3,) = start_margins_m(scenario(5.0), cfg)
+    assert m3 == pytest.approx(100.0 - need(bar.velocity_error_mps, tr.adsb_accuracy_m))
+    (m4,) = start_margins_m(scenario(-40.0), cfg)
+    assert m4 < 0.0  # 100 m at 40 m/s cannot be flown safely from rest
+
+
+def test_draws_that_cannot_happen_are_drawn_again_in_their_class() -> None:
+    """Envelope spec: a draw whose intruder starts too close for the own vehicle to react
+    from rest (overtaking from behind, mostly) is drawn again, keeping its class; the count
+    is recorded. A loitering intruder circling near the own start (a slow own vehicle: the
+    meeting point is close) is refused the same way."""
+    spec, cfg = load_spec(ENVELOPE)
+    redrawn = []
+    for i in range(40):
+        enc, raw = generate(spec, i, cfg=cfg), generate(spec, i)
+        assert min(start_margins_m(enc.scenario, cfg)) >= 0.0
+        assert enc.cls == raw.cls and enc == generate(spec, i, cfg=cfg)
+        if enc.rejected_draws:
+            assert min(start_margins_m(raw.scenario, cfg)) < 0.0
+            assert set(enc.rejected_draws) == {f"{enc.cls}: intruder too close at start"}
+            assert enc.scenario != raw.scenario and enc.in_envelope
+            redrawn.append(enc.cls)
+        else:
+            assert enc == raw
+    assert redrawn and redrawn.count("overtaking") >= len(redrawn) / 2, redrawn
+    slow = dataclasses.replace(
+        spec,
+        classes={"loitering": 1.0},
+        sample=dataclasses.replace(spec.envelope, own_speed_mps=(1.0, 1.5)),
+    )
+    near = [generate(slow, i) for i in range(40)]
+    own = np.array(near[0].scenario.own.start_ned_m)
+    dists = [
+        float(np.linalg.norm(m.p_ned_m - own)) for e in near for m in e.scenario.build_motions()
+    ]
+    assert min(dists) < 10.0  # the offender: a loiterer starting within r_min of the start
+    fixed = [generate(slow, i, cfg=cfg) for i in range(40)]
+    assert sum(bool(e.rejected_draws) for e in fixed) >= 5
+    assert all(min(start_margins_m(e.scenario, cfg)) >= 0.0 for e in fixed)
+    assert all(e.cls == "loitering" for e in fixed)
+
+
+def test_deviation_episodes_are_held_deviations_only() -> None:
+    dt = 0.02
+    flags = [False] * 10 + [True] * 49 + [False] * 5 + [True] * 50 + [False] + [True] * 80
+    times = [dt * (k + 1) for k in range(len(flags))]
+    count, first = deviation_episodes(times, flags, dt)
+    assert count == 2  # 0.98 s is not held long enough; 1.0 s and 1.6 s are
+    assert first == pytest.approx(times[10 + 49 + 5])
+    assert deviation_episodes(times, [False] * len(times), dt) == (0, None)
+    assert deviation_episodes(times[:50], [True] * 50, dt) == (1, times[0])
+
+
+def test_nuisance_rate_is_the_share_of_clear_passes_with_a_deviation() -> None:
+    """Clear passes are the encounters that flown deaf keep ≥ 3 r_min; the old figure (any
+    intervention on a non-conflict) keeps its own name."""
+    nominal = [5.0, 20.0, 29.9, 30.0, 45.0, 60.0, 80.0, 90.0]
+    episodes = [2, 1, 1, 1, 0, 2, 0, 0]
+    interventions = [1, 1, 0, 1, 1, 1, 0, 0]
+    leads = [8.0, 6.0, 4.0, 2.0, None, 10.0, None, None]
+    rows = [
+        {
+            "index": i, "class": "head_on", "method": "ours", "in_envelope": True,
+            "min_sep_m": max(n, 12.0), "min_sep_ratio": max(n, 12.0) / 10.0, "r_min_m": 10.0,
+            "nominal_min_sep_m": n, "conflict": n < 10.0, "violation_s": 0.0,
+            "goal_reached": True, "time_overhead_s": 0.0, "path_overhead": 0.0,
+            "interventions": a, "intervention_total_s": float(a), "bound_coverage": 1.0,
+            "bad_setpoints": 0, "qp_status": {}, "actions": {"pass": 1},
+            "deviation_episodes": e, "lead_time_s": lead,
+        }
+        for i, (n, e, a, lead) in enumerate(
+            zip(nominal, episodes, interventions, leads, strict=True)
+        )
+    ]  # fmt: skip
+    m = aggregate(rows, ("ours",))["methods"]["ours"]
+    assert m["clear_passes"] == 5  # 30, 45, 60, 80, 90 m
+    assert m["nuisance_rate"] == pytest.approx(2 / 5)  # deviations at 30 m and at 60 m
+    assert m["nuisance_rate_ci"] == pytest.approx(list(clopper_pearson(2, 5)))
+    assert m["intervened_non_conflicts_rate"] == pytest.approx(4 / 7)
+    assert m["lead_time_p50_s"] == pytest.approx(6.0)
+    assert m["lead_time_p95_s"] == pytest.approx(float(np.percentile([8, 6, 4, 2, 10], 95)))
+    none = aggregate([r | {"nominal_min_sep_m": 12.0} for r in rows], ("ours",))["methods"]["ours"]
+    assert none["clear_passes"] == 0 and none["nuisance_rate"] is None
+    assert none["nuisance_rate_ci"] is None
+
+
+@pytest.mark.slow
+def test_a_background_encounter_reports_its_deviation_and_lead_time(tmp_path: Path) -> None:
+    """Background encounter 0 (head on, 25.6 m unmitigated miss): the nominal run's closest
+    approach comes at the drawn miss near the meeting time; `ours` deviates first well
+    before it. An envelope encounter drawn again reports its refused draws in
+    campaign.json, and encounters.csv carries the new columns."""
+    spec, cfg = load_spec(BACKGROUND)
+    spec = dataclasses.replace(spec, methods=("ours",))
+    enc = generate(spec, 0, cfg=cfg)
+    (row,) = run_encounter(spec, cfg, 0)
+    assert row["nominal_min_sep_m"] == pytest.approx(enc.params["miss_distance_m"], abs=3.0)
+    assert abs(row["nominal_cpa_t_s"] - enc.meet_time_s) < 1.5
+    assert row["deviation_episodes"] >= 1 and row["first_deviation_t_s"] is not None
+    assert row["lead_time_s"] == pytest.approx(row["nominal_cpa_t_s"] - row["first_deviation_t_s"])
+    assert row["lead_time_s"] > 0.0 and row["rejected_draws"] == {}
+    env, _ = load_spec(ENVELOPE)
+    env = dataclasses.replace(env, encounters=1, methods=("ours",))
+    index = next(i for i in range(40) if generate(env, i, cfg=cfg).rejected_draws)
+    (again,) = run_encounter(env, cfg, index)
+    doc = write_outputs(tmp_path, env, [again, row | {"method": "other"}], 0.0, "test")
+    saved = json.loads((tmp_path / "campaign.json").read_text())
+    assert saved["rejected_draws"] == doc["rejected_draws"] == again["rejected_draws"] != {}
+    header = (tmp_path / "encounters.csv").read_text().splitlines()[0].split(",")
+    assert {"lead_time_s", "deviation_episodes", "nominal_min_sep_m"} <= set(header)

@@ -49,6 +49,7 @@ def _row(index: int, method: str, min_sep: float, nominal: float, interventions:
         "intervention_total_s": 2.0 * interventions, "bound_coverage": 1.0,
         "bad_setpoints": 0, "qp_status": {},
         "actions": {"softened": 3} if fallback else {"pass": 100},
+        "deviation_episodes": interventions, "lead_time_s": None,
     }  # fmt: skip
 
 
@@ -66,7 +67,8 @@ def test_aggregate_reports_risk_nmac_nuisance_and_fallback_share() -> None:
     assert m["risk_ratio_ci"][0] < 0.25 < m["risk_ratio_ci"][1]
     assert m["nmac_risk_ratio"] == pytest.approx(0.0)  # no NMAC against two
     assert math.isfinite(m["nmac_risk_ratio_ci"][1]) and m["nmac_risk_ratio_ci"][0] == 0.0
-    assert m["nuisance_rate"] == pytest.approx(2 / 6)
+    assert m["nuisance_rate"] == pytest.approx(2 / 6)  # all six clear passes (≥ 3 r_min)
+    assert m["intervened_non_conflicts_rate"] == pytest.approx(2 / 6)
     assert m["interventions_per_conflict"] == pytest.approx(5 / 4)
     assert m["intervention_s_per_conflict"] == pytest.approx(10 / 4)
     assert m["fallback_share"] == pytest.approx(1 / 10)

@@ -4,14 +4,27 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from companion.cli import main
 from tests.conftest import ROOT
 from tools.campaign import load_spec, run_method
-from tools.search import DIMENSIONS, VectorDraws, encounter_at, search
+from tools.search import (
+    _INVALID_SCORE,
+    DIMENSIONS,
+    Flight,
+    SearchResult,
+    VectorDraws,
+    _evaluate,
+    encounter_at,
+    flown_score,
+    search,
+    summary,
+)
 
 SMALL = ROOT / "configs" / "campaigns" / "small.toml"
 
@@ -68,3 +81,28 @@ def test_search_command_writes_the_worst_and_its_replay(
     row = json.loads(capsys.readouterr().out)
     assert row["min_sep_ratio"] == pytest.approx(doc["worst"]["min_sep_ratio"], rel=1e-9)
     assert Path(row["logs"]["flight_log"]).exists()
+
+
+def test_a_point_that_cannot_happen_is_scored_invalid_and_never_the_worst() -> None:
+    """An overtaking point whose intruder starts too close to react to is not flown: its
+    score lies above every flown point's (even an infinite ratio outside the envelope), the
+    worst found is a flown point, and the summary counts it."""
+    spec, cfg = load_spec(SMALL)
+    spec = dataclasses.replace(spec, classes={"overtaking": 1.0})
+    g = np.random.default_rng(0)
+    x = next(
+        p
+        for p in (tuple(g.uniform(size=DIMENSIONS)) for _ in range(200))
+        if encounter_at(spec, p, cfg).invalid is not None
+    )
+    assert encounter_at(spec, x).invalid is None  # not checked without the configuration
+    bad = _evaluate((spec, cfg, "ours", tuple(float(v) for v in x)))
+    assert bad.invalid == "intruder too close at start" and math.isnan(bad.min_sep_ratio)
+    assert bad.score > _INVALID_SCORE > flown_score(math.inf, False) > flown_score(50.0, True)
+    ok = Flight((0.5,) * DIMENSIONS, flown_score(50.0, True), 50.0, True, "overtaking", {})
+    res = SearchResult("ours", 3, [bad, ok, bad])
+    assert res.worst is ok and res.invalid_reasons == {"intruder too close at start": 2}
+    doc = summary(res, SMALL, Path("out"))
+    assert doc["invalid_flights"] == 2 and doc["flights"] == 3
+    assert doc["worst"]["valid"] and doc["worst"]["found_at_flight"] == 2
+    assert not doc["violation_found"]

@@ -1,9 +1,12 @@
 """`companion campaign`: seeded Monte Carlo encounters, baselines and fault injection.
 
 A spec (TOML, `CampaignSpec`) states the design envelope and what to draw. Encounter `i`
-is a pure function of (spec, i): `generate(spec, i)` builds its scenario, configuration
-changes and fault from `numpy.random.default_rng([spec.seed, i])`, so any encounter is
-replayed by its index (`companion campaign --spec F --replay I`). Each encounter is flown
+is a pure function of (spec, i) and the companion configuration the spec names:
+`generate(spec, i, cfg=cfg)` builds its scenario, configuration changes and fault from
+`numpy.random.default_rng([spec.seed, i])`, drawn again (same class) from
+[spec.seed, i, 100 + attempt] while an intruder starts too close for the own vehicle to
+react (`start_margins_m`), so any encounter is replayed by its index
+(`companion campaign --spec F --replay I`). Each encounter is flown
 in lockstep (`tools.sitl.Lockstep`: the simulator's MAVLink bytes through the
 companion's decoder, tick and encoder, as in flight) once per method, plus once with the
 companion deaf to traffic (`nominal`: the mission's own path, for the overheads and for
@@ -44,7 +47,7 @@ from companion.config import (
     read_toml,
     rng,
 )
-from companion.core.barrier import q_distance
+from companion.core.barrier import q_distance, q_weights
 from companion.errors import ConfigError
 from companion.geodesy import LocalFrame
 from companion.logs.flightlog import json_safe
@@ -58,7 +61,7 @@ from sim_bridge.scenario import (
     StraightMotion,
     TurningMotion,
 )
-from tools.risk import risk_ratio
+from tools.risk import clopper_pearson, risk_ratio
 from tools.sitl import LinkFaults, Lockstep
 
 Arr = NDArray[np.float64]
@@ -124,21 +127,32 @@ class Envelope:
     # |offset| of a pressure altitude from the true height (`pressure_share`); as the
     # envelope, within the bound the decoder states for it (`load_spec` checks)
     altitude_offset_m: Span = (0.0, TrafficConfig().pressure_altitude_extra_m)
+    # The single straight intruder's (head_on, crossing, overtaking, vertical geometries,
+    # and the fault classes flown on them) horizontal miss distance at the unmitigated
+    # closest approach (own vehicle on its mission at its speed), drawn in this range on a
+    # side drawn at random; None: the lateral offset of ±0.8 r_min at the meeting point.
+    miss_distance_m: Span | None = None
+    # ... and its vertical offset at the meeting time (up or down at random); None: none.
+    vertical_miss_m: Span | None = None
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            lo, hi = getattr(self, f.name)
+            span = getattr(self, f.name)
+            if span is None:
+                continue
+            lo, hi = span
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise ConfigError(f"{f.name} = [{lo}, {hi}] must be finite with lo ≤ hi")
-        if self.altitude_offset_m[0] < 0.0:
-            raise ConfigError(
-                f"altitude_offset_m = {list(self.altitude_offset_m)}: a magnitude, ≥ 0"
-            )
+        for name in ("altitude_offset_m", "miss_distance_m", "vertical_miss_m"):
+            span = getattr(self, name)
+            if span is not None and span[0] < 0.0:
+                raise ConfigError(f"{name} = {list(span)}: a magnitude, ≥ 0")
 
     def contains(self, params: dict[str, float]) -> bool:
+        """Whether every drawn quantity lies in its range (a range of None bounds nothing)."""
         for key, value in params.items():
-            lo, hi = getattr(self, key)
-            if not lo - 1e-9 <= value <= hi + 1e-9:
+            span = getattr(self, key)
+            if span is not None and not span[0] - 1e-9 <= value <= span[1] + 1e-9:
                 return False
         return True
 
@@ -227,6 +241,11 @@ class Encounter:
     cruise_mps: float
     meet_time_s: float
     fault: dict[str, Any]
+    # Draws of this encounter's class refused before this one, by reason (`generate`)
+    rejected_draws: dict[str, int] = field(default_factory=dict)
+    # Why the draw cannot happen (`start_margins_m`), when it was not redrawn (a search's
+    # point); None: it can, or it was not checked
+    invalid: str | None = None
 
 
 def _u(g: Draws, span: Span) -> float:
@@ -262,13 +281,95 @@ class Draws(Protocol):
     def integers(self, high: int, /) -> Any: ...
 
 
-def generate(spec: CampaignSpec, index: int, draws: Draws | None = None) -> Encounter:
+MAX_DRAWS = 200  # draws of one encounter's class before `generate` gives up
+TOO_CLOSE = "intruder too close at start"
+
+_SOURCE_ACCURACY = {  # announce → the TrafficConfig field of its stated 95 % accuracy
+    "adsb": "adsb_accuracy_m",
+    "mavlink": "cooperative_accuracy_m",
+    "remote_id": "remote_id_accuracy_m",
+    "utm": "utm_accuracy_m",
+}
+
+
+def start_margins_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
+    """Per intruder: its Q-distance from the own start at t = 0 less what the own vehicle
+    needs there to react from rest, r_h + b0 + τ c + c²/(2 a_b) (≥ 0: the encounter can
+    be flown safely at all). c is the intruder's closing speed towards the own start
+    (≥ 0, the rate at which that Q-distance falls) plus barrier.velocity_error_mps; τ is
+    vehicle.tau_s, a_b barrier.brake_hor_mps2 and r_h barrier.r_h_m of `cfg` (the
+    configuration the spec names, not a method's variant). b0, the bound the first report
+    starts from, is the 95 % accuracy `cfg.traffic` states for the intruder's source
+    (adsb_accuracy_m, cooperative_accuracy_m, remote_id_accuracy_m, utm_accuracy_m); for
+    an aircraft heard on several sources, the smallest of theirs (the best the companion
+    can hold it to)."""
+    bar, tau = cfg.barrier, cfg.vehicle.tau_s
+    own = np.asarray(sc.own.start_ned_m, dtype=float)
+    qw = q_weights(bar)
+    out = []
+    for spec_i, motion in zip(sc.intruders, sc.build_motions(), strict=True):
+        d = np.asarray(motion.p_ned_m, dtype=float) - own
+        dist_m = float(q_distance(d, bar))
+        rate = float(np.dot(qw * d, motion.v_ned_mps)) / dist_m if dist_m > 0.0 else -math.inf
+        c_mps = max(0.0, -rate) + bar.velocity_error_mps
+        if not math.isfinite(c_mps):
+            c_mps = float(np.linalg.norm(motion.v_ned_mps)) + bar.velocity_error_mps
+        b0_m = min(getattr(cfg.traffic, _SOURCE_ACCURACY[a]) for a, _ in spec_i.sources)
+        need_m = bar.r_h_m + b0_m + tau * c_mps + c_mps**2 / (2.0 * bar.brake_hor_mps2)
+        out.append(dist_m - need_m)
+    return out
+
+
+def generate(
+    spec: CampaignSpec,
+    index: int,
+    draws: Draws | None = None,
+    cfg: CompanionConfig | None = None,
+) -> Encounter:
     """Encounter `index` of `spec` (deterministic). With `draws`, every random quantity is
-    taken from it instead (tools.search: a point of the encounter space)."""
-    g: Draws = np.random.default_rng([spec.seed, index]) if draws is None else draws
+    taken from it instead (tools.search: a point of the encounter space).
+
+    With `cfg` (the companion configuration the spec names), a draw in which an intruder
+    starts too close to react to (`start_margins_m` < 0) is refused: the class stays the
+    one drawn and the rest is drawn again from stream [seed, index, 100 + attempt], up to
+    `MAX_DRAWS` times (`rejected_draws` counts the refusals). With `draws` there is no
+    redraw: the encounter is marked `invalid`. Without `cfg`, nothing is checked."""
+    if draws is not None:
+        enc = _draw(spec, index, draws, None)
+        if cfg is not None and min(start_margins_m(enc.scenario, cfg), default=0.0) < 0.0:
+            enc = dataclasses.replace(enc, invalid=TOO_CLOSE)
+        return enc
+    rejected = Counter[str]()
+    cls: str | None = None
+    for attempt in range(MAX_DRAWS):
+        key = [spec.seed, index] if attempt == 0 else [spec.seed, index, 100 + attempt]
+        enc = _draw(spec, index, key, cls)
+        if cfg is None:
+            return enc
+        cls = enc.cls
+        if min(start_margins_m(enc.scenario, cfg), default=0.0) >= 0.0:
+            return dataclasses.replace(enc, rejected_draws=dict(rejected))
+        rejected[f"{cls}: {TOO_CLOSE}"] += 1
+    raise ConfigError(
+        f"encounter {index} of {spec.name}: no draw of class {cls!r} in {MAX_DRAWS} has every "
+        "intruder far enough from the own start to react (tools.campaign.start_margins_m)"
+    )
+
+
+def _draw(spec: CampaignSpec, index: int, source: Draws | list[int], cls: str | None) -> Encounter:
+    """One draw of encounter `index`: from `source` (a point's draws), or from the streams
+    seeded by `source` (its sub-streams [*source, k]); `cls` overrides the class drawn."""
+
+    def stream(k: int | None = None) -> Draws:
+        if not isinstance(source, list):
+            return source
+        return np.random.default_rng(source if k is None else [*source, k])
+
+    g = stream()
     names = [k for k, w in spec.classes.items() if w > 0]
     weights = np.array([spec.classes[k] for k in names])
-    cls = names[int(g.choice(len(names), p=weights / weights.sum()))]
+    drawn = names[int(g.choice(len(names), p=weights / weights.sum()))]
+    cls = drawn if cls is None else cls
     d = spec.draw
     own_speed = _u(g, d.own_speed_mps)
     tau = _u(g, d.tau_s)
@@ -286,7 +387,7 @@ def generate(spec: CampaignSpec, index: int, draws: Draws | None = None) -> Enco
     params: dict[str, float] = {"own_speed_mps": own_speed, "tau_s": tau, "wind_mps": wind}
     truth: dict[str, Any] = {}
     if spec.model_mismatch:  # own stream: the encounters stay those of the same seed
-        gm: Draws = np.random.default_rng([spec.seed, index, 1]) if draws is None else draws
+        gm = stream(1)
         params["accel_scale"] = _u(gm, d.accel_scale)
         params["speed_scale"] = _u(gm, d.speed_scale)
         truth = {
@@ -313,9 +414,39 @@ def generate(spec: CampaignSpec, index: int, draws: Draws | None = None) -> Enco
         params["report_rate_hz"] = min(params.get("report_rate_hz", math.inf), rep.rate_hz)
         intruders.append(IntruderSpec(f"I{k}", kind, motion, rep, icao=0xA00000 + k + 1))
 
-    def crossing_at(point: Arr, angle_deg: float, speed: float, t: float, vd: float = 0.0) -> None:
+    gx = stream(3)  # miss distances: drawn only when the spec asks for them
+
+    def passing(v: Arr, offset: Arr) -> Arr:
+        """Where a straight intruder of velocity v passes relative to `meet` at t_meet: the
+        drawn lateral `offset`, or with `miss_distance_m` a miss M across the relative
+        velocity w (relative position offset + w (t − t_meet): its closest approach is M at
+        t_meet); with `vertical_miss_m`, that far above or below."""
+        if d.miss_distance_m is not None:
+            miss = _u(gx, d.miss_distance_m)
+            side = 1.0 if gx.uniform() < 0.5 else -1.0
+            w = v - fwd * own_speed
+            w_mps = math.hypot(w[0], w[1])
+            across = right if w_mps < 1e-6 else np.array([-w[1], w[0], 0.0]) / w_mps
+            offset = across * side * miss
+            params["miss_distance_m"] = miss
+        if d.vertical_miss_m is not None:
+            dz = _u(gx, d.vertical_miss_m)
+            offset = offset + np.array([0.0, 0.0, dz if gx.uniform() < 0.5 else -dz])
+            params["vertical_miss_m"] = dz
+        return offset
+
+    def crossing_at(
+        point: Arr,
+        angle_deg: float,
+        speed: float,
+        t: float,
+        vd: float = 0.0,
+        offset: Arr | None = None,
+    ) -> None:
         a = math.radians(angle_deg)
         v = (fwd * math.cos(a) + right * math.sin(a)) * speed + np.array([0.0, 0.0, vd])
+        if offset is not None:  # the single straight intruder of its geometry
+            point = point + passing(v, offset)
         add("straight", _straight(point, v, t), speed)
 
     geometry = (
@@ -328,20 +459,20 @@ def generate(spec: CampaignSpec, index: int, draws: Draws | None = None) -> Enco
     speed = _u(g, d.intruder_speed_mps)
     offset = right * g.uniform(-0.8 * r, 0.8 * r)
     if geometry == "head_on":
-        crossing_at(meet + offset, 180.0 + g.uniform(-15, 15), max(speed, 1.0), t_meet)
+        crossing_at(meet, 180.0 + g.uniform(-15, 15), max(speed, 1.0), t_meet, offset=offset)
     elif geometry == "crossing":
         side = 1.0 if g.uniform() < 0.5 else -1.0
-        crossing_at(meet + offset, side * g.uniform(20, 160), max(speed, 1.0), t_meet)
+        crossing_at(meet, side * g.uniform(20, 160), max(speed, 1.0), t_meet, offset=offset)
     elif geometry == "overtaking":
         lo, hi = d.intruder_speed_mps
         if g.uniform() < 0.5 and own_speed + 2.0 <= hi:  # overtaken from behind
             speed = g.uniform(own_speed + 2.0, hi)
         else:  # we overtake a slower one
             speed = g.uniform(lo, max(lo, own_speed - 3.0))
-        crossing_at(meet + offset, g.uniform(-10, 10), speed, t_meet)
+        crossing_at(meet, g.uniform(-10, 10), speed, t_meet, offset=offset)
     elif geometry == "vertical":
         vd = (1 if g.uniform() < 0.5 else -1) * g.uniform(1.0, 4.0)
-        crossing_at(meet + offset, g.uniform(0, 360), max(speed, 1.0), t_meet, vd)
+        crossing_at(meet, g.uniform(0, 360), max(speed, 1.0), t_meet, vd, offset)
     elif geometry == "converging":
         k = int(round(_u(g, d.intruders)))
         params["intruders"] = k
@@ -408,7 +539,7 @@ def generate(spec: CampaignSpec, index: int, draws: Draws | None = None) -> Enco
             crossing_at(meet, j * 45.0 + 22.5, max(speed, 4.0), t_meet)
         params["intruders"] = 8
     if spec.pressure_share > 0.0:
-        gp: Draws = np.random.default_rng([spec.seed, index, 2]) if draws is None else draws
+        gp = stream(2)
         for k, one in enumerate(intruders):
             if one.also or gp.uniform() >= spec.pressure_share:
                 continue
@@ -555,6 +686,32 @@ def _episodes(flags: list[bool], dt: float) -> list[float]:
     return out
 
 
+# A deviation episode: the sent command at least this far from the nominal one (m/s) ...
+DEVIATION_MPS = 0.5
+# ... on consecutive ticks for at least this long (s)
+DEVIATION_HOLD_S = 1.0
+# A clear pass: flown deaf, the encounter keeps at least this many r_min of separation
+CLEAR_PASS_FACTOR = 3.0
+
+
+def deviation_episodes(
+    t_s: list[float], deviating: list[bool], dt_s: float
+) -> tuple[int, float | None]:
+    """Episodes of ticks deviating (`deviating[k]` at tick time `t_s[k]`) held for at least
+    `DEVIATION_HOLD_S`, and the time the first of them began (None: none)."""
+    count, first_t_s, run = 0, None, 0
+    for k, dev in enumerate([*deviating, False]):
+        if dev:
+            run += 1
+            continue
+        if run and run * dt_s >= DEVIATION_HOLD_S - 1e-9:
+            count += 1
+            if first_t_s is None:
+                first_t_s = t_s[k - run]
+        run = 0
+    return count, first_t_s
+
+
 def run_method(
     enc: Encounter, base: CompanionConfig, method: str, out: Path | None = None
 ) -> dict[str, Any]:
@@ -588,11 +745,14 @@ def run_method(
     dt = ls.dt
     n_steps = math.ceil(enc.scenario.duration_s / dt)
     sep_min = math.inf
+    sep_min_t_s: float | None = None
     viol_ticks = 0
     path_m = 0.0
     t_goal: float | None = None
     prev = [float(x) for x in enc.scenario.own.start_ned_m]
     intervening: list[bool] = []
+    tick_t_s: list[float] = []
+    deviating: list[bool] = []
     qp = Counter[str]()
     actions = Counter[str]()
     covered = checked = merged_ticks = mixed_ticks = 0
@@ -616,7 +776,8 @@ def run_method(
         if ls.sim.neighbors:
             nb_p = np.stack([nb.motion.p_ned_m for nb in ls.sim.neighbors])
             sep = float(np.min(q_distance(own_arr - nb_p, rb)))
-            sep_min = min(sep_min, sep)
+            if sep < sep_min:
+                sep_min, sep_min_t_s = sep, t
             viol_ticks += sep < r_min
         if t_goal is None:
             path_m += math.dist(own, prev)
@@ -627,6 +788,11 @@ def run_method(
         actions[act] += 1
         qp[rec["qp_status"]] += 1
         intervening.append(act not in ("pass", "none"))
+        u_nom, u_cmd = rec["u_nom_ned_mps"], rec["u_cmd_ned_mps"]
+        tick_t_s.append(t)
+        deviating.append(
+            u_nom is not None and u_cmd is not None and math.dist(u_cmd, u_nom) >= DEVIATION_MPS
+        )
         if rec["commanding"]:
             commanding_ticks += 1
             u = rec["u_cmd_ned_mps"]
@@ -656,6 +822,7 @@ def run_method(
             break
     summary = ls.finish()
     episodes = _episodes(intervening, dt)
+    n_deviations, first_deviation_t_s = deviation_episodes(tick_t_s, deviating, dt)
     row: dict[str, Any] = {
         "index": enc.index,
         "class": enc.cls,
@@ -665,6 +832,7 @@ def run_method(
         "r_min_m": r_min,
         "min_sep_m": sep_min,
         "min_sep_ratio": sep_min / r_min if math.isfinite(sep_min) else math.inf,
+        "min_sep_t_s": sep_min_t_s,  # when this run's minimum separation was (s)
         "violation_s": viol_ticks * dt,
         "goal_reached": t_goal is not None,
         "time_to_goal_s": t_goal,
@@ -672,6 +840,9 @@ def run_method(
         "interventions": len(episodes),
         "intervention_max_s": max(episodes, default=0.0),
         "intervention_total_s": sum(episodes),
+        # ‖u_cmd − u_nom‖ ≥ DEVIATION_MPS held ≥ DEVIATION_HOLD_S: how often, first from (s)
+        "deviation_episodes": n_deviations,
+        "first_deviation_t_s": first_deviation_t_s,
         "bound_coverage": covered / checked if checked else None,
         # (track, tick) pairs of tracks fusing several identities, and of those fusing the
         # identities of two different aircraft (never expected)
@@ -713,14 +884,19 @@ def run_encounter(
     spec: CampaignSpec, base: CompanionConfig, index: int, out: Path | None = None
 ) -> list[dict[str, Any]]:
     """Every method on encounter `index`, with overheads against its nominal run."""
-    enc = generate(spec, index)
+    enc = generate(spec, index, cfg=base)
     nominal = run_method(enc, base, "nominal", out / "nominal" if out else None)
     rows = []
     for method in spec.methods:
         row = run_method(enc, base, method, out / method if out else None)
         row["params"] = enc.params
+        row["rejected_draws"] = dict(enc.rejected_draws)
         row["conflict"] = nominal["min_sep_m"] < nominal["r_min_m"]
         row["nominal_min_sep_m"] = nominal["min_sep_m"]
+        # when the unmitigated flight came closest, and how long before it we deviated
+        t_cpa, t_dev = nominal["min_sep_t_s"], row["first_deviation_t_s"]
+        row["nominal_cpa_t_s"] = t_cpa
+        row["lead_time_s"] = t_cpa - t_dev if t_cpa is not None and t_dev is not None else None
         t0, t1 = nominal["time_to_goal_s"], row["time_to_goal_s"]
         row["time_overhead_s"] = t1 - t0 if t0 is not None and t1 is not None else None
         row["path_overhead"] = (
@@ -822,12 +998,18 @@ NMAC_FRACTION = 0.5
 
 def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
     """Risk ratios (loss of separation, NMAC) against the same encounters flown deaf, with
-    their 95 % intervals (tools.risk), nuisance interventions on encounters that were
-    not conflicts, interventions per conflict and the share of encounters needing the
-    fallback (a softened or braking tick)."""
+    their 95 % intervals (tools.risk); the nuisance rate: the share of clear passes (flown
+    deaf, ≥ CLEAR_PASS_FACTOR r_min apart) with a deviation episode, with its 95 %
+    Clopper-Pearson interval; the share of non-conflicts with any intervention; the lead
+    time (the unmitigated closest approach's time less the first deviation's, over the
+    encounters with one); interventions per conflict and the share of encounters needing
+    the fallback (a softened or braking tick)."""
     n = len(rs)
     conflicts = [r for r in rs if r["conflict"]]
     clear = [r for r in rs if not r["conflict"]]
+    passes = [r for r in rs if r["nominal_min_sep_m"] >= CLEAR_PASS_FACTOR * r["r_min_m"]]
+    nuisances = sum(r["deviation_episodes"] > 0 for r in passes)
+    leads = [r["lead_time_s"] for r in rs if r["lead_time_s"] is not None]
     nmac_none = sum(r["nominal_min_sep_m"] < NMAC_FRACTION * r["r_min_m"] for r in rs)
     nmac = sum(r["min_sep_m"] < NMAC_FRACTION * r["r_min_m"] for r in rs)
     los = risk_ratio(sum(r["violation_s"] > 0 for r in rs), len(conflicts), n)
@@ -844,7 +1026,15 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
         "nmac_risk_ratio": near.ratio,
         "nmac_risk_ratio_ci": [near.lo, near.hi],
         "non_conflicts": len(clear),
-        "nuisance_rate": sum(r["interventions"] > 0 for r in clear) / len(clear) if clear else None,
+        "clear_passes": len(passes),
+        "nuisance_rate": nuisances / len(passes) if passes else None,
+        "nuisance_rate_ci": list(clopper_pearson(nuisances, len(passes))) if passes else None,
+        # the "nuisance_rate" before issue 36: any intervention (a tick not "pass") at all
+        "intervened_non_conflicts_rate": sum(r["interventions"] > 0 for r in clear) / len(clear)
+        if clear
+        else None,
+        "lead_time_p50_s": _q(leads, 50),
+        "lead_time_p95_s": _q(leads, 95),
         "interventions_per_conflict": sum(r["interventions"] for r in conflicts) / len(conflicts)
         if conflicts
         else None,
@@ -926,9 +1116,20 @@ CSV_COLUMNS = (
     "index", "class", "method", "in_envelope", "conflict", "intruders", "min_sep_m",
     "min_sep_ratio", "nominal_min_sep_m", "violation_s", "goal_reached", "time_to_goal_s",
     "time_overhead_s", "path_overhead", "interventions", "intervention_max_s",
+    "deviation_episodes", "lead_time_s",
     "bound_coverage", "bad_setpoints", "stale_setpoints", "resume_after_fault_s",
     "merged_track_ticks", "mixed_track_ticks", "expected_held",
 )  # fmt: skip
+
+
+def rejected_draws(rows: list[dict[str, Any]], method: str) -> dict[str, int]:
+    """Draws refused over the campaign, by reason (each encounter counted once: `method`'s
+    rows)."""
+    total = Counter[str]()
+    for r in rows:
+        if r["method"] == method:
+            total.update(r.get("rejected_draws", {}))
+    return dict(sorted(total.items()))
 
 
 def write_outputs(
@@ -955,6 +1156,8 @@ def write_outputs(
         "code": code or revision(),
         "elapsed_s": elapsed_s,
         "encounters": spec.encounters,
+        # draws refused before each encounter's (tools.campaign.generate), by reason
+        "rejected_draws": rejected_draws(rows, spec.methods[0] if spec.methods else "ours"),
         "aggregate": agg,
         "worst": [
             {k: r[k] for k in ("index", "class", "min_sep_m", "min_sep_ratio", "violation_s")}

@@ -11,6 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from tools.campaign import CLEAR_PASS_FACTOR, DEVIATION_HOLD_S, DEVIATION_MPS
 from tools.page import Verdict, figures, number, section, table, write_page
 
 
@@ -89,8 +90,15 @@ def campaign_verdict(doc: dict[str, Any]) -> Verdict:
         lines.append(
             f"risk ratio {number(float(m['risk_ratio']))} (95 % interval "
             f"{number(float(lo))}-{number(float(hi))}) against {m['conflicts']} unmitigated "
-            f"losses; nuisance interventions on {number(100 * float(m['nuisance_rate'] or 0))} "
-            f"% of {m['non_conflicts']} non-conflicts"
+            "losses"
+        )
+    if m.get("nuisance_rate") is not None:
+        lo, hi = m["nuisance_rate_ci"]
+        lines.append(
+            f"nuisance: a deviation of ≥ {DEVIATION_MPS} m/s held ≥ {DEVIATION_HOLD_S} s in "
+            f"{number(100 * float(m['nuisance_rate']))} % (95 % interval "
+            f"{number(100 * float(lo))}-{number(100 * float(hi))} %) of {m['clear_passes']} "
+            f"clear passes (≥ {CLEAR_PASS_FACTOR} r_min flown deaf)"
         )
     for name, other in methods.items():
         if name != first:
@@ -119,8 +127,9 @@ def write_html(out: Path, doc: dict[str, Any], rows: list[dict[str, Any]]) -> Pa
     ]  # fmt: skip
     field_cols = [
         "method", "risk_ratio", "risk_ratio_ci", "nmac", "nmac_unmitigated", "nmac_risk_ratio",
-        "nmac_risk_ratio_ci", "non_conflicts", "nuisance_rate", "interventions_per_conflict",
-        "intervention_s_per_conflict", "fallback_share",
+        "nmac_risk_ratio_ci", "clear_passes", "nuisance_rate", "nuisance_rate_ci",
+        "lead_time_p50_s", "lead_time_p95_s", "non_conflicts", "intervened_non_conflicts_rate",
+        "interventions_per_conflict", "intervention_s_per_conflict", "fallback_share",
     ]  # fmt: skip
     fault_rows = [{"fault": k} | v for k, v in agg["faults"].items()]
     spec_arg = (
@@ -134,14 +143,24 @@ def write_html(out: Path, doc: dict[str, Any], rows: list[dict[str, Any]]) -> Pa
         "fault", "expected", "encounters", "held", "violations", "bad_setpoints",
         "stale_setpoints",
     ]  # fmt: skip
+    rejected = doc.get("rejected_draws") or {}
+    refused = (
+        " Draws refused as impossible (an intruder too close to react to at the start) and "
+        f"drawn again: {html.escape(', '.join(f'{k} ({v})' for k, v in rejected.items()))}."
+        if rejected
+        else ""
+    )
     body = (
         f"<p>{doc['encounters']} encounters, {html.escape(doc['date'])}, "
         f"{html.escape(doc['machine'])}, {doc['elapsed_s']:.0f} s. "
-        f"Command: <code>{html.escape(doc['command'])}</code></p>"
+        f"Command: <code>{html.escape(doc['command'])}</code>.{refused}</p>"
         + section("Methods, encounters inside the design envelope", table(method_rows, cols))
         + section(
             "The field's metrics: risk ratio against the same encounters flown deaf (95 % "
-            "interval), NMAC below r_min / 2, nuisance interventions on non-conflicts",
+            f"interval), NMAC below r_min / 2, nuisance deviations (≥ {DEVIATION_MPS} m/s for "
+            f"≥ {DEVIATION_HOLD_S} s) on clear passes (≥ {CLEAR_PASS_FACTOR} r_min flown deaf) "
+            "with their lead time before the unmitigated closest approach, any intervention "
+            "on non-conflicts",
             table(method_rows, field_cols),
         )
         + section("Fault injection (first method)", table(fault_rows, fault_cols))

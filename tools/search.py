@@ -7,13 +7,19 @@ x in [0, 1]^D, mapped linearly into the spec's draw ranges (`VectorDraws`); the 
 stay fixed, so a point is one deterministic encounter. CMA-ES (the `cma` package)
 minimises min true separation / r_min of one method over a budget of flights; an encounter
 drawn outside the design envelope scores `_OUTSIDE_PENALTY` higher, so what is found lies
-inside it. This is what adaptive stress
+inside it. A point whose encounter cannot happen (an intruder starting closer than the own
+vehicle needs to react from rest, `tools.campaign.start_margins_m`) is not flown: it scores
+`_INVALID_SCORE` plus its shortfall in metres, above every flown point's score (their
+ratios capped at `_RATIO_CAP`), so it is never the worst found; the result counts such
+points. This is what adaptive stress
 testing did for ACAS X, with a plain evolution strategy instead of reinforcement learning.
 """
 
 from __future__ import annotations
 
+import math
 import time
+from collections import Counter
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -24,10 +30,19 @@ import numpy as np
 
 from companion.config import CompanionConfig
 from companion.errors import ConfigError
-from tools.campaign import CampaignSpec, Encounter, generate, quiet_worker_logs, run_method
+from tools.campaign import (
+    CampaignSpec,
+    Encounter,
+    generate,
+    quiet_worker_logs,
+    run_method,
+    start_margins_m,
+)
 
 DIMENSIONS = 64  # draws one encounter may take (a converging one with ten intruders uses ~90)
 _OUTSIDE_PENALTY = 100.0
+_RATIO_CAP = 1e6  # a flown point's ratio counts at most this much in its score
+_INVALID_SCORE = 1e9  # a point that cannot happen: above every flown point's score
 
 
 class VectorDraws:
@@ -71,6 +86,7 @@ class Flight:
     in_envelope: bool
     cls: str
     params: dict[str, float]
+    invalid: str | None = None  # why its encounter cannot happen (then not flown)
 
 
 @dataclass
@@ -82,26 +98,48 @@ class SearchResult:
 
     @property
     def worst(self) -> Flight:
-        return min(self.flights, key=lambda f: f.score)
+        """The flown point of lowest score (an invalid one only when none was flown)."""
+        valid = [f for f in self.flights if f.invalid is None]
+        return min(valid or self.flights, key=lambda f: f.score)
+
+    @property
+    def invalid_reasons(self) -> dict[str, int]:
+        """Points whose encounter could not happen (not flown, but counted in the budget),
+        by reason."""
+        return dict(Counter(f.invalid for f in self.flights if f.invalid is not None))
 
     def best_so_far(self) -> list[float]:
         """Convergence curve: the lowest score after each flight."""
         return [float(v) for v in np.minimum.accumulate([f.score for f in self.flights])]
 
 
-def encounter_at(spec: CampaignSpec, x: Sequence[float]) -> Encounter:
-    """The encounter at point x of `spec`'s space."""
-    return generate(spec, 0, VectorDraws(x))
+def encounter_at(
+    spec: CampaignSpec, x: Sequence[float], cfg: CompanionConfig | None = None
+) -> Encounter:
+    """The encounter at point x of `spec`'s space; with `cfg` (the spec's companion
+    configuration) marked `invalid` when it cannot happen (`tools.campaign.generate`)."""
+    return generate(spec, 0, VectorDraws(x), cfg)
+
+
+def flown_score(min_sep_ratio: float, in_envelope: bool) -> float:
+    """A flown point's score: its ratio (capped at `_RATIO_CAP`), `_OUTSIDE_PENALTY` higher
+    outside the envelope; always below `_INVALID_SCORE`."""
+    return min(min_sep_ratio, _RATIO_CAP) + (0.0 if in_envelope else _OUTSIDE_PENALTY)
 
 
 def _evaluate(args: tuple[CampaignSpec, CompanionConfig, str, tuple[float, ...]]) -> Flight:
     spec, base, method, x = args
     quiet_worker_logs()
-    enc = encounter_at(spec, x)
+    enc = encounter_at(spec, x, base)
+    if enc.invalid is not None:
+        short_m = -min(start_margins_m(enc.scenario, base))
+        score = _INVALID_SCORE + short_m  # graded: towards the points that can happen
+        return Flight(x, score, math.nan, enc.in_envelope, enc.cls, dict(enc.params), enc.invalid)
     row = run_method(enc, base, method)
     ratio = float(row["min_sep_ratio"])
-    score = ratio if enc.in_envelope else ratio + _OUTSIDE_PENALTY
-    return Flight(x, score, ratio, enc.in_envelope, enc.cls, dict(enc.params))
+    return Flight(
+        x, flown_score(ratio, enc.in_envelope), ratio, enc.in_envelope, enc.cls, dict(enc.params)
+    )
 
 
 def search(
@@ -154,10 +192,14 @@ def summary(result: SearchResult, spec_path: Path | str, out: Path) -> dict[str,
         "method": result.method,
         "budget": result.budget,
         "flights": len(result.flights),
+        # points of `flights` not flown: their encounter could not happen (and why)
+        "invalid_flights": sum(result.invalid_reasons.values()),
+        "invalid_reasons": result.invalid_reasons,
         "elapsed_s": result.elapsed_s,
         "worst": {
             "min_sep_ratio": w.min_sep_ratio,
             "in_envelope": w.in_envelope,
+            "valid": w.invalid is None,
             "class": w.cls,
             "params": w.params,
             "x": list(w.x),
@@ -168,5 +210,5 @@ def summary(result: SearchResult, spec_path: Path | str, out: Path) -> dict[str,
             f"companion campaign --spec {spec_path} --replay-search "
             f"{out / f'search-{result.method}.json'} --out DIR"
         ),
-        "violation_found": w.in_envelope and w.min_sep_ratio < 1.0,
+        "violation_found": w.invalid is None and w.in_envelope and w.min_sep_ratio < 1.0,
     }
