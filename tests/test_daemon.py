@@ -363,8 +363,10 @@ def test_a_dead_control_tick_stops_the_vehicle_on_both_autopilots(
 ) -> None:
     """The companion's stop rule: when its tick dies, nothing re-sends a setpoint, so the
     vehicle flies its last command for the autopilot's timeout (PX4: offboard_loss_timeout_s,
-    COM_OF_LOSS_T; ArduCopter: GUID_TIMEOUT) and then brakes. By the simulator's truth: it
-    never gets farther from where the tick died than v0 (timeout + τ) + v0²/(2 a_max) + 2 m,
+    COM_OF_LOSS_T; ArduCopter: GUID_TIMEOUT) and then brakes. By the simulator's truth: its
+    speed stays above 0.9 × the smaller of v0 and the last command's until the timeout, it
+    never gets farther from where the tick died than v (timeout + τ) + v²/(2 a_max) + 2 m
+    (v the larger of the two),
     and it is at rest (< 0.3 m/s) within the timeout + 6 s. PX4 then holds in HOLD,
     ArduPilot in GUIDED."""
     sc = with_autopilot(load_scenario(SCENARIOS / "head_on.toml"), autopilot)
@@ -376,15 +378,20 @@ def test_a_dead_control_tick_stops_the_vehicle_on_both_autopilots(
     st = run.sim.vehicle.state
     v0, p0 = float(np.linalg.norm(st.v_ned_mps)), st.p_ned_m.copy()
     assert v0 > 5.0
+    last = run.last_record
+    assert last is not None and last["u_cmd_ned_mps"] is not None
+    u_last = float(np.linalg.norm(last["u_cmd_ned_mps"]))  # avoiding: it may differ from v0
     died = run.sim.t_s
     veh = CFG.vehicle
-    reach_m = v0 * (timeout_s + veh.tau_s) + v0**2 / (2 * veh.accel_hor_max_mps2) + 2.0
+    top = max(v0, u_last)
+    reach_m = top * (timeout_s + veh.tau_s) + top**2 / (2 * veh.accel_hor_max_mps2) + 2.0
     rows: list[tuple[float, float, float]] = []
     while run.sim.t_s < died + timeout_s + 8.0:  # the simulator flies on; no tick, no setpoint
         run.sim.step(run.dt)
         d = float(np.linalg.norm(run.sim.vehicle.state.p_ned_m - p0))
         rows.append((run.sim.t_s - died, float(np.linalg.norm(run.sim.vehicle.state.v_ned_mps)), d))
-    assert min(v for t, v, _ in rows if t < timeout_s - 0.1) > 0.9 * v0  # coasting first
+    # flying the last command first (towards its speed, not braking)
+    assert min(v for t, v, _ in rows if t < timeout_s - 0.1) > 0.9 * min(v0, u_last)
     assert max(d for _, _, d in rows) <= reach_m
     assert all(v < 0.3 for t, v, _ in rows if t > timeout_s + 6.0)
     assert _mode(run) is (Mode.HOLD if autopilot == "px4" else Mode.OFFBOARD)

@@ -224,9 +224,9 @@ def barrier_rows(
     candidate barrier certifies on its own, so their maximum h (returned) does, and so does
     the row of any candidate whose h ≥ 0: holding that h ≥ 0 holds the maximum ≥ 0. The row
     is that of the largest h, or with `u_ref_ned_mps` (the command the filter would send
-    unchanged, as the rows see it: u_eff under the lag model) that of the candidate with
-    h ≥ r_h whose row it violates least (the largest h where there is none): the least
-    intrusive escape that still certifies.
+    unchanged, as the rows see it: u_eff under the lag model) that of the candidate, among
+    the largest and those with h ≥ r_h, whose row it violates least: the least intrusive
+    escape that still certifies.
 
     * With `est.previous`, the ball before the last report is a candidate too: the neighbor
       lies in both, and h no longer drops at a report whose correction moves the estimate
@@ -314,9 +314,9 @@ def barrier_rows(
 def _least_intrusive(
     rows: BarrierRows, h: Arr, u_ref: Arr, best: NDArray[np.intp], min_h_m: float
 ) -> NDArray[np.intp]:
-    """Per neighbor, among the candidates with h ≥ `min_h_m`, the one whose row `u_ref`
-    violates least (violation over ‖coef‖: the distance to its half-space), the larger h on
-    ties; `best` (the largest h) where there is none.
+    """Per neighbor, among the candidates with h ≥ `min_h_m` and the largest (`best`), the
+    one whose row `u_ref` violates least (violation over ‖coef‖: the distance to its
+    half-space), the larger h on ties.
 
     `min_h_m` (r_h) keeps the choice off the boundary: at 0 it followed the nominal from
     tick to tick, PASS and FILTER alternated at h ≈ 0 beside a neighbor static on the path
@@ -328,11 +328,11 @@ def _least_intrusive(
     norm = np.sqrt(row_dot(rows.coef * rows.coef, _ONES))
     viol = np.where(gap > 0.0, gap / np.maximum(norm, 1e-12), 0.0).reshape(k, n)
     ok = h >= min_h_m
+    ok[best, np.arange(n)] = True
     key = np.where(ok, viol, np.inf)
     least = key.min(axis=0)
     chosen = ok & (key <= least + 1e-12)
-    pick = np.where(chosen, h, -np.inf).argmax(axis=0)
-    out: NDArray[np.intp] = np.where(ok.any(axis=0), pick, best)
+    out: NDArray[np.intp] = np.where(chosen, h, -np.inf).argmax(axis=0)
     return out
 
 
