@@ -34,6 +34,7 @@ from tools.campaign import (
     method_config,
     run_campaign,
     run_encounter,
+    run_method,
     start_margins_m,
     write_outputs,
 )
@@ -525,3 +526,28 @@ def test_a_background_encounter_reports_its_deviation_and_lead_time(tmp_path: Pa
     assert saved["rejected_draws"] == doc["rejected_draws"] == again["rejected_draws"] != {}
     header = (tmp_path / "encounters.csv").read_text().splitlines()[0].split(",")
     assert {"lead_time_s", "deviation_episodes", "nominal_min_sep_m"} <= set(header)
+
+
+@pytest.mark.slow
+def test_overtaken_from_behind_with_hard_braking_holds_with_sideways_escape() -> None:
+    """Issue 36: envelope encounter 865 as drawn before the start check (overtaken from
+    behind, model mismatch). With the horizontal candidate braking at 3 m/s², braking along
+    the line of sight alone lost separation (6.2 m for 7.7 s: why the flight configuration
+    braked at 1.5); with the half-plane candidates the vehicle escapes sideways and the
+    simulator's truth stays ≥ r_min. (The flight configuration still brakes at 1.5: with
+    3.0 a symmetric pinch deadlocks and a 14 m/s overtake from behind, outside the
+    envelope, loses separation; README "Sideways escape".)"""
+    spec, base = load_spec(ENVELOPE)
+    enc = generate(spec, 865)  # no configuration: the draw as it was
+    assert enc.cls == "overtaking"
+
+    def flown(escape_directions: int) -> dict[str, Any]:
+        bar = dataclasses.replace(
+            base.barrier, brake_accel_hor_mps2=3.0, escape_directions=escape_directions
+        )
+        return run_method(enc, dataclasses.replace(base, barrier=bar), "ours")
+
+    old = flown(0)
+    assert old["violation_s"] > 0
+    new = flown(16)
+    assert new["violation_s"] == 0.0 and new["min_sep_m"] >= base.barrier.r_h_m
