@@ -139,3 +139,18 @@ def test_bench_analyze_json(capsys: pytest.CaptureFixture[str]) -> None:
     row = json.loads(capsys.readouterr().out)
     assert row["ticks"] == 1500 and row["neighbors"] == 20
     assert row["log_mb"] > 1.0 and row["analyse_s"] > 0.0
+
+
+@pytest.mark.slow
+def test_sitl_exits_non_zero_when_the_vehicle_lost_separation(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A script can gate on `companion sitl`: the paper's metre-scale world flown with the
+    real-scale configuration (r_min 10 m) loses separation by the simulator's truth, and
+    the command says so and exits 1 (it exited 0 before)."""
+    root = Path(__file__).resolve().parents[1]
+    args = ["sitl", "--lockstep", "--scenario", str(root / "configs" / "scenarios" / "paper.toml")]
+    rc = main([*args, "--config", str(root / "configs" / "companion.toml"), "--out", str(tmp_path)])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["violations"] > 0
+    assert rc == 1 and "NOT SAFE" in capsys.readouterr().out

@@ -173,6 +173,9 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
         f"overruns {summary['tick_overruns']}"
     )
     print(f"summary: {(out / 'summary.json').resolve()}")
+    if summary["violations"]:
+        print(f"NOT SAFE: {summary['violations']} ticks below r_min (the simulator's truth)")
+        return 1
     return 0
 
 
@@ -232,9 +235,10 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         )
     from tools.campaign_report import campaign_verdict
 
-    print("\n".join(campaign_verdict(doc).text()))
+    verdict = campaign_verdict(doc)
+    print("\n".join(verdict.text()))
     print(f"summary: {(out / 'index.html').resolve()}")
-    return 0
+    return {True: 0, False: 1, None: 2}[verdict.safe]
 
 
 def _search(args: argparse.Namespace, spec: CampaignSpec, cfg: CompanionConfig, out: Path) -> int:
@@ -438,7 +442,11 @@ def register(sub: Subparsers) -> None:
     demo.add_argument("--scenario", help="scenario TOML (default configs/scenarios/paper.toml)")
     demo.set_defaults(func=_cmd_demo)
 
-    sitl = sub.add_parser("sitl", help="fly a scenario against sim_bridge and summarise it")
+    sitl = sub.add_parser(
+        "sitl",
+        help="fly a scenario against sim_bridge and summarise it",
+        epilog="exit status: 0 when the simulator's truth stayed ≥ r_min, 1 when it did not",
+    )
     sitl.add_argument("--scenario", required=True)
     sitl.add_argument("--config", help="companion TOML (default: built-in defaults)")
     sitl.add_argument("--out", required=True)
@@ -464,7 +472,12 @@ def register(sub: Subparsers) -> None:
     rp.add_argument("--out", required=True)
     rp.set_defaults(func=_cmd_replay)
 
-    cp = sub.add_parser("campaign", help="Monte Carlo encounters: ours vs baselines, faults")
+    cp = sub.add_parser(
+        "campaign",
+        help="Monte Carlo encounters: ours vs baselines, faults",
+        epilog="exit status of a campaign: 0 SAFE, 1 NOT SAFE (the first method lost "
+        "separation inside the envelope), 2 nothing inside the envelope to judge",
+    )
     cp.add_argument("--spec", required=True, help="campaign TOML (configs/campaigns/)")
     cp.add_argument("--out", required=True)
     cp.add_argument("--workers", type=int, default=os.cpu_count() or 1)
