@@ -37,6 +37,15 @@ BUNDLED = {"default": FilterConfig(), **{
 FLIGHT = BUNDLED["companion"]
 
 
+def _escape(cfg: FilterConfig, directions: int) -> FilterConfig:
+    return dataclasses.replace(
+        cfg, barrier=dataclasses.replace(cfg.barrier, escape_directions=directions)
+    )
+
+
+ESCAPE = _escape(FLIGHT, 16)  # the flight configuration with sideways escape
+
+
 def _lp_max(filt: SafetyFilter, v: Arr, c: Arr) -> float:
     """max c·u over the filter's admissible set U(v) (speed ∩ acceleration limits)."""
     G, lo, hi, u_lo, u_hi = filt.limit_rows(v)
@@ -248,7 +257,10 @@ def _check_leaving_command(
     seed=st.integers(0, 2**31 - 1),
     speed=st.floats(0.0, 20.0),
 )
-def test_every_command_that_leaves_is_verified(n: int, seed: int, speed: float) -> None:
+@pytest.mark.parametrize("escape", [0, 16])
+def test_every_command_that_leaves_is_verified(
+    escape: int, n: int, seed: int, speed: float
+) -> None:
     """Random states, some above the speed limit and inside the volume: whatever the action,
     the command is finite, within limits, and its recorded violation is the true one; PASS
     and FILTER violate nothing."""
@@ -264,8 +276,9 @@ def test_every_command_that_leaves_is_verified(n: int, seed: int, speed: float) 
         rng.uniform(0, 3, n),
         np.full(n, FLIGHT.barrier.neighbor_accel_max_mps2),
     )
-    res = SafetyFilter(FLIGHT).step(p, v, np.array([8.0, 0.0, 0.0]), est, np.array([500.0, 0, 0]))
-    _check_leaving_command(FLIGHT, p, v, est, res)
+    cfg = _escape(FLIGHT, escape)
+    res = SafetyFilter(cfg).step(p, v, np.array([8.0, 0.0, 0.0]), est, np.array([500.0, 0, 0]))
+    _check_leaving_command(cfg, p, v, est, res)
 
 
 def test_coincidence_never_passes_with_h_below_zero() -> None:
@@ -458,10 +471,11 @@ def _half_plane(
 def test_the_sideways_candidate_is_satisfiable_at_h_zero(
     j: int, side: float, m: tuple[float, ...]
 ) -> None:
-    """The flight configuration's half-plane candidates (sideways escape): a neighbor placed
-    anywhere along the line that puts direction j's h at 0, with any motion and bound: some
-    u ∈ U(v) satisfies the row under (A4) along that direction, τ(a_b,h + a_max)."""
-    cfg = FLIGHT
+    """The half-plane candidates (sideways escape) of the flight configuration with
+    `escape_directions = 16`: a neighbor placed anywhere along the line that puts direction
+    j's h at 0, with any motion and bound: some u ∈ U(v) satisfies the row under (A4) along
+    that direction, τ(a_b,h + a_max)."""
+    cfg = ESCAPE
     veh, bar = cfg.vehicle, cfg.barrier
     assert bar.escape_directions == 16
     v, v_hat, b, b_dot = _motion(cfg, m)
@@ -487,19 +501,19 @@ def _half_plane_along(
     """Direction j's half-plane h after s seconds of the lagged motion u starts, the estimate
     at constant velocity and the bound b(s) = b + ḃ s + ½ b̈ s²."""
     (p, v), (p_hat, v_hat) = own, nb
-    v_dot = (u - v) / FLIGHT.vehicle.tau_s
+    v_dot = (u - v) / ESCAPE.vehicle.tau_s
     est = NeighborEstimates.constant_velocity(
         (p_hat + s * v_hat)[None, :], v_hat[None, :],
         [b[0] + s * b[1] + 0.5 * b[2] * s * s], [b[1] + s * b[2]], [b[2]],
     )  # fmt: skip
-    return _half_plane(FLIGHT, p + s * v + 0.5 * s * s * v_dot, v + s * v_dot, est, j)[2]
+    return _half_plane(ESCAPE, p + s * v + 0.5 * s * s * v_dot, v + s * v_dot, est, j)[2]
 
 
 def test_the_sideways_row_is_exact_hdot_along_worst_case_motion() -> None:
     """coef·u − rhs = λ(ḣ + α h), one λ > 0 for every u, for the half-plane candidates: ḣ
     by central differences along the lagged motion u starts, the estimate at constant
     velocity and the bound growing at ḃ, b̈ (nothing counted twice)."""
-    cfg = FLIGHT
+    cfg = ESCAPE
     rng = np.random.default_rng(7)
     checked = 0
     while checked < 40:
@@ -529,12 +543,6 @@ def test_the_sideways_row_is_exact_hdot_along_worst_case_motion() -> None:
         checked += 1
 
 
-def _escape(cfg: FilterConfig, directions: int) -> FilterConfig:
-    return dataclasses.replace(
-        cfg, barrier=dataclasses.replace(cfg.barrier, escape_directions=directions)
-    )
-
-
 def test_a_neighbor_faster_than_us_from_behind_is_escaped_sideways() -> None:
     """Issue 36, finding 3: overtaken on our own line at 14 m/s (our speed limit is 12), the
     line of sight offers no escape (A4 fails) and braking alone lost separation (9.92 m,
@@ -546,8 +554,8 @@ def test_a_neighbor_faster_than_us_from_behind_is_escaped_sideways() -> None:
     }]  # fmt: skip
     old = run_closed_loop(_scenario("behind", behind), _escape(FLIGHT, 0)).summary()  # type: ignore[arg-type]
     assert old["violations"] > 0
-    s = run_closed_loop(_scenario("behind", behind), FLIGHT).summary()  # type: ignore[arg-type]
-    assert s["violations"] == 0 and s["min_true_separation_m"] >= FLIGHT.barrier.r_h_m
+    s = run_closed_loop(_scenario("behind", behind), ESCAPE).summary()  # type: ignore[arg-type]
+    assert s["violations"] == 0 and s["min_true_separation_m"] >= ESCAPE.barrier.r_h_m
     assert s["reached_goal"]
 
 
@@ -570,6 +578,6 @@ def test_traffic_that_passes_clear_to_the_side_is_left_alone(offset_m: float) ->
 
     old_ticks, _ = deviation(_escape(FLIGHT, 0))
     assert old_ticks > 100
-    ticks, sep = deviation(FLIGHT)
+    ticks, sep = deviation(ESCAPE)
     assert ticks == 0
     assert sep >= offset_m - 0.5
