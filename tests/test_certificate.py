@@ -216,10 +216,11 @@ def test_config_refuses_an_invalid_barrier_and_names_the_keys() -> None:
 
 
 def _independent_violation(
-    cfg: FilterConfig, p: Arr, v: Arr, u: Arr, est: NeighborEstimates, u_ref: Arr
+    cfg: FilterConfig, p: Arr, v: Arr, u: Arr, est: NeighborEstimates, u_ref: Arr | None
 ) -> float:
     """max(rhs − coef·u_eff)₊ over every valid neighbor row and the floor row, if any, each
-    neighbor's row the certifying candidate that `u_ref` (as the rows see it) violates least."""
+    neighbor's row the certifying candidate that `u_ref` (as the rows see it) violates least
+    (None: the largest h's)."""
     rows = barrier_rows(p, v, est, cfg.barrier, cfg.vehicle, u_ref)
     coef, rhs = rows.coef[rows.valid], rows.rhs[rows.valid]
     if cfg.barrier.floor_alt_m is not None:
@@ -236,8 +237,13 @@ def _check_leaving_command(
     assert np.all(np.isfinite(u))
     assert math.hypot(u[0], u[1]) <= cfg.vehicle.speed_hor_max_mps + 1e-9
     assert abs(u[2]) <= cfg.vehicle.speed_vert_max_mps + 1e-9
-    # The rows the filter chose for its nominal (the least intrusive certifying candidates).
-    u_ref = effective_setpoint(res.u_nom_ned_mps, v, cfg.vehicle)
+    # The rows the filter chose for its nominal (with sideways escape the least intrusive
+    # certifying candidates, else the largest h's).
+    u_ref = (
+        effective_setpoint(res.u_nom_ned_mps, v, cfg.vehicle)
+        if cfg.barrier.escape_directions
+        else None
+    )
     chosen = _independent_violation(cfg, p, v, u, est, u_ref)
     assert res.violation_mps == pytest.approx(chosen, abs=1e-9)
     if res.action in (Action.PASS, Action.FILTER):

@@ -238,8 +238,11 @@ class SafetyFilter:
 
         veh, bar = self.cfg.vehicle, self.cfg.barrier
         u_nom = clip_setpoint(u_in, veh)
-        # Rows chosen for the nominal: of the candidates that certify, the least intrusive.
-        u_ref = effective_setpoint(u_nom, v, veh) if bar.lag_model else u_nom
+        # With sideways escape, rows chosen for the nominal: of the candidates that certify,
+        # the least intrusive; without it, the largest h's (as before the half-planes).
+        u_ref = None
+        if bar.escape_directions:
+            u_ref = effective_setpoint(u_nom, v, veh) if bar.lag_model else u_nom
         rows_all = barrier_rows(p, v, neighbors, bar, veh, u_ref)
         n_valid = int(np.count_nonzero(rows_all.valid))
         considered = rows_all.valid
