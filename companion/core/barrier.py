@@ -387,9 +387,8 @@ def _half_plane_rows(
         if cfg.lag_model:
             tau = vehicle.tau_s
             inv_ab = 1.0 / cfg.brake_hor_mps2
-            c_pos = np.maximum(closing, 0.0)
-            h = sigma - (cfg.r_h_m + b_hor) - c_pos * (tau + (0.5 * inv_ab) * c_pos)
-            scale = tau / (tau + inv_ab * c_pos)
+            beta, scale = _standoff(closing, tau, inv_ab)
+            h = sigma - (cfg.r_h_m + b_hor) - beta
             rhs = (dirs @ v_ned_mps)[:, None] + scale * (closing - k * h)
             rhs = rhs + tau * (dirs @ balls.a_ned_mps2.T + b_ddot)
             live = closing > 0.0
@@ -501,12 +500,11 @@ def _rows(
         w = v_ned_mps - v_hat
         n_w = row_dot(n_vec, w)
         closing = b_dot - n_w
-        c_pos = np.maximum(closing, 0.0)
-        h = rho - (cfg.r_h_m + b) - c_pos * (tau + (0.5 * inv_ab) * c_pos)
+        beta, scale = _standoff(closing, tau, inv_ab)
+        h = rho - (cfg.r_h_m + b) - beta
         # ṅ·w ≥ 0: turning the relative velocity away lowers the closing speed. Its 1/ρ is
         # bounded by 1/r_h so that the row stays meaningful near coincidence.
         turn = np.maximum(row_dot(w * w, qw) - n_w * n_w, 0.0) / np.maximum(rho, cfg.r_h_m)
-        scale = tau / (tau + inv_ab * c_pos)  # τ/β'
         closing_row = closing > 0.0
         coef = n_vec * closing_row[:, None]
         rhs = np.where(
@@ -524,6 +522,13 @@ def _rows(
         h=np.where(valid, h, np.nan),
         valid=valid,
     )
+
+
+def _standoff(closing: Arr, tau: float, inv_ab: Arr | float) -> tuple[Arr, Arr]:
+    """β(c) = τ c₊ + c₊²/(2 a_b), the distance the lagged vehicle needs to null the closing
+    speed c, and τ/β' (β' = τ + c₊/a_b), the row's scale (`inv_ab` = 1/a_b)."""
+    c_pos = np.maximum(closing, 0.0)
+    return c_pos * (tau + (0.5 * inv_ab) * c_pos), tau / (tau + inv_ab * c_pos)
 
 
 def floor_row(
