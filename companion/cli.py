@@ -15,7 +15,7 @@ import logging
 import os
 import sys
 from collections.abc import Sequence
-from importlib.metadata import entry_points
+from importlib.metadata import PackageNotFoundError, entry_points, version
 from pathlib import Path
 from typing import TypeAlias
 
@@ -24,6 +24,7 @@ from companion.errors import CompanionError
 Subparsers: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
 COMMANDS_GROUP = "companion.commands"
 _log = logging.getLogger(__name__)
+_OUR_LOGGERS = ("companion", "sim_bridge", "tools")
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -46,6 +47,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="companion", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="the daemon: MAVLink in, AI-CBF, velocity setpoints out")
@@ -60,20 +62,45 @@ def build_parser() -> argparse.ArgumentParser:
             _log.debug("subcommands %s not available: %s", ep.value, exc)
             continue
         register(sub)
+    _verbose_everywhere(parser)
     return parser
+
+
+def _version() -> str:
+    try:
+        return version("drone-safety-companion")
+    except PackageNotFoundError:  # a checkout on the path, not installed
+        return "unknown (not installed)"
+
+
+def _verbose_everywhere(parser: argparse.ArgumentParser) -> None:
+    """`-v` after any subcommand too (`companion sitl … -v`), not only before it."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                child.add_argument(
+                    "-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                    help="debug logging",
+                )  # fmt: skip
+                _verbose_everywhere(child)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    if args.verbose:  # ours in detail; asyncio's and matplotlib's debug lines stay out
+        for name in _OUR_LOGGERS:
+            logging.getLogger(name).setLevel(logging.DEBUG)
     try:
         rc: int = args.func(args)
     except CompanionError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `companion analyze … | head`: the reader left before the end
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - the interpreter flushes it at exit
+        return 1
     return rc
 
 

@@ -15,6 +15,7 @@ from pymavlink import mavutil
 
 from companion.cli import main
 from companion.config import load_config
+from companion.logs.flightlog import Damage, iter_log, recompress
 from sim_bridge.scenario import load_scenario
 from tests.conftest import ROOT, SCENARIOS, SimProcess
 from tools.sitl import run_lockstep
@@ -92,7 +93,8 @@ def test_report_of_sitl_run_matches_truth(
     "name,setpoints", [("sample_px4_events.ulg", True), ("sample_log_small.ulg", False)]
 )
 def test_real_px4_logs(name: str, setpoints: bool, tmp_path: Path) -> None:
-    assert main(["analyze", str(ULOG_DIR / name), "--out", str(tmp_path)]) == 0
+    # a PX4 log carries no r_min (and these no traffic): reported, not judged (exit 2)
+    assert main(["analyze", str(ULOG_DIR / name), "--out", str(tmp_path)]) == 2
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["source"] == "ulog" and m["duration_s"] > 5
     assert ("setpoints" in m) == setpoints
@@ -124,7 +126,9 @@ def test_tlog_from_pymavlink_logging(tmp_path: Path) -> None:
         conn.close()
     finally:
         sim.stop()
-    assert main(["analyze", str(tlog), "--out", str(tmp_path / "r")]) == 0
+    args = ["analyze", str(tlog), "--out", str(tmp_path / "r")]
+    assert main(args) == 2  # a tlog carries no r_min: reported, not judged
+    assert main([*args, "--r-min", "10"]) == 0  # 4 s of head_on: the intruder far away
     m = json.loads((tmp_path / "r" / "metrics.json").read_text())
     assert m["source"] == "tlog" and m["duration_s"] > 2.5
     assert list(m["neighbors"]) == ["icao:C0FFEE"]
@@ -154,14 +158,53 @@ def test_bad_files_give_clear_errors(
     tl = (sitl_run / "companion.tlog").read_bytes()
     cut_tlog = tmp_path / "cut.tlog"
     cut_tlog.write_bytes(tl[: len(tl) // 3 + 5])
-    assert main(["analyze", str(cut_tlog), "--out", str(tmp_path / "o5")]) == 0
+    # A tlog carries no r_min: a report, but no verdict (2) unless --r-min gives one.
+    assert main(["analyze", str(cut_tlog), "--out", str(tmp_path / "o5")]) == 2
+    assert main(["analyze", str(cut_tlog), "--out", str(tmp_path / "o5"), "--r-min", "10"]) == 0
+    m = json.loads((tmp_path / "o5" / "metrics.json").read_text())
+    assert m["r_min_m"] == 10.0 and m["verdict"]["safe"] is True
+    assert main(["analyze", str(cut_tlog), "--out", str(tmp_path / "o5"), "--r-min", "500"]) == 1
     if ULOG_DIR.is_dir():
         ulg = (ULOG_DIR / "sample_px4_events.ulg").read_bytes()
         cut_ulg = tmp_path / "cut.ulg"
         cut_ulg.write_bytes(ulg[: len(ulg) // 2])
         rc = main(["analyze", str(cut_ulg), "--out", str(tmp_path / "o6")])
-        err = capsys.readouterr().err
-        assert rc == 0 or "ULog" in err
+        assert rc == 2  # no r_min (and no traffic) in a PX4 log: never judged
+
+
+def test_damaged_log_is_read_around_the_damage_and_not_judged_safe(
+    tmp_path: Path, sitl_run: Path
+) -> None:
+    """5 kB overwritten a third of the way in: the records after it are read, the loss is
+    reported with where and how much, and a flight safe on what was read is not SAFE."""
+    raw = bytearray((sitl_run / "companion.mcap").read_bytes())
+    at = len(raw) // 3
+    raw[at : at + 5000] = np.random.default_rng(7).integers(0, 256, 5000, dtype=np.uint8).tobytes()
+    bad = tmp_path / "damaged.mcap"
+    bad.write_bytes(bytes(raw))
+    assert main(["analyze", str(sitl_run / "companion.mcap"), "--out", str(tmp_path / "a")]) == 0
+    whole = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert whole["log_damage"] == []
+    assert main(["analyze", str(bad), "--out", str(tmp_path / "b")]) == 2
+    m = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert whole["ticks"] - 10 <= m["ticks"] < whole["ticks"]  # ~4 records lost, not 2/3
+    (lost,) = m["log_damage"]
+    start, end = (int(x) for x in lost.split("bytes ")[1].split(" ")[0].split("-"))
+    assert start <= at and at + 5000 <= end < at + 5000 + 20_000
+    assert m["verdict"]["safe"] is None and "damaged" in m["verdict"]["headline"]
+    assert "SAFE" in m["verdict"]["headline"]  # what the readable part showed, said as such
+    # A closed part recompressed as zstd chunks: the damaged chunk is lost, the rest reads.
+    zst = tmp_path / "zstd.mcap"
+    shutil.copy(sitl_run / "companion.mcap", zst)
+    recompress(zst)
+    records = sum(1 for _ in iter_log(zst))
+    raw = bytearray(zst.read_bytes())
+    raw[len(raw) // 3 : len(raw) // 3 + 2000] = bytes(2000)
+    zst.write_bytes(bytes(raw))
+    damage: list[Damage] = []
+    left = sum(1 for _ in iter_log(zst, damage))
+    (d,) = damage
+    assert not d.tail and records // 2 < left < records
 
 
 @pytest.mark.slow

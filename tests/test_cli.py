@@ -1,4 +1,5 @@
 import json
+import logging
 import math
 from pathlib import Path
 
@@ -41,6 +42,21 @@ def test_bench_lockstep_json(capsys: pytest.CaptureFixture[str]) -> None:
     for prof in res["profiles"].values():  # the whole byte path is in the profile
         names = " ".join(e["function"] for e in prof)
         assert "(tick)" in names and "(decode)" in names and "(step)" in names
+
+
+def test_version_and_verbose_after_the_subcommand(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0
+    assert capsys.readouterr().out.startswith("companion 0.")
+    logging.getLogger("companion").setLevel(logging.NOTSET)
+    # `-v` after a (nested) subcommand is accepted and turns our debug lines on, not others'
+    assert main(["analyze", str(tmp_path / "none.mcap"), "--out", str(tmp_path), "-v"]) == 2
+    assert logging.getLogger("companion").level == logging.DEBUG
+    assert logging.getLogger("asyncio").getEffectiveLevel() >= logging.WARNING
+    logging.getLogger("companion").setLevel(logging.NOTSET)
 
 
 def test_bad_config_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

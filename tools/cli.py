@@ -392,12 +392,20 @@ def _cmd_bench_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+# The exit status of a verdict: 0 safe, 1 not safe, 2 cannot be judged (no r_min, damaged).
+_EXIT = {True: 0, False: 1, None: 2}
+
+
 def _cmd_analyze(args: argparse.Namespace) -> int:
     from sim_bridge.truth import read_truth
     from tools.flightdata import read
     from tools.report import analyse
 
     fd = read(Path(args.log))
+    if args.r_min is not None:
+        if fd.r_min_m is not None and fd.r_min_m != args.r_min:
+            fd.notes.append(f"r_min {args.r_min:g} m from --r-min, not the log's {fd.r_min_m:g} m")
+        fd.r_min_m = args.r_min
     truth = read_truth(Path(args.truth)) if args.truth else None
     ids = dict(pair.split("=", 1) for pair in args.match or [])
     if truth is not None and args.scenario:
@@ -410,7 +418,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     print(f"{fd.kind} log, {metrics.get('records')} records")
     print("\n".join(_verdict_lines(metrics)))
     print(f"report: {(Path(args.out) / 'report.html').resolve()}")
-    return 0
+    return _EXIT[metrics["verdict"]["safe"]]
 
 
 def _verdict_lines(metrics: dict[str, Any]) -> list[str]:
@@ -458,8 +466,16 @@ def register(sub: Subparsers) -> None:
     )
     sitl.set_defaults(func=_cmd_sitl)
 
-    an = sub.add_parser("analyze", help="report for a companion log, a .tlog or a PX4 .ulg")
-    an.add_argument("log")
+    an = sub.add_parser(
+        "analyze",
+        help="report for a companion log, a .tlog or a PX4 .ulg",
+        epilog="exit status: 0 SAFE, 1 NOT SAFE, 2 unreadable or cannot be judged (no r_min, "
+        "or a damaged log that was safe on what could be read)",
+    )
+    an.add_argument("log", help="companion MCAP (or its folder), MAVLink .tlog or PX4 .ulg")
+    an.add_argument(
+        "--r-min", type=float, metavar="M", help="protected radius for logs that carry none, m"
+    )
     an.add_argument("--out", required=True)
     an.add_argument("--truth", help="sim_bridge ground-truth CSV")
     an.add_argument("--scenario", help="scenario TOML, to match tracks to truth ids")

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from companion.core import tracks
 from companion.errors import LogError
 from companion.geodesy import LocalFrame
-from companion.logs.flightlog import iter_log
+from companion.logs.flightlog import Damage, iter_log
 
 Arr = NDArray[np.float64]
 
@@ -89,6 +89,7 @@ class FlightData:
     n_records: int = 0
     commanding: int = 0
     notes: list[str] = field(default_factory=list)
+    damage: list[str] = field(default_factory=list)  # data lost in the middle: never judged SAFE
     config: dict[str, Any] | None = None
     final_counters: dict[str, Any] | None = None
 
@@ -146,45 +147,45 @@ def _vec(v: Any) -> list[float]:
 def read_companion(path: Path) -> FlightData:
     fd = FlightData("companion", path)
     action_code = {a: i for i, a in enumerate(ACTIONS)}
-    try:
-        for topic, rec in iter_log(path):
-            if topic == "/companion/meta":
-                if "config" in rec:
-                    fd.config = rec["config"]
-                    fd.r_min_m = float(rec["config"]["barrier"]["r_h_m"])
-                    fd.r_v_m = float(rec["config"]["barrier"]["r_v_m"])
-                elif "ticks" in rec:
-                    fd.final_counters = rec
-                continue
-            fd.n_records += 1
-            _progress(fd.n_records, "analyse")
-            t = float(rec["t_s"])
-            if rec.get("own_p_ned_m") is not None:
-                fd.own.add(t, *rec["own_p_ned_m"], *_vec(rec.get("own_v_ned_mps")))
-            fd.commanding += bool(rec.get("commanding"))
-            fd.actions[rec.get("action", "none")] += 1
-            fd.qp_status[rec.get("qp_status", "not_run")] += 1
-            if rec.get("u_cmd_ned_mps") is not None:
-                fd.cmd.add(t, *_vec(rec.get("u_nom_ned_mps")), *_vec(rec["u_cmd_ned_mps"]))
-            fd.ticks.add(
-                t,
-                float(action_code.get(rec.get("action", "none"), 4)),
-                float(rec.get("solve_time_us", 0.0)),
-                float(rec.get("compute_us", 0.0)),
-                float(rec.get("jitter_ms", 0.0)),
-            )
-            own = rec.get("own_p_ned_m")
-            for nb in rec.get("neighbors", []):
-                tr = fd.track(nb["id"], nb.get("source", ""))
-                h = math.nan if nb.get("h") is None else float(nb["h"])
-                p = nb["p_est_ned_m"]
-                tr.rows.add(t, *p, float(nb["bound_m"]), h, float(bool(nb.get("active"))))
-                if math.isfinite(h):
-                    tr.min_h = min(tr.min_h, h)
-                if own is not None:
-                    tr.min_est_sep_m = min(tr.min_est_sep_m, math.dist(own, p))
-    except LogError:
-        raise
+    lost: list[Damage] = []
+    for topic, rec in iter_log(path, lost):
+        if topic == "/companion/meta":
+            if "config" in rec:
+                fd.config = rec["config"]
+                fd.r_min_m = float(rec["config"]["barrier"]["r_h_m"])
+                fd.r_v_m = float(rec["config"]["barrier"]["r_v_m"])
+            elif "ticks" in rec:
+                fd.final_counters = rec
+            continue
+        fd.n_records += 1
+        _progress(fd.n_records, "analyse")
+        t = float(rec["t_s"])
+        if rec.get("own_p_ned_m") is not None:
+            fd.own.add(t, *rec["own_p_ned_m"], *_vec(rec.get("own_v_ned_mps")))
+        fd.commanding += bool(rec.get("commanding"))
+        fd.actions[rec.get("action", "none")] += 1
+        fd.qp_status[rec.get("qp_status", "not_run")] += 1
+        if rec.get("u_cmd_ned_mps") is not None:
+            fd.cmd.add(t, *_vec(rec.get("u_nom_ned_mps")), *_vec(rec["u_cmd_ned_mps"]))
+        fd.ticks.add(
+            t,
+            float(action_code.get(rec.get("action", "none"), 4)),
+            float(rec.get("solve_time_us", 0.0)),
+            float(rec.get("compute_us", 0.0)),
+            float(rec.get("jitter_ms", 0.0)),
+        )
+        own = rec.get("own_p_ned_m")
+        for nb in rec.get("neighbors", []):
+            tr = fd.track(nb["id"], nb.get("source", ""))
+            h = math.nan if nb.get("h") is None else float(nb["h"])
+            p = nb["p_est_ned_m"]
+            tr.rows.add(t, *p, float(nb["bound_m"]), h, float(bool(nb.get("active"))))
+            if math.isfinite(h):
+                tr.min_h = min(tr.min_h, h)
+            if own is not None:
+                tr.min_est_sep_m = min(tr.min_est_sep_m, math.dist(own, p))
+    fd.damage += [d.describe() for d in lost if not d.tail]
+    fd.notes += [d.describe() for d in lost if d.tail]
     if fd.final_counters is None:
         fd.notes.append(
             "log has no closing counters: the companion did not exit cleanly "
@@ -270,6 +271,8 @@ def read_ulog(path: Path) -> FlightData:
         ulog = ULog(str(path), wanted)
     except Exception as exc:  # pyulog raises various errors on damaged files
         raise LogError(f"{path}: not a readable PX4 ULog: {exc}") from exc
+    if ulog.file_corruption:
+        fd.damage.append(f"{path.name}: pyulog found corrupt data and skipped it")
     topics = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
     t0 = ulog.start_timestamp
     lp = topics.get("vehicle_local_position")

@@ -75,6 +75,7 @@ def analyse(
         "log": str(fd.path),
         "records": fd.n_records,
         "notes": fd.notes,
+        "log_damage": fd.damage,
     }
     if own.size:
         metrics["duration_s"] = float(own[-1, 0] - own[0, 0])
@@ -310,6 +311,10 @@ def flight_verdict(m: dict[str, Any]) -> Verdict:
             f"{number(float(sep))} m {'≥' if safe else '<'} r_min {number(float(r_min))} m "
             f"({number(float(sep) / float(r_min))} r_min)"
         )
+        if safe and m.get("log_damage"):
+            safe = None
+            head = "Safety cannot be judged: the log is damaged. On what could be read, " + head
+            lines += [f"lost: {what}" for what in m["log_damage"]]
         if kind != "true":
             lines.append("estimated from the companion's own estimates: no ground truth given")
         if m.get("worst_neighbor"):

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import io
 import json
 import logging
 import math
@@ -428,31 +429,96 @@ class FlightRecorder:
             self._fail(_kind(exc), f"writing the log: {exc}")
 
 
-def iter_log(path: Path) -> Iterator[tuple[str, dict[str, Any]]]:
+@dataclass(frozen=True)
+class Damage:
+    """A stretch of a log part that could not be read: bytes [start, end) of `size`.
+    `tail`: the part simply ends there (an unclean exit's last record); otherwise records
+    were lost in the middle (the file was damaged) and reading resumed at `end`."""
+
+    path: Path
+    start_byte: int
+    end_byte: int
+    size_bytes: int
+    reason: str
+    tail: bool
+
+    def describe(self) -> str:
+        lost = self.end_byte - self.start_byte
+        share = 100.0 * lost / max(self.size_bytes, 1)
+        where = f"{self.path.name}: bytes {self.start_byte}-{self.end_byte} of {self.size_bytes}"
+        what = "ends inside a record (unclean exit)" if self.tail else "damaged, skipped"
+        return f"{where} {what}: {lost} bytes ({share:.2g} % of the part) unread ({self.reason})"
+
+
+def iter_log(
+    path: Path, damage: list[Damage] | None = None
+) -> Iterator[tuple[str, dict[str, Any]]]:
     """(topic, record) of every whole message of the flight `path` names — a part, any
-    part, or a folder holding one flight (`flight_parts`); a truncated tail ends a part."""
+    part, or a folder holding one flight (`flight_parts`). What could not be read is
+    appended to `damage`: a truncated tail ends a part; in the middle, reading resumes at
+    the next whole message."""
     for part in flight_parts(path):
-        yield from iter_part(part)
+        yield from iter_part(part, damage)
 
 
-def iter_part(path: Path) -> Iterator[tuple[str, dict[str, Any]]]:
+def iter_part(
+    path: Path, damage: list[Damage] | None = None
+) -> Iterator[tuple[str, dict[str, Any]]]:
+    """The records of one part; see `iter_log`. Messages of an unchunked part carry no
+    CRC: damage is found where a record's framing or its JSON breaks (chunks' CRCs are
+    checked)."""
     try:
-        fh = path.open("rb")
+        data = path.read_bytes()
     except OSError as exc:
         raise LogError(f"cannot read {path}: {exc.strerror}") from exc
-    with fh:
-        channels: dict[int, str] = {}
+    channels: dict[int, str] = {}
+    pos = 0
+    while True:
+        buf = io.BytesIO(data)
+        buf.seek(pos)
+        good = pos
         try:
-            for rec in StreamReader(fh, skip_magic=False).records:
+            reader = StreamReader(buf, skip_magic=pos > 0, validate_crcs=True)
+            for rec in reader.records:
                 if isinstance(rec, Channel):
                     channels[rec.id] = rec.topic
                 elif isinstance(rec, Message) and rec.channel_id in channels:
                     yield channels[rec.channel_id], json.loads(rec.data)
-                elif isinstance(rec, Schema):
-                    continue
-        except (McapError, EOFError, struct.error, ValueError) as exc:
+                good = buf.tell()
+            return
+        except Exception as exc:  # mcap's framing and CRCs, zstd, lz4, JSON: many kinds
             if not channels:
                 raise LogError(f"{path} is not an MCAP flight log: {exc}") from exc
+            reason = f"{type(exc).__name__}: {exc}"[:120]
+        resume = _resync(data, good + 1, channels)
+        if damage is not None:
+            end = len(data) if resume is None else resume
+            damage.append(Damage(path, good, end, len(data), reason, resume is None))
+        if resume is None:
+            return
+        pos = resume
+
+
+def _resync(data: bytes, start: int, channels: dict[int, str]) -> int | None:
+    """The offset at or after `start` of the next record that reads whole: a message on a
+    known channel whose JSON decodes, or a chunk (CRC checked) holding one; None if none."""
+    opcodes = (b"\x05", b"\x06")
+    q = start
+    while True:
+        hits = [i for i in (data.find(op, q) for op in opcodes) if i >= 0]
+        if not hits:
+            return None
+        q = min(hits)
+        buf = io.BytesIO(data)
+        buf.seek(q)
+        try:
+            rec = next(iter(StreamReader(buf, skip_magic=True, validate_crcs=True).records))
+            if isinstance(rec, Message) and rec.channel_id in channels:
+                json.loads(rec.data)
+                return q
+        except Exception:  # as in `iter_part` (StopIteration: nothing after q)
+            pass
+        q += 1
 
 
 def read_ticks(path: Path) -> list[TickRecord]:
