@@ -19,17 +19,30 @@ browser:
 	  ( $(SUDO) apt-get update -qq && \
 	    DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium chromium-driver >/dev/null )
 
-$(STAMP): pyproject.toml
+# `make demo` needs only the tools' extra; `make test` adds the test extras on top.
+DEMO_STAMP := $(VENV)/.installed-demo
+$(DEMO_STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[tools]'
+	touch $(DEMO_STAMP)
+
+$(STAMP): pyproject.toml $(DEMO_STAMP)
 	$(PY) -m pip install --quiet -e '.[test]'
-	@# `tools` is not in the wheel (a vehicle installs the product and the simulator only);
-	@# the checkout's root on this venv's path makes it importable, so `companion campaign` etc.
+	@# Installed, the tools are `companion_tools`; the tests import them from the checkout
+	@# as `tools`, so the checkout's root goes on this venv's path.
 	$(PY) -c "import pathlib, sysconfig; pathlib.Path(sysconfig.get_paths()['purelib'], 'companion-checkout.pth').write_text('$(CURDIR)\n')"
 	touch $(STAMP)
 
-demo: $(STAMP)
+# The paper's scenario offline, then a real-scale crossing flown in lockstep over MAVLink
+# and its HTML report (out/demo/crossing/report/report.html).
+demo: $(DEMO_STAMP)
 	$(VENV)/bin/companion demo --out out/demo
+	$(VENV)/bin/companion sitl --lockstep --scenario configs/scenarios/crossing.toml \
+	  --config configs/companion.toml --out out/demo/crossing
+	$(VENV)/bin/companion analyze out/demo/crossing/companion.mcap \
+	  --truth out/demo/crossing/truth.csv --scenario configs/scenarios/crossing.toml \
+	  --out out/demo/crossing/report
 
 lint: $(STAMP)
 	$(PY) -m ruff check companion sim_bridge tools tests

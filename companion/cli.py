@@ -1,10 +1,10 @@
 """The `companion` command line: the flight product's `run`, and whatever registers itself.
 
 The product's own subcommand is `run` (the daemon). Other subcommands (the evidence and
-analysis tools of a source checkout: demo, sitl, campaign, bench, …) are found through the
-entry-point group `companion.commands`: each entry point is a `register(subparsers)`
-function. The product never imports them, so a vehicle's install without the tools runs
-the same daemon and simply lists fewer subcommands.
+analysis tools, `companion_tools`: demo, sitl, analyze, replay, campaign, fuzz, bench) are
+found through the entry-point group `companion.commands`: each entry point is a
+`register(subparsers)` function. The product never imports them; a subcommand whose
+optional dependency is missing says which extra installs it.
 """
 
 from __future__ import annotations
@@ -24,7 +24,12 @@ from companion.errors import CompanionError
 Subparsers: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
 COMMANDS_GROUP = "companion.commands"
 _log = logging.getLogger(__name__)
-_OUR_LOGGERS = ("companion", "sim_bridge", "tools")
+_OUR_LOGGERS = ("companion", "sim_bridge", "tools", "companion_tools")
+# The optional dependencies of the subcommands, and the extra that installs each.
+_EXTRAS = {
+    "matplotlib": "tools", "tqdm": "tools", "tomli_w": "tools", "pyulog": "analysis",
+    "filterpy": "bench", "ray": "cluster", "foxglove": "liveview", "cma": "search",
+}  # fmt: skip
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -97,6 +102,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         rc: int = args.func(args)
     except CompanionError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:  # a subcommand's optional dependency
+        extra = _EXTRAS.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(
+            f"companion: error: `{args.command}` needs {exc.name}: "
+            f"pip install 'drone-safety-companion[{extra}]'",
+            file=sys.stderr,
+        )
         return 2
     except BrokenPipeError:  # `companion analyze … | head`: the reader left before the end
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - the interpreter flushes it at exit

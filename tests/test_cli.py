@@ -1,3 +1,4 @@
+import importlib
 import json
 import logging
 import math
@@ -114,17 +115,18 @@ def test_bench_loop_takes_the_daemons_estimator_from_a_config(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """`--config` hands the file's [estimator] to the flood bench (without: the built-in
-    one). The bench's own use of it is flown only by `test_bench_loop_json` (default)."""
-    import tools.bench
-
+    one). The bench's own use of it is flown only by `test_bench_loop_json` (default).
+    Patched where the subcommand finds it: the installed name (the checkout's `tools` is
+    the same source under another module name)."""
+    bench = importlib.import_module("companion_tools.bench")
     seen: list[object] = []
 
     def fake_loop(*, duration_s: float, estimator: object = None) -> list[dict[str, object]]:
         seen.append(estimator)
         return []
 
-    monkeypatch.setattr(tools.bench, "bench_loop", fake_loop)
-    monkeypatch.setattr(tools.bench, "bench_startup", lambda: {})
+    monkeypatch.setattr(bench, "bench_loop", fake_loop)
+    monkeypatch.setattr(bench, "bench_startup", lambda: {})
     cfg = tmp_path / "c.toml"
     cfg.write_text("[estimator]\nkind = 'imm'\nimm_stay_per_s = 0.9\n")
     assert main(["bench", "loop", "--json", "--duration", "1", "--config", str(cfg)]) == 0

@@ -166,7 +166,7 @@ def bench_lockstep(
     import tempfile
     from pathlib import Path
 
-    from tools.sitl import Lockstep
+    from .sitl import Lockstep
 
     rows: list[dict[str, Any]] = []
     profiles: dict[str, list[dict[str, Any]]] = {}
@@ -561,7 +561,8 @@ def bench_loop(
     from companion.config import DaemonConfig, LinkConfig, LiveViewConfig, TrafficConfig
     from companion.daemon import Daemon
     from companion.logs.flightlog import read_ticks
-    from tools.sitl import free_udp_port
+
+    from .sitl import free_udp_port
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp_path = Path(tmp)
@@ -688,8 +689,9 @@ def bench_analyze(
     from pathlib import Path
 
     from companion.logs.flightlog import FlightLog
-    from tools.flightdata import read
-    from tools.report import analyse
+
+    from .flightdata import read
+    from .report import analyse
 
     rng = np.random.default_rng(1)
     with tempfile.TemporaryDirectory() as tmp:
@@ -814,7 +816,7 @@ def bench_soak(
     import tempfile
     from pathlib import Path
 
-    from tools.sitl import Lockstep
+    from .sitl import Lockstep
 
     scenario = _soak_scenario(hours, neighbors, seed=7)
     rows: list[dict[str, Any]] = []

@@ -35,7 +35,8 @@ from companion.fleet import geohash
 from companion.fleet.feed import FleetReport, decode_report, encode_report, report_topic
 from companion.fleet.mqtt import MqttLink
 from companion.geodesy import LocalFrame
-from tools.broker import Mosquitto
+
+from .broker import Mosquitto
 
 _FRAME = LocalFrame(47.3977, 8.5456, 0.0)
 

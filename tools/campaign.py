@@ -61,8 +61,9 @@ from sim_bridge.scenario import (
     StraightMotion,
     TurningMotion,
 )
-from tools.risk import clopper_pearson, risk_ratio
-from tools.sitl import LinkFaults, Lockstep
+
+from .risk import clopper_pearson, risk_ratio
+from .sitl import LinkFaults, Lockstep
 
 Arr = NDArray[np.float64]
 Span = tuple[float, float]
@@ -1170,7 +1171,7 @@ def write_outputs(
         w.writerow(CSV_COLUMNS)
         for r in rows:
             w.writerow(["" if r.get(c) is None else r.get(c) for c in CSV_COLUMNS])
-    from tools.campaign_report import write_html
+    from .campaign_report import write_html
 
     write_html(out, doc, rows)
     return doc

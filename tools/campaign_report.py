@@ -11,8 +11,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from tools.campaign import CLEAR_PASS_FACTOR, DEVIATION_HOLD_S, DEVIATION_MPS
-from tools.page import Verdict, figures, number, section, table, write_page
+from .campaign import CLEAR_PASS_FACTOR, DEVIATION_HOLD_S, DEVIATION_MPS
+from .page import Verdict, figures, number, section, table, write_page
 
 
 def _figures(out: Path, rows: list[dict[str, Any]], methods: list[str]) -> list[tuple[str, Path]]:

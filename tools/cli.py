@@ -14,16 +14,19 @@ from typing import TYPE_CHECKING, Any
 from companion.cli import Subparsers
 from companion.errors import ConfigError
 
+from . import CONFIGS
+
 # The bundled flight configuration: the default of the commands that fly it.
-_FLIGHT_CONFIG = str(Path(__file__).parent.parent / "configs" / "companion.toml")
+_FLIGHT_CONFIG = str(CONFIGS / "companion.toml")
 
 if TYPE_CHECKING:
     from companion.config import CompanionConfig, EstimatorConfig
-    from tools.campaign import CampaignSpec
+
+    from .campaign import CampaignSpec
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from tools.demo import DEFAULT_CONFIG, DEFAULT_SCENARIO, run_demo
+    from .demo import DEFAULT_CONFIG, DEFAULT_SCENARIO, run_demo
 
     out = Path(args.out)
     summary = run_demo(
@@ -44,7 +47,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_tick(args: argparse.Namespace) -> int:
-    from tools.bench import bench_tick, format_table
+    from .bench import bench_tick, format_table
 
     rows = bench_tick(ticks=args.ticks, backends=args.backend or ("piqp", "daqp"))
     if args.json:
@@ -73,7 +76,8 @@ def _cmd_bench_tick(args: argparse.Namespace) -> int:
 
 def _cmd_bench_lockstep(args: argparse.Namespace) -> int:
     from companion.config import load_config
-    from tools.bench import bench_lockstep, format_table
+
+    from .bench import bench_lockstep, format_table
 
     res = bench_lockstep(load_config(Path(args.config)), top=args.top, duration_s=args.duration)
     if args.json:
@@ -94,7 +98,7 @@ def _estimator_config(args: argparse.Namespace) -> EstimatorConfig | None:
 
 
 def _cmd_bench_estimation(args: argparse.Namespace) -> int:
-    from tools.bench import (
+    from .bench import (
         ESTIMATORS,
         bench_estimation,
         estimation_grid,
@@ -145,7 +149,8 @@ def _cmd_bench_estimation(args: argparse.Namespace) -> int:
 def _cmd_sitl(args: argparse.Namespace) -> int:
     from companion.config import CompanionConfig, load_config
     from sim_bridge.scenario import load_scenario, with_autopilot
-    from tools.sitl import run_lockstep, run_realtime
+
+    from .sitl import run_lockstep, run_realtime
 
     scenario_path = Path(args.scenario)
     scenario = load_scenario(scenario_path)
@@ -180,7 +185,7 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_analyze(args: argparse.Namespace) -> int:
-    from tools.bench import bench_analyze, format_table
+    from .bench import bench_analyze, format_table
 
     row = bench_analyze(args.minutes, args.neighbors)
     if args.json:
@@ -195,7 +200,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     import shlex
     import time
 
-    from tools.campaign import load_spec, revision, run_campaign, run_encounter, write_outputs
+    from .campaign import load_spec, revision, run_campaign, run_encounter, write_outputs
 
     spec, cfg = load_spec(Path(args.spec))
     if args.encounters is not None:
@@ -233,7 +238,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
             f"{figures['violations']} with a violation, goal rate {figures['goal_rate']:.3f}, "
             f"min sep/r_min {figures['min_sep_ratio_min']:.2f}"
         )
-    from tools.campaign_report import campaign_verdict
+    from .campaign_report import campaign_verdict
 
     verdict = campaign_verdict(doc)
     print("\n".join(verdict.text()))
@@ -244,8 +249,9 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
 def _search(args: argparse.Namespace, spec: CampaignSpec, cfg: CompanionConfig, out: Path) -> int:
     """`campaign --search`: the worst encounter found for each method, within a budget."""
     from companion.logs.flightlog import json_safe
-    from tools.page import number
-    from tools.search import search, summary
+
+    from .page import number
+    from .search import search, summary
 
     out.mkdir(parents=True, exist_ok=True)
     methods = args.method or list(spec.methods)
@@ -266,8 +272,8 @@ def _search(args: argparse.Namespace, spec: CampaignSpec, cfg: CompanionConfig, 
 
 def _replay_search(spec: CampaignSpec, cfg: CompanionConfig, found: Path, out: Path) -> int:
     """Fly the worst encounter a search found again, with logs."""
-    from tools.campaign import run_method
-    from tools.search import encounter_at
+    from .campaign import run_method
+    from .search import encounter_at
 
     try:
         doc = json.loads(found.read_text())
@@ -281,11 +287,12 @@ def _replay_search(spec: CampaignSpec, cfg: CompanionConfig, found: Path, out: P
 
 def _cmd_fuzz(args: argparse.Namespace) -> int:
     from companion.config import load_config
-    from tools.fuzz import run_fuzz
+
+    from .fuzz import run_fuzz
 
     cfg = load_config(Path(args.config))
     if args.udp:
-        from tools.fuzz import run_udp_fuzz
+        from .fuzz import run_udp_fuzz
 
         if not args.out:
             raise ConfigError("fuzz --udp needs --out (flight logs and truth go there)")
@@ -324,8 +331,8 @@ def _cmd_fuzz(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_mqtt(args: argparse.Namespace) -> int:
-    from tools.bench import format_table
-    from tools.bench_mqtt import bench_mqtt
+    from .bench import format_table
+    from .bench_mqtt import bench_mqtt
 
     res = bench_mqtt(
         publishers=args.publishers,
@@ -345,7 +352,8 @@ def _cmd_bench_mqtt(args: argparse.Namespace) -> int:
 
 def _cmd_bench_soak(args: argparse.Namespace) -> int:
     from companion.config import load_config
-    from tools.bench import bench_soak, format_table
+
+    from .bench import bench_soak, format_table
 
     rows = bench_soak(load_config(Path(args.config)), args.hours, args.neighbors)
     if args.json:
@@ -356,7 +364,7 @@ def _cmd_bench_soak(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_loop(args: argparse.Namespace) -> int:
-    from tools.bench import bench_loop, bench_startup, format_table
+    from .bench import bench_loop, bench_startup, format_table
 
     rows = bench_loop(
         duration_s=args.duration,
@@ -398,8 +406,9 @@ _EXIT = {True: 0, False: 1, None: 2}
 
 def _cmd_analyze(args: argparse.Namespace) -> int:
     from sim_bridge.truth import read_truth
-    from tools.flightdata import read
-    from tools.report import analyse
+
+    from .flightdata import read
+    from .report import analyse
 
     fd = read(Path(args.log))
     if args.r_min is not None:
@@ -423,14 +432,15 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
 def _verdict_lines(metrics: dict[str, Any]) -> list[str]:
     """The report's verdict block as terminal lines (what `report.html` opens with)."""
-    from tools.page import Verdict
+    from .page import Verdict
 
     return Verdict(**metrics["verdict"]).text()
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
     from companion.config import read_toml
-    from tools.replay import replay
+
+    from .replay import replay
 
     overrides = read_toml(Path(args.config)) if args.config else None
     metrics = replay(Path(args.log), Path(args.out), overrides)
@@ -523,7 +533,7 @@ def register(sub: Subparsers) -> None:
     )
     fz.add_argument(
         "--scenario",
-        default=str(Path(__file__).parent.parent / "configs" / "scenarios" / "head_on.toml"),
+        default=str(CONFIGS / "scenarios" / "head_on.toml"),
         help="with --udp: the flight under attack",
     )
     fz.add_argument("--rate-hz", type=float, default=1000.0, help="with --udp: cases per second")

@@ -13,11 +13,11 @@ from companion.logs.flightlog import json_safe
 from sim_bridge.offline import RunRecord, run_closed_loop
 from sim_bridge.reports import ObservedNeighbors
 from sim_bridge.scenario import Scenario, load_scenario
-from tools import plots
 
-PACKAGE_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_CONFIG = PACKAGE_ROOT / "configs" / "paper.toml"
-DEFAULT_SCENARIO = PACKAGE_ROOT / "configs" / "scenarios" / "paper.toml"
+from . import CONFIGS, plots
+
+DEFAULT_CONFIG = CONFIGS / "paper.toml"
+DEFAULT_SCENARIO = CONFIGS / "scenarios" / "paper.toml"
 
 
 def write_report(rec: RunRecord, out: Path, extra: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -56,7 +56,7 @@ def run_demo(
 ) -> dict[str, Any]:
     """The paper scenario through the real daemon code path: `sim_bridge` and the companion
     exchanging MAVLink in lockstep; figures from the simulator's truth and the flight log."""
-    from tools.sitl import Lockstep, run_record
+    from .sitl import Lockstep, run_record
 
     cfg = load_config(config_path)
     scenario = load_scenario(scenario_path)

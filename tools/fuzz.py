@@ -450,7 +450,8 @@ def run_udp_fuzz(
     vehicle). The figures that matter: the vehicle's OFFBOARD share during the attack, the
     setpoints it received against those the companion sent, true separation."""
     from sim_bridge.scenario import load_scenario
-    from tools.sitl import run_realtime
+
+    from .sitl import run_realtime
 
     scenario = load_scenario(scenario_path)
     attack_s = cases / rate_hz

@@ -25,8 +25,9 @@ from companion.config import CompanionConfig, load_section, redacted
 from companion.errors import LogError
 from companion.logs.flightlog import FlightLog, flight_parts, iter_log
 from companion.runtime import CompanionCore
-from tools.flightdata import read
-from tools.report import analyse
+
+from .flightdata import read
+from .report import analyse
 
 
 def _tlog_messages(path: Path) -> list[tuple[int, Any]]:

@@ -18,9 +18,10 @@ from numpy.typing import NDArray
 
 from companion.logs.flightlog import json_safe
 from sim_bridge.truth import Truth
-from tools.flightdata import ACTIONS, FlightData
-from tools.page import Verdict, kv_table, number, section, table, write_page
-from tools.page import figures as figure_html
+
+from .flightdata import ACTIONS, FlightData
+from .page import Verdict, kv_table, number, section, table, write_page
+from .page import figures as figure_html
 
 Arr = NDArray[np.float64]
 _COLORS = [

@@ -30,7 +30,8 @@ import numpy as np
 
 from companion.config import CompanionConfig
 from companion.errors import ConfigError
-from tools.campaign import (
+
+from .campaign import (
     CampaignSpec,
     Encounter,
     generate,
