@@ -2,7 +2,7 @@
 driven by selenium): every figure loads, the verdict block is there and right for a
 known-safe and a known-unsafe flight, and nothing overflows the viewport's width.
 
-With `COMPANION_SCREENSHOTS=DIR` the verdict blocks are saved there as PNG (the README's
+With `COMPANION_SCREENSHOTS=DIR` the verdict blocks are saved there as PNG (docs/guide.md's
 screenshots are made this way).
 """
 
