@@ -587,3 +587,26 @@ def test_traffic_that_passes_clear_to_the_side_is_left_alone(offset_m: float) ->
     ticks, sep = deviation(ESCAPE)
     assert ticks == 0
     assert sep >= offset_m - 0.5
+
+
+def test_outside_every_candidate_the_row_points_away_from_the_neighbor() -> None:
+    """A track born inside the unsafe set (envelope encounter 835: its first report carries
+    no velocity, b = 65 m growing at 40 m/s, 62 m west of us): every candidate has h < 0.
+    The largest was a half-plane on the neighbor's far side, and the softened QP flew the
+    vehicle towards it (5.6 m against r_min 10 m, measured); the row is now the largest
+    ball's, which points away."""
+    est = NeighborEstimates(
+        np.array([[-2.7, -62.0, -50.0]]), np.array([[1.3, 4.8, 0.0]]),
+        np.array([65.0]), np.array([40.0]), np.array([0.3]), np.zeros((1, 3)),
+    )  # fmt: skip
+    p, v = np.array([0.0, 0.0, -50.0]), np.zeros(3)
+    away = (p - est.p_ned_m[0])[:2] / np.linalg.norm((p - est.p_ned_m[0])[:2])
+    for u_ref in (None, np.array([1.0, 4.3, 0.0])):
+        rows = barrier_rows(p, v, est, ESCAPE.barrier, ESCAPE.vehicle, u_ref)
+        assert rows.h[0] < 0.0  # the largest candidate's h: no certificate here
+        normal = rows.coef[0, :2] / np.linalg.norm(rows.coef[0, :2])
+        assert float(normal @ away) > 0.95, normal
+    # the filter's command then moves away from the neighbor, not towards it
+    res = SafetyFilter(ESCAPE).step(p, v, np.array([1.0, 4.3, 0.0]), est)
+    assert res.action is Action.SOFTENED
+    assert float(res.u_ned_mps[:2] @ away) > 0.0

@@ -226,7 +226,9 @@ def barrier_rows(
     is that of the largest h, or with `u_ref_ned_mps` (the command the filter would send
     unchanged, as the rows see it: u_eff under the lag model) that of the candidate, among
     the largest and those with h ≥ r_h, whose row it violates least: the least intrusive
-    escape that still certifies.
+    escape that still certifies. Where every candidate of a neighbor has h < 0 (no
+    certificate, only a violation to shrink) the row is the largest ball candidate's, which
+    points away from the neighbor: the largest half-plane may lie on its far side.
 
     * With `est.previous`, the ball before the last report is a candidate too: the neighbor
       lies in both, and h no longer drops at a report whose correction moves the estimate
@@ -284,7 +286,7 @@ def barrier_rows(
         p_ned_m, v_ned_mps, rep(balls.p_ned_m), rep(balls.v_ned_mps), rep(balls.a_ned_mps2),
         b, rep(balls.bound_rate_mps), rep(balls.bound_accel_mps2), cfg, vehicle, qw, s, a_b,
     )  # fmt: skip
-    k = rows.n // n
+    k = k_ball = rows.n // n
     if twice and cfg.escape_directions:
         hp = _half_plane_rows(
             p_ned_m, v_ned_mps, balls, b[m:], rows.valid[:m], cfg, vehicle,
@@ -305,8 +307,12 @@ def barrier_rows(
     best = h.argmax(axis=0)
     cols = np.arange(n)
     pick = best
+    if k > k_ball:  # outside every candidate, recover along the balls' rows (as without K)
+        lost = h[best, cols] < 0.0
+        if lost.any():
+            pick = np.where(lost, h[:k_ball].argmax(axis=0), best)
     if u_ref_ned_mps is not None:
-        pick = _least_intrusive(rows, h, u_ref_ned_mps, best, cfg.r_h_m)
+        pick = _least_intrusive(rows, h, u_ref_ned_mps, pick, cfg.r_h_m)
     idx, top = pick * n + cols, best * n + cols
     return BarrierRows(rows.coef[idx], rows.rhs[idx], rows.h[top], rows.valid[:n])
 
@@ -314,8 +320,8 @@ def barrier_rows(
 def _least_intrusive(
     rows: BarrierRows, h: Arr, u_ref: Arr, best: NDArray[np.intp], min_h_m: float
 ) -> NDArray[np.intp]:
-    """Per neighbor, among the candidates with h ≥ `min_h_m` and the largest (`best`), the
-    one whose row `u_ref` violates least (violation over ‖coef‖: the distance to its
+    """Per neighbor, among the candidates with h ≥ `min_h_m` and `best` (the largest, or
+    where that is negative the largest ball), the one whose row `u_ref` violates least (violation over ‖coef‖: the distance to its
     half-space), the larger h on ties.
 
     `min_h_m` (r_h) keeps the choice off the boundary: at 0 it followed the nominal from
