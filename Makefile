@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test check lint bench clean mosquitto browser
+.PHONY: demo test check lint bench results measure clean mosquitto browser
 
 # The MQTT tests need a real broker: Debian's mosquitto, installed when missing.
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
@@ -59,6 +59,19 @@ test: $(STAMP) mosquitto browser lint
 
 bench: $(STAMP)
 	$(VENV)/bin/companion bench tick
+
+# docs/results.md from the JSON in docs/results/ (each names the command that wrote it).
+results: $(DEMO_STAMP)
+	$(VENV)/bin/companion results $(sort $(wildcard docs/results/*.json)) --out docs/results.md
+
+# Measure the quick figures again into docs/results/, then the page. The long campaigns
+# (envelope: 1000 encounters) are run by hand with --out, their campaign.json copied in.
+measure: $(DEMO_STAMP)
+	$(VENV)/bin/companion bench tick --json > docs/results/tick.json
+	$(VENV)/bin/companion bench lockstep --json --top 0 > docs/results/lockstep.json
+	$(VENV)/bin/companion campaign --spec configs/campaigns/background.toml --out out/background --quiet
+	cp out/background/campaign.json docs/results/background.json
+	$(MAKE) results
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache

@@ -77,6 +77,27 @@ def test_small_campaign_keeps_separation_inside_the_envelope(
 
 
 @pytest.mark.slow
+def test_results_page_is_generated_from_campaign_json(
+    small: tuple[Path, dict[str, Any], list[Any]], tmp_path: Path
+) -> None:
+    """`companion results`: the campaign's own figures and provenance, not copied by hand."""
+    out, doc, _ = small
+    page = tmp_path / "results.md"
+    assert main(["results", str(out / "campaign.json"), "--out", str(page)]) == 0
+    text = page.read_text()
+    ours = doc["aggregate"]["methods"]["ours"]
+    row = next(line for line in text.splitlines() if line.startswith("| ours |"))
+    assert f"| {ours['encounters']} | {ours['violations']} (" in row
+    assert f"{100 * ours['goal_rate']:.1f} %" in row
+    assert doc["code"] in text and doc["command"] in text
+    assert len([ln for ln in text.splitlines() if ln.startswith("| ")]) == 1 + len(
+        doc["aggregate"]["methods"]
+    )
+    (tmp_path / "bad.json").write_text('{"rows": [{"x": 1}]}')
+    assert main(["results", str(tmp_path / "bad.json"), "--out", str(page)]) == 2
+
+
+@pytest.mark.slow
 def test_replay_of_the_worst_encounter_reproduces_its_figures(
     small: tuple[Path, dict[str, Any], list[Any]],
     tmp_path: Path,

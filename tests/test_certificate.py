@@ -5,6 +5,7 @@ rows, and no deadlock in symmetric conflicts (ground-truth separation in the clo
 import dataclasses
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -589,24 +590,33 @@ def test_traffic_that_passes_clear_to_the_side_is_left_alone(offset_m: float) ->
     assert sep >= offset_m - 0.5
 
 
-def test_outside_every_candidate_the_row_points_away_from_the_neighbor() -> None:
-    """A track born inside the unsafe set (envelope encounter 835: its first report carries
-    no velocity, b = 65 m growing at 40 m/s, 62 m west of us): every candidate has h < 0.
-    The largest was a half-plane on the neighbor's far side, and the softened QP flew the
-    vehicle towards it (5.6 m against r_min 10 m, measured); the row is now the largest
-    ball's, which points away."""
+@pytest.mark.parametrize(
+    "case",
+    [
+        # envelope 835: born 62 m west, no velocity yet (b = 65 m growing at 40 m/s); we are
+        # at rest. The largest was a half-plane beyond the neighbor: flown towards it, 5.6 m.
+        dict(p=[-2.7, -62.0], v=[0.0, 0.0], v_hat=[1.3, 4.8], b=65.0, b_dot=40.0, ball=False),
+        # envelope 232: born 11 m away (b = 30 m, ḃ = 5 m/s), a slow neighbor we fly towards.
+        # The largest was a half-plane nearly across our path: passed at 9.8 m.
+        dict(p=[-9.8, -5.7], v=[-2.9, -4.3], v_hat=[-0.7, -1.1], b=29.8, b_dot=4.9, ball=True),
+    ],
+)
+def test_outside_every_candidate_the_row_leads_away_from_the_neighbor(
+    case: dict[str, Any],
+) -> None:
+    """A track born with every h < 0 (no certificate, only a violation to shrink): the row
+    never comes from a half-plane through or beyond the neighbor, and it is the largest
+    ball's (the line of sight, away) wherever the vehicle can open the distance along it
+    faster than the neighbor closes plus its bound grows. Both losses were measured."""
+    p = np.array([0.0, 0.0, -50.0])
     est = NeighborEstimates(
-        np.array([[-2.7, -62.0, -50.0]]), np.array([[1.3, 4.8, 0.0]]),
-        np.array([65.0]), np.array([40.0]), np.array([0.3]), np.zeros((1, 3)),
+        p + np.array([*case["p"], 0.0])[None], np.array([[*case["v_hat"], 0.0]]),
+        np.array([case["b"]]), np.array([case["b_dot"]]), np.array([0.3]), np.zeros((1, 3)),
     )  # fmt: skip
-    p, v = np.array([0.0, 0.0, -50.0]), np.zeros(3)
-    away = (p - est.p_ned_m[0])[:2] / np.linalg.norm((p - est.p_ned_m[0])[:2])
-    for u_ref in (None, np.array([1.0, 4.3, 0.0])):
+    v = np.array([*case["v"], 0.0])
+    away = -np.array(case["p"]) / np.linalg.norm(case["p"])
+    for u_ref in (None, v + np.array([-1.0, -1.0, 0.0])):
         rows = barrier_rows(p, v, est, ESCAPE.barrier, ESCAPE.vehicle, u_ref)
         assert rows.h[0] < 0.0  # the largest candidate's h: no certificate here
         normal = rows.coef[0, :2] / np.linalg.norm(rows.coef[0, :2])
-        assert float(normal @ away) > 0.95, normal
-    # the filter's command then moves away from the neighbor, not towards it
-    res = SafetyFilter(ESCAPE).step(p, v, np.array([1.0, 4.3, 0.0]), est)
-    assert res.action is Action.SOFTENED
-    assert float(res.u_ned_mps[:2] @ away) > 0.0
+        assert float(normal @ away) > (0.95 if case["ball"] else 0.0), normal

@@ -22,7 +22,9 @@ def test_demo_writes_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
 
 def test_bench_tick_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "tick", "--json", "--ticks", "30"]) == 0
-    rows = json.loads(capsys.readouterr().out)
+    doc = json.loads(capsys.readouterr().out)
+    assert set(doc["provenance"]) == {"date", "machine", "command", "code"}
+    rows = doc["rows"]
     qp = [r for r in rows if r["kind"] == "qp"]
     passing = [r for r in rows if r["kind"] == "pass"]
     assert {r["backend"] for r in qp} == {"piqp", "daqp"}

@@ -56,7 +56,7 @@ def _flight(tmp: Path, name: str, adsb: bool) -> Path:
     out = tmp / f"{name}-report"
     args = ["analyze", str(run / "companion.mcap"), "--out", str(out)]
     args += ["--truth", str(run / "truth.csv"), "--scenario", str(SCENARIOS / "head_on.toml")]
-    assert main(args) == 0
+    assert main(args) == (0 if adsb else 1)  # analyze's exit status is its verdict
     return out
 
 

@@ -1149,12 +1149,7 @@ def write_outputs(
     worst = sorted(ours, key=lambda r: r["min_sep_ratio"])[:10]
     doc = {
         "spec": dataclasses.asdict(spec),
-        "date": time.strftime("%Y-%m-%d"),
-        "machine": (
-            f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
-        ),
-        "command": command,
-        "code": code or revision(),
+        **provenance(command, code),
         "elapsed_s": elapsed_s,
         "encounters": spec.encounters,
         # draws refused before each encounter's (tools.campaign.generate), by reason
@@ -1175,6 +1170,19 @@ def write_outputs(
 
     write_html(out, doc, rows)
     return doc
+
+
+def provenance(command: str, code: str | None = None) -> dict[str, str]:
+    """Where a figure comes from: date, machine, the command that printed it and the code
+    revision (`code`, else read now); `companion results` prints them beside the figures."""
+    return {
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": (
+            f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+        ),
+        "command": command,
+        "code": code or revision(),
+    }
 
 
 def revision() -> str:

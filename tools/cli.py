@@ -7,6 +7,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shlex
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -46,12 +47,23 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _command() -> str:
+    return "companion " + shlex.join(sys.argv[1:])
+
+
+def _provenance() -> dict[str, str]:
+    """Date, machine, command and code revision, for `companion results`."""
+    from .campaign import provenance
+
+    return provenance(_command())
+
+
 def _cmd_bench_tick(args: argparse.Namespace) -> int:
     from .bench import bench_tick, format_table
 
     rows = bench_tick(ticks=args.ticks, backends=args.backend or ("piqp", "daqp"))
     if args.json:
-        print(json.dumps(rows, indent=2))
+        print(json.dumps({"provenance": _provenance(), "rows": rows}, indent=2))
     else:
         print(
             format_table(
@@ -81,7 +93,7 @@ def _cmd_bench_lockstep(args: argparse.Namespace) -> int:
 
     res = bench_lockstep(load_config(Path(args.config)), top=args.top, duration_s=args.duration)
     if args.json:
-        print(json.dumps(res, indent=2))
+        print(json.dumps({"provenance": _provenance(), **res}, indent=2))
         return 0
     print(format_table(res["rows"], list(res["rows"][0])))
     for name, prof in res["profiles"].items() if args.top > 0 else ():
@@ -197,7 +209,6 @@ def _cmd_bench_analyze(args: argparse.Namespace) -> int:
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
     import dataclasses
-    import shlex
     import time
 
     from .campaign import load_spec, revision, run_campaign, run_encounter, write_outputs
@@ -230,8 +241,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     code = revision()
     rows = run_campaign(spec, cfg, args.workers, args.backend, args.address, progress)
     bar.close()
-    command = "companion " + shlex.join(sys.argv[1:])
-    doc = write_outputs(out, spec, rows, time.monotonic() - t0, command, code)
+    doc = write_outputs(out, spec, rows, time.monotonic() - t0, _command(), code)
     for method, figures in doc["aggregate"]["methods"].items():
         print(
             f"{method:>11}: {figures['encounters']} in envelope, "
@@ -450,6 +460,15 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_results(args: argparse.Namespace) -> int:
+    from .results import render
+
+    page = render([Path(p) for p in args.inputs])
+    Path(args.out).write_text(page)
+    print(f"results: {Path(args.out).resolve()} from {len(args.inputs)} input(s)")
+    return 0
+
+
 def register(sub: Subparsers) -> None:
     """Add the evidence and analysis subcommands to the `companion` command (its entry point
     `companion.commands`; the flight product never imports this package)."""
@@ -520,6 +539,15 @@ def register(sub: Subparsers) -> None:
     cp.add_argument("--seed", type=int, default=1, help="with --search: the optimiser's seed")
     cp.add_argument("--replay-search", metavar="FILE", help="fly a search's worst, with logs")
     cp.set_defaults(func=_cmd_campaign)
+
+    res = sub.add_parser(
+        "results",
+        help="docs/results.md from campaign.json and bench --json output",
+        epilog="example: companion results docs/results/*.json --out docs/results.md",
+    )
+    res.add_argument("inputs", nargs="+", help="campaign.json, `bench tick|lockstep --json`")
+    res.add_argument("--out", required=True, help="the Markdown page to write")
+    res.set_defaults(func=_cmd_results)
 
     fz = sub.add_parser("fuzz", help="hostile MAVLink input against the decoder and the tick")
     fz.add_argument("--cases", type=int, default=20_000)

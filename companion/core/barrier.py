@@ -227,8 +227,9 @@ def barrier_rows(
     unchanged, as the rows see it: u_eff under the lag model) that of the candidate, among
     the largest and those with h ≥ r_h, whose row it violates least: the least intrusive
     escape that still certifies. Where every candidate of a neighbor has h < 0 (no
-    certificate, only a violation to shrink) the row is the largest ball candidate's, which
-    points away from the neighbor: the largest half-plane may lie on its far side.
+    certificate, only a violation to shrink) the row is the largest ball candidate's, away
+    along the line of sight, wherever the vehicle can open the distance along it (`_opens`);
+    a half-plane through or beyond the neighbor (σ ≤ 0) is never a candidate.
 
     * With `est.previous`, the ball before the last report is a candidate too: the neighbor
       lies in both, and h no longer drops at a report whose correction moves the estimate
@@ -307,22 +308,40 @@ def barrier_rows(
     best = h.argmax(axis=0)
     cols = np.arange(n)
     pick = best
-    if k > k_ball:  # outside every candidate, recover along the balls' rows (as without K)
+    if k > k_ball:  # outside every candidate: recover along a ball where it can open
         lost = h[best, cols] < 0.0
         if lost.any():
-            pick = np.where(lost, h[:k_ball].argmax(axis=0), best)
+            ball = h[:k_ball].argmax(axis=0)
+            j = ball * n + cols
+            growth = (s * rep(balls.bound_rate_mps))[j]
+            opens = _opens(rows.coef[j], rep(balls.v_ned_mps)[j], growth, vehicle)
+            pick = np.where(lost & opens, ball, best)
     if u_ref_ned_mps is not None:
         pick = _least_intrusive(rows, h, u_ref_ned_mps, pick, cfg.r_h_m)
     idx, top = pick * n + cols, best * n + cols
     return BarrierRows(rows.coef[idx], rows.rhs[idx], rows.h[top], rows.valid[:n])
 
 
+def _opens(coef: Arr, v_hat: Arr, growth: Arr, vehicle: VehicleConfig) -> NDArray[np.bool_]:
+    """Whether the vehicle can open the distance along each row's normal n faster than the
+    neighbor's estimate closes it plus its bound grows: (A4) along n, with the speed limits
+    alone (octagon apothem horizontally, the box vertically). A recovery heuristic, not a
+    certificate: where it fails (a neighbor faster than us from behind, a bound growing at
+    40 m/s) braking along the line of sight cannot recover and a half-plane may."""
+    norm = np.sqrt(row_dot(coef * coef, _ONES))
+    nhat = coef / np.maximum(norm, 1e-12)[:, None]
+    ours = vehicle.speed_hor_max_mps * _COS_22_5 * np.hypot(nhat[:, 0], nhat[:, 1])
+    ours = ours + vehicle.speed_vert_max_mps * np.abs(nhat[:, 2])
+    out: NDArray[np.bool_] = (norm > 0.0) & (ours > row_dot(nhat, v_hat) + growth)
+    return out
+
+
 def _least_intrusive(
     rows: BarrierRows, h: Arr, u_ref: Arr, best: NDArray[np.intp], min_h_m: float
 ) -> NDArray[np.intp]:
     """Per neighbor, among the candidates with h ≥ `min_h_m` and `best` (the largest, or
-    where that is negative the largest ball), the one whose row `u_ref` violates least (violation over ‖coef‖: the distance to its
-    half-space), the larger h on ties.
+    the recovery's choice where that is negative), the one whose row `u_ref` violates
+    least (violation over ‖coef‖: the distance to its half-space), the larger h on ties.
 
     `min_h_m` (r_h) keeps the choice off the boundary: at 0 it followed the nominal from
     tick to tick, PASS and FILTER alternated at h ≈ 0 beside a neighbor static on the path
@@ -403,12 +422,15 @@ def _half_plane_rows(
             rhs = dirs @ balls.v_ned_mps.T + b_dot - k * h
             live = np.ones((k_dirs, m), dtype=bool)
     ok = np.broadcast_to(valid, (k_dirs, m))
-    live = live & ok
+    # A line through or beyond the neighbor (σ ≤ 0) can never have h ≥ 0: never a candidate,
+    # and outside every candidate its row would lead the recovery past the neighbor.
+    near = sigma > 0.0
+    live = live & ok & near
     coef = np.where(live[..., None], dirs[:, None, :], 0.0)
     return BarrierRows(
         coef.reshape(k_dirs * m, 3),
         np.where(live, rhs, 0.0).reshape(-1),
-        np.where(ok, h, np.nan).reshape(-1),
+        np.where(ok, np.where(near, h, -np.inf), np.nan).reshape(-1),
         ok.reshape(-1).copy(),
     )
 
@@ -428,6 +450,7 @@ def _candidate_constants(cfg: BarrierConfig, m: int) -> tuple[Arr, float | Arr, 
 
 _HORIZONTAL = np.array([1.0, 1.0, 0.0])  # Q of the horizontal-separation candidate
 _ONES = np.ones(3)
+_COS_22_5 = float(np.cos(np.pi / 8))  # the speed octagon's apothem over its limit
 
 
 def row_dot(x: Arr, y: Arr) -> Arr:
