@@ -50,12 +50,14 @@ lint: $(STAMP)
 	$(PY) -m mypy
 	$(VENV)/bin/lint-imports --no-cache
 
-# While developing: lint, types, the layer contract and the tests not marked slow (< 2 min).
+# While developing: lint, types, the layer contract and the tests not marked slow.
 check: $(STAMP) mosquitto lint
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" -n 2
 
+# Two workers, one per core of this machine, the slow tests first (tests/conftest.py): the
+# suite in about 15 min instead of 26. Real-time tests then run beside another test.
 test: $(STAMP) mosquitto browser lint
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist worksteal
 
 bench: $(STAMP)
 	$(VENV)/bin/companion bench tick

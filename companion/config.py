@@ -419,11 +419,13 @@ class DaemonConfig:
     """Control loop, nominal command and offboard discipline of `companion run`.
 
     mode "goal": fly to `destination_ned_m` at goal.cruise_mps; mode "filter": pass on the
-    upstream program's velocity setpoints, filtered.
+    upstream program's velocity setpoints, filtered; mode "monitor": track, certify and
+    alert (COLLISION, STATUSTEXT, the log) on the vehicle's own motion, but never send a
+    setpoint or a mode change: the command it would have sent goes in the tick record.
     """
 
     tick_hz: float = field(default=50.0, metadata=rng(10.0, 200.0))
-    mode: Literal["goal", "filter"] = "goal"
+    mode: Literal["goal", "filter", "monitor"] = "goal"
     destination_ned_m: tuple[float, float, float] = (0.0, 0.0, -10.0)
     own_state_timeout_s: float = field(default=0.5, metadata=rng(0.0, 10.0, open_lo=True))
     upstream_timeout_s: float = field(default=0.5, metadata=rng(0.0, 10.0, open_lo=True))

@@ -80,6 +80,16 @@ class Threat:
     d_cpa_alt_m: float
 
 
+def _avoidance_text(mode: str, threat: Threat | None) -> str:
+    """The STATUSTEXT at the start of an intervention: who, and how close it would come
+    (≤ 50 characters, MAVLink's limit)."""
+    head = "Avoidance would act" if mode == "monitor" else "Avoidance active"
+    if threat is None:
+        return head
+    cpa = f", CPA {threat.d_cpa_hor_m:.0f} m" if math.isfinite(threat.d_cpa_hor_m) else ""
+    return f"{head}: {threat.id}{cpa}"[:50]
+
+
 @dataclass
 class _Notices:
     """Rate-limited STATUSTEXT: at most one per interval; the newest pending text wins."""
@@ -329,26 +339,31 @@ class CompanionCore:
             assert self.own is not None
             p, v = self.own.p_ned_m, self.own.v_ned_mps
             goal = None
-            if self.cfg.daemon.mode == "goal":
+            mode = self.cfg.daemon.mode
+            if mode == "goal":
                 goal = np.asarray(self.cfg.daemon.destination_ned_m, dtype=float)
                 u_nom = goal_velocity(p, goal, self.cfg.goal)
-            else:
+            elif mode == "filter":
                 assert self.upstream is not None
                 u_nom = self.upstream.v_ned_mps
+            else:  # monitor: would the filter change what the vehicle is flying?
+                u_nom = v
             res = self.filter.step(p, v, u_nom, est, goal)
-            packets.append(self.encoder.velocity_setpoint(t_s, res.u_ned_mps))
-            self.setpoints_sent += 1
-            if not self.commanding:
-                self.notices.push(SEVERITY_INFO, "Companion commanding velocity")
-                self._event("commanding_start")
-                self.stream_since_s = t_s
-            self.commanding = True
-            packets += self._offboard(t_s)
+            if mode != "monitor":
+                packets.append(self.encoder.velocity_setpoint(t_s, res.u_ned_mps))
+                self.setpoints_sent += 1
+                if not self.commanding:
+                    self.notices.push(SEVERITY_INFO, "Companion commanding velocity")
+                    self._event("commanding_start")
+                    self.stream_since_s = t_s
+                self.commanding = True
+                packets += self._offboard(t_s)
+            threat = self._threats(ids, res, p, v, est.p_ned_m, est.v_ned_mps)
             if res.intervened != self.intervening:
                 n_act = int(res.active.sum())
                 self.notices.push(
                     SEVERITY_WARNING if res.intervened else SEVERITY_INFO,
-                    f"Avoidance active: {n_act} threat(s)" if res.intervened else "Avoidance clear",
+                    _avoidance_text(mode, threat) if res.intervened else "Avoidance clear",
                 )
                 self._event(
                     "intervention_start" if res.intervened else "intervention_end",
@@ -364,7 +379,6 @@ class CompanionCore:
                 self.fallback = fallback
             if res.action is Action.BRAKE:
                 self.notices.push(SEVERITY_CRITICAL, f"Avoidance braking: {res.reason}"[:50])
-            threat = self._threats(ids, res, p, v, est.p_ned_m, est.v_ned_mps)
             packets += self._collision(t_s, threat)
         self.not_ready_reason = reason
         note = self.notices.due(t_s)

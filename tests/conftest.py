@@ -115,3 +115,9 @@ def run_sitl_processes(
             assert s["exit_codes"] == {"sim_bridge": 0, "companion": 0}, (name, s["exit_codes"])
             summaries[name] = s
     return summaries
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The slow tests first (stable otherwise): with `-n 2` the long real-time flights and
+    campaigns start at once instead of leaving one worker alone at the end."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -53,6 +53,42 @@ def test_lockstep_encounters_keep_separation(name: str, autopilot: str, tmp_path
     assert s["interventions_ticks"] > 0  # the intruders were actually in the way
 
 
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_monitor_mode_alerts_but_never_commands(autopilot: str, tmp_path: Path) -> None:
+    """`daemon.mode = "monitor"`: head_on's intruder flies through the hovering vehicle's
+    position. The companion tracks and certifies it, sends COLLISION and a STATUSTEXT
+    saying it would act, records the command it would have sent, and sends the vehicle no
+    setpoint and no mode change (its .tlog, what went out; the vehicle stays in HOLD)."""
+    cfg = dataclasses.replace(CFG, daemon=dataclasses.replace(CFG.daemon, mode="monitor"))
+    sc = with_autopilot(load_scenario(SCENARIOS / "head_on.toml"), autopilot)
+    ls = Lockstep(sc, cfg, tmp_path)
+    for _ in range(round(45.0 / sc.dt_s)):
+        ls.step()
+    s = ls.finish()
+    assert not ls.core.we_requested_offboard and s["ticks_commanding"] == 0
+    assert s["counters"]["setpoints_sent"] == 0
+    sent: dict[str, int] = {}
+    conn = mavutil.mavlink_connection(str(tmp_path / "companion.tlog"), dialect="common")
+    texts, commands = [], set()
+    while (m := conn.recv_match()) is not None:
+        if m.get_srcComponent() == CFG.link.own_compid:  # what the companion sent
+            sent[m.get_type()] = sent.get(m.get_type(), 0) + 1
+            if m.get_type() == "STATUSTEXT":
+                texts.append(m.text)
+            if m.get_type() == "COMMAND_LONG":  # stream and origin requests only
+                commands.add(m.command)
+    conn.close()
+    assert "SET_POSITION_TARGET_LOCAL_NED" not in sent and "SET_MODE" not in sent, sent
+    assert M.MAV_CMD_DO_SET_MODE not in commands, commands
+    assert sent.get("COLLISION", 0) > 5, sent
+    assert any(t.startswith("Avoidance would act") for t in texts), texts
+    ticks = read_ticks(tmp_path / "companion.mcap")
+    would = [r for r in ticks if r.get("action") in ("filter", "softened", "brake")]
+    assert len(would) > 50  # it would have changed the vehicle's motion, and says how
+    assert all(r["u_cmd_ned_mps"] is not None and not r["commanding"] for r in would)
+    assert min(nb["h"] for r in would for nb in r["neighbors"] if nb["h"] is not None) < 0.0
+
+
 @pytest.mark.slow
 def test_remote_id_tracks_bound_their_true_error(tmp_path: Path) -> None:
     """Two drones heard only on Remote ID (the simulator's OPEN_DRONE_ID_LOCATION, time

@@ -41,10 +41,11 @@ from sim_bridge.truth import read_truth
 def sitl_config(
     scenario: Scenario, cfg: CompanionConfig, vehicle_url: str, out: Path
 ) -> CompanionConfig:
-    """The companion configuration for a scenario: its goal, offboard requested, logs in out."""
+    """The companion configuration for a scenario: its goal, offboard requested, logs in out
+    (monitor mode stays monitor: what it would have done, commanding nothing)."""
     daemon = dataclasses.replace(
         cfg.daemon,
-        mode="goal",
+        mode="monitor" if cfg.daemon.mode == "monitor" else "goal",
         destination_ned_m=scenario.own.goal_ned_m,
         request_offboard=True,
         log_dir=str(out),
