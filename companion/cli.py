@@ -98,6 +98,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.verbose:  # ours in detail; asyncio's and matplotlib's debug lines stay out
         for name in _OUR_LOGGERS:
             logging.getLogger(name).setLevel(logging.DEBUG)
+    elif args.command == "run":  # the daemon tells its operator what it does
+        logging.getLogger("companion").setLevel(logging.INFO)
     try:
         rc: int = args.func(args)
     except CompanionError as exc:

@@ -19,6 +19,7 @@ import logging
 import signal
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
@@ -40,6 +41,44 @@ from companion.service import SystemdNotifier
 _UNPINNED = "datagram from an address other than the pinned peer"
 
 
+@dataclass
+class _LinkWatch:
+    """What an operator needs to hear once: the vehicle found (or not after
+    `_SILENT_VEHICLE_S`), the origin, the first traffic. Called at 1 Hz outside the tick."""
+
+    url: str
+    log: logging.Logger
+    said: set[str] = field(default_factory=set)
+    reason: str | None = None  # why it last could not command ("": it could)
+
+    def _once(self, key: str, level: int, msg: str, *args: object) -> None:
+        if key not in self.said:
+            self.said.add(key)
+            self.log.log(level, msg, *args)
+
+    def check(self, core: CompanionCore, t_s: float) -> None:
+        st = core.status
+        if st is not None:
+            name = "ArduPilot" if st.ardupilot else "PX4"
+            self._once("vehicle", logging.INFO, "vehicle found at %s: %s", self.url, name)
+        elif t_s >= _SILENT_VEHICLE_S:
+            msg = "no HEARTBEAT from the vehicle at %s after %.0f s: check link.vehicle"
+            self._once("silent", logging.WARNING, msg, self.url, t_s)
+        if core.decoder.frame is not None:
+            self._once("origin", logging.INFO, "NED origin received")
+        if core.bank.n_tracks():
+            self._once("traffic", logging.INFO, "traffic: first track heard")
+        if core.ticks and core.not_ready_reason != self.reason:
+            self.reason = core.not_ready_reason
+            if self.reason:
+                self.log.info("not ready: %s", self.reason)
+            else:
+                self.log.info("ready")
+
+
+_SILENT_VEHICLE_S = 5.0
+
+
 class Daemon:
     def __init__(
         self,
@@ -58,6 +97,7 @@ class Daemon:
         self._signing_clock = SigningClock(Path(store)) if key is not None else None
         start_ts = self._signing_clock.start() if self._signing_clock is not None else 0
         self.core = CompanionCore(cfg, self._log, key, start_ts)
+        self._watch = _LinkWatch(cfg.link.vehicle, self._log)
         self._vehicle = vehicle
         self._upstream = upstream
         self._stack = contextlib.AsyncExitStack()
@@ -209,6 +249,10 @@ class Daemon:
                 counters["mqtt"] = dict(self.mqtt.counters)
                 counters["rejected_mqtt"] = dict(self.mqtt.rejected)
             self.log.close(counters)
+        if self.core.status is None:
+            self._log.warning(
+                "no HEARTBEAT ever came from the vehicle at %s", self.cfg.link.vehicle
+            )
         self._log.info(
             "companion stopped after %d ticks (%d overruns)", self.core.ticks, self.overruns
         )
@@ -257,6 +301,7 @@ class Daemon:
                     )
             for pkt in self.core.housekeeping(self._now()):
                 self._send(pkt)
+            self._watch.check(self.core, self._now())
             await asyncio.sleep(period)
 
     async def _control(self) -> None:
@@ -286,8 +331,11 @@ class Daemon:
             self._publish_events(out.record["events"], t)
 
     def _publish_events(self, events: list[TickEvent], t_s: float) -> None:
-        if self.mqtt is not None:
-            for ev in events:
+        for ev in events:  # rare (episodes start and stop): one line each for the operator
+            self._log.info(
+                "t = %.1f s: %s%s", t_s, ev["kind"], f" ({ev['detail']})" * bool(ev["detail"])
+            )
+            if self.mqtt is not None:
                 self.mqtt.event(ev["kind"], ev["detail"], t_s)
 
     # -- MQTT sources and sink (called on the event loop, outside the tick) ---------------------
@@ -342,7 +390,7 @@ class Daemon:
         while not self._stop.is_set():
             await asyncio.sleep(period)
             c = self.core
-            self._log.info(
+            self._log.debug(  # each second: `-v`; the operator's lines are the events
                 "ticks %d, commanding %s%s, tracks %d, overruns %d",
                 c.ticks,
                 c.commanding,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import os
 import signal
@@ -626,3 +627,35 @@ def test_housekeeping_asks_ardupilot_for_its_streams_and_any_vehicle_for_its_ori
         core.handle_vehicle(bytes(pos.pack(ap)), 1.9)
         assert sent(core, 2.0) == [("HEARTBEAT", 0)]  # streams flowing: asked once only
         assert sent(core, 5.0) == [("HEARTBEAT", 0), *(asked if streams else [])]  # stopped
+
+
+def test_the_operator_hears_the_link_once(caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 32: a silent vehicle is said once (not a tick count at exit), then which
+    autopilot answered, the origin, the first traffic and why it cannot command yet."""
+    from types import SimpleNamespace
+
+    from companion.daemon import _LinkWatch
+    from companion.link.codec import VehicleStatus
+
+    watch = _LinkWatch("udpout:10.0.0.9:14550", logging.getLogger("companion.test"))
+    core = SimpleNamespace(
+        status=None, decoder=SimpleNamespace(frame=None), ticks=10, not_ready_reason="no own state",
+        bank=SimpleNamespace(n_tracks=lambda: 0),
+    )  # fmt: skip
+    with caplog.at_level(logging.INFO, logger="companion.test"):
+        for t in (1.0, 6.0, 7.0):
+            watch.check(core, t)  # type: ignore[arg-type]
+        core.status = VehicleStatus(7.5, armed=True, custom_mode=0)
+        core.decoder.frame, core.not_ready_reason = object(), ""
+        core.bank = SimpleNamespace(n_tracks=lambda: 1)
+        for t in (8.0, 9.0):
+            watch.check(core, t)  # type: ignore[arg-type]
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines == [
+        "not ready: no own state",
+        "no HEARTBEAT from the vehicle at udpout:10.0.0.9:14550 after 6 s: check link.vehicle",
+        "vehicle found at udpout:10.0.0.9:14550: PX4",
+        "NED origin received",
+        "traffic: first track heard",
+        "ready",
+    ], lines
