@@ -193,6 +193,13 @@ def test_damaged_log_is_read_around_the_damage_and_not_judged_safe(
     assert start <= at and at + 5000 <= end < at + 5000 + 20_000
     assert m["verdict"]["safe"] is None and "damaged" in m["verdict"]["headline"]
     assert "SAFE" in m["verdict"]["headline"]  # what the readable part showed, said as such
+    # The last 1 MB overwritten: more than an unclean exit's cut, so damage (found fast).
+    tail = tmp_path / "garbage-tail.mcap"
+    good = (sitl_run / "companion.mcap").read_bytes()[: -(1 << 20)]
+    tail.write_bytes(good + bytes(raw[at : at + 5000]) * 210)
+    assert main(["analyze", str(tail), "--out", str(tmp_path / "c")]) == 2
+    m = json.loads((tmp_path / "c" / "metrics.json").read_text())
+    assert m["ticks"] < whole["ticks"] and "unreadable to the end" in m["log_damage"][0]
     # A closed part recompressed as zstd chunks: the damaged chunk is lost, the rest reads.
     zst = tmp_path / "zstd.mcap"
     shutil.copy(sitl_run / "companion.mcap", zst)

@@ -144,6 +144,9 @@ def _vec(v: Any) -> list[float]:
     return [math.nan] * 3 if v is None else [float(x) for x in v]
 
 
+_CUT_MAX_BYTES = 256 << 10
+
+
 def read_companion(path: Path) -> FlightData:
     fd = FlightData("companion", path)
     action_code = {a: i for i, a in enumerate(ACTIONS)}
@@ -184,8 +187,11 @@ def read_companion(path: Path) -> FlightData:
                 tr.min_h = min(tr.min_h, h)
             if own is not None:
                 tr.min_est_sep_m = min(tr.min_est_sep_m, math.dist(own, p))
-    fd.damage += [d.describe() for d in lost if not d.tail]
-    fd.notes += [d.describe() for d in lost if d.tail]
+    # A cut by an unclean exit loses the unflushed records (flushed every 0.25 s, ~1 kB a
+    # tick); an unreadable end beyond _CUT_MAX_BYTES (some 5 s of flight) is damage too.
+    cut = [d for d in lost if d.tail and d.end_byte - d.start_byte <= _CUT_MAX_BYTES]
+    fd.damage += [d.describe() for d in lost if d not in cut]
+    fd.notes += [d.describe() for d in cut]
     if fd.final_counters is None:
         fd.notes.append(
             "log has no closing counters: the companion did not exit cleanly "

@@ -446,7 +446,7 @@ class Damage:
         lost = self.end_byte - self.start_byte
         share = 100.0 * lost / max(self.size_bytes, 1)
         where = f"{self.path.name}: bytes {self.start_byte}-{self.end_byte} of {self.size_bytes}"
-        what = "ends inside a record (unclean exit)" if self.tail else "damaged, skipped"
+        what = "unreadable to the end (an unclean exit's cut)" if self.tail else "damaged, skipped"
         return f"{where} {what}: {lost} bytes ({share:.2g} % of the part) unread ({self.reason})"
 
 
@@ -509,6 +509,9 @@ def _resync(data: bytes, start: int, channels: dict[int, str]) -> int | None:
         if not hits:
             return None
         q = min(hits)
+        if not _plausible(data, q, channels):
+            q += 1
+            continue
         buf = io.BytesIO(data)
         buf.seek(q)
         try:
@@ -519,6 +522,22 @@ def _resync(data: bytes, start: int, channels: dict[int, str]) -> int | None:
         except Exception:  # as in `iter_part` (StopIteration: nothing after q)
             pass
         q += 1
+
+
+_MAX_RECORD_BYTES = 64 << 20  # a tick record is ~1 kB, a recompressed chunk a few MB
+
+
+def _plausible(data: bytes, q: int, channels: dict[int, str]) -> bool:
+    """A record header at q whose length fits in the file (and, for a message, whose
+    channel is known): checked before parsing, so garbage costs a few bytes' look each."""
+    if q + 9 > len(data):
+        return False
+    (length,) = struct.unpack_from("<Q", data, q + 1)
+    if length > _MAX_RECORD_BYTES or q + 9 + length > len(data):
+        return False
+    if data[q] == 0x05:
+        return length >= 22 and struct.unpack_from("<H", data, q + 9)[0] in channels
+    return True
 
 
 def read_ticks(path: Path) -> list[TickRecord]:
