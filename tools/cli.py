@@ -484,9 +484,9 @@ def register(sub: Subparsers) -> None:
         help="fly a scenario against sim_bridge and summarise it",
         epilog="exit status: 0 when the simulator's truth stayed ≥ r_min, 1 when it did not",
     )
-    sitl.add_argument("--scenario", required=True)
+    sitl.add_argument("--scenario", required=True, help="scenario TOML (configs/scenarios/)")
     sitl.add_argument("--config", help="companion TOML (default: built-in defaults)")
-    sitl.add_argument("--out", required=True)
+    sitl.add_argument("--out", required=True, help="folder for summary.json and the logs")
     sitl.add_argument("--lockstep", action="store_true", help="faster than real time, one process")
     sitl.add_argument("--backend", choices=["pymavlink", "mavsdk"], help="override link.backend")
     sitl.add_argument("--autopilot", choices=["px4", "ardupilot"], help="override [sim] autopilot")
@@ -505,7 +505,7 @@ def register(sub: Subparsers) -> None:
     an.add_argument(
         "--r-min", type=float, metavar="M", help="protected radius for logs that carry none, m"
     )
-    an.add_argument("--out", required=True)
+    an.add_argument("--out", required=True, help="report folder (report.html, metrics.json)")
     an.add_argument("--truth", help="sim_bridge ground-truth CSV")
     an.add_argument("--scenario", help="scenario TOML, to match tracks to truth ids")
     an.add_argument("--match", action="append", help="TRACK=TRUTH_ID pairs, e.g. icao:C0FFEE=HEAD")
@@ -514,7 +514,7 @@ def register(sub: Subparsers) -> None:
     rp = sub.add_parser("replay", help="recorded inputs through the filter with other parameters")
     rp.add_argument("log", help="companion MCAP log (its .tlog beside it)")
     rp.add_argument("--config", help="TOML with the parameters to change (others as recorded)")
-    rp.add_argument("--out", required=True)
+    rp.add_argument("--out", required=True, help="report folder of the replay")
     rp.set_defaults(func=_cmd_replay)
 
     cp = sub.add_parser(
@@ -524,9 +524,11 @@ def register(sub: Subparsers) -> None:
         "separation inside the envelope), 2 nothing inside the envelope to judge",
     )
     cp.add_argument("--spec", required=True, help="campaign TOML (configs/campaigns/)")
-    cp.add_argument("--out", required=True)
-    cp.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    cp.add_argument("--backend", choices=["local", "ray"], default="local")
+    cp.add_argument("--out", required=True, help="folder for campaign.json, encounters.csv")
+    cp.add_argument(
+        "--workers", type=int, default=os.cpu_count() or 1, help="processes (default: cores)"
+    )
+    cp.add_argument("--backend", choices=["local", "ray"], default="local", help="where to fly")
     cp.add_argument("--address", default="local", help="Ray cluster address ('local': start one)")
     cp.add_argument("--encounters", type=int, help="override the spec's number of encounters")
     cp.add_argument("--replay", type=int, metavar="INDEX", help="fly one encounter, with logs")
@@ -550,10 +552,10 @@ def register(sub: Subparsers) -> None:
     res.set_defaults(func=_cmd_results)
 
     fz = sub.add_parser("fuzz", help="hostile MAVLink input against the decoder and the tick")
-    fz.add_argument("--cases", type=int, default=20_000)
-    fz.add_argument("--seed", type=int, default=0)
-    fz.add_argument("--config", default=_FLIGHT_CONFIG)
-    fz.add_argument("--json", action="store_true")
+    fz.add_argument("--cases", type=int, default=20_000, help="hostile inputs to try")
+    fz.add_argument("--seed", type=int, default=0, help="the generator's seed")
+    fz.add_argument("--config", default=_FLIGHT_CONFIG, help="companion TOML")
+    fz.add_argument("--json", action="store_true", help="machine-readable output")
     fz.add_argument(
         "--udp",
         action="store_true",
@@ -572,14 +574,16 @@ def register(sub: Subparsers) -> None:
     bench_sub = bench.add_subparsers(dest="bench", required=True)
     tick = bench_sub.add_parser("tick", help="row assembly + QP cost per tick vs bare solve")
     tick.add_argument("--json", action="store_true", help="machine-readable output")
-    tick.add_argument("--ticks", type=int, default=2000)
-    tick.add_argument("--backend", action="append", choices=["piqp", "daqp"])
+    tick.add_argument("--ticks", type=int, default=2000, help="ticks per case")
+    tick.add_argument(
+        "--backend", action="append", choices=["piqp", "daqp"], help="QP solver (default: both)"
+    )
     tick.set_defaults(func=_cmd_bench_tick)
     ls = bench_sub.add_parser("lockstep", help="lockstep sim-seconds per wall-second + profile")
-    ls.add_argument("--json", action="store_true")
+    ls.add_argument("--json", action="store_true", help="machine-readable output")
     ls.add_argument("--top", type=int, default=12, help="profile entries per scenario (0: none)")
     ls.add_argument("--duration", type=float, default=60.0, help="simulated seconds per flight")
-    ls.add_argument("--config", default=_FLIGHT_CONFIG)
+    ls.add_argument("--config", default=_FLIGHT_CONFIG, help="companion TOML")
     ls.set_defaults(func=_cmd_bench_lockstep)
     est = bench_sub.add_parser(
         "estimation", help="the bank's estimators and filterpy's IMM on seeded cases"
@@ -608,7 +612,7 @@ def register(sub: Subparsers) -> None:
     )
     est.set_defaults(func=_cmd_bench_estimation)
     lp = bench_sub.add_parser("loop", help="daemon tick compute and jitter under a MAVLink flood")
-    lp.add_argument("--json", action="store_true")
+    lp.add_argument("--json", action="store_true", help="machine-readable output")
     lp.add_argument("--duration", type=float, default=20.0, help="seconds of daemon run")
     lp.add_argument(
         "--config",
@@ -617,19 +621,19 @@ def register(sub: Subparsers) -> None:
     )
     lp.set_defaults(func=_cmd_bench_loop)
     sk = bench_sub.add_parser("soak", help="hours of lockstep flight, traffic coming and going")
-    sk.add_argument("--json", action="store_true")
+    sk.add_argument("--json", action="store_true", help="machine-readable output")
     sk.add_argument("--hours", type=float, default=2.0, help="simulated hours")
     sk.add_argument("--neighbors", type=int, default=50, help="intruders, each passing once")
-    sk.add_argument("--config", default=_FLIGHT_CONFIG)
+    sk.add_argument("--config", default=_FLIGHT_CONFIG, help="companion TOML")
     sk.set_defaults(func=_cmd_bench_soak)
     ba = bench_sub.add_parser("analyze", help="analysis time and memory on a long synthetic log")
-    ba.add_argument("--json", action="store_true")
-    ba.add_argument("--minutes", type=float, default=60.0)
-    ba.add_argument("--neighbors", type=int, default=20)
+    ba.add_argument("--json", action="store_true", help="machine-readable output")
+    ba.add_argument("--minutes", type=float, default=60.0, help="length of the synthetic log")
+    ba.add_argument("--neighbors", type=int, default=20, help="tracks in it")
     ba.set_defaults(func=_cmd_bench_analyze)
     bm = bench_sub.add_parser("mqtt", help="fleet feed through mosquitto: 500 publishers at 2 Hz")
-    bm.add_argument("--json", action="store_true")
-    bm.add_argument("--publishers", type=int, default=500)
+    bm.add_argument("--json", action="store_true", help="machine-readable output")
+    bm.add_argument("--publishers", type=int, default=500, help="simulated fleet members")
     bm.add_argument("--rate", type=float, default=2.0, help="reports per second per publisher")
     bm.add_argument("--companions", type=int, default=10, help="receivers on spatial topics")
     bm.add_argument("--duration", type=float, default=20.0, help="measured seconds")
