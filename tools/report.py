@@ -85,6 +85,7 @@ def analyse(
     fig, ax = plt.subplots(figsize=(6.4, 6.0))
     if own.size:
         ax.plot(own[:, 2], own[:, 1], color="tab:red", lw=2, label="own")
+        _time_marks(ax, own[:, 0], own[:, 2], own[:, 1], "tab:red")
     for i, (ident, rows) in enumerate(tracks.items()):
         col = _COLORS[i % len(_COLORS)]
         ax.plot(
@@ -100,6 +101,12 @@ def analyse(
             ax.plot(
                 truth.tracks[tid][:, 1], truth.tracks[tid][:, 0], "-", lw=0.8, color=col, alpha=0.6
             )
+        if own.size and len(rows):  # where this neighbor came closest to us (estimated)
+            at = np.searchsorted(own[:, 0], rows[:, 0]).clip(0, len(own) - 1)
+            c = int(np.argmin(np.linalg.norm(own[at, 1:4] - rows[:, 1:4], axis=1)))
+            ax.plot(*zip(own[at[c], [2, 1]], rows[c, [2, 1]], strict=True), "--", color=col, lw=1)
+            ax.plot(rows[c, 2], rows[c, 1], "x", color=col, ms=8)
+            ax.annotate(f"closest, t = {rows[c, 0]:.0f} s", (rows[c, 2], rows[c, 1]), fontsize=7)
     if truth and "own" in truth.tracks:
         ax.plot(
             truth.tracks["own"][:, 1],
@@ -114,7 +121,7 @@ def analyse(
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
     _legend(ax, fontsize=7)
-    ax.set_title("trajectories (dots: neighbor estimates or reports; lines: truth)")
+    ax.set_title("trajectories (dots: estimates, lines: truth, x: closest)", fontsize=10)
     figures.append(("Trajectories", _save(fig, out / "trajectories.png")))
 
     # 2-3. h_i(t) and estimates vs truth / bound vs true error
@@ -235,10 +242,8 @@ def analyse(
         ax1.set_title("QP status")
         ax1.tick_params(axis="x", rotation=45, labelsize=7)
         solve = ticks[ticks[:, 2] > 0, 2]
-        ax2.hist(solve, bins=40)
-        ax2.set_title("QP solve time [µs]")
-        ax3.hist(ticks[:, 4], bins=40)
-        ax3.set_title("tick jitter [ms]")
+        _hist(ax2, solve, "QP solve time [µs]")
+        _hist(ax3, ticks[:, 4], "tick jitter [ms]")
         figures.append(("QP and timing", _save(fig, out / "timing.png")))
         metrics |= {
             "ticks": fd.n_records,
@@ -318,6 +323,13 @@ def flight_verdict(m: dict[str, Any]) -> Verdict:
             lines += [f"lost: {what}" for what in m["log_damage"]]
         if kind != "true":
             lines.append("estimated from the companion's own estimates: no ground truth given")
+        min_h = min((h for h in (m.get("min_h") or {}).values() if h is not None), default=None)
+        if safe and min_h is not None and min_h < 0.0:
+            lines.append(
+                f"h went below 0 (min {number(min_h)} m): the certificate's margin, which "
+                "counts the estimate's whole error bound and the braking distance, ran out "
+                "for a while; the separation itself stayed ≥ r_min"
+            )
         if m.get("worst_neighbor"):
             lines.append(
                 f"worst moment: t = {number(float(m['worst_t_s']))} s, "
@@ -363,12 +375,38 @@ def flight_verdict(m: dict[str, Any]) -> Verdict:
     return Verdict(safe, head, lines)
 
 
+def _time_marks(ax: Any, t: Arr, x: Arr, y: Arr, color: str, every_s: float = 10.0) -> None:
+    """A dot and its time every `every_s` seconds along a path."""
+    if len(t) < 2:
+        return
+    marks = np.arange(np.ceil(t[0] / every_s) * every_s, t[-1], every_s)
+    for tm in marks:
+        k = int(np.searchsorted(t, tm).clip(0, len(t) - 1))
+        ax.plot(x[k], y[k], "o", color=color, ms=3)
+        label = f"{tm:.0f} s"
+        ax.annotate(label, (x[k], y[k]), fontsize=6, xytext=(3, 3), textcoords="offset points")
+
+
+def _hist(ax: Any, values: Arr, title: str) -> None:
+    """A histogram over the bulk of the samples (to their 99.5th percentile), the tail
+    beyond it counted in the title rather than stretching the axis."""
+    ax.set_title(title)
+    if values.size == 0:
+        return
+    hi = float(np.percentile(values, 99.5))
+    lo = float(values.min())
+    ax.hist(values, bins=40, range=(lo, hi if hi > lo else lo + 1.0))
+    beyond = int(np.count_nonzero(values > hi))
+    if beyond:
+        ax.set_title(f"{title}\n({beyond} samples beyond {hi:.3g})", fontsize=9)
+
+
 _SUMMARY_KEYS = (
     ("duration_s", "duration, s"),
     ("min_separation_m", "min separation, m"),
     ("r_min_m", "r_min, m"),
     ("ticks", "ticks"),
-    ("commanding_share", "commanding_share"),
+    ("commanding_share", "commanding, share of ticks"),
     ("interventions", "interventions"),
     ("intervention_time_s", "intervening, s"),
     ("actions", "actions (ticks)"),
@@ -394,15 +432,16 @@ def _html(
     summary = {label: metrics[k] for k, label in _SUMMARY_KEYS if k in metrics}
     neighbors = [{"neighbor": k} | v for k, v in metrics.get("neighbors", {}).items()]
     estimation = [{"neighbor": k} | v for k, v in metrics.get("estimation", {}).items()]
-    body = (
-        section("Flight", kv_table(summary))
+    replay, counters = metrics.get("replay"), metrics.get("counters")
+    body = (  # the verdict (write_page), the pictures, then the tables; no empty section
+        figure_html(figs)
+        + section("Flight", kv_table(summary))
         + section("Neighbors", table(neighbors, ["neighbor", "source", "samples"]))
         + section(
             "Estimation against ground truth",
             table(estimation, ["neighbor", "truth_id", "rmse_m", "bound_coverage"]),
         )
-        + section("Replay against the recorded run", kv_table(metrics.get("replay") or {}))
-        + section("Counters at exit", kv_table(metrics.get("counters") or {}))
-        + figure_html(figs)
+        + section("Replay against the recorded run", kv_table(replay) if replay else "")
+        + section("Counters at exit", kv_table(counters) if counters else "")
     )
     write_page(path, title, verdict, body)
