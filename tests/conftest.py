@@ -16,6 +16,16 @@ from tools.sitl import free_udp_port
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "configs" / "scenarios"
+# The real third-party PX4 logs (../shared/data beside the project's folder): looked for
+# beside every folder above the checkout, so a clone elsewhere on the machine finds them.
+ULOG_DIR = next(
+    (
+        d / "shared" / "data" / "ulog"
+        for d in ROOT.parents
+        if (d / "shared" / "data" / "ulog").is_dir()
+    ),
+    ROOT.parent / "shared" / "data" / "ulog",
+)
 
 
 class SimProcess:

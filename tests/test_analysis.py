@@ -17,10 +17,9 @@ from companion.cli import main
 from companion.config import load_config
 from companion.logs.flightlog import Damage, iter_log, recompress
 from sim_bridge.scenario import load_scenario
-from tests.conftest import ROOT, SCENARIOS, SimProcess
+from tests.conftest import ROOT, SCENARIOS, ULOG_DIR, SimProcess
 from tools.sitl import run_lockstep
 
-ULOG_DIR = ROOT.parent / "shared" / "data" / "ulog"
 CFG = load_config(ROOT / "configs" / "companion.toml")
 
 

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import ROOT, ULOG_DIR
 
-ULOG = ROOT.parent / "shared" / "data" / "ulog" / "sample_px4_events.ulg"
+ULOG = ULOG_DIR / "sample_px4_events.ulg"
 _SOURCES = ("pyproject.toml", "README.md", "companion", "sim_bridge", "tools", "configs")
 
 
