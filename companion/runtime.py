@@ -33,7 +33,8 @@ from companion.core.filter import Action, FilterResult, SafetyFilter
 from companion.core.nominal import goal_velocity
 from companion.core.observer import EstimatorBank, NeighborReport
 from companion.fleet.feed import FleetReport
-from companion.link.ardupilot import COPTER_TYPES, MESSAGE_RATES_HZ, STREAMS_HZ
+from companion.link import px4
+from companion.link.ardupilot import COPTER_TYPES, MESSAGE_RATES_HZ, STREAMS_HZ, CopterMode
 from companion.link.codec import (
     SEVERITY_CRITICAL,
     SEVERITY_INFO,
@@ -78,6 +79,16 @@ class Threat:
     t_cpa_s: float
     d_cpa_hor_m: float
     d_cpa_alt_m: float
+
+
+def _mode_name(st: VehicleStatus) -> str:
+    if st.ardupilot:
+        try:
+            return CopterMode(st.custom_mode).name
+        except ValueError:
+            return f"mode {st.custom_mode}"
+    mode = px4.Mode.decode(st.custom_mode)
+    return mode.name if mode is not None else f"custom mode {st.custom_mode:#x}"
 
 
 def _avoidance_text(mode: str, threat: Threat | None) -> str:
@@ -157,6 +168,10 @@ class CompanionCore:
         self.stream_since_s: float | None = None
         self.offboard_requested_s = -math.inf
         self.we_requested_offboard = False
+        # The vehicle followed us (OFFBOARD / GUIDED) and then left that mode while we were
+        # commanding: the pilot (or the autopilot's failsafe) decided. Set: we stand back.
+        self.followed = False
+        self.pilot_override = ""
         self.intervening = False
         self.not_ready_reason = "starting"
         self.notices = _Notices(cfg.daemon.statustext_interval_s)
@@ -182,6 +197,7 @@ class CompanionCore:
             elif isinstance(ev, Identity):
                 self.bank.declare_identity(ev.track_id, ev.uas_id)
             elif isinstance(ev, VehicleStatus):
+                self._watch_mode(ev)
                 self.status = ev
             elif isinstance(ev, LandedState):
                 self.landed = ev.landed
@@ -268,8 +284,20 @@ class CompanionCore:
         }
 
     # -- decisions --------------------------------------------------------------------------
+    def _watch_mode(self, st: VehicleStatus) -> None:
+        """A mode change away from ours, after the vehicle followed us, wins at once: no
+        setpoint and no mode request until the vehicle is put back in OFFBOARD / GUIDED."""
+        if st.offboard:
+            self.followed = self.followed or self.commanding
+            self.pilot_override = ""
+        elif self.followed and self.commanding and not self.pilot_override:
+            self.pilot_override = f"pilot took over ({_mode_name(st)})"
+            self.followed = False
+
     def _readiness(self, t_s: float) -> str:
         d = self.cfg.daemon
+        if self.pilot_override:
+            return self.pilot_override
         if self.own is None:
             return "no own state"
         if t_s - self.own.t_s > d.own_state_timeout_s:
@@ -334,6 +362,7 @@ class CompanionCore:
                 self._event("commanding_stop", reason)
                 self._end_episodes()
             self.commanding = False
+            self.followed = False  # a mode change while we are not commanding is no override
             self.stream_since_s = None
         else:
             assert self.own is not None

@@ -629,6 +629,42 @@ def test_housekeeping_asks_ardupilot_for_its_streams_and_any_vehicle_for_its_ori
         assert sent(core, 5.0) == [("HEARTBEAT", 0), *(asked if streams else [])]  # stopped
 
 
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_a_pilots_mode_change_wins_at_once(autopilot: str, tmp_path: Path) -> None:
+    """Issue 32: the vehicle follows us (OFFBOARD / GUIDED), then a ground station puts it in
+    HOLD / LOITER. From the next HEARTBEAT the companion sends no setpoint and asks for no
+    mode, says why, and the vehicle stays in the pilot's mode; on ArduPilot, GUIDED
+    selected again gives it back (PX4 refuses OFFBOARD without a setpoint stream: restart)."""
+    sc = with_autopilot(load_scenario(SCENARIOS / "head_on.toml"), autopilot)
+    ls = Lockstep(sc, CFG, tmp_path)
+    gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
+
+    def set_mode(main: int, sub: int = 0) -> None:
+        msg = gcs.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, main, sub, 0, 0, 0, 0)
+        ls.sim.receive(msg.pack(gcs))
+
+    def fly(seconds: float) -> None:
+        for _ in range(round(seconds / sc.dt_s)):
+            ls.step()
+
+    fly(6.0)
+    assert ls.core.commanding and ls.core.status is not None and ls.core.status.offboard
+    hold = (int(CopterMode.LOITER), 0) if autopilot == "ardupilot" else Mode.HOLD.value
+    set_mode(*hold)
+    fly(1.5)  # a HEARTBEAT or two
+    sent, requests = ls.core.setpoints_sent, ls.core.offboard_requested_s
+    fly(8.0)
+    assert not ls.core.commanding and ls.core.not_ready_reason.startswith("pilot took over")
+    assert ls.core.setpoints_sent == sent and ls.core.offboard_requested_s == requests
+    assert ls.sim.mode.name == "HOLD"  # the simulator's name for HOLD and LOITER
+    if autopilot == "ardupilot":
+        set_mode(int(CopterMode.GUIDED))
+        fly(2.0)
+        assert ls.core.commanding and ls.core.setpoints_sent > sent
+    s = ls.finish()
+    assert s["violations"] == 0
+
+
 def test_the_operator_hears_the_link_once(caplog: pytest.LogCaptureFixture) -> None:
     """Issue 32: a silent vehicle is said once (not a tick count at exit), then which
     autopilot answered, the origin, the first traffic and why it cannot command yet."""
