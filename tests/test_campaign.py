@@ -557,7 +557,7 @@ def test_overtaken_from_behind_with_hard_braking_holds_with_sideways_escape() ->
     braked at 1.5); with the half-plane candidates the vehicle escapes sideways and the
     simulator's truth stays ≥ r_min. (The flight configuration still brakes at 1.5: with
     3.0 a symmetric pinch deadlocks and a 14 m/s overtake from behind, outside the
-    envelope, loses separation; docs/results.md "Sideways escape".)"""
+    envelope, loses separation; docs/results-archive.md "Sideways escape".)"""
     spec, base = load_spec(ENVELOPE)
     enc = generate(spec, 865)  # no configuration: the draw as it was
     assert enc.cls == "overtaking"

@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 import sysconfig
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -42,6 +43,13 @@ def test_the_wheel_carries_the_tools_and_runs_them_in_a_venv_of_its_own(tmp_path
         "-w", tmp_path / "dist", src)  # fmt: skip
     assert built.returncode == 0, built.stderr
     (wheel,) = (tmp_path / "dist").glob("drone_safety_companion-*.whl")
+    # every package of the checkout is in it (pyproject lists them by hand), tools renamed
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for init in [*ROOT.glob("companion/**/__init__.py"), *ROOT.glob("sim_bridge/**/__init__.py")]:
+        assert init.relative_to(ROOT).as_posix() in names, init
+    for init in ROOT.glob("tools/**/__init__.py"):
+        assert "companion_tools/" + init.relative_to(ROOT / "tools").as_posix() in names, init
+    assert "companion_tools/configs/companion.toml" in names
 
     # A venv of its own; the dependencies (not the product) come from this one's
     # site-packages, as a plain path: its .pth files (the editable install, the checkout on
