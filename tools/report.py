@@ -102,8 +102,8 @@ def analyse(
                 truth.tracks[tid][:, 1], truth.tracks[tid][:, 0], "-", lw=0.8, color=col, alpha=0.6
             )
         if own.size and len(rows):  # where this neighbor came closest to us (estimated)
-            at = np.searchsorted(own[:, 0], rows[:, 0]).clip(0, len(own) - 1)
-            c = int(np.argmin(np.linalg.norm(own[at, 1:4] - rows[:, 1:4], axis=1)))
+            at, sep = _estimated_separation(own, rows)
+            c = int(np.argmin(sep))
             ax.plot(*zip(own[at[c], [2, 1]], rows[c, [2, 1]], strict=True), "--", color=col, lw=1)
             ax.plot(rows[c, 2], rows[c, 1], "x", color=col, ms=8)
             ax.annotate(f"closest, t = {rows[c, 0]:.0f} s", (rows[c, 2], rows[c, 1]), fontsize=7)
@@ -188,8 +188,7 @@ def analyse(
             ax.plot(truth.t_s, sep, color=_COLORS[i % len(_COLORS)], label=tid)
     elif own.size:
         for i, (ident, rows) in enumerate(tracks.items()):
-            k = np.clip(np.searchsorted(own[:, 0], rows[:, 0]), 0, len(own) - 1)
-            sep = np.linalg.norm(own[k, 1:4] - rows[:, 1:4], axis=1)
+            _, sep = _estimated_separation(own, rows)
             worst(rows[:, 0], sep, ident)
             ax.plot(rows[:, 0], sep, color=_COLORS[i % len(_COLORS)], label=ident)
     if fd.r_min_m is not None:
@@ -373,6 +372,13 @@ def flight_verdict(m: dict[str, Any]) -> Verdict:
         )
     lines += [f"note: {n}" for n in m.get("notes", [])]
     return Verdict(safe, head, lines)
+
+
+def _estimated_separation(own: Arr, rows: Arr) -> tuple[NDArray[np.intp], Arr]:
+    """For each of a neighbor's rows (t, p…), the own sample at or after it and the distance
+    between the two positions."""
+    at = np.clip(np.searchsorted(own[:, 0], rows[:, 0]), 0, len(own) - 1)
+    return at, np.linalg.norm(own[at, 1:4] - rows[:, 1:4], axis=1)
 
 
 def _time_marks(ax: Any, t: Arr, x: Arr, y: Arr, color: str, every_s: float = 10.0) -> None:
