@@ -516,6 +516,44 @@ def _half_plane_along(
     return _half_plane(ESCAPE, p + s * v + 0.5 * s * s * v_dot, v + s * v_dot, est, j)[2]
 
 
+def test_a_half_plane_counts_the_hidden_latency_along_its_normal_only() -> None:
+    """Where the bound states its hidden-latency part L = δt v̂ (the error lies on the
+    segment ±L inside a ball of b − ‖L‖), the half-plane along m is certified against
+    b − ‖L‖ + |m·L|: h rises by ‖L‖ − |m·L| (nothing along the velocity, all of it across
+    it), the row is unchanged but for that h, and h ≥ 0 still keeps every point of the
+    error set r_h + β beyond the line (its worst point, sampled)."""
+    cfg = ESCAPE
+    bar = cfg.barrier
+    p, v = np.zeros(3), np.array([4.0, 0.0, 0.0])
+    p_hat, v_hat = np.array([-30.0, -45.0, 0.0]), np.array([8.0, 6.0, 0.0])
+    lat = 0.5 * v_hat  # δt = 0.5 s (ADS-B tslc's hidden half-second)
+    b, b_dot = 9.0 + float(np.linalg.norm(lat)), 2.0
+    iso = NeighborEstimates.constant_velocity(
+        p_hat[None, :], v_hat[None, :], [b], [b_dot], [bar.neighbor_accel_max_mps2]
+    )
+    along = dataclasses.replace(iso, latency_ned_m=lat[None, :])
+    dirs = _escape_directions(bar.escape_directions)
+    ring = np.stack([np.cos(np.linspace(0, 2 * np.pi, 73)), np.sin(np.linspace(0, 2 * np.pi, 73)),
+                     np.zeros(73)], axis=1)  # fmt: skip
+    errors = np.concatenate([(b - 5.0) * ring + t * lat for t in (-1.0, 1.0)])
+    for j, m in enumerate(dirs):
+        c_iso, r_iso, h_iso = _half_plane(cfg, p, v, iso, j)
+        c_lat, r_lat, h_lat = _half_plane(cfg, p, v, along, j)
+        if not math.isfinite(h_iso):
+            assert h_lat == h_iso  # a line through or beyond the neighbor stays out
+            continue
+        gain = float(np.linalg.norm(lat) - abs(m @ lat))
+        assert h_lat - h_iso == pytest.approx(gain, abs=1e-9)
+        np.testing.assert_array_equal(c_lat, c_iso)
+        if np.any(c_lat):  # closing: the row differs by the α h term alone
+            scale = (r_iso - r_lat) / (bar.alpha_per_s * gain) if gain > 1e-9 else 0.0
+            assert gain < 1e-9 or 0.0 < scale <= 1.0
+        c_pos = max(b_dot - float(m @ (v - v_hat)), 0.0)
+        beta = cfg.vehicle.tau_s * c_pos + c_pos**2 / (2 * bar.brake_hor_mps2)
+        worst = float(np.min(m @ (p - (p_hat + errors)).T))  # the error set's nearest point
+        assert worst >= h_lat + bar.r_h_m + beta - 1e-9
+
+
 def test_the_sideways_row_is_exact_hdot_along_worst_case_motion() -> None:
     """coef·u − rhs = λ(ḣ + α h), one λ > 0 for every u, for the half-plane candidates: ḣ
     by central differences along the lagged motion u starts, the estimate at constant
@@ -550,18 +588,26 @@ def test_the_sideways_row_is_exact_hdot_along_worst_case_motion() -> None:
         checked += 1
 
 
-def test_a_neighbor_faster_than_us_from_behind_is_escaped_sideways() -> None:
+@pytest.mark.parametrize("alpha", [1.0, 3.0])
+def test_a_neighbor_faster_than_us_from_behind_is_escaped_sideways(alpha: float) -> None:
     """Issue 36, finding 3: overtaken on our own line at 14 m/s (our speed limit is 12), the
     line of sight offers no escape (A4 fails) and braking alone lost separation (9.92 m,
     119 ticks, measured); a half-plane to the side certifies, and ground truth stays
-    ≥ r_min."""
+    ≥ r_min. At α = 3 the row binds later, when the line of sight still had the largest h
+    and was chosen: the vehicle sped up ahead of the neighbor to its speed limit and lost
+    separation (8.48 m, 180 ticks, measured) until a candidate it cannot open along (the
+    neighbor closes faster than we can fly) was no longer chosen while one that can has
+    h ≥ 0."""
     behind = [{
         "id": "B", "icao": 0xABC321,
         "motion": {"kind": "straight", "p0_ned_m": [-60, 0, -50], "v_ned_mps": [14, 0, 0]},
     }]  # fmt: skip
-    old = run_closed_loop(_scenario("behind", behind), _escape(FLIGHT, 0)).summary()  # type: ignore[arg-type]
+    base = dataclasses.replace(
+        FLIGHT, barrier=dataclasses.replace(FLIGHT.barrier, alpha_per_s=alpha)
+    )
+    old = run_closed_loop(_scenario("behind", behind), _escape(base, 0)).summary()  # type: ignore[arg-type]
     assert old["violations"] > 0
-    s = run_closed_loop(_scenario("behind", behind), ESCAPE).summary()  # type: ignore[arg-type]
+    s = run_closed_loop(_scenario("behind", behind), _escape(base, 16)).summary()  # type: ignore[arg-type]
     assert s["violations"] == 0 and s["min_true_separation_m"] >= ESCAPE.barrier.r_h_m
     assert s["reached_goal"]
 

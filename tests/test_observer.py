@@ -127,6 +127,37 @@ def test_bound_covers_latency_that_tslc_hides(speed: float) -> None:
     assert coverage(hidden_term=False) < 0.5
 
 
+@pytest.mark.parametrize("speed", [30.0, 60.0])
+def test_the_hidden_latency_lies_along_the_velocity(speed: float) -> None:
+    """The latency `tslc` hides moves the report along the neighbor's velocity: the bound
+    states that part as L = δt v̂ (`latency_ned_m`), so along a direction m the error is
+    within b − ‖L‖ + |m·L| (the half-plane candidates' bound). Covered on every one of 16
+    horizontal directions with 0.9 s of real latency; across the track that bound is
+    smaller than b by about δt·speed (15 m at 30 m/s)."""
+    model = ReportModel(rate_hz=1.0, latency_s=0.9, pos_noise_m=3.0, seed=4)
+    motion = im.Straight(np.array([0.0, 0.0, -300.0]), np.array([speed, 0.0, 0.0]))
+    az = 2.0 * np.pi * np.arange(16) / 16
+    dirs = np.stack((np.cos(az), np.sin(az), np.zeros(16)), axis=1)
+    bank = _bank(kind="kalman")
+    gen = ReportGenerator("X", model, 0)
+    hits, gain = [], []
+    for k in range(601):
+        t = k * 0.1
+        for rep in gen.poll(t, motion.p_ned_m, motion.v_ned_mps):
+            tslc = math.floor(t - rep.t_s)
+            bank.ingest(dataclasses.replace(rep, t_s=t - tslc - 0.5, time_uncertainty_s=0.5), t)
+        ids, est = bank.step(t)
+        if ids and t > 5.0:
+            assert est.latency_ned_m is not None
+            lat = est.latency_ned_m[0]
+            b_m = est.bound_m[0] - np.linalg.norm(lat) + np.abs(dirs @ lat)
+            hits.append(np.abs(dirs @ (motion.p_ned_m - est.p_ned_m[0])) <= b_m)
+            gain.append(est.bound_m[0] - b_m[4])  # m = east, across the track
+        motion.step(0.1)
+    assert np.mean(hits, axis=0).min() >= 0.999
+    assert np.median(gain) == pytest.approx(0.5 * speed, rel=0.05)
+
+
 def test_paper_bound_is_innovation_over_sqrt_gamma() -> None:
     bank = _bank(kind="kalman", bound="paper", gamma=4.0)
     bank.ingest(NeighborReport("a", 0.0, np.zeros(3), np.array([1.0, 0, 0]), 1.0), 0.0)

@@ -894,6 +894,9 @@ def run_encounter(
         row["rejected_draws"] = dict(enc.rejected_draws)
         row["conflict"] = nominal["min_sep_m"] < nominal["r_min_m"]
         row["nominal_min_sep_m"] = nominal["min_sep_m"]
+        # every intruder's reports carry a velocity (a track born without one starts with a
+        # wide, fast-growing bound: the nuisance figure is split by it)
+        row["velocity_reported"] = all(i.report.velocity_valid for i in enc.scenario.intruders)
         # when the unmitigated flight came closest, and how long before it we deviated
         t_cpa, t_dev = nominal["min_sep_t_s"], row["first_deviation_t_s"]
         row["nominal_cpa_t_s"] = t_cpa
@@ -1010,6 +1013,8 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
     clear = [r for r in rs if not r["conflict"]]
     passes = [r for r in rs if r["nominal_min_sep_m"] >= CLEAR_PASS_FACTOR * r["r_min_m"]]
     nuisances = sum(r["deviation_episodes"] > 0 for r in passes)
+    with_v = [r for r in passes if r.get("velocity_reported", True)]
+    nuisances_v = sum(r["deviation_episodes"] > 0 for r in with_v)
     leads = [r["lead_time_s"] for r in rs if r["lead_time_s"] is not None]
     nmac_none = sum(r["nominal_min_sep_m"] < NMAC_FRACTION * r["r_min_m"] for r in rs)
     nmac = sum(r["min_sep_m"] < NMAC_FRACTION * r["r_min_m"] for r in rs)
@@ -1030,6 +1035,12 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
         "clear_passes": len(passes),
         "nuisance_rate": nuisances / len(passes) if passes else None,
         "nuisance_rate_ci": list(clopper_pearson(nuisances, len(passes))) if passes else None,
+        # the same over the clear passes whose reports carry a velocity
+        "clear_passes_with_velocity": len(with_v),
+        "nuisance_rate_with_velocity": nuisances_v / len(with_v) if with_v else None,
+        "nuisance_rate_with_velocity_ci": list(clopper_pearson(nuisances_v, len(with_v)))
+        if with_v
+        else None,
         # the "nuisance_rate" before issue 36: any intervention (a tick not "pass") at all
         "intervened_non_conflicts_rate": sum(r["interventions"] > 0 for r in clear) / len(clear)
         if clear
@@ -1117,7 +1128,7 @@ CSV_COLUMNS = (
     "index", "class", "method", "in_envelope", "conflict", "intruders", "min_sep_m",
     "min_sep_ratio", "nominal_min_sep_m", "violation_s", "goal_reached", "time_to_goal_s",
     "time_overhead_s", "path_overhead", "interventions", "intervention_max_s",
-    "deviation_episodes", "lead_time_s",
+    "deviation_episodes", "lead_time_s", "velocity_reported",
     "bound_coverage", "bad_setpoints", "stale_setpoints", "resume_after_fault_s",
     "merged_track_ticks", "mixed_track_ticks", "expected_held",
 )  # fmt: skip

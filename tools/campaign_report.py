@@ -100,6 +100,13 @@ def campaign_verdict(doc: dict[str, Any]) -> Verdict:
             f"{number(100 * float(lo))}-{number(100 * float(hi))} %) of {m['clear_passes']} "
             f"clear passes (≥ {CLEAR_PASS_FACTOR} r_min flown deaf)"
         )
+    if m.get("nuisance_rate_with_velocity") is not None:
+        lo, hi = m["nuisance_rate_with_velocity_ci"]
+        lines.append(
+            f"  of those whose reports carry a velocity: "
+            f"{number(100 * float(m['nuisance_rate_with_velocity']))} % ({number(100 * float(lo))}"
+            f"-{number(100 * float(hi))} %) of {m['clear_passes_with_velocity']}"
+        )
     for name, other in methods.items():
         if name != first:
             lines.append(
@@ -128,6 +135,7 @@ def write_html(out: Path, doc: dict[str, Any], rows: list[dict[str, Any]]) -> Pa
     field_cols = [
         "method", "risk_ratio", "risk_ratio_ci", "nmac", "nmac_unmitigated", "nmac_risk_ratio",
         "nmac_risk_ratio_ci", "clear_passes", "nuisance_rate", "nuisance_rate_ci",
+        "clear_passes_with_velocity", "nuisance_rate_with_velocity",
         "lead_time_p50_s", "lead_time_p95_s", "non_conflicts", "intervened_non_conflicts_rate",
         "interventions_per_conflict", "intervention_s_per_conflict", "fallback_share",
     ]  # fmt: skip

@@ -66,13 +66,15 @@ def campaign(doc: Doc) -> str:
                 _pct(m.get("path_overhead_p50")),
                 _ci(m.get("nuisance_rate"), m.get("nuisance_rate_ci"))
                 + f" of {m.get('clear_passes', 0)}",
+                _ci(m.get("nuisance_rate_with_velocity"), m.get("nuisance_rate_with_velocity_ci"))
+                + f" of {m.get('clear_passes_with_velocity', '?')}",
                 _cell(m.get("lead_time_p50_s")),
             ]
         )
     header = [
         "method", "encounters", "lost separation", "goal", "min sep / r_min (min / p1 / p50)",
         "time overhead p50, s", "path overhead p50", "nuisance (95 %) of clear passes",
-        "lead time p50, s",
+        "... of those with velocity in the reports", "lead time p50, s",
     ]  # fmt: skip
     rejected = doc.get("rejected_draws") or {}
     note = (

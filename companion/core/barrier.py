@@ -84,6 +84,10 @@ class NeighborEstimates:
     # offset from the geometric height), constant between reports; None: none. The barrier
     # then also certifies by horizontal separation, against the bound without it.
     vertical_m: Arr | None = None
+    # (N, 3) the part of bound_m that is a report's hidden latency along the neighbor's
+    # velocity, L = δt v̂: that error lies on the segment ±L (its ‖L‖ is inside bound_m), so
+    # along a fixed direction m it is |m·L|, not ‖L‖; None: all of bound_m is isotropic.
+    latency_ned_m: Arr | None = None
     # The same neighbors as estimated before their last report (NaN rows: none): the row
     # uses whichever of the two uncertainty balls gives the larger h.
     previous: NeighborEstimates | None = None
@@ -96,7 +100,7 @@ class NeighborEstimates:
         """Current estimates (rows [0, N)) with `previous` (rows [N, 2N)) of `both`, as views."""
         n = both.n // 2
         head, tail = slice(0, n), slice(n, 2 * n)
-        vert = both.vertical_m
+        vert, lat = both.vertical_m, both.latency_ned_m
 
         def part(
             rows: slice,
@@ -111,6 +115,7 @@ class NeighborEstimates:
                 both.bound_accel_mps2[rows],
                 both.a_ned_mps2[rows],
                 None if vert is None else vert[rows],
+                None if lat is None else lat[rows],
                 previous,
                 whole,
             )
@@ -179,6 +184,7 @@ class NeighborEstimates:
             pick(self.bound_accel_mps2),
             pick(self.a_ned_mps2),
             None if self.vertical_m is None else pick(self.vertical_m),
+            None if self.latency_ned_m is None else pick(self.latency_ned_m),
             None if self.previous is None else self.previous.select(idx),
         )
 
@@ -268,6 +274,9 @@ def barrier_rows(
             None
             if est.vertical_m is None and prev.vertical_m is None
             else np.concatenate([_vertical(e) for e in (est, prev)]),
+            None
+            if est.latency_ned_m is None and prev.latency_ned_m is None
+            else np.concatenate([_latency(e) for e in (est, prev)]),
         )
     m = balls.n
     qw: Arr = q_weights(cfg)
@@ -308,16 +317,27 @@ def barrier_rows(
     best = h.argmax(axis=0)
     cols = np.arange(n)
     pick = best
-    if k > k_ball:  # outside every candidate: recover along a ball where it can open
+    holdable = None
+    if k > k_ball:
+        # A candidate whose normal the vehicle cannot open along faster than the neighbor
+        # closes plus its bound grows fails (A4) before long (overtaken from behind by a
+        # neighbor faster than us: the line of sight): hold one that can, where one has h ≥ 0.
+        k_dirs = (k - k_ball) * n // balls.n
+        v_all = np.concatenate((rep(balls.v_ned_mps), np.tile(balls.v_ned_mps, (k_dirs, 1))))
+        growth = np.concatenate(
+            (s * rep(balls.bound_rate_mps), np.tile(balls.bound_rate_mps, k_dirs))
+        )
+        empty = ~rows.coef.any(axis=1)  # c ≤ 0: h cannot fall, nothing to hold
+        holdable = (empty | _opens(rows.coef, v_all, growth, vehicle)).reshape(k, n)
+        held = np.where(holdable, h, -np.inf)
+        top_held = held.argmax(axis=0)
+        pick = np.where(held[top_held, cols] >= 0.0, top_held, best)
         lost = h[best, cols] < 0.0
-        if lost.any():
+        if lost.any():  # outside every candidate: recover along a ball where it can open
             ball = h[:k_ball].argmax(axis=0)
-            j = ball * n + cols
-            growth = (s * rep(balls.bound_rate_mps))[j]
-            opens = _opens(rows.coef[j], rep(balls.v_ned_mps)[j], growth, vehicle)
-            pick = np.where(lost & opens, ball, best)
+            pick = np.where(lost & holdable[ball, cols], ball, pick)
     if u_ref_ned_mps is not None:
-        pick = _least_intrusive(rows, h, u_ref_ned_mps, pick, cfg.r_h_m)
+        pick = _least_intrusive(rows, h, u_ref_ned_mps, pick, cfg.r_h_m, holdable)
     idx, top = pick * n + cols, best * n + cols
     return BarrierRows(rows.coef[idx], rows.rhs[idx], rows.h[top], rows.valid[:n])
 
@@ -337,11 +357,17 @@ def _opens(coef: Arr, v_hat: Arr, growth: Arr, vehicle: VehicleConfig) -> NDArra
 
 
 def _least_intrusive(
-    rows: BarrierRows, h: Arr, u_ref: Arr, best: NDArray[np.intp], min_h_m: float
+    rows: BarrierRows,
+    h: Arr,
+    u_ref: Arr,
+    best: NDArray[np.intp],
+    min_h_m: float,
+    holdable: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.intp]:
-    """Per neighbor, among the candidates with h ≥ `min_h_m` and `best` (the largest, or
-    the recovery's choice where that is negative), the one whose row `u_ref` violates
-    least (violation over ‖coef‖: the distance to its half-space), the larger h on ties.
+    """Per neighbor, among the candidates with h ≥ `min_h_m` (and `holdable`, if given)
+    and `best` (the largest held, or the recovery's choice where every h is negative), the
+    one whose row `u_ref` violates least (violation over ‖coef‖: the distance to its
+    half-space), the larger h on ties.
 
     `min_h_m` (r_h) keeps the choice off the boundary: at 0 it followed the nominal from
     tick to tick, PASS and FILTER alternated at h ≈ 0 beside a neighbor static on the path
@@ -353,6 +379,8 @@ def _least_intrusive(
     norm = np.sqrt(row_dot(rows.coef * rows.coef, _ONES))
     viol = np.where(gap > 0.0, gap / np.maximum(norm, 1e-12), 0.0).reshape(k, n)
     ok = h >= min_h_m
+    if holdable is not None:
+        ok &= holdable
     ok[best, np.arange(n)] = True
     key = np.where(ok, viol, np.inf)
     least = key.min(axis=0)
@@ -386,11 +414,14 @@ def _half_plane_rows(
 
         σ = m·d (d = p − p̂),   c = ḃ − m·w,   h = σ − r_h − b_h − β(c)
 
-    with b_h the bound less its vertical-only part and β, a_b,h as for the horizontal
-    candidate. h ≥ 0 puts the whole horizontal error disc on the far side of a line r_h
-    from us, so the true horizontal separation is ≥ r_h: the neighbor need not be escaped
-    along the line of sight, and one that will pass clear to the side needs nothing. As m is
-    fixed (ṁ = 0), ḣ = −c − β'(b̈ − m·(v̇ − â)) exactly, and the row ḣ + α h ≥ 0 is
+    with b_h the bound less its vertical-only part, and less ‖L‖ − |m·L| where the bound
+    states its hidden-latency part L = δt v̂ (`latency_ned_m`: that error lies on the
+    segment ±L, so along m it is at most |m·L|; constant between reports, like b_v), and β,
+    a_b,h as for the horizontal candidate. h ≥ 0 puts the whole horizontal error set on the
+    far side of a line r_h from us, so the true horizontal separation is ≥ r_h: the neighbor
+    need not be escaped along the line of sight, and one that will pass clear to the side
+    needs nothing. As m is fixed (ṁ = 0), ḣ = −c − β'(b̈ − m·(v̇ − â)) exactly, and the row
+    ḣ + α h ≥ 0 is
 
         c > 0:  m·u ≥ m·v + (τ/β')(c − α h) + τ (m·â + b̈)        (lagged)
                 m·u ≥ m·v̂ + ḃ − α h                               (kinematic, ṗ = u)
@@ -406,6 +437,9 @@ def _half_plane_rows(
         w = v_ned_mps - balls.v_ned_mps
         sigma = dirs @ d.T  # (K, M)
         m_w = dirs @ w.T
+        lat = balls.latency_ned_m
+        if lat is not None:  # the hidden latency's segment ±L along m: |m·L|, not ‖L‖
+            b_hor = b_hor - np.sqrt(row_dot(lat * lat, _ONES)) + np.abs(dirs @ lat.T)
         b_dot, b_ddot = balls.bound_rate_mps, balls.bound_accel_mps2
         closing = b_dot - m_w
         k = cfg.alpha_per_s
@@ -462,6 +496,10 @@ def row_dot(x: Arr, y: Arr) -> Arr:
 
 def _vertical(est: NeighborEstimates) -> Arr:
     return np.zeros(est.n) if est.vertical_m is None else est.vertical_m
+
+
+def _latency(est: NeighborEstimates) -> Arr:
+    return np.zeros((est.n, 3)) if est.latency_ned_m is None else est.latency_ned_m
 
 
 def _rows(

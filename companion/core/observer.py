@@ -162,15 +162,16 @@ class _Noise:
 class _NoiseEntry(NamedTuple):
     """One identity's last report, as the bound of its track reads it (`_Tracks.last_noise`)."""
 
-    hidden_m: float  # hidden-latency term
+    hidden_m: float  # hidden-latency term δt (‖v̂‖ + k σ_V)
+    latency_ned_m: Arr  # its part along the velocity, δt v̂ (3,)
     sigma2_m2: float  # σ² of its position error
     alt_m: float  # its altitude offset bound
     tilt_m: float  # that offset's horizontal part at the report's distance (D / R_min)
 
     @staticmethod
-    def of(hidden_m: float, noise: _Noise, p_ned_m: Arr) -> _NoiseEntry:
+    def of(hidden: tuple[float, Arr], noise: _Noise, p_ned_m: Arr) -> _NoiseEntry:
         tilt = noise.altitude_error_m * math.hypot(p_ned_m[0], p_ned_m[1]) / _EARTH_RADIUS_MIN_M
-        return _NoiseEntry(hidden_m, noise.sigma_m**2, noise.altitude_error_m, tilt)
+        return _NoiseEntry(*hidden, noise.sigma_m**2, noise.altitude_error_m, tilt)
 
 
 @dataclass(frozen=True)
@@ -194,6 +195,9 @@ _BOTH: dict[str, int | slice] = {
     # √λ_max of the position and velocity blocks of `cov`, for the bound: they change only
     # at a report, so they are computed there and not every tick.
     "sd": slice(15, 17),
+    # δt v̂ of a single identity's last report: the hidden latency's error lies on the
+    # segment ±δt v̂ (its norm is inside hidden_m); zero on a merged track (isotropic).
+    "latency_ned_m": slice(17, 20),
 }
 _BOTH_COLUMNS = max(c.stop if isinstance(c, slice) else c + 1 for c in _BOTH.values())
 
@@ -219,6 +223,8 @@ class _Tracks:
         self.vert_m, self.prev_vert_m = cols["vert_m"][:cap], cols["vert_m"][cap:]
         self.tilt_m, self.prev_tilt_m = cols["tilt_m"][:cap], cols["tilt_m"][cap:]
         self.sd, self.prev_sd = cols["sd"][:cap], cols["sd"][cap:]
+        lat = cols["latency_ned_m"]
+        self.latency_ned_m, self.prev_latency_ned_m = lat[:cap], lat[cap:]
         self.cap = cap
         self.z_meas = np.zeros((cap, 6))  # state at the last used report (centred)
         self.t_state = np.zeros(cap)
@@ -448,7 +454,7 @@ class EstimatorBank:
         dt = t_s - tr.t_meas[slot]
         z_pred, P = self._predict_cov(tr.z_meas[slot], tr.cov[slot], dt)
         Hm, meas, R = self._measurement(p - tr.origin[slot], v, noise)
-        mine = self._hidden_m(noise, z_pred[3:], float(tr.sd[slot, 1]))
+        mine = self._hidden_m(noise, z_pred[3:], float(tr.sd[slot, 1]))[0]
         hidden = mine**2 + float(tr.hidden_m[slot]) ** 2  # m²: both reports' hidden latency
         S = Hm @ P @ Hm.T + R
         S[:3, :3] += hidden * np.eye(3)
@@ -597,6 +603,7 @@ class EstimatorBank:
         tr.prev_t_meas[slot] = tr.t_meas[slot]
         tr.prev_innov_m[slot] = tr.innov_m[slot]
         tr.prev_hidden_m[slot] = tr.hidden_m[slot]
+        tr.prev_latency_ned_m[slot] = tr.latency_ned_m[slot]
         tr.prev_vert_m[slot] = tr.vert_m[slot]
         tr.prev_tilt_m[slot] = tr.tilt_m[slot]
         tr.prev_sd[slot] = tr.sd[slot]
@@ -637,6 +644,7 @@ class EstimatorBank:
         tr = self._tr
         last = tr.last_noise[slot].values()
         tr.hidden_m[slot] = max(e.hidden_m for e in last)
+        tr.latency_ned_m[slot] = next(iter(last)).latency_ned_m if len(last) == 1 else 0.0
         vert, tilt = max(e.alt_m for e in last), max(e.tilt_m for e in last)
         if tr.merge_m[slot] > 0.0:
             vert, tilt = max(vert, float(tr.vert_m[slot])), max(tilt, float(tr.tilt_m[slot]))
@@ -648,10 +656,13 @@ class EstimatorBank:
         """Whether identity `ident` carries more than one aircraft (split tracks alive)."""
         return any(tracks.split(ident, k) in self._tr.ids for k in range(2, _SPLITS + 2))
 
-    def _hidden_m(self, noise: _Noise, v_ned_mps: Arr, vel_sd: float) -> float:
-        """Position error from the report's time uncertainty: δt (‖v̂‖ + k σ_V)."""
+    def _hidden_m(self, noise: _Noise, v_ned_mps: Arr, vel_sd: float) -> tuple[float, Arr]:
+        """Position error from the report's time uncertainty: δt (‖v̂‖ + k σ_V), and its
+        part along the velocity, δt v̂ (3,): the true error δt' v (|δt'| ≤ δt, ‖v − v̂‖ ≤
+        k σ_V) lies on the segment ±δt v̂ plus a ball of δt k σ_V."""
         speed = float(np.linalg.norm(v_ned_mps)) + self.cfg.bound_sigmas * vel_sd
-        return noise.time_uncertainty_s * speed
+        along: Arr = noise.time_uncertainty_s * np.array(v_ned_mps, dtype=float)
+        return noise.time_uncertainty_s * speed, along
 
     def learning_on(self, slot: int) -> bool:
         """The innovation-bias test: EWMA m of whitened innovations has variance
@@ -915,7 +926,7 @@ class EstimatorBank:
         age = np.maximum(t_s - col[:, _BOTH["t_meas"]], 0.0)
         innov = col[:, _BOTH["innov_m"]] / math.sqrt(self.cfg.gamma)
         b_ddot = np.zeros(rows.size)
-        vert = None
+        vert = lat = None
         if self.cfg.bound == "none":
             b = np.zeros(rows.size)
             b_dot = np.zeros_like(b)
@@ -941,7 +952,8 @@ class EstimatorBank:
             b_ddot = acc
             if not vert.any():
                 vert = None
-        return NeighborEstimates(p, v, b, b_dot, b_ddot, a, vert)
+            lat = col[:, _BOTH["latency_ned_m"]]
+        return NeighborEstimates(p, v, b, b_dot, b_ddot, a, vert, lat)
 
 
 def turn_transition(omega_rps: float, dt_s: float) -> Arr:
