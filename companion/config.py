@@ -298,14 +298,16 @@ class EstimatorConfig:
     length_scale_m: float = field(default=100.0, metadata=rng(0.0, 1e7, open_lo=True))
     speed_scale_mps: float = field(default=10.0, metadata=rng(0.0, 1e4, open_lo=True))
     kalman_accel_psd: float = field(default=1.0, metadata=rng(0.0, 1e6, open_lo=True))
-    # The IMM's turn models (kind "imm"): coordinated turns at ± this rate with white-noise
-    # acceleration of this PSD; its constant-velocity model uses `kalman_accel_psd`. Each
+    # The IMM's models (kind "imm"): a quiet constant velocity of PSD `imm_quiet_accel_psd`
+    # (straight flight), a manoeuvring one of `kalman_accel_psd`, and coordinated turns at
+    # ± `imm_turn_rate_dps` with white-noise acceleration of `imm_turn_accel_psd`. Each
     # model stays in force over one second with probability `imm_stay_per_s`, else
-    # switches to either other one alike (a continuous-time chain: the same whatever the
-    # report rate; above 1/3, which would be no memory at all).
+    # switches to any other alike (a continuous-time chain: the same whatever the report
+    # rate; above 1/4, which would be no memory at all).
     imm_turn_rate_dps: float = field(default=4.0, metadata=rng(0.0, 90.0, open_lo=True))
     imm_turn_accel_psd: float = field(default=0.3, metadata=rng(0.0, 1e6, open_lo=True))
-    imm_stay_per_s: float = field(default=0.99, metadata=rng(0.34, 0.999))
+    imm_quiet_accel_psd: float = field(default=0.001, metadata=rng(0.0, 1e6, open_lo=True))
+    imm_stay_per_s: float = field(default=0.99, metadata=rng(0.26, 0.999))
     # The share of a report's stated error variance that may be a slowly varying bias
     # (GNSS-like: no filtering averages it out). The bound's position σ is then never below
     # √(share) × the report's σ; 0 takes every report's error as white.

@@ -71,7 +71,10 @@ def test_bad_config_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixtu
 
 def test_bench_estimation_refuses_an_unknown_estimator(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "estimation", "--estimators", "kalman,ekf"]) == 2
-    assert "unknown ekf; known: nn, kalman, imm, filterpy_imm" in capsys.readouterr().err
+    assert (
+        "unknown ekf; known: nn, kalman, imm, filterpy_imm, kalman_hindsight"
+        in capsys.readouterr().err
+    )
 
 
 def test_bench_estimation_takes_the_banks_settings_from_a_config(
@@ -99,7 +102,13 @@ def test_bench_estimation_takes_the_banks_settings_from_a_config(
 def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "estimation", "--json", "--duration", "20"]) == 0
     rows = json.loads(capsys.readouterr().out)
-    assert {r["estimator"] for r in rows} == {"nn", "kalman", "imm", "filterpy_imm"}
+    assert {r["estimator"] for r in rows} == {
+        "nn",
+        "kalman",
+        "imm",
+        "filterpy_imm",
+        "kalman_hindsight",
+    }
     assert {r["motion"] for r in rows} == {
         "straight", "turning", "figure_eight", "random_accel", "switching"
     }  # fmt: skip

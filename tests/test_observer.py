@@ -18,7 +18,7 @@ from companion.core.observer import (
 from sim_bridge import intruders as im
 from sim_bridge.reports import ReportGenerator
 from sim_bridge.scenario import ReportModel, load_scenario
-from tools.bench import estimation_case, estimation_grid
+from tools.bench import HINDSIGHT_PSDS, estimation_case, estimation_grid
 from tools.demo import DEFAULT_CONFIG, DEFAULT_SCENARIO, run_observed
 
 
@@ -422,14 +422,14 @@ def test_an_altitude_offset_tilts_into_the_horizontal_with_distance() -> None:
 
 
 def _filterpy_imm(cfg: EstimatorConfig, sigma_m: float, sigma_v_mps: float, v0: Any) -> Any:
-    """filterpy's IMM with the bank's models (CV, turns at ±ω north to east, continuous
-    white-noise acceleration), R and first-report covariance (velocity `v0`, or None for
+    """filterpy's IMM with the bank's models (quiet CV, CV, turns at ±ω north to east,
+    continuous white-noise acceleration), R and first-report covariance (velocity `v0`, or None for
     position-only reports): the yardstick written by someone else."""
     from filterpy.kalman import IMMEstimator, KalmanFilter
 
     omega = math.radians(cfg.imm_turn_rate_dps)
     filters = []
-    for _ in range(3):
+    for _ in range(4):
         kf = KalmanFilter(dim_x=6, dim_z=3 if v0 is None else 6)
         kf.x = np.concatenate([np.zeros(3), np.zeros(3) if v0 is None else v0])
         v_sd = cfg.speed_scale_mps if v0 is None else sigma_v_mps
@@ -439,9 +439,12 @@ def _filterpy_imm(cfg: EstimatorConfig, sigma_m: float, sigma_v_mps: float, v0: 
         else:
             kf.H, kf.R = np.eye(6), np.diag([sigma_m**2] * 3 + [sigma_v_mps**2] * 3)
         filters.append(kf)
-    imm = IMMEstimator(filters, np.array([0.8, 0.1, 0.1]), np.eye(3))
-    imm.omegas = (0.0, omega, -omega)
-    imm.psds = (cfg.kalman_accel_psd, cfg.imm_turn_accel_psd, cfg.imm_turn_accel_psd)
+    imm = IMMEstimator(filters, np.array([0.4, 0.4, 0.1, 0.1]), np.eye(4))
+    imm.omegas = (0.0, 0.0, omega, -omega)
+    imm.psds = (
+        cfg.imm_quiet_accel_psd, cfg.kalman_accel_psd, cfg.imm_turn_accel_psd,
+        cfg.imm_turn_accel_psd,
+    )  # fmt: skip
     return imm
 
 
@@ -492,10 +495,33 @@ def test_the_imm_switches_per_second_not_per_report() -> None:
     and a tiny interval still has every entry positive (no predicted probability of 0)."""
     bank = _bank(kind="imm", imm_stay_per_s=0.9)
     one = bank.imm_switching(1.0)
-    assert one[0, 0] == pytest.approx(0.9) and one[0, 1] == pytest.approx(0.05)
+    assert one[0, 0] == pytest.approx(0.9) and one[0, 1] == pytest.approx(0.1 / 3)
     np.testing.assert_allclose(np.linalg.matrix_power(bank.imm_switching(0.2), 5), one)
     tiny = bank.imm_switching(1e-12)
     assert np.all(tiny > 0.0) and np.allclose(tiny.sum(axis=1), 1.0)
+
+
+def test_the_imm_flies_straight_as_well_as_a_kalman_filter_tuned_in_hindsight() -> None:
+    """Straight flight at 1 Hz with 3 m noise, with and without velocity, 0.9 s latency:
+    the IMM's quiet constant-velocity model brings its one-report-ahead error within 10 %
+    of the CV Kalman filter whose PSD was chosen, with the truth in hand, as the best of
+    HINDSIGHT_PSDS on these cases (without the quiet model, the IMM was 1.5× it)."""
+    cases = estimation_grid(
+        rates=(1.0,), latencies=(0.0, 0.9), noises=(3.0,), motions=("straight",)
+    )
+
+    def err(cfg: EstimatorConfig) -> float:
+        return float(
+            np.mean(
+                [
+                    estimation_case(cfg, m, r, 1.0, 3.0, 120.0, seed=s)["pred_err_m"]
+                    for m, r, s in cases
+                ]
+            )
+        )
+
+    tuned = min(err(EstimatorConfig(kind="kalman", kalman_accel_psd=q)) for q in HINDSIGHT_PSDS)
+    assert err(EstimatorConfig(kind="imm")) <= 1.10 * tuned
 
 
 @pytest.mark.parametrize("clockwise", [True, False])
@@ -520,7 +546,7 @@ def test_the_imm_finds_the_turn_and_keeps_the_barriers_assumption(clockwise: boo
                     pred_err[kind].append(float(np.linalg.norm(ahead - truth.p_ned_m)))
                 assert bank.ingest(rep, t).accepted
             if t > 60.0:
-                mu_turn.append(float(banks["imm"].imm_state("T")[2][1 if clockwise else 2]))
+                mu_turn.append(float(banks["imm"].imm_state("T")[2][2 if clockwise else 3]))
         _, est = banks["imm"].step(t)
         assert np.all(est.a_ned_mps2 == 0.0) and np.all(est.bound_accel_mps2 == 3.0)
         truth.step(0.1)

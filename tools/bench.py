@@ -225,8 +225,12 @@ def format_table(rows: list[dict[str, Any]], columns: Sequence[str]) -> str:
 
 
 FILTERPY_IMM = "filterpy_imm"  # the library baseline's name in the rows
+# The CV Kalman filter with its process noise tuned in hindsight on each motion: of
+# HINDSIGHT_PSDS, the PSD whose mean one-report-ahead error over that motion's cases is least.
+KALMAN_HINDSIGHT = "kalman_hindsight"
+HINDSIGHT_PSDS = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0)
 ESTIMATION_MOTIONS = ("straight", "turning", "figure_eight", "random_accel", "switching")
-ESTIMATORS = ("nn", "kalman", "imm", FILTERPY_IMM)
+ESTIMATORS = ("nn", "kalman", "imm", FILTERPY_IMM, KALMAN_HINDSIGHT)
 # ADS-B dating as the decoder does it: whole-second tslc, the hidden second's middle.
 _HIDDEN_S = 1.0
 
@@ -464,15 +468,19 @@ def bench_estimation(
     bias_share: float | None = None,
     base: EstimatorConfig | None = None,
 ) -> list[dict[str, Any]]:
-    """The bank's estimators (NN observer, Kalman filter, IMM) and filterpy's IMM side by
-    side on the same cases. The bank's settings are `base` (default: the built-in ones)
-    with each row's kind and, if given, `bias_share`."""
+    """The bank's estimators (NN observer, Kalman filter, IMM), filterpy's IMM and the CV
+    Kalman filter tuned in hindsight (KALMAN_HINDSIGHT) side by side on the same cases. The
+    bank's settings are `base` (default: the built-in ones) with each row's kind and, if
+    given, `bias_share`."""
     bank = base or EstimatorConfig()
     if bias_share is not None:
         bank = dataclasses.replace(bank, bias_share=bias_share)
     rows = []
-    for motion, model, seed in cases if cases is not None else estimation_grid():
-        for kind in estimators:
+    grid = list(cases if cases is not None else estimation_grid())
+    if KALMAN_HINDSIGHT in estimators:
+        rows += _hindsight_rows(grid, bank, velocity_error_mps, neighbor_accel_max_mps2, duration_s)
+    for motion, model, seed in grid:
+        for kind in (k for k in estimators if k != KALMAN_HINDSIGHT):
             est: EstimatorConfig | str = (
                 kind if kind == FILTERPY_IMM else dataclasses.replace(bank, kind=kind)  # type: ignore[arg-type]
             )
@@ -488,6 +496,43 @@ def bench_estimation(
                 )
             )
     return rows
+
+
+def _hindsight_rows(
+    grid: Sequence[tuple[str, ReportModel, int]],
+    bank: EstimatorConfig,
+    velocity_error_mps: float,
+    neighbor_accel_max_mps2: float,
+    duration_s: float,
+) -> list[dict[str, Any]]:
+    """Per motion, the CV Kalman filter's rows at the PSD of HINDSIGHT_PSDS with the least
+    mean one-report-ahead error over that motion's cases: the yardstick a tuner with the
+    truth in hand would pick (no flight filter can, it must serve every motion)."""
+    out = []
+    for motion in dict.fromkeys(m for m, _, _ in grid):
+        mine = [(model, seed) for m, model, seed in grid if m == motion]
+        tried = []
+        for q in HINDSIGHT_PSDS:
+            cfg = dataclasses.replace(bank, kind="kalman", kalman_accel_psd=q)
+            rs = [
+                estimation_case(
+                    cfg,
+                    motion,
+                    model,
+                    velocity_error_mps,
+                    neighbor_accel_max_mps2,
+                    duration_s,
+                    seed=seed,
+                )
+                for model, seed in mine
+            ]
+            tried.append((float(np.mean([r["pred_err_m"] for r in rs])), q, rs))
+        _, q_best, best = min(tried, key=lambda x: x[0])
+        for r in best:
+            r["estimator"] = KALMAN_HINDSIGHT
+            r["baseline"] = f"CV Kalman, true R, q = {q_best:g} tuned in hindsight on {motion}"
+        out += best
+    return out
 
 
 def summarise_estimation(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:

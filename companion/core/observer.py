@@ -20,7 +20,8 @@ One track per neighbor id. Three estimators share one interface (`EstimatorBank`
   filter on the same reports, the yardstick; the difference between the two is exactly
   what learning buys.
 * `imm` — an interacting multiple model filter (Blom & Bar-Shalom) on the same reports:
-  constant velocity and coordinated turns at ±`imm_turn_rate_dps`, each a linear Kalman
+  a quiet constant velocity (PSD `imm_quiet_accel_psd`: straight flight), a manoeuvring one
+  (`kalman_accel_psd`) and coordinated turns at ±`imm_turn_rate_dps`, each a linear Kalman
   filter, mixed and reweighed at every report. Between reports the estimate is its combined
   state extrapolated at constant velocity, as for `kalman`: â = 0, so the barrier's (A2)
   holds as it does for the Kalman filter (the bound's growth rests on the true aircraft's
@@ -99,7 +100,7 @@ _ACCURACY_MAX_M = 1e5  # a stated accuracy (m, m/s) above this is refused as inv
 # a(1 − e²)): an altitude error along a neighbor's local vertical, D metres away, has a
 # horizontal part of at most D / this in the local NED frame of the origin.
 _EARTH_RADIUS_MIN_M = 6_335_439.0
-_IMM_MODELS = 3  # constant velocity, coordinated turn at +ω, at −ω
+_IMM_MODELS = 4  # quiet constant velocity, constant velocity, coordinated turn at +ω, at −ω
 
 # Constants of the receive path (read-only: shared between reports).
 _EYE6 = np.eye(6)
@@ -112,7 +113,7 @@ _Q_PP, _Q_PV, _Q_VV = (
 for _a in (_EYE6, _H_POS, _Q_PP, _Q_PV, _Q_VV):
     _a.flags.writeable = False
 del _a
-_IMM_MU0 = np.array([0.8, 0.1, 0.1])  # a new track: most aircraft fly straight
+_IMM_MU0 = np.array([0.4, 0.4, 0.1, 0.1])  # a new track: most aircraft fly straight
 
 
 @dataclass(frozen=True)
@@ -285,13 +286,16 @@ class EstimatorBank:
         c_full = np.eye(6)
         self._C = {False: c_pos, True: c_full}
         self._CACp = {k: c @ self._A @ np.linalg.pinv(c) for k, c in self._C.items()}
-        # The switching chain in continuous time: each model is left at rate r, to either
-        # other alike, so P_stay(t) = 1/3 + 2/3 g^t with g = e^{−3r/2} = (3p − 1)/2 set by
-        # P_stay(1 s) = p = `imm_stay_per_s`.
-        self._imm_log_g = math.log((3.0 * cfg.imm_stay_per_s - 1.0) / 2.0)
+        # The switching chain in continuous time: each of the M models is left at rate r, to
+        # every other alike, so P_stay(t) = 1/M + (M−1)/M g^t with g = e^{−Mr/(M−1)} =
+        # (Mp − 1)/(M − 1) set by P_stay(1 s) = p = `imm_stay_per_s`.
+        m = _IMM_MODELS
+        self._imm_log_g = math.log((m * cfg.imm_stay_per_s - 1.0) / (m - 1.0))
         w = math.radians(cfg.imm_turn_rate_dps)
-        self._imm_omega_rps = [0.0, w, -w]
-        self._imm_psd = np.array([cfg.kalman_accel_psd, *[cfg.imm_turn_accel_psd] * 2])
+        self._imm_omega_rps = [0.0, 0.0, w, -w]
+        self._imm_psd = np.array(
+            [cfg.imm_quiet_accel_psd, cfg.kalman_accel_psd, *[cfg.imm_turn_accel_psd] * 2]
+        )
 
     # -- queries ----------------------------------------------------------------------------
     def n_tracks(self) -> int:
@@ -677,7 +681,8 @@ class EstimatorBank:
 
     def imm_state(self, ident: str) -> tuple[Arr, Arr, Arr]:
         """Track `ident`'s combined state [p_ned_m, v_ned_mps] (6,), covariance (6, 6) and
-        model probabilities (CV, turn +ω, turn −ω) (3,) after its last report (kind "imm")."""
+        model probabilities (quiet CV, CV, turn +ω, turn −ω) (4,) after its last report (kind
+        "imm")."""
         tr = self._tr
         slot = tr.ids[ident]
         z: Arr = tr.z_meas[slot] + np.concatenate([tr.origin[slot], np.zeros(3)])
@@ -763,8 +768,9 @@ class EstimatorBank:
         Returns the combined state (6,), centred; stores the combined covariance (the
         models' spread included) for the bound.
 
-        Models: constant velocity (PSD `kalman_accel_psd`) and coordinated turns at
-        ±`imm_turn_rate_dps` (PSD `imm_turn_accel_psd`), each linear for its fixed rate.
+        Models: quiet constant velocity (PSD `imm_quiet_accel_psd`), constant velocity
+        (`kalman_accel_psd`) and coordinated turns at ±`imm_turn_rate_dps` (PSD
+        `imm_turn_accel_psd`), each linear for its fixed rate.
         """
         tr = self._tr
         x, P, mu = tr.imm_x[slot], tr.imm_P[slot], tr.imm_mu[slot]
