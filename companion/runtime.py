@@ -29,9 +29,10 @@ from numpy.typing import NDArray
 from companion.config import CompanionConfig
 from companion.core import tracks
 from companion.core.cpa import CpaSwitch, closest_approach
-from companion.core.filter import Action, FilterResult, SafetyFilter
+from companion.core.filter import Action, Avoidance, FilterResult, SafetyFilter
 from companion.core.nominal import goal_velocity
-from companion.core.observer import EstimatorBank, NeighborReport
+from companion.core.observer import EstimatorBank
+from companion.core.report import NeighborReport
 from companion.fleet.feed import FleetReport
 from companion.link import px4
 from companion.link.ardupilot import COPTER_TYPES, MESSAGE_RATES_HZ, STREAMS_HZ, CopterMode
@@ -152,7 +153,7 @@ class CompanionCore:
             cfg.estimator, cfg.barrier.velocity_error_mps, cfg.barrier.neighbor_accel_max_mps2
         )
         d = cfg.daemon
-        self.filter: SafetyFilter | CpaSwitch = (
+        self.filter: Avoidance = (
             CpaSwitch(
                 cfg.filter, d.cpa_horizon_s, d.cpa_distance_factor, d.cpa_recover_s, 1 / d.tick_hz
             )

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.config import VehicleConfig
-from companion.core.observer import SIGMAS_PER_ACCURACY, NeighborReport
+from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from companion.core.vehicle import PointMassVehicle, clip_setpoint
 from companion.geodesy import LocalFrame
 from companion.link import px4

@@ -15,7 +15,8 @@ from numpy.typing import NDArray
 
 from companion.config import TrafficConfig
 from companion.core.barrier import NeighborEstimates
-from companion.core.observer import SIGMAS_PER_ACCURACY, EstimatorBank, NeighborReport
+from companion.core.observer import EstimatorBank
+from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from sim_bridge.scenario import ReportModel, Scenario
 
 Arr = NDArray[np.float64]

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from companion.config import EstimatorConfig
-from companion.core.observer import EstimatorBank, NeighborReport
+from companion.core.observer import EstimatorBank
+from companion.core.report import NeighborReport
 from sim_bridge import intruders as im
 from sim_bridge.reports import ReportGenerator
 from sim_bridge.scenario import ReportModel

@@ -52,8 +52,12 @@ def test_head_on_at_top_speed_lag_model_keeps_separation() -> None:
     assert lag["min_true_separation_m"] >= 10.0
     assert lag["reached_goal"]
     # Documented contrast: the same barrier assuming ṗ = u (no lag, no braking distance)
-    # reacts too late for a vehicle that needs τ and a limited deceleration to respond.
-    kin = run_closed_loop(sc, _cfg(lag=False)).summary()
+    # reacts too late for a vehicle that needs τ and a limited deceleration to respond. A
+    # head-on on our path is now turned right 6 s ahead whatever the barrier (the
+    # tie-break), so the contrast is shown 30° off head-on, outside the tie-break's cone.
+    oblique = _encounter("crossing", angle=150.0)
+    assert run_closed_loop(oblique, _cfg(lag=True)).summary()["violations"] == 0
+    kin = run_closed_loop(oblique, _cfg(lag=False)).summary()
     assert kin["min_true_separation_m"] < 10.0
     assert kin["violations"] > 0
 

@@ -10,7 +10,7 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import LinkConfig, TrafficConfig
-from companion.core.observer import SIGMAS_PER_ACCURACY, NeighborReport
+from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from companion.link.codec import Decoder, Identity, Origin, OwnState
 
 HOME = (47.397742, 8.545594, 488.0)

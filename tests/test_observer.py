@@ -8,13 +8,8 @@ import numpy as np
 import pytest
 
 from companion.config import EstimatorConfig, load_config
-from companion.core.observer import (
-    SIGMAS_PER_ACCURACY,
-    EstimatorBank,
-    NeighborReport,
-    turn_transition,
-    white_noise_accel_q,
-)
+from companion.core.observer import EstimatorBank, turn_transition, white_noise_accel_q
+from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from sim_bridge import intruders as im
 from sim_bridge.reports import ReportGenerator
 from sim_bridge.scenario import ReportModel, load_scenario

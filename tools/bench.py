@@ -19,13 +19,9 @@ from companion.config import CompanionConfig, EstimatorConfig, FilterConfig, QpC
 from companion.core import tracks
 from companion.core.barrier import NeighborEstimates, barrier_rows
 from companion.core.filter import Action, SafetyFilter
-from companion.core.observer import (
-    SIGMAS_PER_ACCURACY,
-    EstimatorBank,
-    NeighborReport,
-    turn_transition,
-)
+from companion.core.observer import EstimatorBank, turn_transition
 from companion.core.qp import make_backend
+from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from companion.errors import CompanionError
 from companion.logs.record import NeighborRecord, TickRecord
 from sim_bridge import intruders as im

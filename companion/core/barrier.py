@@ -232,10 +232,13 @@ def barrier_rows(
     is that of the largest h, or with `u_ref_ned_mps` (the command the filter would send
     unchanged, as the rows see it: u_eff under the lag model) that of the candidate, among
     the largest and those with h ≥ r_h, whose row it violates least: the least intrusive
-    escape that still certifies. Where every candidate of a neighbor has h < 0 (no
-    certificate, only a violation to shrink) the row is the largest ball candidate's, away
-    along the line of sight, wherever the vehicle can open the distance along it (`_opens`);
-    a half-plane through or beyond the neighbor (σ ≤ 0) is never a candidate.
+    escape that still certifies. With the half-planes on, only candidates the vehicle can
+    open along (`_opens`: (A4) with the speed limits; empty rows) are chosen wherever one
+    of them has h ≥ 0: a candidate that fails (A4) cannot be held for long. Where every
+    candidate of a neighbor has h < 0 (no certificate, only a violation to shrink) the row
+    is the largest ball candidate's, away along the line of sight, wherever the vehicle can
+    open the distance along it (`_opens`); a half-plane through or beyond the neighbor
+    (σ ≤ 0) is never a candidate.
 
     * With `est.previous`, the ball before the last report is a candidate too: the neighbor
       lies in both, and h no longer drops at a report whose correction moves the estimate

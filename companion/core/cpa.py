@@ -78,11 +78,17 @@ class CpaSwitch:
         self._away: Arr | None = None
 
     def step(
-        self, p: Arr, v: Arr, u_nom: Arr, est: NeighborEstimates, goal: Arr | None = None
+        self,
+        p_ned_m: Arr,
+        v_ned_mps: Arr,
+        u_nom_ned_mps: Arr,
+        neighbors: NeighborEstimates,
+        goal_ned_m: Arr | None = None,
     ) -> FilterResult:
-        """p, v (3,) own state; u_nom (3,) mission command; est: N neighbors. Returns the
-        mission command (PASS) or the flee command (FILTER); h is the Q-distance minus r."""
-        del goal
+        """Own state (3,) each; the mission command (3,); N neighbors. Returns the mission
+        command (PASS) or the flee command (FILTER); h is the Q-distance minus r."""
+        del goal_ned_m
+        p, v, u_nom, est = p_ned_m, v_ned_mps, u_nom_ned_mps, neighbors
         n = est.n
         u_clip = clip_setpoint(np.nan_to_num(u_nom), self.cfg.vehicle)
         valid = np.all(np.isfinite(est.p_ned_m), axis=1) & np.all(

@@ -22,10 +22,10 @@ With `barrier.floor_alt_m` the floor is one more row (`floor_row`): escaping a n
 never drives the vehicle into the ground. A non-finite neighbor estimate gets no row (its
 position is unknown): the nominal is replaced by a stop, filtered against the other rows.
 Symmetric conflicts (a neighbor on the path, a zero-offset head-on, a symmetric pinch) are
-equilibria of the CLF-CBF QP: when the neighbors whose rows the nominal violates lie ahead
-within ±15°, the QP's target is the nominal turned 35° to the right (pass to the right, as
-the rules of the air). Only the objective changes, never a row, so the certificate is
-untouched.
+equilibria of the CLF-CBF QP: when the neighbors whose rows the nominal violates, or whose
+estimates it would meet within r_h in the next 6 s, lie ahead within ±15°, the QP's
+target is the nominal turned 35° to the right (pass to the right, as the rules of the
+air). Only the objective changes, never a row, so the certificate is untouched.
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ import enum
 import logging
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -55,6 +56,10 @@ _ROW_TOL = 1e-7  # pass-through check (relative to 1 + |rhs|)
 VERIFY_TOL = 1e-6  # verification of the command that leaves (relative to 1 + |rhs|), m/s
 _TIE_CONE_COS = math.cos(math.radians(15.0))
 _TIE_TURN_RAD = math.radians(35.0)
+# A neighbor whose estimate the nominal meets within r_h this soon is a symmetric conflict
+# whether or not its row binds yet: at α = 1 the rows bound about 5 s ahead of a symmetric
+# pinch and the turn cleared it; at α = 3 they bound 2 s ahead, too late to turn.
+_TIE_LOOKAHEAD_S = 6.0
 
 
 class Action(enum.Enum):
@@ -66,7 +71,7 @@ class Action(enum.Enum):
     BRAKE = "brake"  # nothing solvable or own state invalid: zero-velocity setpoint
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class FilterResult:
     """One tick's outcome. Arrays are per input neighbor (N,) in input order.
 
@@ -104,6 +109,20 @@ class FilterResult:
 
 def _join(*parts: str) -> str:
     return "; ".join(p for p in parts if p)
+
+
+class Avoidance(Protocol):
+    """What the runtime commands through: the AI-CBF filter (`SafetyFilter`) or a baseline
+    (`companion.core.cpa.CpaSwitch`), one tick at a time."""
+
+    def step(
+        self,
+        p_ned_m: Arr,
+        v_ned_mps: Arr,
+        u_nom_ned_mps: Arr,
+        neighbors: NeighborEstimates,
+        goal_ned_m: Arr | None = None,
+    ) -> FilterResult: ...
 
 
 class SafetyFilter:
@@ -171,6 +190,25 @@ class SafetyFilter:
         return worst, bool((gap <= VERIFY_TOL * (1.0 + np.abs(rhs))).all())
 
     # -- tie-break ------------------------------------------------------------------------
+    def _on_our_path(self, u: Arr, v_hat: Arr, toward_ned_m: Arr) -> NDArray[np.bool_]:
+        """Per neighbor (estimated velocity `v_hat`, `toward_ned_m` from us to it): whether
+        flying u at constant velocity would bring us within r_h horizontally (and r_v
+        vertically) of its estimate within `_TIE_LOOKAHEAD_S`."""
+        bar = self.cfg.barrier
+        w = u[None, :] - v_hat  # our velocity relative to each neighbor
+        ww = np.einsum("ij,ij->i", w[:, :2], w[:, :2])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = np.einsum("ij,ij->i", toward_ned_m[:, :2], w[:, :2]) / ww
+            gap = toward_ned_m - w * t[:, None]  # at the closest horizontal approach
+            out: NDArray[np.bool_] = (
+                (ww > 1e-12)
+                & (t > 0.0)
+                & (t <= _TIE_LOOKAHEAD_S)
+                & (np.hypot(gap[:, 0], gap[:, 1]) < bar.r_h_m)
+                & (np.abs(gap[:, 2]) < bar.r_v_m)
+            )
+        return out
+
     def _pass_right(self, u: Arr, toward_ned_m: Arr, violated: NDArray[np.bool_]) -> Arr:
         """The nominal turned right by 35° when the neighbors marked (rows the nominal
         violates; `toward_ned_m` from us to each) lie ahead within ±15° (each, or their mean
@@ -220,20 +258,20 @@ class SafetyFilter:
             zero = np.zeros(3)
             empty_b = np.zeros(n_all, dtype=bool)
             return FilterResult(
-                zero,
-                zero.copy(),
-                Action.BRAKE,
-                QpStatus.NOT_RUN,
-                QpStatus.NOT_RUN,
-                0.0,
-                0,
-                0.0,
-                np.full(n_all, np.nan),
-                empty_b,
-                empty_b.copy(),
-                empty_b.copy(),
-                f"non-finite {what}",
-                math.nan,
+                u_ned_mps=zero,
+                u_nom_ned_mps=zero.copy(),
+                action=Action.BRAKE,
+                qp_status=QpStatus.NOT_RUN,
+                soft_status=QpStatus.NOT_RUN,
+                delta=0.0,
+                iterations=0,
+                solve_time_us=0.0,
+                h=np.full(n_all, np.nan),
+                active=empty_b,
+                valid=empty_b.copy(),
+                considered=empty_b.copy(),
+                reason=f"non-finite {what}",
+                violation_mps=math.nan,
             )
 
         veh, bar = self.cfg.vehicle, self.cfg.barrier
@@ -271,24 +309,28 @@ class SafetyFilter:
 
         u_eff = effective_setpoint(target, v, veh) if bar.lag_model else target
         violated = coef @ u_eff < rhs - _ROW_TOL * (1 + np.abs(rhs))
-        if not (n_invalid or inside or violated.any()):
-            return FilterResult(
-                u_nom,
-                u_nom,
-                Action.PASS,
-                QpStatus.NOT_RUN,
-                QpStatus.NOT_RUN,
-                0.0,
-                0,
-                0.0,
-                rows_all.h,
-                np.zeros(n_all, dtype=bool),
-                rows_all.valid,
-                considered,
-                reason,
-            )
         toward = neighbors.p_ned_m[idx] - p  # the bearings, whatever candidate each row is
-        target = self._pass_right(target, toward, violated[:n_used])
+        ahead = violated[:n_used] | self._on_our_path(target, neighbors.v_ned_mps[idx], toward)
+        turned = self._pass_right(target, toward, ahead) if ahead.any() else target
+        if not (n_invalid or inside or violated.any()) and turned is target:
+            return FilterResult(
+                u_ned_mps=u_nom,
+                u_nom_ned_mps=u_nom,
+                action=Action.PASS,
+                qp_status=QpStatus.NOT_RUN,
+                soft_status=QpStatus.NOT_RUN,
+                delta=0.0,
+                iterations=0,
+                solve_time_us=0.0,
+                h=rows_all.h,
+                active=np.zeros(n_all, dtype=bool),
+                valid=rows_all.valid,
+                considered=considered,
+                reason=reason,
+            )
+        if turned is not target and not violated.any():
+            reason = _join(reason, "passing right of a neighbor ahead on our path")
+        target = turned
         # Empty rows (0·u ≥ 0: opening neighbors) stay out of the solver: an interior-point
         # method reads a zero row with a tight bound as infeasible (piqp did, measured).
         live = np.any(coef != 0.0, axis=1) | (rhs > 0.0)
@@ -308,21 +350,21 @@ class SafetyFilter:
             if action is not Action.BRAKE:
                 active[idx] = _binding(coef, rhs, u)[:n_used]
             return FilterResult(
-                u,
-                u_nom,
-                action,
-                sol.status,
-                soft_status,
-                delta,
-                sol.iterations + soft.iterations,
-                sol.solve_time_us + soft.solve_time_us,
-                rows_all.h,
-                active,
-                rows_all.valid,
-                considered,
-                note,
-                worst,
-                target,
+                u_ned_mps=u,
+                u_nom_ned_mps=u_nom,
+                action=action,
+                qp_status=sol.status,
+                soft_status=soft_status,
+                delta=delta,
+                iterations=sol.iterations + soft.iterations,
+                solve_time_us=sol.solve_time_us + soft.solve_time_us,
+                h=rows_all.h,
+                active=active,
+                valid=rows_all.valid,
+                considered=considered,
+                reason=note,
+                violation_mps=worst,
+                u_target_ned_mps=target,
             )
 
         soft = QpSolution(np.zeros(4), QpStatus.NOT_RUN, 0, 0.0)

@@ -86,10 +86,10 @@ from companion.config import EstimatorConfig
 from companion.core import tracks
 from companion.core.association import CHI2_3, CHI2_6, Associations
 from companion.core.barrier import NeighborEstimates
+from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 
 Arr = NDArray[np.float64]
 
-SIGMAS_PER_ACCURACY = math.sqrt(-2.0 * math.log(0.05))  # 95 % horizontal radius / σ per axis
 _GATE_FORGET = 0.1  # EWMA weight of the innovation-bias test (≈ 19 reports)
 _GATE_CHI2 = CHI2_3  # a bias this significant switches learning on
 _SPLITS = 2  # extra tracks one address may carry (duplicated ICAO)
@@ -114,31 +114,6 @@ for _a in (_EYE6, _H_POS, _Q_PP, _Q_PV, _Q_VV):
     _a.flags.writeable = False
 del _a
 _IMM_MU0 = np.array([0.4, 0.4, 0.1, 0.1])  # a new track: most aircraft fly straight
-
-
-@dataclass(frozen=True)
-class NeighborReport:
-    """One position report of a neighbor, in local NED, time-stamped at measurement.
-
-    `t_s` is the measurement time on the companion's clock (receive time minus the latency
-    the source states, e.g. ADS-B `tslc`). `v_ned_mps` is None when the source does not flag
-    velocity valid. `accuracy_m` and `velocity_accuracy_mps` are 95 % horizontal radii of
-    the position and velocity errors (NACp's EPU for ADS-B); None: the configured default.
-    `time_uncertainty_s` is the half-width of what `t_s` may be off by (a latency the source
-    cannot state, e.g. below `tslc`'s whole second). `altitude_error_m` bounds an error of
-    the altitude alone that no filtering averages out (a pressure altitude's offset from the
-    geometric height: QNH or standard pressure); the bound carries it as a vertical-only part.
-    """
-
-    id: str
-    t_s: float
-    p_ned_m: Arr
-    v_ned_mps: Arr | None = None
-    accuracy_m: float | None = None
-    source: str = "adsb"
-    velocity_accuracy_mps: float | None = None
-    time_uncertainty_s: float = 0.0
-    altitude_error_m: float = 0.0
 
 
 @dataclass(frozen=True)

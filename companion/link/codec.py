@@ -29,7 +29,7 @@ from pymavlink.dialects.v20 import common as M
 
 from companion.config import LinkConfig, TrafficConfig
 from companion.core import tracks
-from companion.core.observer import SIGMAS_PER_ACCURACY, NeighborReport
+from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from companion.geodesy import LocalFrame
 from companion.link import px4
 from companion.link.ardupilot import CopterMode

@@ -36,7 +36,7 @@ from pymavlink.dialects.v20 import common as M
 from companion.config import LinkConfig
 from companion.errors import TransportError, VehicleCommandError
 from companion.link import px4
-from companion.link.transport import _Queued
+from companion.link.transport import QueuedTransport
 
 
 def mavsdk_url(url: str) -> str:
@@ -69,7 +69,7 @@ _LANDED = {
 }
 
 
-class MavsdkTransport(_Queued):
+class MavsdkTransport(QueuedTransport):
     stream = False
 
     def __init__(

@@ -38,7 +38,7 @@ class Transport(Protocol):
     def pin(self, source: Address | None, t_s: float) -> None: ...
 
 
-class _Queued:
+class QueuedTransport:
     """Received chunks in a bounded queue; overflow drops the oldest and counts it. One
     peer by construction: every source is admitted, pinning is a no-op."""
 
@@ -70,7 +70,7 @@ class _UdpProtocol(asyncio.DatagramProtocol):
         self.owner._put(data, (str(addr[0]), int(addr[1])))
 
 
-class UdpTransport(_Queued):
+class UdpTransport(QueuedTransport):
     """`listen`: bind `host:port` and reply to the pinned peer; else send to `host:port`.
     A pinned peer is replaced only after `peer_timeout_s` without a `pin` from it."""
 
@@ -120,7 +120,7 @@ class UdpTransport(_Queued):
             self._tr.close()
 
 
-class TcpTransport(_Queued):
+class TcpTransport(QueuedTransport):
     stream = True
 
     def __init__(self, host: str, port: int) -> None:
@@ -153,7 +153,7 @@ class TcpTransport(_Queued):
             self._writer.close()
 
 
-class SerialTransport(_Queued):
+class SerialTransport(QueuedTransport):
     """pyserial in a reader thread (serial I/O has no asyncio API in the standard library)."""
 
     stream = True
@@ -196,7 +196,7 @@ class SerialTransport(_Queued):
             self._port.close()  # type: ignore[attr-defined]
 
 
-class MemoryTransport(_Queued):
+class MemoryTransport(QueuedTransport):
     """One end of an in-memory pair (tests)."""
 
     stream = False
