@@ -71,6 +71,7 @@ results: $(DEMO_STAMP)
 measure: $(DEMO_STAMP)
 	$(VENV)/bin/companion bench tick --json > docs/results/tick.json
 	$(VENV)/bin/companion bench lockstep --json --top 0 > docs/results/lockstep.json
+	$(VENV)/bin/companion bench estimation --json > docs/results/estimation.json
 	$(VENV)/bin/companion campaign --spec configs/campaigns/background.toml --out out/background --quiet
 	cp out/background/campaign.json docs/results/background.json
 	$(MAKE) results

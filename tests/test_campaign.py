@@ -572,3 +572,21 @@ def test_overtaken_from_behind_with_hard_braking_holds_with_sideways_escape() ->
     assert old["violation_s"] > 0
     new = flown(16)
     assert new["violation_s"] == 0.0 and new["min_sep_m"] >= base.barrier.r_h_m
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("alpha", [1.0, 3.0])
+def test_a_slow_crossing_neighbor_is_passed_not_flown_beside(alpha: float) -> None:
+    """Envelope encounter 368 (a 4.6 m/s crossing, model mismatch): while the row choice
+    refused candidates the vehicle could not open along faster than the neighbor closes
+    *plus its bound grows*, a slow neighbor's line of sight was refused whenever the bound
+    grew fast (ḃ ≈ 7 m/s after a report); the vehicle flew beside it on a half-plane for
+    40 s, 200 m off its path, and missed the goal (measured). Against the estimate's speed
+    alone the line of sight is held: the goal is reached, the truth ≥ r_min."""
+    spec, base = load_spec(ENVELOPE)
+    enc = generate(spec, 368, cfg=base)
+    assert enc.cls == "crossing"
+    cfg = dataclasses.replace(base, barrier=dataclasses.replace(base.barrier, alpha_per_s=alpha))
+    row = run_method(enc, cfg, "ours")
+    assert row["goal_reached"]
+    assert row["violation_s"] == 0.0 and row["min_sep_m"] >= base.barrier.r_h_m

@@ -101,7 +101,9 @@ def test_bench_estimation_takes_the_banks_settings_from_a_config(
 @pytest.mark.slow
 def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "estimation", "--json", "--duration", "20"]) == 0
-    rows = json.loads(capsys.readouterr().out)
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["provenance"]["command"].startswith("companion bench estimation")
+    rows = doc["rows"]
     assert {r["estimator"] for r in rows} == {
         "nn",
         "kalman",

@@ -132,7 +132,7 @@ def _cmd_bench_estimation(args: argparse.Namespace) -> int:
         base=_estimator_config(args),
     )
     if args.json:
-        print(json.dumps(rows, indent=2))
+        print(json.dumps({"provenance": _provenance(), "rows": rows}, indent=2))
         return 0
     print(
         format_table(

@@ -106,6 +106,33 @@ def bench_lockstep(doc: Doc) -> str:
     return f"## Lockstep speed\n\n{_source(doc)}\n\n{_table(keys, rows)}\n"
 
 
+def bench_estimation(doc: Doc) -> str:
+    """`companion bench estimation --json`: one-report-ahead error per motion and report
+    rate, each estimator's mean over the cases and its ratio to the CV Kalman filter tuned
+    in hindsight on that motion; the worst bound coverage."""
+    from .bench import KALMAN_HINDSIGHT, summarise_estimation
+
+    summary = summarise_estimation(doc["rows"])
+    tuned = {(r["motion"], r["rate_hz"]): r for r in summary if r["estimator"] == KALMAN_HINDSIGHT}
+    rows = []
+    for r in summary:
+        ref = tuned.get((r["motion"], r["rate_hz"]))
+        ratio = r["pred_err_m"] / ref["pred_err_m"] if ref and ref["pred_err_m"] else None
+        rows.append(
+            [
+                r["motion"], _cell(r["rate_hz"]), r["estimator"], _cell(r["cases"]),
+                _cell(r["pred_err_m"], "pred_err_m"), _cell(ratio), _cell(r["coverage"]),
+            ]
+        )  # fmt: skip
+    header = [
+        "motion", "reports, Hz", "estimator", "cases", "prediction error, m",
+        "/ hindsight-tuned Kalman", "worst bound coverage",
+    ]  # fmt: skip
+    baselines = sorted({r["baseline"] for r in doc["rows"] if r["estimator"] == KALMAN_HINDSIGHT})
+    note = "Hindsight-tuned Kalman filter: " + "; ".join(baselines) if baselines else ""
+    return f"## Estimation\n\n{_source(doc)}\n\n{_table(header, rows)}\n\n{note}\n"
+
+
 def _kind(doc: Doc) -> Callable[[Doc], str]:
     if "aggregate" in doc and "spec" in doc:
         return campaign
@@ -114,7 +141,11 @@ def _kind(doc: Doc) -> Callable[[Doc], str]:
         return bench_tick
     if "sim_per_wall" in rows[0]:
         return bench_lockstep
-    raise ConfigError("not a campaign.json, nor `bench tick` or `bench lockstep` --json output")
+    if "pred_err_m" in rows[0]:
+        return bench_estimation
+    raise ConfigError(
+        "not a campaign.json, nor `bench tick`, `bench lockstep` or `bench estimation` output"
+    )
 
 
 def render(paths: Sequence[Path]) -> str:

@@ -233,8 +233,9 @@ def barrier_rows(
     unchanged, as the rows see it: u_eff under the lag model) that of the candidate, among
     the largest and those with h ≥ r_h, whose row it violates least: the least intrusive
     escape that still certifies. With the half-planes on, only candidates the vehicle can
-    open along (`_opens`: (A4) with the speed limits; empty rows) are chosen wherever one
-    of them has h ≥ 0: a candidate that fails (A4) cannot be held for long. Where every
+    open along faster than the estimate moves along them (`_opens` with the speed limits;
+    empty rows) are chosen wherever one of them has h ≥ 0: one that fails (A4) cannot be
+    held for long. Where every
     candidate of a neighbor has h < 0 (no certificate, only a violation to shrink) the row
     is the largest ball candidate's, away along the line of sight, wherever the vehicle can
     open the distance along it (`_opens`); a half-plane through or beyond the neighbor
@@ -322,16 +323,16 @@ def barrier_rows(
     pick = best
     holdable = None
     if k > k_ball:
-        # A candidate whose normal the vehicle cannot open along faster than the neighbor
-        # closes plus its bound grows fails (A4) before long (overtaken from behind by a
+        # A candidate whose normal the vehicle cannot open along faster than the neighbor's
+        # estimate moves along it fails (A4) before long (overtaken from behind by a
         # neighbor faster than us: the line of sight): hold one that can, where one has h ≥ 0.
+        # The bound's growth is left out: it restarts at every report, and with it a slow
+        # neighbor's line of sight was refused and the vehicle flew beside it for 40 s.
         k_dirs = (k - k_ball) * n // balls.n
         v_all = np.concatenate((rep(balls.v_ned_mps), np.tile(balls.v_ned_mps, (k_dirs, 1))))
-        growth = np.concatenate(
-            (s * rep(balls.bound_rate_mps), np.tile(balls.bound_rate_mps, k_dirs))
-        )
         empty = ~rows.coef.any(axis=1)  # c ≤ 0: h cannot fall, nothing to hold
-        holdable = (empty | _opens(rows.coef, v_all, growth, vehicle)).reshape(k, n)
+        still = np.zeros(rows.n)
+        holdable = (empty | _opens(rows.coef, v_all, still, vehicle)).reshape(k, n)
         held = np.where(holdable, h, -np.inf)
         top_held = held.argmax(axis=0)
         pick = np.where(held[top_held, cols] >= 0.0, top_held, best)
