@@ -172,6 +172,9 @@ class BarrierConfig:
     r_h_m: float = field(default=10.0, metadata=rng(0.0, 10_000.0, open_lo=True))
     r_v_m: float = field(default=10.0, metadata=rng(0.0, 10_000.0, open_lo=True))
     alpha_per_s: float = field(default=1.0, metadata=rng(0.0, 100.0, open_lo=True))
+    # Below zero the rows ask ḣ ≥ −recovery_per_s·h instead (an extended class-K function
+    # with two slopes): how fast a violation is recovered, apart from how late the rows act.
+    recovery_per_s: float = field(default=1.0, metadata=rng(0.0, 100.0, open_lo=True))
     lag_model: bool = True
     brake_accel_mps2: float = field(default=2.0, metadata=rng(0.0, 30.0, open_lo=True))
     # The planned deceleration of the horizontal-separation candidate (core.barrier): its

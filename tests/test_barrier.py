@@ -7,7 +7,13 @@ import pytest
 from numpy.typing import NDArray
 
 from companion.config import BarrierConfig, VehicleConfig
-from companion.core.barrier import BarrierRows, NeighborEstimates, barrier_rows, q_distance
+from companion.core.barrier import (
+    BarrierRows,
+    NeighborEstimates,
+    barrier_rows,
+    class_k,
+    q_distance,
+)
 
 VEH = VehicleConfig(tau_s=0.3, accel_hor_max_mps2=5.0)
 
@@ -56,7 +62,7 @@ def _ratio(
     h_dot = (_h_along(eps, motion, nb, bound, cfg) - _h_along(-eps, motion, nb, bound, cfg)) / (
         2 * eps
     )
-    return float(rows.coef[0] @ u - rows.rhs[0]) / (h_dot + cfg.alpha_per_s * h0), h0
+    return float(rows.coef[0] @ u - rows.rhs[0]) / (h_dot + float(class_k(np.array(h0), cfg))), h0
 
 
 @pytest.mark.parametrize("r_v", [5.0, 2.5, 12.0])

@@ -20,6 +20,7 @@ from companion.core.barrier import (
     _escape_directions,
     _half_plane_rows,
     barrier_rows,
+    class_k,
     floor_row,
     q_weights,
 )
@@ -546,7 +547,8 @@ def test_a_half_plane_counts_the_hidden_latency_along_its_normal_only() -> None:
         assert h_lat - h_iso == pytest.approx(gain, abs=1e-9)
         np.testing.assert_array_equal(c_lat, c_iso)
         if np.any(c_lat):  # closing: the row differs by the α h term alone
-            scale = (r_iso - r_lat) / (bar.alpha_per_s * gain) if gain > 1e-9 else 0.0
+            d_gamma = float(class_k(np.array(h_lat), bar) - class_k(np.array(h_iso), bar))
+            scale = (r_iso - r_lat) / d_gamma if gain > 1e-9 else 0.0
             assert gain < 1e-9 or 0.0 < scale <= 1.0
         c_pos = max(b_dot - float(m @ (v - v_hat)), 0.0)
         beta = cfg.vehicle.tau_s * c_pos + c_pos**2 / (2 * bar.brake_hor_mps2)
@@ -581,7 +583,9 @@ def test_the_sideways_row_is_exact_hdot_along_worst_case_motion() -> None:
                 _half_plane_along(eps, u, (p, v), (p_hat, v_hat), b, j)
                 - _half_plane_along(-eps, u, (p, v), (p_hat, v_hat), b, j)
             ) / (2 * eps)
-            ratios.append(float(coef @ u - rhs) / (h_dot + cfg.barrier.alpha_per_s * h0))
+            ratios.append(
+                float(coef @ u - rhs) / (h_dot + float(class_k(np.array(h0), cfg.barrier)))
+            )
         assert min(ratios) > 0
         assert float(np.ptp(ratios)) < 1e-4 * max(1.0, abs(float(np.mean(ratios))))
         assert coef[2] == 0.0  # the vertical command stays free

@@ -88,7 +88,7 @@ def test_bench_estimation_takes_the_banks_settings_from_a_config(
     for extra in ([], ["--config", str(cfg)]):
         argv = ["bench", "estimation", "--estimators", "kalman", "--duration", "3", "--json"]
         assert main(argv + extra) == 0
-        runs.append(json.loads(capsys.readouterr().out))
+        runs.append(json.loads(capsys.readouterr().out)["rows"])
     built_in, stiff = runs
     assert len(stiff) == len(built_in) > 0
     assert {r["estimator"] for r in stiff} == {"kalman"}

@@ -19,7 +19,8 @@ s = max(1, √q), so the uncertainty ellipsoid has Q-radius b_Q = s b (ḃ_Q, b�
 c = −n·w + ḃ_Q is the speed at which we close on the *surface* of the uncertainty
 ellipsoid (the neighbor's velocity error and acceleration make it grow: that is ḃ), β the
 distance the lagged vehicle needs to null it at the planned deceleration a_b. The row is
-ḣ + α h ≥ 0 with ḣ exact along the modelled motion (nothing added for robustness: each
+ḣ + γ(h) ≥ 0, γ(h) = α h at h ≥ 0 and `recovery_per_s`·h below (`class_k`; written α h
+below), with ḣ exact along the modelled motion (nothing added for robustness: each
 uncertainty is counted once, in b, ḃ, b̈ as the estimator reports them):
 
     ḣ = −c − β'(c) ċ,   ċ = −ṅ·w − n·(v̇ − â) + b̈_Q,   ṅ·w = (wᵀQw − (n·w)²)/ρ ≥ 0
@@ -446,18 +447,17 @@ def _half_plane_rows(
             b_hor = b_hor - np.sqrt(row_dot(lat * lat, _ONES)) + np.abs(dirs @ lat.T)
         b_dot, b_ddot = balls.bound_rate_mps, balls.bound_accel_mps2
         closing = b_dot - m_w
-        k = cfg.alpha_per_s
         if cfg.lag_model:
             tau = vehicle.tau_s
             inv_ab = 1.0 / cfg.brake_hor_mps2
             beta, scale = _standoff(closing, tau, inv_ab)
             h = sigma - (cfg.r_h_m + b_hor) - beta
-            rhs = (dirs @ v_ned_mps)[:, None] + scale * (closing - k * h)
+            rhs = (dirs @ v_ned_mps)[:, None] + scale * (closing - class_k(h, cfg))
             rhs = rhs + tau * (dirs @ balls.a_ned_mps2.T + b_ddot)
             live = closing > 0.0
         else:
             h = sigma - (cfg.r_h_m + b_hor)
-            rhs = dirs @ balls.v_ned_mps.T + b_dot - k * h
+            rhs = dirs @ balls.v_ned_mps.T + b_dot - class_k(h, cfg)
             live = np.ones((k_dirs, m), dtype=bool)
     ok = np.broadcast_to(valid, (k_dirs, m))
     # A line through or beyond the neighbor (σ ≤ 0) can never have h ≥ 0: never a candidate,
@@ -495,6 +495,14 @@ def row_dot(x: Arr, y: Arr) -> Arr:
     """Row-wise x·y of (M, 3) arrays, y also (3,) (a matrix product: a fraction of the
     cost of `(x * y).sum(axis=1)` or einsum on small arrays)."""
     out: Arr = x @ y if y.ndim == 1 else (x * y) @ _ONES
+    return out
+
+
+def class_k(h: Arr, cfg: BarrierConfig) -> Arr:
+    """γ(h) of the rows' ḣ ≥ −γ(h): α h at h ≥ 0 (how late they act), `recovery_per_s`·h
+    below (how fast a violation is recovered). Strictly increasing with γ(0) = 0, so the
+    certificate's argument holds as for one slope."""
+    out: Arr = np.where(h >= 0.0, cfg.alpha_per_s, cfg.recovery_per_s) * h
     return out
 
 
@@ -553,18 +561,19 @@ def _rows(
         rho = np.maximum(rho, _EPS_DIST_M)
     qd = d * qw
     n_vec = qd / rho[:, None]
-    k = cfg.alpha_per_s
 
     if cfg.form == "paper":
         grad = 2.0 * qd
         g_norm = np.linalg.norm(grad, axis=1)
         h = rho**2 - b - cfg.r_h_m
         coef = grad
-        rhs = np.sum(grad * v_hat, axis=1) + g_norm * cfg.velocity_error_mps + b_dot - k * h
+        rhs = (
+            np.sum(grad * v_hat, axis=1) + g_norm * cfg.velocity_error_mps + b_dot - class_k(h, cfg)
+        )
     elif not cfg.lag_model:
         h = rho - (cfg.r_h_m + b)
         coef = n_vec
-        rhs = row_dot(n_vec, v_hat) + b_dot - k * h
+        rhs = row_dot(n_vec, v_hat) + b_dot - class_k(h, cfg)
     else:
         tau = vehicle.tau_s
         inv_ab = 1.0 / brake_mps2
@@ -581,7 +590,7 @@ def _rows(
         rhs = np.where(
             closing_row,
             n_vec @ v_ned_mps
-            + scale * (closing - k * h)
+            + scale * (closing - class_k(h, cfg))
             + tau * (row_dot(n_vec, a_hat) + b_ddot - turn),
             0.0,
         )
@@ -619,5 +628,5 @@ def floor_row(
     if closing <= 0.0:
         return np.zeros(3), 0.0, h
     # n·v = −v_d = −closing
-    rhs = -closing + tau / (tau + c_pos / a_b) * (closing - cfg.alpha_per_s * h)
+    rhs = -closing + tau / (tau + c_pos / a_b) * (closing - float(class_k(np.array(h), cfg)))
     return np.array((0.0, 0.0, -1.0)), rhs, h
