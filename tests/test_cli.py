@@ -102,7 +102,7 @@ def test_bench_estimation_takes_the_banks_settings_from_a_config(
 def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "estimation", "--json", "--duration", "20"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert doc["provenance"]["command"].startswith("companion bench estimation")
+    assert {"command", "date", "code", "machine"} <= set(doc["provenance"])
     rows = doc["rows"]
     assert {r["estimator"] for r in rows} == {
         "nn",

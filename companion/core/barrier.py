@@ -332,15 +332,17 @@ def barrier_rows(
         k_dirs = (k - k_ball) * n // balls.n
         v_all = np.concatenate((rep(balls.v_ned_mps), np.tile(balls.v_ned_mps, (k_dirs, 1))))
         empty = ~rows.coef.any(axis=1)  # c ≤ 0: h cannot fall, nothing to hold
-        still = np.zeros(rows.n)
-        holdable = (empty | _opens(rows.coef, v_all, still, vehicle)).reshape(k, n)
+        holdable = (empty | _opens(rows.coef, v_all, np.zeros(rows.n), vehicle)).reshape(k, n)
         held = np.where(holdable, h, -np.inf)
         top_held = held.argmax(axis=0)
         pick = np.where(held[top_held, cols] >= 0.0, top_held, best)
         lost = h[best, cols] < 0.0
         if lost.any():  # outside every candidate: recover along a ball where it can open
             ball = h[:k_ball].argmax(axis=0)
-            pick = np.where(lost & holdable[ball, cols], ball, pick)
+            j = ball * n + cols
+            growth = (s * rep(balls.bound_rate_mps))[j]
+            opens = _opens(rows.coef[j], rep(balls.v_ned_mps)[j], growth, vehicle)
+            pick = np.where(lost & opens, ball, pick)
     if u_ref_ned_mps is not None:
         pick = _least_intrusive(rows, h, u_ref_ned_mps, pick, cfg.r_h_m, holdable)
     idx, top = pick * n + cols, best * n + cols
@@ -349,10 +351,11 @@ def barrier_rows(
 
 def _opens(coef: Arr, v_hat: Arr, growth: Arr, vehicle: VehicleConfig) -> NDArray[np.bool_]:
     """Whether the vehicle can open the distance along each row's normal n faster than the
-    neighbor's estimate closes it plus its bound grows: (A4) along n, with the speed limits
-    alone (octagon apothem horizontally, the box vertically). A recovery heuristic, not a
-    certificate: where it fails (a neighbor faster than us from behind, a bound growing at
-    40 m/s) braking along the line of sight cannot recover and a half-plane may."""
+    neighbor's estimate moves along it plus `growth` (the bound's rate for the recovery,
+    zero for the row choice): the speed part of (A4) along n, with the speed limits alone
+    (octagon apothem horizontally, the box vertically). A heuristic, not a certificate:
+    where it fails (a neighbor faster than us from behind, a bound growing at 40 m/s) the
+    line of sight cannot recover or be held, and a half-plane may."""
     norm = np.sqrt(row_dot(coef * coef, _ONES))
     nhat = coef / np.maximum(norm, 1e-12)[:, None]
     ours = vehicle.speed_hor_max_mps * _COS_22_5 * np.hypot(nhat[:, 0], nhat[:, 1])
