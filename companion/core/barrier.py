@@ -46,7 +46,7 @@ Then at h = 0 some u ∈ U(v) satisfies the row. Sketch: for c > 0, (τ/β')c < 
 c ≤ 0 the row is empty. So h ≥ 0 is forward invariant
 between reports, and h ≥ 0 ⇒ ‖p − p_true‖_Q ≥ ρ − b_Q ≥ r_h + β(c) ≥ r_h: the true
 separation of the lagged vehicle holds. At a report p̂ and b jump; (A1) still gives the
-true separation wherever h ≥ 0, and a jump below 0 is recovered at rate α (the filter
+true separation wherever h ≥ 0, and a jump below 0 is recovered at `recovery_per_s` (the filter
 never passes the nominal command while any h < 0). The horizontal-separation candidate
 (`barrier_rows`) is the case Q = diag(1, 1, 0), s = 1 of the same argument, braking at
 a_b,h with (A5) as a_b,h + a_max ≤ A_h cos 22.5° (a horizontal n needs no vertical
