@@ -496,6 +496,7 @@ def test_the_imm_switches_per_second_not_per_report() -> None:
     assert np.all(tiny > 0.0) and np.allclose(tiny.sum(axis=1), 1.0)
 
 
+@pytest.mark.slow
 def test_the_imm_flies_straight_as_well_as_a_kalman_filter_tuned_in_hindsight() -> None:
     """Straight flight at 1 Hz with 3 m noise, with and without velocity, 0.9 s latency:
     the IMM's quiet constant-velocity model brings its one-report-ahead error within 10 %
