@@ -9,7 +9,7 @@ import math
 import os
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -219,6 +219,8 @@ def format_table(rows: list[dict[str, Any]], columns: Sequence[str]) -> str:
     lines += ["  ".join(x.rjust(w) for x, w in zip(b, widths, strict=True)) for b in body]
     return "\n".join(lines)
 
+
+Row = dict[str, Any]  # one estimation case's figures
 
 FILTERPY_IMM = "filterpy_imm"  # the library baseline's name in the rows
 # The CV Kalman filter with its process noise tuned in hindsight on each motion: of
@@ -471,36 +473,30 @@ def bench_estimation(
     bank = base or EstimatorConfig()
     if bias_share is not None:
         bank = dataclasses.replace(bank, bias_share=bias_share)
+
+    def run(est: EstimatorConfig | str, motion: str, model: ReportModel, seed: int) -> Row:
+        return estimation_case(
+            est, motion, model, velocity_error_mps, neighbor_accel_max_mps2, duration_s, seed=seed
+        )
+
     rows = []
     grid = list(cases if cases is not None else estimation_grid())
     if KALMAN_HINDSIGHT in estimators:
-        rows += _hindsight_rows(grid, bank, velocity_error_mps, neighbor_accel_max_mps2, duration_s)
+        rows += _hindsight_rows(grid, bank, run)
     for motion, model, seed in grid:
         for kind in (k for k in estimators if k != KALMAN_HINDSIGHT):
             est: EstimatorConfig | str = (
                 kind if kind == FILTERPY_IMM else dataclasses.replace(bank, kind=kind)  # type: ignore[arg-type]
             )
-            rows.append(
-                estimation_case(
-                    est,
-                    motion,
-                    model,
-                    velocity_error_mps,
-                    neighbor_accel_max_mps2,
-                    duration_s,
-                    seed=seed,
-                )
-            )
+            rows.append(run(est, motion, model, seed))
     return rows
 
 
 def _hindsight_rows(
     grid: Sequence[tuple[str, ReportModel, int]],
     bank: EstimatorConfig,
-    velocity_error_mps: float,
-    neighbor_accel_max_mps2: float,
-    duration_s: float,
-) -> list[dict[str, Any]]:
+    run: Callable[[EstimatorConfig, str, ReportModel, int], Row],
+) -> list[Row]:
     """Per motion, the CV Kalman filter's rows at the PSD of HINDSIGHT_PSDS with the least
     mean one-report-ahead error over that motion's cases: the yardstick a tuner with the
     truth in hand would pick (no flight filter can, it must serve every motion)."""
@@ -510,18 +506,7 @@ def _hindsight_rows(
         tried = []
         for q in HINDSIGHT_PSDS:
             cfg = dataclasses.replace(bank, kind="kalman", kalman_accel_psd=q)
-            rs = [
-                estimation_case(
-                    cfg,
-                    motion,
-                    model,
-                    velocity_error_mps,
-                    neighbor_accel_max_mps2,
-                    duration_s,
-                    seed=seed,
-                )
-                for model, seed in mine
-            ]
+            rs = [run(cfg, motion, model, seed) for model, seed in mine]
             tried.append((float(np.mean([r["pred_err_m"] for r in rs])), q, rs))
         _, q_best, best = min(tried, key=lambda x: x[0])
         for r in best:

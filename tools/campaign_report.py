@@ -15,6 +15,15 @@ from .campaign import CLEAR_PASS_FACTOR, DEVIATION_HOLD_S, DEVIATION_MPS
 from .page import Verdict, figures, number, section, table, write_page
 
 
+def _share(m: dict[str, Any], key: str) -> str:
+    """A rate `m[key]` as a percentage with its 95 % interval `m[key + "_ci"]`."""
+    lo, hi = m[f"{key}_ci"]
+    return (
+        f"{number(100 * float(m[key]))} % (95 % interval "
+        f"{number(100 * float(lo))}-{number(100 * float(hi))} %)"
+    )
+
+
 def _figures(out: Path, rows: list[dict[str, Any]], methods: list[str]) -> list[tuple[str, Path]]:
     figs = []
     inside = [r for r in rows if r["in_envelope"]]
@@ -93,19 +102,15 @@ def campaign_verdict(doc: dict[str, Any]) -> Verdict:
             "losses"
         )
     if m.get("nuisance_rate") is not None:
-        lo, hi = m["nuisance_rate_ci"]
         lines.append(
             f"nuisance: a deviation of ≥ {DEVIATION_MPS} m/s held ≥ {DEVIATION_HOLD_S} s in "
-            f"{number(100 * float(m['nuisance_rate']))} % (95 % interval "
-            f"{number(100 * float(lo))}-{number(100 * float(hi))} %) of {m['clear_passes']} "
+            f"{_share(m, 'nuisance_rate')} of {m['clear_passes']} "
             f"clear passes (≥ {CLEAR_PASS_FACTOR} r_min flown deaf)"
         )
     if m.get("nuisance_rate_with_velocity") is not None:
-        lo, hi = m["nuisance_rate_with_velocity_ci"]
         lines.append(
             f"  of those whose reports carry a velocity: "
-            f"{number(100 * float(m['nuisance_rate_with_velocity']))} % ({number(100 * float(lo))}"
-            f"-{number(100 * float(hi))} %) of {m['clear_passes_with_velocity']}"
+            f"{_share(m, 'nuisance_rate_with_velocity')} of {m['clear_passes_with_velocity']}"
         )
     for name, other in methods.items():
         if name != first:
