@@ -53,9 +53,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="companion", description=__doc__)
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    _log_level_options(parser, False)
     sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="the daemon: MAVLink in, AI-CBF, velocity setpoints out")
+    run = sub.add_parser(
+        "run",
+        help="the daemon: MAVLink in, AI-CBF, velocity setpoints out",
+        epilog="examples:\n  companion run --config configs/companion.toml --out out/flight",
+    )
     run.add_argument("--config", required=True, help="companion TOML (configs/companion.toml)")
     run.add_argument("--out", help="log folder (default: daemon.log_dir)")
     run.add_argument("--duration", type=float, help="stop after this many seconds")
@@ -67,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
             _log.debug("subcommands %s not available: %s", ep.value, exc)
             continue
         register(sub)
-    _verbose_everywhere(parser)
+    _conventions_everywhere(parser)
     return parser
 
 
@@ -78,16 +82,27 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
-def _verbose_everywhere(parser: argparse.ArgumentParser) -> None:
-    """`-v` after any subcommand too (`companion sitl … -v`), not only before it."""
+def _log_level_options(parser: argparse.ArgumentParser, default: object) -> None:
+    """`-v` (our debug lines) or `-q` (errors only, no progress bars), never both."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
+        "-v", "--verbose", action="store_true", default=default, help="debug logging"
+    )
+    group.add_argument(
+        "-q", "--quiet", action="store_true", default=default,
+        help="errors only, no progress bar",
+    )  # fmt: skip
+
+
+def _conventions_everywhere(parser: argparse.ArgumentParser) -> None:
+    """`-v`/`-q` after any subcommand too (`companion sitl … -v`), not only before it; help
+    epilogs (the examples) keep their line breaks."""
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
             for child in action.choices.values():
-                child.add_argument(
-                    "-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
-                    help="debug logging",
-                )  # fmt: skip
-                _verbose_everywhere(child)
+                child.formatter_class = argparse.RawDescriptionHelpFormatter
+                _log_level_options(child, argparse.SUPPRESS)
+                _conventions_everywhere(child)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -95,9 +110,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    if args.verbose and args.quiet:
+        print("companion: error: -v and -q together", file=sys.stderr)
+        return 2
     if args.verbose:  # ours in detail; asyncio's and matplotlib's debug lines stay out
         for name in _OUR_LOGGERS:
             logging.getLogger(name).setLevel(logging.DEBUG)
+    elif args.quiet:
+        logging.getLogger().setLevel(logging.ERROR)
     elif args.command == "run":  # the daemon tells its operator what it does
         logging.getLogger("companion").setLevel(logging.INFO)
     try:

@@ -1,12 +1,16 @@
+import argparse
 import importlib
 import json
 import logging
 import math
+import shlex
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from companion.cli import main
+from companion.cli import build_parser, main
+from tests.conftest import ROOT
 
 
 @pytest.mark.slow
@@ -185,3 +189,52 @@ def test_sitl_exits_non_zero_when_the_vehicle_lost_separation(
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["violations"] > 0
     assert rc == 1 and "NOT SAFE" in capsys.readouterr().out
+
+
+def _subparsers(parser: argparse.ArgumentParser) -> Iterator[tuple[str, argparse.ArgumentParser]]:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, child in action.choices.items():
+                yield name, child
+                for sub_name, grandchild in _subparsers(child):
+                    yield f"{name} {sub_name}", grandchild
+
+
+def test_every_subcommand_shows_examples_that_parse() -> None:
+    """Each subcommand's help ends with commands to paste; each parses, and each file of the
+    checkout it names exists (outputs under out/ and the user's own flight.ulg aside)."""
+    parser = build_parser()
+    names = []
+    for name, sub in _subparsers(parser):
+        names.append(name)
+        text = sub.format_help()
+        assert "examples:\n" in text, f"`companion {name} --help` shows no example"
+        examples = [
+            line.strip() for line in text.split("examples:\n", 1)[1].splitlines()
+            if line.startswith("  companion ")
+        ]  # fmt: skip
+        assert examples, name
+        for example in examples:
+            argv = shlex.split(example)[1:]
+            if name != "results":  # its example leaves the glob to the shell
+                parser.parse_args(argv)
+            for word in argv:
+                if word.startswith("configs/"):
+                    assert (ROOT / word).exists(), f"{example}: {word} is not in the checkout"
+    assert {"run", "sitl", "analyze", "campaign", "bench tick", "bench mqtt"} <= set(names)
+
+
+def test_quiet_anywhere_leaves_errors_only(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root = logging.getLogger()
+    before = root.level
+    try:
+        assert main(["analyze", str(tmp_path / "none.mcap"), "--out", str(tmp_path), "-q"]) == 2
+        assert root.level == logging.ERROR
+        assert "none.mcap" in capsys.readouterr().err  # the error itself is still said
+        assert main(["-v", "analyze", str(tmp_path / "x.mcap"), "--out", str(tmp_path), "-q"]) == 2
+        assert "-v and -q together" in capsys.readouterr().err
+    finally:
+        root.setLevel(before)
+        logging.getLogger("companion").setLevel(logging.NOTSET)

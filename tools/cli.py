@@ -469,11 +469,20 @@ def _cmd_results(args: argparse.Namespace) -> int:
     return 0
 
 
+def _examples(*commands: str) -> str:
+    """A subcommand's help epilog: commands to paste, run from the checkout's root."""
+    return "examples:\n" + "\n".join(f"  {c}" for c in commands)
+
+
 def register(sub: Subparsers) -> None:
     """Add the evidence and analysis subcommands to the `companion` command (its entry point
     `companion.commands`; the flight product never imports this package)."""
 
-    demo = sub.add_parser("demo", help="run the paper scenario offline and write its report")
+    demo = sub.add_parser(
+        "demo",
+        help="run the paper scenario offline and write its report",
+        epilog=_examples("companion demo --out out/demo"),
+    )
     demo.add_argument("--out", default="out/demo", help="report folder")
     demo.add_argument("--config", help="companion TOML (default configs/paper.toml)")
     demo.add_argument("--scenario", help="scenario TOML (default configs/scenarios/paper.toml)")
@@ -482,7 +491,13 @@ def register(sub: Subparsers) -> None:
     sitl = sub.add_parser(
         "sitl",
         help="fly a scenario against sim_bridge and summarise it",
-        epilog="exit status: 0 when the simulator's truth stayed ≥ r_min, 1 when it did not",
+        epilog=_examples(
+            "companion sitl --lockstep --scenario configs/scenarios/crossing.toml "
+            "--config configs/companion.toml --out out/crossing",
+            "companion sitl --scenario configs/scenarios/head_on.toml --autopilot ardupilot "
+            "--via-mavproxy --config configs/companion.toml --out out/head_on",
+        )
+        + "\n\nexit status: 0 when the simulator's truth stayed ≥ r_min, 1 when it did not",
     )
     sitl.add_argument("--scenario", required=True, help="scenario TOML (configs/scenarios/)")
     sitl.add_argument("--config", help="companion TOML (default: built-in defaults)")
@@ -498,7 +513,12 @@ def register(sub: Subparsers) -> None:
     an = sub.add_parser(
         "analyze",
         help="report for a companion log, a .tlog or a PX4 .ulg",
-        epilog="exit status: 0 SAFE, 1 NOT SAFE, 2 unreadable or cannot be judged (no r_min, "
+        epilog=_examples(
+            "companion analyze out/crossing/companion.mcap --truth out/crossing/truth.csv "
+            "--scenario configs/scenarios/crossing.toml --out out/crossing/report",
+            "companion analyze flight.ulg --r-min 10 --out out/flight-report",
+        )
+        + "\n\nexit status: 0 SAFE, 1 NOT SAFE, 2 unreadable or cannot be judged (no r_min,\n"
         "or a damaged log that was safe on what could be read)",
     )
     an.add_argument("log", help="companion MCAP (or its folder), MAVLink .tlog or PX4 .ulg")
@@ -511,7 +531,14 @@ def register(sub: Subparsers) -> None:
     an.add_argument("--match", action="append", help="TRACK=TRUTH_ID pairs, e.g. icao:C0FFEE=HEAD")
     an.set_defaults(func=_cmd_analyze)
 
-    rp = sub.add_parser("replay", help="recorded inputs through the filter with other parameters")
+    rp = sub.add_parser(
+        "replay",
+        help="recorded inputs through the filter with other parameters",
+        epilog=_examples(
+            "companion replay out/crossing/companion.mcap --config configs/paper.toml "
+            "--out out/crossing/replay"
+        ),
+    )
     rp.add_argument("log", help="companion MCAP log (its .tlog beside it)")
     rp.add_argument("--config", help="TOML with the parameters to change (others as recorded)")
     rp.add_argument("--out", required=True, help="report folder of the replay")
@@ -520,7 +547,14 @@ def register(sub: Subparsers) -> None:
     cp = sub.add_parser(
         "campaign",
         help="Monte Carlo encounters: ours vs baselines, faults",
-        epilog="exit status of a campaign: 0 SAFE, 1 NOT SAFE (the first method lost "
+        epilog=_examples(
+            "companion campaign --spec configs/campaigns/background.toml --out out/background -q",
+            "companion campaign --spec configs/campaigns/background.toml --out out/bg17 "
+            "--replay 17",
+            "companion campaign --spec configs/campaigns/small.toml --out out/search --search "
+            "--budget 60 --method ours",
+        )
+        + "\n\nexit status of a campaign: 0 SAFE, 1 NOT SAFE (the first method lost\n"
         "separation inside the envelope), 2 nothing inside the envelope to judge",
     )
     cp.add_argument("--spec", required=True, help="campaign TOML (configs/campaigns/)")
@@ -532,7 +566,6 @@ def register(sub: Subparsers) -> None:
     cp.add_argument("--address", default="local", help="Ray cluster address ('local': start one)")
     cp.add_argument("--encounters", type=int, help="override the spec's number of encounters")
     cp.add_argument("--replay", type=int, metavar="INDEX", help="fly one encounter, with logs")
-    cp.add_argument("--quiet", action="store_true", help="no progress bar")
     cp.add_argument(
         "--search", action="store_true", help="falsification: CMA-ES for the worst encounter"
     )
@@ -545,13 +578,20 @@ def register(sub: Subparsers) -> None:
     res = sub.add_parser(
         "results",
         help="docs/results.md from campaign.json and bench --json output",
-        epilog="example: companion results docs/results/*.json --out docs/results.md",
+        epilog=_examples("companion results docs/results/*.json --out docs/results.md"),
     )
     res.add_argument("inputs", nargs="+", help="campaign.json, `bench tick|lockstep --json`")
     res.add_argument("--out", required=True, help="the Markdown page to write")
     res.set_defaults(func=_cmd_results)
 
-    fz = sub.add_parser("fuzz", help="hostile MAVLink input against the decoder and the tick")
+    fz = sub.add_parser(
+        "fuzz",
+        help="hostile MAVLink input against the decoder and the tick",
+        epilog=_examples(
+            "companion fuzz --cases 2000 --json",
+            "companion fuzz --udp --rate-hz 500 --out out/fuzz-udp",
+        ),
+    )
     fz.add_argument("--cases", type=int, default=20_000, help="hostile inputs to try")
     fz.add_argument("--seed", type=int, default=0, help="the generator's seed")
     fz.add_argument("--config", default=_FLIGHT_CONFIG, help="companion TOML")
@@ -570,23 +610,37 @@ def register(sub: Subparsers) -> None:
     fz.add_argument("--out", help="with --udp: where the flight's logs go")
     fz.set_defaults(func=_cmd_fuzz)
 
-    bench = sub.add_parser("bench", help="benchmarks that print figures")
+    bench = sub.add_parser(
+        "bench",
+        help="benchmarks that print figures",
+        epilog=_examples("companion bench tick", "companion bench lockstep --json --top 0"),
+    )
     bench_sub = bench.add_subparsers(dest="bench", required=True)
-    tick = bench_sub.add_parser("tick", help="row assembly + QP cost per tick vs bare solve")
+    tick = bench_sub.add_parser(
+        "tick",
+        help="row assembly + QP cost per tick vs bare solve",
+        epilog=_examples("companion bench tick --backend daqp --json"),
+    )
     tick.add_argument("--json", action="store_true", help="machine-readable output")
     tick.add_argument("--ticks", type=int, default=2000, help="ticks per case")
     tick.add_argument(
         "--backend", action="append", choices=["piqp", "daqp"], help="QP solver (default: both)"
     )
     tick.set_defaults(func=_cmd_bench_tick)
-    ls = bench_sub.add_parser("lockstep", help="lockstep sim-seconds per wall-second + profile")
+    ls = bench_sub.add_parser(
+        "lockstep",
+        help="lockstep sim-seconds per wall-second + profile",
+        epilog=_examples("companion bench lockstep --duration 30 --top 8"),
+    )
     ls.add_argument("--json", action="store_true", help="machine-readable output")
     ls.add_argument("--top", type=int, default=12, help="profile entries per scenario (0: none)")
     ls.add_argument("--duration", type=float, default=60.0, help="simulated seconds per flight")
     ls.add_argument("--config", default=_FLIGHT_CONFIG, help="companion TOML")
     ls.set_defaults(func=_cmd_bench_lockstep)
     est = bench_sub.add_parser(
-        "estimation", help="the bank's estimators and filterpy's IMM on seeded cases"
+        "estimation",
+        help="the bank's estimators and filterpy's IMM on seeded cases",
+        epilog=_examples("companion bench estimation --estimators imm,kalman --duration 60"),
     )
     est.add_argument("--json", action="store_true", help="machine-readable rows, one per case")
     est.add_argument("--duration", type=float, default=120.0, help="simulated seconds per case")
@@ -611,7 +665,11 @@ def register(sub: Subparsers) -> None:
         help="comma-separated bank kinds and filterpy_imm (default: all)",
     )
     est.set_defaults(func=_cmd_bench_estimation)
-    lp = bench_sub.add_parser("loop", help="daemon tick compute and jitter under a MAVLink flood")
+    lp = bench_sub.add_parser(
+        "loop",
+        help="daemon tick compute and jitter under a MAVLink flood",
+        epilog=_examples("companion bench loop --duration 10 --config configs/companion.toml"),
+    )
     lp.add_argument("--json", action="store_true", help="machine-readable output")
     lp.add_argument("--duration", type=float, default=20.0, help="seconds of daemon run")
     lp.add_argument(
@@ -620,18 +678,30 @@ def register(sub: Subparsers) -> None:
         help="the daemon's [estimator] settings from this configuration (default: built-in)",
     )
     lp.set_defaults(func=_cmd_bench_loop)
-    sk = bench_sub.add_parser("soak", help="hours of lockstep flight, traffic coming and going")
+    sk = bench_sub.add_parser(
+        "soak",
+        help="hours of lockstep flight, traffic coming and going",
+        epilog=_examples("companion bench soak --hours 0.5 --neighbors 20"),
+    )
     sk.add_argument("--json", action="store_true", help="machine-readable output")
     sk.add_argument("--hours", type=float, default=2.0, help="simulated hours")
     sk.add_argument("--neighbors", type=int, default=50, help="intruders, each passing once")
     sk.add_argument("--config", default=_FLIGHT_CONFIG, help="companion TOML")
     sk.set_defaults(func=_cmd_bench_soak)
-    ba = bench_sub.add_parser("analyze", help="analysis time and memory on a long synthetic log")
+    ba = bench_sub.add_parser(
+        "analyze",
+        help="analysis time and memory on a long synthetic log",
+        epilog=_examples("companion bench analyze --minutes 10 --json"),
+    )
     ba.add_argument("--json", action="store_true", help="machine-readable output")
     ba.add_argument("--minutes", type=float, default=60.0, help="length of the synthetic log")
     ba.add_argument("--neighbors", type=int, default=20, help="tracks in it")
     ba.set_defaults(func=_cmd_bench_analyze)
-    bm = bench_sub.add_parser("mqtt", help="fleet feed through mosquitto: 500 publishers at 2 Hz")
+    bm = bench_sub.add_parser(
+        "mqtt",
+        help="fleet feed through mosquitto: 500 publishers at 2 Hz",
+        epilog=_examples("companion bench mqtt --publishers 100 --duration 10"),
+    )
     bm.add_argument("--json", action="store_true", help="machine-readable output")
     bm.add_argument("--publishers", type=int, default=500, help="simulated fleet members")
     bm.add_argument("--rate", type=float, default=2.0, help="reports per second per publisher")
