@@ -181,9 +181,11 @@ def test_one_aircraft_on_several_sources_is_one_track(tmp_path: Path, autopilot:
 
 @pytest.mark.slow
 def test_realtime_two_processes_over_udp(tmp_path: Path) -> None:
-    """`companion sitl` (sim_bridge + companion run as OS processes, loopback UDP), the six
-    bundled scenarios, two at a time (Remote ID's time stamps on both wall clocks)."""
-    for name, s in run_sitl_processes([*ENCOUNTERS, "paper"], tmp_path).items():
+    """`companion sitl` (sim_bridge + companion run as OS processes, loopback UDP): three
+    intruders at once, and Remote ID (its time stamps on both wall clocks), side by side.
+    Every bundled scenario is flown in lockstep on the same bytes and assertions above; this
+    is the process and socket path."""
+    for name, s in run_sitl_processes(["converging3", "remote_id"], tmp_path).items():
         assert s["violations"] == 0, (name, s)
         assert s["reached_goal"], (name, s)
         assert s["ticks_commanding"] > 0.9 * s["ticks"]  # commanding almost throughout

@@ -30,7 +30,9 @@ def test_connection_strings() -> None:
 
 @pytest.mark.slow
 def test_bundled_scenarios_through_mavsdk(tmp_path: Path) -> None:
-    names = ["head_on", "crossing", "overtaking", "converging3", "paper"]
+    """Three intruders at the flight configuration and the paper's scenario at its own,
+    side by side through MAVSDK (the pymavlink path flies them all in lockstep)."""
+    names = ["converging3", "paper"]
     for name, s in run_sitl_processes(names, tmp_path, backend="mavsdk").items():
         assert s["violations"] == 0, (name, s)
         assert s["reached_goal"], (name, s)
