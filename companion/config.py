@@ -12,7 +12,7 @@ import tomllib
 import types
 import typing
 from collections.abc import Mapping
-from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
@@ -176,6 +176,10 @@ class BarrierConfig:
     # with two slopes): how fast a violation is recovered, apart from how late the rows act.
     recovery_per_s: float = field(default=1.0, metadata=rng(0.0, 100.0, open_lo=True))
     lag_model: bool = True
+    # A dead time before the vehicle answers a command (lag model): it flies on at its
+    # velocity this long before the lag and the braking start, so β gains δ·c₊. In shield
+    # mode at least daemon.takeover_delay_s (the mode switch of a takeover).
+    reaction_delay_s: float = field(default=0.0, metadata=rng(0.0, 10.0))
     brake_accel_mps2: float = field(default=2.0, metadata=rng(0.0, 30.0, open_lo=True))
     # The planned deceleration of the horizontal-separation candidate (core.barrier): its
     # normal is horizontal, so only the horizontal limit bounds it (A5: this +
@@ -426,11 +430,15 @@ class DaemonConfig:
     mode "goal": fly to `destination_ned_m` at goal.cruise_mps; mode "filter": pass on the
     upstream program's velocity setpoints, filtered; mode "monitor": track, certify and
     alert (COLLISION, STATUSTEXT, the log) on the vehicle's own motion, but never send a
-    setpoint or a mode change: the command it would have sent goes in the tick record.
+    setpoint or a mode change: the command it would have sent goes in the tick record;
+    mode "shield": the autopilot flies its own mission (AUTO.MISSION, AUTO) and the companion
+    watches as in monitor mode; when the certified filter would change that motion it takes
+    over (OFFBOARD, GUIDED), flies towards the mission's current waypoint, and hands the mode
+    back after `shield_clear_s` without an intervention (docs/design.md §5).
     """
 
     tick_hz: float = field(default=50.0, metadata=rng(10.0, 200.0))
-    mode: Literal["goal", "filter", "monitor"] = "goal"
+    mode: Literal["goal", "filter", "monitor", "shield"] = "goal"
     destination_ned_m: tuple[float, float, float] = (0.0, 0.0, -10.0)
     own_state_timeout_s: float = field(default=0.5, metadata=rng(0.0, 10.0, open_lo=True))
     upstream_timeout_s: float = field(default=0.5, metadata=rng(0.0, 10.0, open_lo=True))
@@ -454,6 +462,11 @@ class DaemonConfig:
     cpa_horizon_s: float = field(default=20.0, metadata=rng(0.0, 600.0, open_lo=True))
     cpa_distance_factor: float = field(default=2.0, metadata=rng(1.0, 100.0))
     cpa_recover_s: float = field(default=2.0, metadata=rng(0.0, 600.0))
+    # Shield mode: the mode switch of a takeover is assumed to take at most takeover_delay_s
+    # (the barrier's dead time is at least this; each measured one is logged, a longer one
+    # warned of); the mission is handed back after shield_clear_s without an intervention.
+    takeover_delay_s: float = field(default=0.5, metadata=rng(0.0, 10.0))
+    shield_clear_s: float = field(default=3.0, metadata=rng(0.0, 600.0))
 
 
 _TOPIC_UNSAFE = frozenset("/+#\0 ")
@@ -545,10 +558,18 @@ class CompanionConfig:
 
     @property
     def filter(self) -> FilterConfig:
-        return FilterConfig(self.vehicle, self.barrier, self.qp, self.goal)
+        """The filter's parameters; in shield mode the barrier's dead time covers the takeover
+        (at least `daemon.takeover_delay_s`)."""
+        bar = self.barrier
+        if self.daemon.mode == "shield" and bar.reaction_delay_s < self.daemon.takeover_delay_s:
+            bar = replace(bar, reaction_delay_s=self.daemon.takeover_delay_s)
+        return FilterConfig(self.vehicle, bar, self.qp, self.goal)
 
     def __post_init__(self) -> None:
         _ = self.filter
+        d = self.daemon
+        if d.mode == "shield" and d.avoidance != "cbf":
+            raise ConfigError("daemon.mode = 'shield' needs daemon.avoidance = 'cbf'")
 
     @property
     def mqtt_id(self) -> str:

@@ -48,12 +48,16 @@ from companion.link.codec import (
     Encoder,
     Identity,
     LandedState,
+    MissionCount,
+    MissionCurrent,
+    MissionItem,
     Origin,
     OwnState,
     UpstreamSetpoint,
     VehicleStatus,
     signing_state,
 )
+from companion.link.mission import MissionReader
 from companion.logs.record import EventKind, NeighborRecord, TickEvent, TickRecord
 
 Arr = NDArray[np.float64]
@@ -62,6 +66,8 @@ _STREAM_BEFORE_OFFBOARD_S = 1.0
 _OFFBOARD_RETRY_S = 2.0
 _COLLISION_PERIOD_S = 1.0
 _ORIGIN_REQUEST_S = 5.0  # while there is no NED origin, ask for one this often
+_TAKEOVER_RETRY_S = 0.5  # shield: ask for OFFBOARD / GUIDED again this often until it follows
+_DO_SET_MODE = 176  # MAV_CMD_DO_SET_MODE
 
 
 @dataclass
@@ -100,6 +106,19 @@ def _avoidance_text(mode: str, threat: Threat | None) -> str:
         return head
     cpa = f", CPA {threat.d_cpa_hor_m:.0f} m" if math.isfinite(threat.d_cpa_hor_m) else ""
     return f"{head}: {threat.id}{cpa}"[:50]
+
+
+@dataclass
+class _Takeover:
+    """Shield mode's takeover: from which mode, when, and since when it has been clear."""
+
+    t_s: float
+    from_custom_mode: int
+    from_name: str
+    v_ned_mps: Arr  # the vehicle's velocity at the takeover: the nominal without a mission
+    followed_s: float | None = None
+    clear_since_s: float | None = None
+    asked_s: float = -math.inf
 
 
 @dataclass
@@ -185,6 +204,11 @@ class CompanionCore:
         self._events: list[TickEvent] = []
         self._asked = False  # the ArduPilot streams were requested
         self._origin_asked_s = -math.inf
+        # Shield mode: the vehicle's mission as read from it, and the takeover under way.
+        self.mission = MissionReader() if d.mode == "shield" else None
+        self.takeover: _Takeover | None = None
+        self.takeover_delays_s: list[float] = []
+        self._outbox: list[bytes] = []  # answers to the mission protocol, sent with the tick
 
     # -- input ------------------------------------------------------------------------------
     def handle_vehicle(self, data: bytes, t_rx_s: float) -> bool:
@@ -204,9 +228,39 @@ class CompanionCore:
                 self.landed = ev.landed
             elif isinstance(ev, Origin):
                 self.origin = ev
-            elif isinstance(ev, CommandAck) and ev.result != 0:
-                self._log.warning("vehicle refused command %d (result %d)", ev.command, ev.result)
+            elif isinstance(ev, CommandAck):
+                if ev.result != 0:
+                    self._log.warning(
+                        "vehicle refused command %d (result %d)", ev.command, ev.result
+                    )
+                elif ev.command == _DO_SET_MODE and self.takeover is not None:
+                    self._followed(t_rx_s)
+            elif self.mission is not None:
+                self._mission_event(ev, t_rx_s)
         return self.decoder.from_peer
+
+    def _mission_event(self, ev: object, t_rx_s: float) -> None:
+        """The mission download's protocol (shield mode): answer at once, in the next tick."""
+        assert self.mission is not None
+        answer: str | int | None = None
+        if isinstance(ev, MissionCurrent):
+            self.mission.on_current(ev)
+        elif isinstance(ev, MissionCount):
+            answer = self.mission.on_count(ev, t_rx_s)
+        elif isinstance(ev, MissionItem):
+            answer = self.mission.on_item(ev, t_rx_s)
+        self._outbox += self._mission_packets(answer)
+
+    def _mission_packets(self, what: str | int | None) -> list[bytes]:
+        enc = self.encoder
+        if what is None:
+            return []
+        if what == "ack":
+            self._log.info("mission read: %d items", self.mission.count if self.mission else 0)
+            return [enc.mission_ack()]
+        return [
+            enc.mission_request_list() if what == "list" else enc.mission_request_item(int(what))
+        ]
 
     def handle_fleet(self, rep: FleetReport, t_rx_s: float, age_s: float) -> None:
         """Use a fleet report (MQTT) received at `t_rx_s`, measured `age_s` before."""
@@ -287,9 +341,12 @@ class CompanionCore:
     # -- decisions --------------------------------------------------------------------------
     def _watch_mode(self, st: VehicleStatus) -> None:
         """A mode change away from ours, after the vehicle followed us, wins at once: no
-        setpoint and no mode request until the vehicle is put back in OFFBOARD / GUIDED."""
-        if st.offboard:
-            self.followed = self.followed or self.commanding
+        setpoint and no mode request until the vehicle is put back in OFFBOARD / GUIDED (in
+        shield mode: or back in its mission)."""
+        if st.offboard and self.takeover is not None:
+            self._followed(st.t_s)
+        if st.offboard or (self.mission is not None and st.mission):
+            self.followed = self.followed or (self.commanding and st.offboard)
             self.pilot_override = ""
         elif self.followed and self.commanding and not self.pilot_override:
             self.pilot_override = f"pilot took over ({_mode_name(st)})"
@@ -365,6 +422,9 @@ class CompanionCore:
             self.commanding = False
             self.followed = False  # a mode change while we are not commanding is no override
             self.stream_since_s = None
+            if self.takeover is not None:
+                self._event("takeover_end", reason)
+                self.takeover = None
         else:
             assert self.own is not None
             p, v = self.own.p_ned_m, self.own.v_ned_mps
@@ -376,10 +436,14 @@ class CompanionCore:
             elif mode == "filter":
                 assert self.upstream is not None
                 u_nom = self.upstream.v_ned_mps
-            else:  # monitor: would the filter change what the vehicle is flying?
+            elif mode == "monitor":  # would the filter change what the vehicle is flying?
                 u_nom = v
-            res = self.filter.step(p, v, u_nom, est, goal)
-            if mode != "monitor":
+            if mode == "shield":
+                res, u_nom, goal = self._shield(t_s, p, v, est)
+            else:
+                assert u_nom is not None
+                res = self.filter.step(p, v, u_nom, est, goal)
+            if mode in ("goal", "filter") or self.takeover is not None:
                 packets.append(self.encoder.velocity_setpoint(t_s, res.u_ned_mps))
                 self.setpoints_sent += 1
                 if not self.commanding:
@@ -387,7 +451,7 @@ class CompanionCore:
                     self._event("commanding_start")
                     self.stream_since_s = t_s
                 self.commanding = True
-                packets += self._offboard(t_s)
+                packets += self._offboard(t_s) if self.takeover is None else self._take_over(t_s)
             threat = self._threats(ids, res, p, v, est.p_ned_m, est.v_ned_mps)
             if res.intervened != self.intervening:
                 n_act = int(res.active.sum())
@@ -410,6 +474,10 @@ class CompanionCore:
             if res.action is Action.BRAKE:
                 self.notices.push(SEVERITY_CRITICAL, f"Avoidance braking: {res.reason}"[:50])
             packets += self._collision(t_s, threat)
+        if self.mission is not None and self.status is not None:
+            packets += self._mission_packets(self.mission.poll(t_s))
+        packets += self._outbox
+        self._outbox = []
         self.not_ready_reason = reason
         note = self.notices.due(t_s)
         if note is not None:
@@ -419,6 +487,81 @@ class CompanionCore:
         record = self._record(t_s, ids, est, res, u_nom, threat, reason, compute_us)
         record["jitter_ms"], record["events"] = jitter_ms, events
         return TickOutput(packets, record)
+
+    def _shield(self, t_s: float, p: Arr, v: Arr, est: Any) -> tuple[FilterResult, Arr, Arr | None]:
+        """Shield mode's tick: (the filter's result, its nominal, its goal). Watching, the
+        nominal is the vehicle's own velocity; when the filter would change it while the
+        vehicle flies its mission, a takeover starts. Taken over, the nominal flies to the
+        mission's current waypoint (else on at the takeover's velocity), and the mission is
+        handed back once the filter has passed it for `shield_clear_s`."""
+        st = self.status
+        assert st is not None and self.mission is not None
+        tk = self.takeover
+        if tk is None:
+            res = self.filter.step(p, v, v, est, None)
+            if not (res.intervened and st.mission):
+                return res, v, None
+            tk = self.takeover = _Takeover(t_s, st.custom_mode, _mode_name(st), v.copy())
+            self._event("takeover_start", f"from {tk.from_name}")
+            self.notices.push(SEVERITY_WARNING, f"Shield: taking over from {tk.from_name}")
+        goal = self.mission.target_ned_m()
+        u_nom = tk.v_ned_mps if goal is None else goal_velocity(p, goal, self.cfg.goal)
+        res = self.filter.step(p, v, u_nom, est, goal)
+        if res.intervened:
+            tk.clear_since_s = None
+        elif tk.clear_since_s is None:
+            tk.clear_since_s = t_s
+        clear = (
+            tk.clear_since_s is not None
+            and t_s - tk.clear_since_s >= self.cfg.daemon.shield_clear_s
+        )
+        if clear and tk.followed_s is not None:
+            self._hand_back(tk, st)
+        return res, u_nom, goal
+
+    def _take_over(self, t_s: float) -> list[bytes]:
+        """OFFBOARD / GUIDED for the takeover, asked at once (after this tick's setpoint) and
+        again every `_TAKEOVER_RETRY_S` until the vehicle follows."""
+        tk, st = self.takeover, self.status
+        assert tk is not None and st is not None
+        if tk.followed_s is not None or t_s - tk.asked_s < _TAKEOVER_RETRY_S:
+            return []
+        tk.asked_s = t_s
+        self.we_requested_offboard = True
+        return [self.encoder.set_mode(*st.mode_request(offboard=True))]
+
+    def _followed(self, t_s: float) -> None:
+        """The vehicle accepted the takeover: its delay measured against the assumed one."""
+        tk = self.takeover
+        assert tk is not None
+        if tk.followed_s is not None:
+            return
+        tk.followed_s = t_s
+        delay = t_s - tk.t_s
+        self.takeover_delays_s.append(delay)
+        assumed = self.cfg.daemon.takeover_delay_s
+        if delay > assumed:
+            self._log.warning(
+                "takeover took %.2f s, longer than daemon.takeover_delay_s = %.2f s: the "
+                "certificate assumed the shorter", delay, assumed,
+            )  # fmt: skip
+            self.notices.push(SEVERITY_WARNING, f"Shield: takeover took {delay:.1f} s")
+        else:
+            self._log.info("takeover followed after %.2f s", delay)
+
+    def _hand_back(self, tk: _Takeover, st: VehicleStatus) -> None:
+        """Clear: the mode taken over from, asked for; we stop commanding before the vehicle
+        leaves OFFBOARD / GUIDED, so that change is ours, not a pilot's."""
+        self._outbox.append(self.encoder.set_mode(*st.request_for(tk.from_custom_mode)))
+        self._event("takeover_end", f"handed back to {tk.from_name}")
+        self.notices.push(SEVERITY_INFO, f"Shield: clear, back to {tk.from_name}")
+        self._event("commanding_stop", "handed back")
+        self._end_episodes()
+        self.takeover = None
+        self.commanding = False
+        self.followed = False
+        self.stream_since_s = None
+        self.we_requested_offboard = False
 
     def _end_episodes(self) -> None:
         """Close open intervention/fallback episodes when commanding stops."""

@@ -38,6 +38,7 @@ from companion.link.px4 import Mode
 from companion.link.signing import wall_timestamp
 from sim_bridge.cascade import CascadeVehicle
 from sim_bridge.intruders import IntruderMotion
+from sim_bridge.mission import NAV_TAKEOFF, NAV_WAYPOINT, MissionServer, target_ned_m
 from sim_bridge.reports import ReportGenerator
 from sim_bridge.scenario import IntruderSpec, Scenario
 from sim_bridge.truth import TruthRow, TruthWriter
@@ -63,6 +64,7 @@ _COPTER_MODES: dict[int, Mode] = {
     CopterMode.ALT_HOLD: Mode.POSCTL,
     CopterMode.STABILIZE: Mode.POSCTL,
     CopterMode.LAND: Mode.LAND,
+    CopterMode.AUTO: Mode.MISSION,
 }
 _COPTER_SHOWN = {
     Mode.OFFBOARD: CopterMode.GUIDED,
@@ -70,6 +72,7 @@ _COPTER_SHOWN = {
     Mode.POSCTL: CopterMode.POSHOLD,
     Mode.TAKEOFF: CopterMode.GUIDED,  # Copter takes off in GUIDED
     Mode.LAND: CopterMode.LAND,
+    Mode.MISSION: CopterMode.AUTO,
 }
 _SETPOINT_FRESH_S = 0.5  # offboard may start only if a setpoint arrived this recently
 
@@ -89,13 +92,17 @@ DEFAULT_RATES_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_ALTITUDE: 2.0,
     M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
     M.MAVLINK_MSG_ID_UTM_GLOBAL_POSITION: 1.0,  # PX4 streams its own (onboard link: 1 Hz)
+    M.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
 }
 # ArduCopter streams only HEARTBEAT until asked (its SRn_* rates default to 0); it pushes
 # HOME_POSITION and GPS_GLOBAL_ORIGIN once when its EKF has an origin. REQUEST_DATA_STREAM's
 # groups as ArduPilot defines them, for the messages simulated here (MAV_DATA_STREAM id →
 # members); EXTENDED_SYS_STATE and ALTITUDE only by SET_MESSAGE_INTERVAL (a simplification).
 _COPTER_STREAMS: dict[int, tuple[int, ...]] = {
-    M.MAV_DATA_STREAM_EXTENDED_STATUS: (M.MAVLINK_MSG_ID_SYS_STATUS,),
+    M.MAV_DATA_STREAM_EXTENDED_STATUS: (
+        M.MAVLINK_MSG_ID_SYS_STATUS,
+        M.MAVLINK_MSG_ID_MISSION_CURRENT,
+    ),
     M.MAV_DATA_STREAM_POSITION: (
         M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
         M.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
@@ -198,6 +205,7 @@ class SimBridge:
         self._guided_stopped = False  # ArduCopter: GUIDED's target timed out
         self._takeoff_target_d = start[2]
         self._landed_since_s: float | None = None
+        self._mission_done = False  # the last item reached (ArduCopter holds in AUTO)
         self._rng = np.random.default_rng(self.sim.seed)
         self._gust = np.zeros(3)
         self.mav = VerifyingMAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
@@ -205,6 +213,7 @@ class SimBridge:
         self._signing_key = signing_key
         if signing_key is not None:
             self._setup_signing(self.mav, signing_key)
+        self.mission = MissionServer(self.mav, self._send)
         self._utm_relay = M.MAVLink(None, srcSystem=UTM_RELAY_SYSID, srcComponent=1)
         if signing_key is not None:
             self._setup_signing(self._utm_relay, signing_key)
@@ -246,6 +255,11 @@ class SimBridge:
         if self._signing_key is not None:
             self._setup_signing(mav, self._signing_key)
         return mav
+
+    @property
+    def mission_complete(self) -> bool:
+        """The mission's last item was reached."""
+        return self._mission_done
 
     # -- geodesy ----------------------------------------------------------------------------
     def geodetic(self, p_ned_m: Arr) -> tuple[float, float, float]:
@@ -323,6 +337,16 @@ class SimBridge:
         elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
             ok = math.isfinite(p[0])
             self._ack(cmd, self._request_message(int(p[0])) if ok else M.MAV_RESULT_DENIED, msg)
+        elif cmd == M.MAV_CMD_MISSION_START:
+            first = int(p[0]) if math.isfinite(p[0]) and p[0] > 0 else self._first_item()
+            ok = self.armed and self.airborne and self.mission.set_current(first)
+            self._ack(cmd, self._start_mission() if ok else M.MAV_RESULT_DENIED, msg)
+        elif cmd == M.MAV_CMD_DO_SET_MISSION_CURRENT:
+            ok = math.isfinite(p[0]) and self.mission.set_current(int(p[0]))
+            self._ack(cmd, M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_DENIED, msg)
+            if ok:
+                self._mission_done = False
+                self._send(self._encode(M.MAVLINK_MSG_ID_MISSION_CURRENT))
         else:
             self._ack(cmd, M.MAV_RESULT_UNSUPPORTED, msg)
 
@@ -357,6 +381,8 @@ class SimBridge:
             return M.MAV_RESULT_TEMPORARILY_REJECTED
         if mode is Mode.TAKEOFF:
             return self._takeoff(math.nan)
+        if mode is Mode.MISSION:
+            return self._start_mission()
         return self._switch(mode)
 
     def _set_copter_mode(self, number: int) -> int:
@@ -367,7 +393,23 @@ class SimBridge:
         if mode is Mode.OFFBOARD:
             self.hold_ned_m = self.vehicle.state.p_ned_m.copy()
             self.setpoint = None  # a target from before GUIDED is not followed
+        if mode is Mode.MISSION:
+            return self._start_mission()
         return self._switch(mode)
+
+    def _first_item(self) -> int:
+        """Where a mission starts: ArduPilot's item 0 is home, not flown."""
+        return 1 if self.sim.autopilot == "ardupilot" and len(self.mission.items) > 1 else 0
+
+    def _start_mission(self) -> int:
+        """AUTO.MISSION / AUTO at the current item (a resumed mission continues there)."""
+        if not self.mission.items or not self.airborne:
+            self.statustext(M.MAV_SEVERITY_WARNING, "Mission rejected: no mission")
+            return M.MAV_RESULT_DENIED
+        if self.mission.current < self._first_item():
+            self.mission.set_current(self._first_item())
+        self._mission_done = False
+        return self._switch(Mode.MISSION)
 
     def _switch(self, mode: Mode) -> int:
         self._guided_stopped = False
@@ -435,6 +477,30 @@ class SimBridge:
         else:
             return M.MAV_RESULT_UNSUPPORTED
         return M.MAV_RESULT_ACCEPTED
+
+    def _on_mission(self, msg: MavMessage) -> None:
+        """The mission protocol's messages (sim_bridge.mission)."""
+        if not self._for_us(msg):
+            return
+        kind, m = msg.get_type(), self.mission
+        if kind == "MISSION_COUNT":
+            m.on_count(msg, self.t_s)
+        elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
+            m.on_item(msg, self.t_s)
+        elif kind == "MISSION_REQUEST_LIST":
+            m.on_request_list(msg)
+        elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            m.on_request(msg)
+        elif kind == "MISSION_CLEAR_ALL":
+            m.on_clear_all(msg)
+        elif kind == "MISSION_SET_CURRENT" and m.set_current(int(msg.seq)):
+            self._mission_done = False
+            self._send(self._encode(M.MAVLINK_MSG_ID_MISSION_CURRENT))
+        if m.changed:  # a new (or no) mission: AUTO has nothing to fly from where it was
+            m.changed = False
+            self._mission_done = False
+            if self.mode is Mode.MISSION:
+                self._switch(Mode.HOLD)
 
     def _on_setpoint(self, msg: MavMessage) -> None:
         if not self._for_us(msg):
@@ -547,6 +613,18 @@ class SimBridge:
             return mav.system_time_encode(
                 round((self.utc0_s + self.t_s) * 1e6), round(self.t_s * 1e3) & 0xFFFFFFFF
             )
+        if msg_id == M.MAVLINK_MSG_ID_MISSION_CURRENT:
+            n = len(self.mission.items)
+            total = n - (self.sim.autopilot == "ardupilot") if n else 65535  # none: UINT16_MAX
+            state = (
+                M.MISSION_STATE_NO_MISSION if n == 0
+                else M.MISSION_STATE_COMPLETE if self._mission_done
+                else M.MISSION_STATE_ACTIVE if self.mode is Mode.MISSION
+                else M.MISSION_STATE_NOT_STARTED
+            )  # fmt: skip
+            return mav.mission_current_encode(
+                min(self.mission.current, 0xFFFF), total, state, int(self.mode is Mode.MISSION)
+            )
         if msg_id == M.MAVLINK_MSG_ID_ALTITUDE:
             amsl = s.home_alt_m - float(p[2])
             return mav.altitude_encode(
@@ -565,6 +643,7 @@ class SimBridge:
             M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
             | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
             | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+            | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
         )
         return self.mav.autopilot_version_encode(
             caps, (1 << 24) | (15 << 16), 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5349_4D42
@@ -778,7 +857,44 @@ class SimBridge:
             return np.array([0.0, 0.0, float(np.clip(err_d, -_CLIMB_MPS, _CLIMB_MPS))])
         if self.mode is Mode.LAND:
             return np.array([0.0, 0.0, _LAND_MPS])
+        if self.mode is Mode.MISSION and not self._mission_done:
+            return self._mission_command()
         return clip_setpoint(1.0 * (self.hold_ned_m - st.p_ned_m), self.limits)
+
+    def _mission_command(self) -> Arr:
+        """Towards the current item at `[sim] mission_speed_mps`, slowing near it; an item is
+        reached within its acceptance radius (param2, else `mission_accept_radius_m`), and
+        items without a position are passed over. After the last, PX4 holds (AUTO.LOITER);
+        ArduCopter holds where it is, still in AUTO."""
+        m, p = self.mission, self.vehicle.state.p_ned_m
+        while m.current < len(m.items):
+            item = m.items[m.current]
+            if item.command not in (NAV_WAYPOINT, NAV_TAKEOFF):
+                m.current += 1
+                continue
+            target = target_ned_m(
+                item, lambda *g: np.array(self._frame.to_ned(*g)), self.sim.home_alt_m
+            )
+            if item.command == NAV_TAKEOFF:
+                target[:2] = p[:2]  # straight up
+            err = target - p
+            dist = float(np.linalg.norm(err))
+            radius = item.param2 if item.command == NAV_WAYPOINT and item.param2 > 0 else None
+            if dist <= (radius or self.sim.mission_accept_radius_m):
+                self._send(self.mav.mission_item_reached_encode(item.seq))
+                m.current += 1
+                self._send(self._encode(M.MAVLINK_MSG_ID_MISSION_CURRENT))
+                continue
+            speed = min(self.sim.mission_speed_mps, max(0.5, 0.8 * dist))
+            return clip_setpoint(err / dist * speed, self.limits)
+        self._mission_done = True
+        m.current = max(len(m.items) - 1, 0)
+        self.hold_ned_m = p.copy()
+        self.statustext(M.MAV_SEVERITY_INFO, "Mission finished")
+        self._send(self._encode(M.MAVLINK_MSG_ID_MISSION_CURRENT))
+        if self.sim.autopilot == "px4":
+            self._switch(Mode.HOLD)
+        return clip_setpoint(1.0 * (self.hold_ned_m - p), self.limits)
 
     def _physics(self, dt: float) -> None:
         stale_s = self.t_s - self.setpoint_t_s
@@ -843,6 +959,7 @@ class SimBridge:
                 self._adsb(nb, self.t_s)
             if self.truth is not None:
                 self.truth.write(self.t_s, self._truth_rows())
+        self.mission.poll(self.t_s)
         for msg_id, rate in self.rates_hz.items():
             if self.t_s + 1e-9 >= self._next_due.get(msg_id, 0.0):
                 self._send(self._encode(msg_id))
@@ -861,4 +978,17 @@ _HANDLERS: dict[str, Callable[[SimBridge, MavMessage], None]] = {
     "COMMAND_INT": SimBridge._on_command,
     "SET_POSITION_TARGET_LOCAL_NED": SimBridge._on_setpoint,
     "REQUEST_DATA_STREAM": SimBridge._on_request_data_stream,
+    **{
+        kind: SimBridge._on_mission
+        for kind in (
+            "MISSION_COUNT",
+            "MISSION_ITEM_INT",
+            "MISSION_ITEM",
+            "MISSION_REQUEST_LIST",
+            "MISSION_REQUEST_INT",
+            "MISSION_REQUEST",
+            "MISSION_CLEAR_ALL",
+            "MISSION_SET_CURRENT",
+        )
+    },
 }

@@ -8,6 +8,7 @@ Schema (unknown keys are rejected with their dotted name):
     [own]
     start_ned_m = [n, e, d]
     goal_ned_m = [n, e, d]
+    mission_ned_m = [[n, e, d], ...]  # optional: waypoints flown by the autopilot (AUTO)
     [[intruder]]                   # any number
     id = "UAV-1"
     icao = 10485761                # 24-bit ICAO address (ADS-B), 1..0xFFFFFF
@@ -30,7 +31,8 @@ Schema (unknown keys are rejected with their dotted name):
     [intruder.also.report]         # its report model (default: [intruder.report], seed + 1)
     [sim]                          # optional: how sim_bridge presents the world
     home_lat_deg, home_lon_deg, home_alt_m, offboard_loss_timeout_s, wind_ned_mps,
-    gust_accel_mps2, physics_dt_s, seed, autopilot ("px4" | "ardupilot"), guided_timeout_s
+    gust_accel_mps2, physics_dt_s, seed, autopilot ("px4" | "ardupilot"), guided_timeout_s,
+    mission_speed_mps, mission_accept_radius_m
 """
 
 from __future__ import annotations
@@ -168,6 +170,10 @@ class SimSpec:
     autopilot: Literal["px4", "ardupilot"] = "px4"
     guided_timeout_s: float = field(default=GUID_TIMEOUT_S, metadata=rng(0.0, 60.0, open_lo=True))
     accel_scale: float = field(default=1.0, metadata=rng(0.0, 10.0, open_lo=True))
+    # Missions (AUTO.MISSION / AUTO): the cruise speed between waypoints (PX4's MPC_XY_CRUISE,
+    # ArduCopter's WPNAV_SPEED) and the acceptance radius of an item without its own (param2).
+    mission_speed_mps: float = field(default=5.0, metadata=rng(0.0, 50.0, open_lo=True))
+    mission_accept_radius_m: float = field(default=2.0, metadata=rng(0.0, 1000.0, open_lo=True))
     speed_scale: float = field(default=1.0, metadata=rng(0.0, 10.0, open_lo=True))
 
     def truth_vehicle(self, model: VehicleConfig) -> VehicleConfig:
@@ -186,6 +192,10 @@ class SimSpec:
 class OwnSpec:
     start_ned_m: Triple
     goal_ned_m: Triple
+    # A mission (local NED waypoints): `companion sitl` uploads it as a ground station would
+    # (the mission protocol), starts it in AUTO.MISSION / AUTO and flies the companion in
+    # shield mode; goal_ned_m should be its last waypoint.
+    mission_ned_m: tuple[Triple, ...] = ()
 
 
 _ANNOUNCE = ("adsb", "mavlink", "remote_id", "utm")

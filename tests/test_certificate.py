@@ -37,6 +37,10 @@ BUNDLED = {"default": FilterConfig(), **{
     p.stem: load_config(p).filter for p in sorted(CONFIGS.glob("*.toml"))
 }}  # fmt: skip
 FLIGHT = BUNDLED["companion"]
+# Shield mode's takeover (daemon.takeover_delay_s) as the barrier's dead time.
+BUNDLED["shield"] = dataclasses.replace(
+    FLIGHT, barrier=dataclasses.replace(FLIGHT.barrier, reaction_delay_s=1.0)
+)
 
 
 def _escape(cfg: FilterConfig, directions: int) -> FilterConfig:
@@ -74,7 +78,9 @@ def _at_h_zero(
     s = bar.bound_scale
     closing = -float(n @ (v - v_hat)) + s * b_dot_mps
     c_pos = max(closing, 0.0)
-    beta = cfg.vehicle.tau_s * c_pos + c_pos**2 / (2 * bar.brake_accel_mps2)
+    beta = (cfg.vehicle.tau_s + bar.reaction_delay_s) * c_pos + c_pos**2 / (
+        2 * bar.brake_accel_mps2
+    )
     rho = bar.r_h_m + s * b_m + beta
     p_hat = -rho * unit
     est = NeighborEstimates.constant_velocity(
@@ -164,7 +170,12 @@ def test_the_horizontal_candidate_is_satisfiable_at_h_zero(
     vert = vert_frac * bar.r_h_m
     n = _unit(az, 0.0)
     c_pos = max(-float(n @ (v - v_hat)) + b_dot, 0.0)
-    rho = bar.r_h_m + b + veh.tau_s * c_pos + c_pos**2 / (2 * bar.brake_hor_mps2)
+    rho = (
+        bar.r_h_m
+        + b
+        + (veh.tau_s + bar.reaction_delay_s) * c_pos
+        + c_pos**2 / (2 * bar.brake_hor_mps2)
+    )
     p_hat = -rho * n + np.array([0.0, 0.0, dz_frac * bar.r_h_m])
     est = NeighborEstimates(
         p_hat[None, :], v_hat[None, :], np.array([b + vert]), np.array([b_dot]),
@@ -489,7 +500,12 @@ def test_the_sideways_candidate_is_satisfiable_at_h_zero(
     v, v_hat, b, b_dot = _motion(cfg, m)
     mdir = _escape_directions(bar.escape_directions)[j]
     c_pos = max(b_dot - float(mdir @ (v - v_hat)), 0.0)
-    sigma = bar.r_h_m + b + veh.tau_s * c_pos + c_pos**2 / (2 * bar.brake_hor_mps2)
+    sigma = (
+        bar.r_h_m
+        + b
+        + (veh.tau_s + bar.reaction_delay_s) * c_pos
+        + c_pos**2 / (2 * bar.brake_hor_mps2)
+    )
     across = np.array([-mdir[1], mdir[0], 0.0])
     p_hat = -sigma * mdir + side * across + np.array([0.0, 0.0, 5.0])
     est = NeighborEstimates.constant_velocity(
@@ -551,7 +567,9 @@ def test_a_half_plane_counts_the_hidden_latency_along_its_normal_only() -> None:
             scale = (r_iso - r_lat) / d_gamma if gain > 1e-9 else 0.0
             assert gain < 1e-9 or 0.0 < scale <= 1.0
         c_pos = max(b_dot - float(m @ (v - v_hat)), 0.0)
-        beta = cfg.vehicle.tau_s * c_pos + c_pos**2 / (2 * bar.brake_hor_mps2)
+        beta = (cfg.vehicle.tau_s + bar.reaction_delay_s) * c_pos + c_pos**2 / (
+            2 * bar.brake_hor_mps2
+        )
         worst = float(np.min(m @ (p - (p_hat + errors)).T))  # the error set's nearest point
         assert worst >= h_lat + bar.r_h_m + beta - 1e-9
 

@@ -22,13 +22,17 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import tomli_w
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as M
 
 from companion.config import MQTT_PASSWORD_ENV, REDACTED, CompanionConfig, redacted
 from companion.core.barrier import q_distance
+from companion.errors import VehicleCommandError
+from companion.geodesy import LocalFrame
 from companion.logs.flightlog import FlightLog, iter_log, json_safe
 from companion.logs.record import TickRecord
 from companion.runtime import CompanionCore
@@ -37,15 +41,19 @@ from sim_bridge.offline import RunRecord
 from sim_bridge.scenario import Scenario
 from sim_bridge.truth import read_truth
 
+from .gcs import MissionUpload, upload_over
+
 
 def sitl_config(
     scenario: Scenario, cfg: CompanionConfig, vehicle_url: str, out: Path
 ) -> CompanionConfig:
     """The companion configuration for a scenario: its goal, offboard requested, logs in out
-    (monitor mode stays monitor: what it would have done, commanding nothing)."""
+    (monitor mode stays monitor: what it would have done, commanding nothing; a scenario with
+    a mission is flown by the autopilot, the companion in shield mode)."""
+    mode: Literal["shield", "goal"] = "shield" if scenario.own.mission_ned_m else "goal"
     daemon = dataclasses.replace(
         cfg.daemon,
-        mode="monitor" if cfg.daemon.mode == "monitor" else "goal",
+        mode="monitor" if cfg.daemon.mode == "monitor" else mode,
         destination_ned_m=scenario.own.goal_ned_m,
         request_offboard=True,
         log_dir=str(out),
@@ -108,6 +116,13 @@ class Lockstep:
         self.last_record: TickRecord | None = None
         self._next_hb = 0.0
         self._last_flush = 0.0
+        # A scenario's mission: uploaded and started by a ground station on the same bytes.
+        self.gcs: MissionUpload | None = None
+        self._gcs_parser = M.MAVLink(None)
+        self._gcs_parser.robust_parsing = True
+        if scenario.own.mission_ned_m:
+            self.gcs = mission_upload(scenario, self.sim.geodetic)
+            self.sim.receive(self.gcs.start())
 
     def _stamp_us(self) -> int:
         return self._epoch_us + round(self.sim.t_s * 1e6)
@@ -116,9 +131,24 @@ class Lockstep:
         if self.log is not None:
             self.log.raw(self._stamp_us(), pkt)
 
+    def _ground_station(self, pkt: bytes) -> None:
+        """The mission's upload and start (until then, the simulator's packets are read)."""
+        assert self.gcs is not None
+        was_done = self.gcs.done
+        for msg in self._gcs_parser.parse_buffer(pkt) or []:
+            for out in self.gcs.handle(msg):
+                self.sim.receive(out)
+        if self.gcs.done and not was_done:
+            if not self.gcs.accepted:
+                raise VehicleCommandError("mission upload", f"MAV_MISSION_RESULT {self.gcs.result}")
+            self.sim.receive(self.gcs.start_mission())
+            self.gcs = None
+
     def step(self) -> None:
         f = self.faults(self.sim.t_s)
         for pkt in self.sim.step(self.dt):
+            if self.gcs is not None:
+                self._ground_station(pkt)
             if f.drop_to_companion:
                 continue
             t_c = self.clock(self.sim.t_s)
@@ -166,6 +196,18 @@ class Lockstep:
 
 def run_lockstep(scenario: Scenario, cfg: CompanionConfig, out: Path) -> dict[str, Any]:
     return Lockstep(scenario, cfg, out).run()
+
+
+def mission_upload(
+    scenario: Scenario, to_geodetic: Callable[[Any], tuple[float, float, float]]
+) -> MissionUpload:
+    """The ground station's upload of a scenario's mission (`[own] mission_ned_m`)."""
+    return MissionUpload(
+        scenario.own.mission_ned_m,
+        lambda n, e, d: to_geodetic(np.array([n, e, d])),
+        scenario.sim.home_alt_m,
+        scenario.sim.autopilot,
+    )
 
 
 def free_udp_port() -> int:
@@ -281,6 +323,18 @@ def run_realtime(
         env=env,
     )
     try:
+        if scenario.own.mission_ned_m:  # a ground station uploads and starts it
+            time.sleep(0.5)
+            gcs = mavutil.mavlink_connection(
+                f"udpout:127.0.0.1:{vport}", source_system=255, source_component=190
+            )
+            try:
+                gcs.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                home = scenario.sim
+                frame = LocalFrame(home.home_lat_deg, home.home_lon_deg, home.home_alt_m)
+                upload_over(gcs, mission_upload(scenario, lambda p: frame.to_geodetic(*p)))
+            finally:
+                gcs.close()
         with attack(("127.0.0.1", cport)) if attack else contextlib.nullcontext():
             deadline = time.monotonic() + scenario.duration_s + 1.0
             while time.monotonic() < deadline and sim.poll() is None and comp.poll() is None:

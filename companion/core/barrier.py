@@ -453,7 +453,7 @@ def _half_plane_rows(
         if cfg.lag_model:
             tau = vehicle.tau_s
             inv_ab = 1.0 / cfg.brake_hor_mps2
-            beta, scale = _standoff(closing, tau, inv_ab)
+            beta, scale = _standoff(closing, tau, cfg.reaction_delay_s, inv_ab)
             h = sigma - (cfg.r_h_m + b_hor) - beta
             rhs = (dirs @ v_ned_mps)[:, None] + scale * (closing - class_k(h, cfg))
             rhs = rhs + tau * (dirs @ balls.a_ned_mps2.T + b_ddot)
@@ -583,7 +583,7 @@ def _rows(
         w = v_ned_mps - v_hat
         n_w = row_dot(n_vec, w)
         closing = b_dot - n_w
-        beta, scale = _standoff(closing, tau, inv_ab)
+        beta, scale = _standoff(closing, tau, cfg.reaction_delay_s, inv_ab)
         h = rho - (cfg.r_h_m + b) - beta
         # ṅ·w ≥ 0: turning the relative velocity away lowers the closing speed. Its 1/ρ is
         # bounded by 1/r_h so that the row stays meaningful near coincidence.
@@ -607,11 +607,13 @@ def _rows(
     )
 
 
-def _standoff(closing: Arr, tau: float, inv_ab: Arr | float) -> tuple[Arr, Arr]:
-    """β(c) = τ c₊ + c₊²/(2 a_b), the distance the lagged vehicle needs to null the closing
-    speed c, and τ/β' (β' = τ + c₊/a_b), the row's scale (`inv_ab` = 1/a_b)."""
+def _standoff(closing: Arr, tau: float, delay: float, inv_ab: Arr | float) -> tuple[Arr, Arr]:
+    """β(c) = (δ + τ) c₊ + c₊²/(2 a_b), the distance the lagged vehicle needs to null the
+    closing speed c when it starts δ late (`barrier.reaction_delay_s`), and τ/β'
+    (β' = δ + τ + c₊/a_b), the row's scale (`inv_ab` = 1/a_b)."""
     c_pos = np.maximum(closing, 0.0)
-    return c_pos * (tau + (0.5 * inv_ab) * c_pos), tau / (tau + inv_ab * c_pos)
+    lead = tau + delay
+    return c_pos * (lead + (0.5 * inv_ab) * c_pos), tau / (lead + inv_ab * c_pos)
 
 
 def floor_row(
@@ -624,12 +626,12 @@ def floor_row(
     descent rate), h = ρ − τ c₊ − c₊²/(2 a_b) and the row as for a neighbor with b ≡ 0.
     Valid at h = 0 because a_b ≤ A_min ≤ accel_vert_max (A5).
     """
-    tau, a_b = vehicle.tau_s, cfg.brake_accel_mps2
+    tau, a_b, lead = vehicle.tau_s, cfg.brake_accel_mps2, vehicle.tau_s + cfg.reaction_delay_s
     closing = float(v_ned_mps[2])
     c_pos = max(closing, 0.0)
-    h = float(-p_ned_m[2] - cfg.floor_alt_m) - (tau * c_pos + c_pos**2 / (2.0 * a_b))
+    h = float(-p_ned_m[2] - cfg.floor_alt_m) - (lead * c_pos + c_pos**2 / (2.0 * a_b))
     if closing <= 0.0:
         return np.zeros(3), 0.0, h
     # n·v = −v_d = −closing
-    rhs = -closing + tau / (tau + c_pos / a_b) * (closing - float(class_k(np.array(h), cfg)))
+    rhs = -closing + tau / (lead + c_pos / a_b) * (closing - float(class_k(np.array(h), cfg)))
     return np.array((0.0, 0.0, -1.0)), rhs, h

@@ -130,6 +130,23 @@ class VehicleStatus:
             return self.custom_mode == CopterMode.GUIDED
         return px4.main_mode(self.custom_mode) == px4.MAIN_OFFBOARD
 
+    @property
+    def mission(self) -> bool:
+        """Flying its own mission: AUTO.MISSION on PX4, AUTO on ArduPilot."""
+        if self.ardupilot:
+            return self.custom_mode == CopterMode.AUTO
+        return (px4.main_mode(self.custom_mode), px4.sub_mode(self.custom_mode)) == (
+            px4.MAIN_AUTO,
+            px4.SUB_AUTO_MISSION,
+        )
+
+    def request_for(self, custom_mode: int) -> tuple[int, int]:
+        """MAV_CMD_DO_SET_MODE's (param2, param3) for a mode as this HEARTBEAT states one
+        (how shield mode hands back the mode it took over from)."""
+        if self.ardupilot:
+            return custom_mode, 0
+        return px4.main_mode(custom_mode), px4.sub_mode(custom_mode)
+
     def mode_request(self, offboard: bool) -> tuple[int, int]:
         """MAV_CMD_DO_SET_MODE's (param2, param3) for our setpoints (`offboard`) or a hold:
         PX4 OFFBOARD / HOLD, ArduCopter GUIDED / LOITER."""
@@ -158,6 +175,33 @@ class CommandAck:
 
 
 @dataclass(frozen=True)
+class MissionCurrent:
+    """MISSION_CURRENT: the item the autopilot flies to, and how many items it holds (0: no
+    mission; None: not stated; ArduPilot leaves its home, item 0, out)."""
+
+    t_s: float
+    seq: int
+    total: int | None
+
+
+@dataclass(frozen=True)
+class MissionCount:
+    """MISSION_COUNT addressed to us: the mission being downloaded has `count` items."""
+
+    count: int
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """A downloaded MISSION_ITEM_INT: its command and, for a global frame, where (local NED;
+    altitudes relative to home taken above the vehicle's home, else its NED origin)."""
+
+    seq: int
+    command: int
+    p_ned_m: Arr | None
+
+
+@dataclass(frozen=True)
 class Identity:
     """A Remote ID track's declared UAS ID (OPEN_DRONE_ID_BASIC_ID), as text."""
 
@@ -176,7 +220,12 @@ Event = (
     | Identity
     | UpstreamSetpoint
     | CommandAck
+    | MissionCurrent
+    | MissionCount
+    | MissionItem
 )
+_MISSION_RELATIVE = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT)
+_MISSION_AMSL = (M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL)
 
 
 class OriginFrame:
@@ -262,6 +311,7 @@ class Decoder:
         self.rejected: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.frame: OriginFrame | None = None
+        self.home_alt_m: float | None = None  # HOME_POSITION's altitude (mission items)
         self.own_p_ned_m: Arr | None = None
         self.frames: list[bytes] = []
         self.from_peer = False
@@ -347,6 +397,8 @@ class Decoder:
                 self._reject("origin out of range")
                 return None
             origin = Origin(lat, lon, msg.altitude * 1e-3, kind)
+            if kind == "HOME_POSITION":
+                self.home_alt_m = origin.alt_m
             if (
                 self.frame is None
                 or kind == "GPS_GLOBAL_ORIGIN"
@@ -370,10 +422,37 @@ class Decoder:
             )
         if kind == "COMMAND_ACK":
             return CommandAck(int(msg.command), int(msg.result))
+        if kind == "MISSION_CURRENT":
+            total = getattr(msg, "total", 0)  # MAVLink 2 extension: 0 not said, 65535 none
+            return MissionCurrent(t, int(msg.seq), None if total == 0 else total % 65535)
+        if kind in ("MISSION_COUNT", "MISSION_ITEM_INT"):
+            return self._mission(kind, msg)
         if kind == "SYSTEM_TIME":
             self._utc_from_vehicle(int(msg.time_unix_usec), t)
             return None
         return None
+
+    def _mission(self, kind: str, msg: MavMessage) -> Event | None:
+        """The mission download's answers, when addressed to us and about the mission."""
+        to_us = (msg.target_system, msg.target_component) == (
+            self.link.vehicle_sysid,
+            self.link.own_compid,
+        )
+        if not to_us or msg.mission_type != M.MAV_MISSION_TYPE_MISSION:
+            return None
+        if kind == "MISSION_COUNT":
+            return MissionCount(int(msg.count))
+        p = None
+        if self.frame is not None and msg.frame in (*_MISSION_RELATIVE, *_MISSION_AMSL):
+            lat, lon, z = msg.x * 1e-7, msg.y * 1e-7, float(msg.z)
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and math.isfinite(z)):
+                self._reject("mission item out of range")
+                return None
+            if msg.frame in _MISSION_RELATIVE:
+                home = self.frame.origin.alt_m if self.home_alt_m is None else self.home_alt_m
+                z += home
+            p = self.frame.to_ned(lat, lon, z)
+        return MissionItem(int(msg.seq), int(msg.command), p)
 
     def _utc_from_vehicle(self, time_unix_us: int, t: float) -> None:
         """The autopilot's UTC (GNSS time) as the Remote ID clock: it overrides the host's,
@@ -653,6 +732,28 @@ class Encoder:
         return self._command(
             M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2, param3
         )
+
+    def mission_request_list(self) -> bytes:
+        """MISSION_REQUEST_LIST: start a download of the vehicle's mission."""
+        msg = self.mav.mission_request_list_encode(
+            self.link.vehicle_sysid, self.link.vehicle_compid, M.MAV_MISSION_TYPE_MISSION
+        )
+        return bytes(msg.pack(self.mav))
+
+    def mission_request_item(self, seq: int) -> bytes:
+        """MISSION_REQUEST_INT for item `seq` of the download."""
+        msg = self.mav.mission_request_int_encode(
+            self.link.vehicle_sysid, self.link.vehicle_compid, seq, M.MAV_MISSION_TYPE_MISSION
+        )
+        return bytes(msg.pack(self.mav))
+
+    def mission_ack(self) -> bytes:
+        """MISSION_ACK (accepted): the download is complete."""
+        msg = self.mav.mission_ack_encode(
+            self.link.vehicle_sysid, self.link.vehicle_compid, M.MAV_MISSION_ACCEPTED,
+            M.MAV_MISSION_TYPE_MISSION,
+        )  # fmt: skip
+        return bytes(msg.pack(self.mav))
 
     def request_origin(self) -> list[bytes]:
         """GPS_GLOBAL_ORIGIN and HOME_POSITION, once each (MAV_CMD_REQUEST_MESSAGE)."""

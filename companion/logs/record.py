@@ -23,6 +23,8 @@ EventKind = Literal[
     "intervention_end",
     "fallback_start",
     "fallback_end",
+    "takeover_start",
+    "takeover_end",
 ]
 
 

@@ -1,0 +1,85 @@
+"""The vehicle's mission, read with the MAVLink mission protocol (no I/O here).
+
+Shield mode flies towards the mission's current waypoint while it has taken over, so it
+keeps a copy of the mission: MISSION_REQUEST_LIST → MISSION_COUNT → MISSION_REQUEST_INT for
+each item → MISSION_ITEM_INT, then MISSION_ACK. A request unanswered for `_RETRY_S` is sent
+again; the copy is read again whenever the item count MISSION_CURRENT states changes (a new
+mission was uploaded).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.link.codec import MissionCount, MissionCurrent, MissionItem
+
+Arr = NDArray[np.float64]
+
+_RETRY_S = 1.0
+# Commands whose position the vehicle flies to (MAV_CMD_NAV_WAYPOINT, NAV_LOITER_*, NAV_LAND,
+# NAV_TAKEOFF): the others (DO_*, conditions) have no destination.
+_NAV_WITH_POSITION = frozenset({16, 17, 18, 19, 21, 22, 31})
+
+
+class MissionReader:
+    """A copy of the vehicle's mission and where it flies now."""
+
+    def __init__(self) -> None:
+        self.items: dict[int, MissionItem] = {}
+        self.count: int | None = None  # items in the copy being read (None: not asked yet)
+        self.current: MissionCurrent | None = None
+        self._total: int | None = None  # the count MISSION_CURRENT stated last
+        self._asked_s = -math.inf
+        self._want: int | None = -1  # -1: the list; a seq: that item; None: nothing
+
+    @property
+    def complete(self) -> bool:
+        return self.count is not None and len(self.items) == self.count
+
+    def on_current(self, ev: MissionCurrent) -> None:
+        changed = self.current is not None and ev.total != self._total
+        self.current, self._total = ev, ev.total
+        if changed:  # a new mission: read it again
+            self.count, self.items, self._want = None, {}, -1
+            self._asked_s = -math.inf
+
+    def on_count(self, ev: MissionCount, t_s: float) -> str | int | None:
+        """What to send in answer at `t_s` (as `poll` says it)."""
+        if self._want != -1:
+            return None  # not asked for (another client's download, or a repeat)
+        self.count, self.items = ev.count, {}
+        self._want = 0 if ev.count > 0 else None
+        self._asked_s = t_s
+        return "ack" if ev.count == 0 else 0
+
+    def on_item(self, ev: MissionItem, t_s: float) -> str | int | None:
+        if self.count is None or ev.seq != self._want:
+            return None
+        self.items[ev.seq] = ev
+        self._asked_s = t_s
+        if ev.seq + 1 < self.count:
+            self._want = ev.seq + 1
+            return ev.seq + 1
+        self._want = None
+        return "ack"
+
+    def poll(self, t_s: float) -> str | int | None:
+        """What to send now: "list" (MISSION_REQUEST_LIST), an item's seq
+        (MISSION_REQUEST_INT), or None; "ack" answers are returned by `on_*` instead."""
+        if self._want is None or t_s - self._asked_s < _RETRY_S:
+            return None
+        self._asked_s = t_s
+        return "list" if self._want == -1 else self._want
+
+    def target_ned_m(self) -> Arr | None:
+        """The position of the item flown to now (or the next item with one), if known."""
+        if self.current is None or not self.complete:
+            return None
+        for seq in range(self.current.seq, len(self.items)):
+            item = self.items.get(seq)
+            if item is not None and item.command in _NAV_WITH_POSITION:
+                return item.p_ned_m
+        return None
