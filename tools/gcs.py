@@ -8,6 +8,7 @@ feeds it the simulator's packets, a real-time run a pymavlink connection's messa
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -83,17 +84,33 @@ class MissionUpload:
         return bytes(msg.pack(self.mav))
 
 
-def upload_over(conn: Any, upload: MissionUpload, timeout_s: float = 10.0) -> None:
+def upload_over(conn: Any, upload: MissionUpload, timeout_s: float = 15.0) -> None:
     """Upload and start a mission through a pymavlink connection (`mavutil`, real sockets),
-    as a ground station; VehicleCommandError when the vehicle refuses or stays silent."""
+    as a ground station: its HEARTBEAT until the vehicle's answers (a UDP vehicle sends to
+    whoever spoke to it), MISSION_COUNT again while no item is asked for;
+    VehicleCommandError when the vehicle refuses or stays silent."""
     deadline = time.monotonic() + timeout_s
-    conn.write(upload.start())
-    while not upload.done:
+    while True:
         if time.monotonic() > deadline:
+            raise VehicleCommandError("mission upload", "no HEARTBEAT from the vehicle")
+        conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        msg = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+        if msg is not None and msg.get_srcSystem() == upload.target:
+            break
+    asked = False
+    sent_s = -math.inf
+    while not upload.done:
+        now = time.monotonic()
+        if now > deadline:
             raise VehicleCommandError("mission upload", "no MISSION_ACK from the vehicle")
+        if not asked and now - sent_s > 1.0:
+            conn.write(upload.start())
+            sent_s = now
         msg = conn.recv_match(blocking=True, timeout=0.2)
         if msg is not None:
-            for out in upload.handle(msg):
+            answers = upload.handle(msg)
+            asked = asked or bool(answers)
+            for out in answers:
                 conn.write(out)
     if not upload.accepted:
         raise VehicleCommandError("mission upload", f"MAV_MISSION_RESULT {upload.result}")

@@ -322,21 +322,19 @@ def run_realtime(
         stderr=subprocess.STDOUT,
         env=env,
     )
+    deadline = time.monotonic() + scenario.duration_s + 1.0  # before the simulator's end
     try:
         if scenario.own.mission_ned_m:  # a ground station uploads and starts it
-            time.sleep(0.5)
             gcs = mavutil.mavlink_connection(
                 f"udpout:127.0.0.1:{vport}", source_system=255, source_component=190
             )
             try:
-                gcs.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
                 home = scenario.sim
                 frame = LocalFrame(home.home_lat_deg, home.home_lon_deg, home.home_alt_m)
                 upload_over(gcs, mission_upload(scenario, lambda p: frame.to_geodetic(*p)))
             finally:
                 gcs.close()
         with attack(("127.0.0.1", cport)) if attack else contextlib.nullcontext():
-            deadline = time.monotonic() + scenario.duration_s + 1.0
             while time.monotonic() < deadline and sim.poll() is None and comp.poll() is None:
                 time.sleep(0.1)
     finally:
