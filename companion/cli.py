@@ -13,6 +13,7 @@ import argparse
 import dataclasses
 import logging
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from importlib.metadata import PackageNotFoundError, entry_points, version
@@ -47,6 +48,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
         f"companion: {daemon.core.ticks} ticks, {daemon.overruns} overruns, "
         f"log {daemon.log.mcap_path if daemon.log else '-'}"
     )
+    if daemon.stopped_by == signal.SIGINT:
+        return 130  # as a shell reports an interrupted command
+    if daemon.core.status is None:
+        print(f"companion: error: no vehicle ever answered at {cfg.link.vehicle}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -58,7 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser(
         "run",
         help="the daemon: MAVLink in, AI-CBF, velocity setpoints out",
-        epilog="examples:\n  companion run --config configs/companion.toml --out out/flight",
+        epilog="examples:\n  companion run --config configs/companion.toml --out out/flight\n\n"
+        "exit status: 0 stopped (SIGTERM, --duration), 1 no vehicle ever answered, 2 bad\n"
+        "configuration, 130 interrupted (SIGINT)",
     )
     run.add_argument("--config", required=True, help="companion TOML (configs/companion.toml)")
     run.add_argument("--out", help="log folder (default: daemon.log_dir)")

@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import signal
 import time
 from collections.abc import Callable
@@ -27,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 from companion.config import CompanionConfig, redacted
 from companion.fleet.feed import FleetReport
 from companion.fleet.mqtt import MqttLink, status_document
-from companion.link.codec import SEVERITY_WARNING, Decoder
+from companion.link.codec import SEVERITY_NOTICE, Decoder, VehicleStatus
 from companion.logs.flightlog import FlightRecorder, RecorderSettings
 from companion.logs.record import TickEvent, TickRecord
 
@@ -35,7 +36,7 @@ if TYPE_CHECKING:
     from companion.logs.liveview import LiveView
 from companion.link.signing import SigningClock, read_signing_key, wall_timestamp
 from companion.link.transport import Transport, open_transport
-from companion.runtime import CompanionCore
+from companion.runtime import CompanionCore, mode_name
 from companion.service import SystemdNotifier
 
 _UNPINNED = "datagram from an address other than the pinned peer"
@@ -43,13 +44,25 @@ _UNPINNED = "datagram from an address other than the pinned peer"
 
 @dataclass
 class _LinkWatch:
-    """What an operator needs to hear once: the vehicle found (or not after
-    `_SILENT_VEHICLE_S`), the origin, the first traffic. Called at 1 Hz outside the tick."""
+    """What an operator needs to hear, one line per change, at 1 Hz outside the tick: the
+    vehicle found (autopilot, system id) or not after `_SILENT_VEHICLE_S` (and every
+    `_SILENT_REPEAT_S` after), silent and back, armed, its mode, the origin, the mode asked
+    for, the first report of each traffic source, each new and lost track with its range,
+    commanding a vehicle that does not follow, and why it cannot command."""
 
     url: str
     log: logging.Logger
+    sysid: int = 1
     said: set[str] = field(default_factory=set)
     reason: str | None = None  # why it last could not command ("": it could)
+    silent_said_s: float = -math.inf
+    armed: bool | None = None
+    mode: str = ""
+    lost_vehicle: bool = False
+    asked_s: float = -math.inf
+    sources: set[str] = field(default_factory=set)
+    tracks: dict[str, float] = field(default_factory=dict)  # id → last range, m
+    ignored_since_s: float | None = None
 
     def _once(self, key: str, level: int, msg: str, *args: object) -> None:
         if key not in self.said:
@@ -58,16 +71,16 @@ class _LinkWatch:
 
     def check(self, core: CompanionCore, t_s: float) -> None:
         st = core.status
-        if st is not None:
-            name = "ArduPilot" if st.ardupilot else "PX4"
-            self._once("vehicle", logging.INFO, "vehicle found at %s: %s", self.url, name)
-        elif t_s >= _SILENT_VEHICLE_S:
-            msg = "no HEARTBEAT from the vehicle at %s after %.0f s: check link.vehicle"
-            self._once("silent", logging.WARNING, msg, self.url, t_s)
+        if st is None:
+            if t_s >= _SILENT_VEHICLE_S and t_s - self.silent_said_s >= _SILENT_REPEAT_S:
+                self.silent_said_s = t_s
+                msg = "no HEARTBEAT from the vehicle at %s after %.0f s: check link.vehicle"
+                self.log.warning(msg, self.url, t_s)
+        else:
+            self._vehicle(core, st, t_s)
         if core.decoder.frame is not None:
             self._once("origin", logging.INFO, "NED origin received")
-        if core.bank.n_tracks():
-            self._once("traffic", logging.INFO, "traffic: first track heard")
+        self._traffic(core)
         if core.ticks and core.not_ready_reason != self.reason:
             self.reason = core.not_ready_reason
             if self.reason:
@@ -75,8 +88,62 @@ class _LinkWatch:
             else:
                 self.log.info("ready")
 
+    def _vehicle(self, core: CompanionCore, st: VehicleStatus, t_s: float) -> None:
+        name = "ArduPilot" if st.ardupilot else "PX4"
+        self._once(
+            "vehicle", logging.INFO, "vehicle found at %s: %s, system %d, MAV_TYPE %d",
+            self.url, name, self.sysid, st.vehicle_type,
+        )  # fmt: skip
+        silent = t_s - st.t_s > _SILENT_VEHICLE_S
+        if silent != self.lost_vehicle:
+            self.lost_vehicle = silent
+            if silent:
+                self.log.warning("vehicle silent for %.0f s", t_s - st.t_s)
+            else:
+                self.log.info("vehicle heard again")
+        if st.armed != self.armed:
+            self.armed = st.armed
+            self.log.info("vehicle %s", "armed" if st.armed else "disarmed")
+        mode = mode_name(st)
+        if mode != self.mode:
+            self.mode = mode
+            self.log.info("vehicle mode: %s", mode)
+        if core.offboard_requested_s != self.asked_s:
+            self.asked_s = core.offboard_requested_s
+            self.log.info("asked the vehicle for %s", "GUIDED" if st.ardupilot else "OFFBOARD")
+        following = st.offboard or not core.commanding
+        if following:
+            self.ignored_since_s = None
+        elif self.ignored_since_s is None:
+            self.ignored_since_s = t_s
+        elif t_s - self.ignored_since_s >= _IGNORED_S:
+            self.ignored_since_s = math.inf  # said once per episode
+            self.log.warning(
+                "commanding, but the vehicle stays in %s and ignores the setpoints: select "
+                "%s (or set daemon.request_offboard = true)",
+                mode, "GUIDED" if st.ardupilot else "OFFBOARD",
+            )  # fmt: skip
+
+    def _traffic(self, core: CompanionCore) -> None:
+        ids, ranges = core.last_tracks()
+        now = dict(zip(ids, ranges, strict=True))
+        for ident, rng in now.items():
+            if ident in self.tracks:
+                continue
+            source = core.bank.source_of(ident)
+            if source not in self.sources:
+                self.sources.add(source)
+                self.log.info("traffic: first %s report (%s)", source, ident)
+            self.log.info("track %s (%s) at %.0f m", ident, source, rng)
+        for ident, rng in self.tracks.items():
+            if ident not in now:
+                self.log.info("track %s lost (last at %.0f m)", ident, rng)
+        self.tracks = now
+
 
 _SILENT_VEHICLE_S = 5.0
+_SILENT_REPEAT_S = 30.0
+_IGNORED_S = 3.0  # commanding this long with the vehicle in another mode: said
 
 
 class Daemon:
@@ -97,7 +164,8 @@ class Daemon:
         self._signing_clock = SigningClock(Path(store)) if key is not None else None
         start_ts = self._signing_clock.start() if self._signing_clock is not None else 0
         self.core = CompanionCore(cfg, self._log, key, start_ts)
-        self._watch = _LinkWatch(cfg.link.vehicle, self._log)
+        self.stopped_by: signal.Signals | None = None  # the signal that stopped it, if one did
+        self._watch = _LinkWatch(cfg.link.vehicle, self._log, cfg.link.vehicle_sysid)
         self._vehicle = vehicle
         self._upstream = upstream
         self._stack = contextlib.AsyncExitStack()
@@ -201,7 +269,7 @@ class Daemon:
             )
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
-                loop.add_signal_handler(sig, self._stop.set)
+                loop.add_signal_handler(sig, self._on_signal, sig)
         self._log.info(
             "companion running: vehicle %s, mode %s, %.0f Hz, MAVLink signing %s",
             self.cfg.link.vehicle,
@@ -212,6 +280,10 @@ class Daemon:
         return self
 
     def stop(self) -> None:
+        self._stop.set()
+
+    def _on_signal(self, sig: signal.Signals) -> None:
+        self.stopped_by = sig
         self._stop.set()
 
     async def wait(self) -> None:
@@ -400,7 +472,7 @@ class Daemon:
             )
             note = self.log.notice() if self.log is not None else None
             if note is not None:
-                self.core.notices.push(SEVERITY_WARNING, note)
+                self.core.notices.push(SEVERITY_NOTICE, note)
             for reason, before in refused.items():
                 now = c.decoder.rejected[reason] + c.upstream_decoder.rejected[reason]
                 if now > before:

@@ -39,6 +39,7 @@ from companion.link.ardupilot import COPTER_TYPES, MESSAGE_RATES_HZ, STREAMS_HZ,
 from companion.link.codec import (
     SEVERITY_CRITICAL,
     SEVERITY_INFO,
+    SEVERITY_NOTICE,
     SEVERITY_WARNING,
     THREAT_HIGH,
     THREAT_LOW,
@@ -68,6 +69,7 @@ _COLLISION_PERIOD_S = 1.0
 _ORIGIN_REQUEST_S = 5.0  # while there is no NED origin, ask for one this often
 _TAKEOVER_RETRY_S = 0.5  # shield: ask for OFFBOARD / GUIDED again this often until it follows
 _DO_SET_MODE = 176  # MAV_CMD_DO_SET_MODE
+_EPISODE_END_S = 2.0  # an avoidance or fallback episode ends after this long clear
 
 
 @dataclass
@@ -86,9 +88,36 @@ class Threat:
     t_cpa_s: float
     d_cpa_hor_m: float
     d_cpa_alt_m: float
+    range_m: float  # horizontal, from us to its estimate
+    bearing_deg: float  # clockwise from north, 0-360
+
+    @property
+    def name(self) -> str:
+        """The aircraft as an operator reads it: the track id without its kind (an ICAO
+        address, a system id, a UAS ID, a fleet member's name)."""
+        return tracks.parse(self.id)[1]
+
+    def detail(self) -> str:
+        cpa = (
+            f", CPA {self.d_cpa_hor_m:.0f} m in {self.t_cpa_s:.0f} s"
+            if math.isfinite(self.d_cpa_hor_m) and math.isfinite(self.t_cpa_s)
+            else ""
+        )
+        return f"{self.id} at {self.range_m:.0f} m, bearing {self.bearing_deg:.0f}°{cpa}"
 
 
-def _mode_name(st: VehicleStatus) -> str:
+@dataclass
+class _Episode:
+    """An avoidance (or fallback) episode: from its first intervening tick until it has been
+    clear for `_EPISODE_END_S`, so that reports arriving one by one do not flap it."""
+
+    threat: Threat | None
+    clear_since_s: float | None = None
+    deviation_mps: float = 0.0
+
+
+def mode_name(st: VehicleStatus) -> str:
+    """The vehicle's mode as its autopilot names it (PX4's, ArduCopter's)."""
     if st.ardupilot:
         try:
             return CopterMode(st.custom_mode).name
@@ -98,14 +127,18 @@ def _mode_name(st: VehicleStatus) -> str:
     return mode.name if mode is not None else f"custom mode {st.custom_mode:#x}"
 
 
-def _avoidance_text(mode: str, threat: Threat | None) -> str:
-    """The STATUSTEXT at the start of an intervention: who, and how close it would come
-    (≤ 50 characters, MAVLink's limit)."""
-    head = "Avoidance would act" if mode == "monitor" else "Avoidance active"
+def _avoidance_text(mode: str, threat: Threat | None, end: bool = False) -> str:
+    """The STATUSTEXT at the start (or end) of an avoidance episode: the aircraft, its range
+    and bearing, how close it would come (≤ 50 characters, MAVLink's limit)."""
+    if end:
+        head = "Avoidance clear"
+    else:
+        head = "Avoidance would act" if mode == "monitor" else "Avoidance active"
     if threat is None:
         return head
+    where = f"{threat.name} {threat.range_m:.0f} m brg {threat.bearing_deg:03.0f}"
     cpa = f", CPA {threat.d_cpa_hor_m:.0f} m" if math.isfinite(threat.d_cpa_hor_m) else ""
-    return f"{head}: {threat.id}{cpa}"[:50]
+    return f"{head}: {where}{'' if end else cpa}"[:50]
 
 
 @dataclass
@@ -193,6 +226,8 @@ class CompanionCore:
         self.followed = False
         self.pilot_override = ""
         self.intervening = False
+        self._avoiding: _Episode | None = None
+        self._fallback: _Episode | None = None
         self.not_ready_reason = "starting"
         self.notices = _Notices(cfg.daemon.statustext_interval_s)
         self.last_collision_s = -math.inf
@@ -209,6 +244,7 @@ class CompanionCore:
         self.takeover: _Takeover | None = None
         self.takeover_delays_s: list[float] = []
         self._outbox: list[bytes] = []  # answers to the mission protocol, sent with the tick
+        self._last_tracks: tuple[list[str], Any] = ([], None)
 
     # -- input ------------------------------------------------------------------------------
     def handle_vehicle(self, data: bytes, t_rx_s: float) -> bool:
@@ -338,6 +374,15 @@ class CompanionCore:
             "received": dict(self.decoder.received),
         }
 
+    def last_tracks(self) -> tuple[list[str], list[float]]:
+        """The tracks of the last tick and their horizontal ranges, m (for the operator's
+        log, at 1 Hz)."""
+        ids, est = self._last_tracks
+        if not ids or self.own is None:
+            return list(ids), [math.nan] * len(ids)
+        d = np.asarray(est.p_ned_m)[:, :2] - self.own.p_ned_m[:2]
+        return list(ids), np.hypot(d[:, 0], d[:, 1]).tolist()
+
     # -- decisions --------------------------------------------------------------------------
     def _watch_mode(self, st: VehicleStatus) -> None:
         """A mode change away from ours, after the vehicle followed us, wins at once: no
@@ -349,7 +394,7 @@ class CompanionCore:
             self.followed = self.followed or (self.commanding and st.offboard)
             self.pilot_override = ""
         elif self.followed and self.commanding and not self.pilot_override:
-            self.pilot_override = f"pilot took over ({_mode_name(st)})"
+            self.pilot_override = f"pilot took over ({mode_name(st)})"
             self.followed = False
 
     def _readiness(self, t_s: float) -> str:
@@ -394,6 +439,7 @@ class CompanionCore:
         low = cpa.conflict(dm.cpa_horizon_s, f * b.r_h_m, f * b.r_v_m)
         level = np.where((h <= 0.0) | act, THREAT_HIGH, np.where(low, THREAT_LOW, THREAT_NONE))
         k = 0 if valid.size == 1 else int(np.lexsort((np.arange(valid.size), h, -level))[0])
+        dn, de = float(d[k, 0]), float(d[k, 1])
         return Threat(
             ids[int(valid[k])],
             int(level[k]),
@@ -401,6 +447,8 @@ class CompanionCore:
             float(cpa.t_cpa_s[k]),
             float(cpa.d_hor_m[k]),
             float(cpa.d_alt_m[k]),
+            math.hypot(dn, de),
+            math.degrees(math.atan2(de, dn)) % 360.0,
         )
 
     def tick(self, t_s: float, jitter_ms: float = 0.0) -> TickOutput:
@@ -410,13 +458,16 @@ class CompanionCore:
         self.ticks += 1
         packets: list[bytes] = []
         ids, est = self.bank.step(t_s)
+        self._last_tracks = (ids, est)
         reason = self._readiness(t_s)
         res: FilterResult | None = None
         u_nom: Arr | None = None
         threat: Threat | None = None
         if reason:
             if self.commanding:
-                self.notices.push(SEVERITY_WARNING, f"Companion stops commanding: {reason}")
+                # Spoken (WARNING) only while avoiding; otherwise a notice
+                severity = SEVERITY_WARNING if self.intervening else SEVERITY_NOTICE
+                self.notices.push(severity, f"Companion stops commanding: {reason}")
                 self._event("commanding_stop", reason)
                 self._end_episodes()
             self.commanding = False
@@ -453,24 +504,7 @@ class CompanionCore:
                 self.commanding = True
                 packets += self._offboard(t_s) if self.takeover is None else self._take_over(t_s)
             threat = self._threats(ids, res, p, v, est.p_ned_m, est.v_ned_mps)
-            if res.intervened != self.intervening:
-                n_act = int(res.active.sum())
-                self.notices.push(
-                    SEVERITY_WARNING if res.intervened else SEVERITY_INFO,
-                    _avoidance_text(mode, threat) if res.intervened else "Avoidance clear",
-                )
-                self._event(
-                    "intervention_start" if res.intervened else "intervention_end",
-                    f"{n_act} active" if res.intervened else "",
-                )
-                self.intervening = res.intervened
-            fallback = res.action in (Action.SOFTENED, Action.BRAKE)
-            if fallback != self.fallback:
-                self._event(
-                    "fallback_start" if fallback else "fallback_end",
-                    f"{res.action.value}: {res.reason}" if fallback else "",
-                )
-                self.fallback = fallback
+            self._episodes(t_s, res, threat, mode)
             if res.action is Action.BRAKE:
                 self.notices.push(SEVERITY_CRITICAL, f"Avoidance braking: {res.reason}"[:50])
             packets += self._collision(t_s, threat)
@@ -501,7 +535,7 @@ class CompanionCore:
             res = self.filter.step(p, v, v, est, None)
             if not (res.intervened and st.mission):
                 return res, v, None
-            tk = self.takeover = _Takeover(t_s, st.custom_mode, _mode_name(st), v.copy())
+            tk = self.takeover = _Takeover(t_s, st.custom_mode, mode_name(st), v.copy())
             self._event("takeover_start", f"from {tk.from_name}")
             self.notices.push(SEVERITY_WARNING, f"Shield: taking over from {tk.from_name}")
         goal = self.mission.target_ned_m()
@@ -563,14 +597,56 @@ class CompanionCore:
         self.stream_since_s = None
         self.we_requested_offboard = False
 
+    def _episodes(self, t_s: float, res: FilterResult, threat: Threat | None, mode: str) -> None:
+        """Avoidance and fallback episodes: one event (and for avoidance one STATUSTEXT) at
+        the start and one at the end, `_EPISODE_END_S` after the last intervening tick."""
+        ep = self._avoiding
+        if res.intervened:
+            if ep is None:
+                ep = self._avoiding = _Episode(threat)
+                self.notices.push(SEVERITY_WARNING, _avoidance_text(mode, threat))
+                self._event("intervention_start", threat.detail() if threat else "")
+                self.intervening = True
+            ep.clear_since_s = None
+            ep.deviation_mps = max(
+                ep.deviation_mps, float(np.linalg.norm(res.u_ned_mps - res.u_nom_ned_mps))
+            )
+        elif ep is not None:
+            ep.clear_since_s = t_s if ep.clear_since_s is None else ep.clear_since_s
+            if t_s - ep.clear_since_s >= _EPISODE_END_S:
+                self.notices.push(SEVERITY_INFO, _avoidance_text(mode, threat or ep.threat, True))
+                who = f"{ep.threat.id}: " if ep.threat else ""
+                self._event(
+                    "intervention_end", f"{who}largest deviation {ep.deviation_mps:.1f} m/s"
+                )
+                self._avoiding = None
+                self.intervening = False
+        fallback = res.action in (Action.SOFTENED, Action.BRAKE)
+        fb = self._fallback
+        if fallback:
+            if fb is None:
+                self._fallback = _Episode(threat)
+                self._event("fallback_start", f"{res.action.value}: {res.reason}")
+                self.fallback = True
+            else:
+                fb.clear_since_s = None
+        elif fb is not None:
+            fb.clear_since_s = t_s if fb.clear_since_s is None else fb.clear_since_s
+            if t_s - fb.clear_since_s >= _EPISODE_END_S:
+                self._event("fallback_end")
+                self._fallback = None
+                self.fallback = False
+
     def _end_episodes(self) -> None:
         """Close open intervention/fallback episodes when commanding stops."""
         if self.intervening:
             self._event("intervention_end", "not commanding")
             self.intervening = False
+            self._avoiding = None
         if self.fallback:
             self._event("fallback_end", "not commanding")
             self.fallback = False
+            self._fallback = None
 
     def _offboard(self, t_s: float) -> list[bytes]:
         d = self.cfg.daemon
@@ -607,7 +683,8 @@ class CompanionCore:
         out: list[bytes] = []
         if self.commanding:
             out.append(self.encoder.velocity_setpoint(t_s, np.zeros(3)))
-            out.append(self.encoder.statustext(SEVERITY_WARNING, "Companion exiting: hold"))
+            severity = SEVERITY_WARNING if self.intervening else SEVERITY_NOTICE
+            out.append(self.encoder.statustext(severity, "Companion exiting: hold"))
             if self.cfg.daemon.hold_on_exit and self.we_requested_offboard and self.status:
                 out.append(self.encoder.set_mode(*self.status.mode_request(offboard=False)))
             self._event("commanding_stop", "exiting")

@@ -667,33 +667,87 @@ def test_a_pilots_mode_change_wins_at_once(autopilot: str, tmp_path: Path) -> No
     assert s["violations"] == 0
 
 
-def test_the_operator_hears_the_link_once(caplog: pytest.LogCaptureFixture) -> None:
-    """Issue 32: a silent vehicle is said once (not a tick count at exit), then which
-    autopilot answered, the origin, the first traffic and why it cannot command yet."""
+def test_the_operator_hears_each_change_once(caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 32: a silent vehicle is said at 5 s and every 30 s after (not a tick count at
+    exit), then which autopilot answered, the origin, arming and mode, the mode asked for,
+    the first report of each source, new and lost tracks with their range, a vehicle that
+    ignores our setpoints, and why the companion cannot command yet: each once."""
     from types import SimpleNamespace
 
     from companion.daemon import _LinkWatch
     from companion.link.codec import VehicleStatus
 
-    watch = _LinkWatch("udpout:10.0.0.9:14550", logging.getLogger("companion.test"))
+    watch = _LinkWatch("udpout:10.0.0.9:14550", logging.getLogger("companion.test"), 1)
+    tracks: list[tuple[list[str], list[float]]] = [([], [])]
     core = SimpleNamespace(
         status=None, decoder=SimpleNamespace(frame=None), ticks=10, not_ready_reason="no own state",
-        bank=SimpleNamespace(n_tracks=lambda: 0),
+        bank=SimpleNamespace(source_of=lambda i: "adsb" if i.startswith("icao") else "remote_id"),
+        last_tracks=lambda: tracks[0], offboard_requested_s=-math.inf, commanding=False,
     )  # fmt: skip
+    hold, offboard = Mode.HOLD.custom_mode, Mode.OFFBOARD.custom_mode
     with caplog.at_level(logging.INFO, logger="companion.test"):
-        for t in (1.0, 6.0, 7.0):
+        for t in (1.0, 6.0, 7.0, 20.0, 36.0, 37.0):
             watch.check(core, t)  # type: ignore[arg-type]
-        core.status = VehicleStatus(7.5, armed=True, custom_mode=0)
-        core.decoder.frame, core.not_ready_reason = object(), ""
-        core.bank = SimpleNamespace(n_tracks=lambda: 1)
-        for t in (8.0, 9.0):
+        core.status = VehicleStatus(37.5, armed=False, custom_mode=hold)
+        core.decoder.frame, core.not_ready_reason = object(), "disarmed"
+        watch.check(core, 38.0)  # type: ignore[arg-type]
+        core.status = VehicleStatus(38.5, armed=True, custom_mode=hold)
+        core.not_ready_reason = ""
+        tracks[0] = (["icao:C0FFEE", "rid:DRONE1"], [812.4, 95.0])
+        core.commanding, core.offboard_requested_s = True, 38.9
+        watch.check(core, 39.0)  # type: ignore[arg-type]
+        for t in (40.0, 41.0, 42.0, 43.0):  # commanding; the vehicle stays in HOLD
+            core.status = VehicleStatus(t - 0.2, armed=True, custom_mode=hold)
             watch.check(core, t)  # type: ignore[arg-type]
+        core.status = VehicleStatus(43.8, armed=True, custom_mode=offboard)
+        tracks[0] = (["icao:C0FFEE"], [640.0])
+        watch.check(core, 44.0)  # type: ignore[arg-type]
     lines = [r.getMessage() for r in caplog.records]
+    silent = "no HEARTBEAT from the vehicle at udpout:10.0.0.9:14550 after {} s: check link.vehicle"
     assert lines == [
         "not ready: no own state",
-        "no HEARTBEAT from the vehicle at udpout:10.0.0.9:14550 after 6 s: check link.vehicle",
-        "vehicle found at udpout:10.0.0.9:14550: PX4",
+        silent.format(6),
+        silent.format(36),
+        "vehicle found at udpout:10.0.0.9:14550: PX4, system 1, MAV_TYPE 2",
+        "vehicle disarmed",
+        "vehicle mode: HOLD",
         "NED origin received",
-        "traffic: first track heard",
+        "not ready: disarmed",
+        "vehicle armed",
+        "asked the vehicle for OFFBOARD",
+        "traffic: first adsb report (icao:C0FFEE)",
+        "track icao:C0FFEE (adsb) at 812 m",
+        "traffic: first remote_id report (rid:DRONE1)",
+        "track rid:DRONE1 (remote_id) at 95 m",
         "ready",
+        "commanding, but the vehicle stays in HOLD and ignores the setpoints: select OFFBOARD "
+        "(or set daemon.request_offboard = true)",
+        "vehicle mode: OFFBOARD",
+        "track rid:DRONE1 lost (last at 95 m)",
     ], lines
+
+
+@pytest.mark.slow
+def test_run_exits_non_zero_without_a_vehicle_and_130_on_sigint(tmp_path: Path) -> None:
+    """`companion run` towards a port nothing answers on: warned within 5 s, exit 1 at the
+    end of --duration; interrupted (SIGINT), exit 130 as a shell reports it."""
+
+    def run(name: str, *extra: str) -> subprocess.Popen[str]:
+        cfg = dataclasses.replace(
+            CFG,
+            link=dataclasses.replace(CFG.link, vehicle=f"udpin:127.0.0.1:{free_udp_port()}"),
+            daemon=dataclasses.replace(CFG.daemon, log_dir=str(tmp_path / name)),
+        )
+        write_toml(cfg, tmp_path / f"{name}.toml")
+        cmd = [sys.executable, "-m", "companion", "run", "--config", str(tmp_path / f"{name}.toml")]
+        return subprocess.Popen([*cmd, *extra], stderr=subprocess.PIPE, text=True)
+
+    timed, stopped = run("timed", "--duration", "6.5"), run("stopped")
+    time.sleep(3.0)
+    stopped.send_signal(signal.SIGINT)
+    _, err_stopped = stopped.communicate(timeout=20)
+    _, err_timed = timed.communicate(timeout=20)
+    assert stopped.returncode == 130, err_stopped
+    assert timed.returncode == 1, err_timed
+    assert "no HEARTBEAT from the vehicle" in err_timed and "after 5 s" in err_timed
+    assert "no vehicle ever answered" in err_timed

@@ -22,6 +22,7 @@ from companion.link.px4 import Mode
 from companion.logs.flightlog import read_ticks
 from sim_bridge.scenario import Scenario, load_scenario, with_autopilot
 from tests.conftest import ROOT, SCENARIOS, SimProcess
+from tools.gcs import await_vehicle
 from tools.sitl import Lockstep, run_realtime
 
 CFG = load_config(ROOT / "configs" / "companion.toml")
@@ -52,8 +53,7 @@ def test_pymavlinks_mission_tools_upload_a_mission_the_simulator_flies(
         f"udpout:127.0.0.1:{sim.vehicle_port}", source_system=255, source_component=190
     )
     try:
-        conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        _await(conn, ["HEARTBEAT"])
+        await_vehicle(conn)
         sc = load_scenario(MISSION).sim
         frame = LocalFrame(sc.home_lat_deg, sc.home_lon_deg, sc.home_alt_m)
         points = [(12.0, 0.0, -40.0), (12.0, 12.0, -40.0)]
@@ -151,6 +151,19 @@ def test_shield_takes_over_once_for_a_crossing_and_hands_the_mission_back(
     kinds = [e["kind"] for e in events if e["kind"].startswith("takeover")]
     assert kinds == ["takeover_start", "takeover_end"], events
     assert "handed back to" in next(e["detail"] for e in events if e["kind"] == "takeover_end")
+    # One avoidance episode, said once at each end, naming the aircraft (not per report)
+    starts = [e["detail"] for e in events if e["kind"] == "intervention_start"]
+    assert len(starts) == 1 and starts[0].startswith("icao:C10007 at "), events
+    conn = mavutil.mavlink_connection(str(tmp_path / "companion.tlog"), dialect="common")
+    texts = []
+    while (m := conn.recv_match(type="STATUSTEXT")) is not None:
+        if m.get_srcComponent() == CFG.link.own_compid:
+            texts.append((m.severity, m.text))
+    conn.close()
+    avoid = [(sev, t) for sev, t in texts if t.startswith("Avoidance")]
+    assert [t.split(":")[0] for _, t in avoid] == ["Avoidance active", "Avoidance clear"], texts
+    assert all(" C10007 " in t and " brg " in t for _, t in avoid), avoid
+    assert [sev for sev, _ in avoid] == [M.MAV_SEVERITY_WARNING, M.MAV_SEVERITY_INFO]
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])

@@ -84,19 +84,24 @@ class MissionUpload:
         return bytes(msg.pack(self.mav))
 
 
-def upload_over(conn: Any, upload: MissionUpload, timeout_s: float = 15.0) -> None:
-    """Upload and start a mission through a pymavlink connection (`mavutil`, real sockets),
-    as a ground station: its HEARTBEAT until the vehicle's answers (a UDP vehicle sends to
-    whoever spoke to it), MISSION_COUNT again while no item is asked for;
-    VehicleCommandError when the vehicle refuses or stays silent."""
+def await_vehicle(conn: Any, target: int = 1, timeout_s: float = 10.0) -> None:
+    """Our HEARTBEAT until the vehicle's arrives: a UDP vehicle sends to whoever spoke to
+    it, and one that is still starting loses what came before."""
     deadline = time.monotonic() + timeout_s
-    while True:
-        if time.monotonic() > deadline:
-            raise VehicleCommandError("mission upload", "no HEARTBEAT from the vehicle")
+    while time.monotonic() < deadline:
         conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         msg = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
-        if msg is not None and msg.get_srcSystem() == upload.target:
-            break
+        if msg is not None and msg.get_srcSystem() == target:
+            return
+    raise VehicleCommandError("connecting", f"no HEARTBEAT from system {target}")
+
+
+def upload_over(conn: Any, upload: MissionUpload, timeout_s: float = 15.0) -> None:
+    """Upload and start a mission through a pymavlink connection (`mavutil`, real sockets),
+    as a ground station (`await_vehicle` first; MISSION_COUNT again while no item is asked
+    for); VehicleCommandError when the vehicle refuses or stays silent."""
+    deadline = time.monotonic() + timeout_s
+    await_vehicle(conn, upload.target, timeout_s)
     asked = False
     sent_s = -math.inf
     while not upload.done:
