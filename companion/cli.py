@@ -57,10 +57,21 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="companion", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="companion",
+        description="The drone safety companion: `run` keeps a PX4 or ArduPilot vehicle clear\n"
+        "of the traffic it hears; the other subcommands simulate, analyse, replay and\n"
+        "measure it (each with --help and examples).",
+        epilog="examples:\n"
+        "  companion run --config configs/companion.toml\n"
+        "  companion sitl --lockstep --scenario configs/scenarios/crossing.toml "
+        "--config configs/companion.toml --out out/crossing\n"
+        "  companion analyze out/crossing/companion.mcap --out out/crossing/report",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     _log_level_options(parser, False)
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, help="what to do")
     run = sub.add_parser(
         "run",
         help="the daemon: MAVLink in, AI-CBF, velocity setpoints out",

@@ -112,6 +112,7 @@ class _Episode:
     clear for `_EPISODE_END_S`, so that reports arriving one by one do not flap it."""
 
     threat: Threat | None
+    name: str = ""  # the aircraft as the operator reads it
     clear_since_s: float | None = None
     deviation_mps: float = 0.0
 
@@ -127,16 +128,16 @@ def mode_name(st: VehicleStatus) -> str:
     return mode.name if mode is not None else f"custom mode {st.custom_mode:#x}"
 
 
-def _avoidance_text(mode: str, threat: Threat | None, end: bool = False) -> str:
-    """The STATUSTEXT at the start (or end) of an avoidance episode: the aircraft, its range
-    and bearing, how close it would come (≤ 50 characters, MAVLink's limit)."""
+def _avoidance_text(mode: str, threat: Threat | None, name: str, end: bool = False) -> str:
+    """The STATUSTEXT at the start (or end) of an avoidance episode: the aircraft (`name`),
+    its range and bearing, how close it would come (≤ 50 characters, MAVLink's limit)."""
     if end:
         head = "Avoidance clear"
     else:
         head = "Avoidance would act" if mode == "monitor" else "Avoidance active"
     if threat is None:
         return head
-    where = f"{threat.name} {threat.range_m:.0f} m brg {threat.bearing_deg:03.0f}"
+    where = f"{name} {threat.range_m:.0f} m brg {threat.bearing_deg:03.0f}"
     cpa = f", CPA {threat.d_cpa_hor_m:.0f} m" if math.isfinite(threat.d_cpa_hor_m) else ""
     return f"{head}: {where}{'' if end else cpa}"[:50]
 
@@ -603,8 +604,8 @@ class CompanionCore:
         ep = self._avoiding
         if res.intervened:
             if ep is None:
-                ep = self._avoiding = _Episode(threat)
-                self.notices.push(SEVERITY_WARNING, _avoidance_text(mode, threat))
+                ep = self._avoiding = _Episode(threat, self._aircraft_name(threat))
+                self.notices.push(SEVERITY_WARNING, _avoidance_text(mode, threat, ep.name))
                 self._event("intervention_start", threat.detail() if threat else "")
                 self.intervening = True
             ep.clear_since_s = None
@@ -614,7 +615,8 @@ class CompanionCore:
         elif ep is not None:
             ep.clear_since_s = t_s if ep.clear_since_s is None else ep.clear_since_s
             if t_s - ep.clear_since_s >= _EPISODE_END_S:
-                self.notices.push(SEVERITY_INFO, _avoidance_text(mode, threat or ep.threat, True))
+                last = threat or ep.threat
+                self.notices.push(SEVERITY_INFO, _avoidance_text(mode, last, ep.name, True))
                 who = f"{ep.threat.id}: " if ep.threat else ""
                 self._event(
                     "intervention_end", f"{who}largest deviation {ep.deviation_mps:.1f} m/s"
@@ -636,6 +638,14 @@ class CompanionCore:
                 self._event("fallback_end")
                 self._fallback = None
                 self.fallback = False
+
+    def _aircraft_name(self, threat: Threat | None) -> str:
+        """Its ADS-B callsign if any of its identities has one, else its ICAO address, UAS
+        ID, system id or fleet name."""
+        if threat is None:
+            return ""
+        calls = self.decoder.callsigns
+        return next((calls[i] for i in self.bank.heard_as(threat.id) if i in calls), threat.name)
 
     def _end_episodes(self) -> None:
         """Close open intervention/fallback episodes when commanding stops."""

@@ -238,3 +238,14 @@ def test_quiet_anywhere_leaves_errors_only(
     finally:
         root.setLevel(before)
         logging.getLogger("companion").setLevel(logging.NOTSET)
+
+
+def test_every_option_says_what_it_does() -> None:
+    parser = build_parser()
+    silent = [
+        (name, action.option_strings or action.dest)
+        for name, sub in [("", parser), *_subparsers(parser)]
+        for action in sub._actions
+        if not action.help and not isinstance(action, argparse._HelpAction)
+    ]
+    assert silent == [], silent

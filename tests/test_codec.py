@@ -35,6 +35,7 @@ def _adsb(
     tslc: int = 2,
     lat: float = HOME[0] + 0.001,
     alt_type: int = 1,
+    callsign: bytes = b"TEST\0\0\0\0\0",
 ) -> bytes:
     msg = ap.adsb_vehicle_encode(
         icao,
@@ -45,7 +46,7 @@ def _adsb(
         9000,
         1000,
         0,
-        b"TEST\0\0\0\0\0",
+        callsign,
         14,
         tslc,
         flags,
@@ -72,6 +73,20 @@ def test_adsb_report_position_time_and_accuracy() -> None:
     # pressure altitude: its offset is vertical only, the horizontal accuracy unchanged
     assert rep_p.accuracy_m == pytest.approx(15.0) and rep.altitude_error_m == 0.0
     assert rep_p.altitude_error_m == pytest.approx(30.0)
+
+
+def test_an_adsb_callsign_names_the_track_in_printable_ascii_only() -> None:
+    """The operator reads the callsign (STATUSTEXT): kept only when flagged valid, control
+    and non-ASCII bytes dropped, the newest 1024 tracks' only."""
+    dec, ap = _decoder()
+    dec.decode(_adsb(ap), 1.0)
+    assert dec.callsigns == {}  # VALID_CALLSIGN not set
+    named = VALID | M.ADSB_FLAGS_VALID_CALLSIGN
+    dec.decode(_adsb(ap, flags=named, callsign=b"X\x07\xffING\n"), 1.0)
+    assert dec.callsigns == {"icao:ABCDEF": "XING"}
+    for icao in range(1, 1100):
+        dec.decode(_adsb(ap, icao=icao, flags=named, callsign=b"C"), 1.0)
+    assert len(dec.callsigns) == 1024 and "icao:ABCDEF" not in dec.callsigns
 
 
 def test_adsb_filtering_reasons() -> None:

@@ -162,7 +162,7 @@ def test_shield_takes_over_once_for_a_crossing_and_hands_the_mission_back(
     conn.close()
     avoid = [(sev, t) for sev, t in texts if t.startswith("Avoidance")]
     assert [t.split(":")[0] for _, t in avoid] == ["Avoidance active", "Avoidance clear"], texts
-    assert all(" C10007 " in t and " brg " in t for _, t in avoid), avoid
+    assert all(" XING " in t and " brg " in t for _, t in avoid), avoid  # its callsign
     assert [sev for sev, _ in avoid] == [M.MAV_SEVERITY_WARNING, M.MAV_SEVERITY_INFO]
 
 

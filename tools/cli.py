@@ -615,7 +615,7 @@ def register(sub: Subparsers) -> None:
         help="benchmarks that print figures",
         epilog=_examples("companion bench tick", "companion bench lockstep --json --top 0"),
     )
-    bench_sub = bench.add_subparsers(dest="bench", required=True)
+    bench_sub = bench.add_subparsers(dest="bench", required=True, help="which benchmark")
     tick = bench_sub.add_parser(
         "tick",
         help="row assembly + QP cost per tick vs bare solve",

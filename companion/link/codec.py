@@ -41,6 +41,7 @@ VELOCITY_ONLY_MASK = 0b0000_1101_1100_0111  # ignore position, acceleration, yaw
 _IGNORE_VEL = 0b111000
 _AUTOPILOT_PX4: int = M.MAV_AUTOPILOT_PX4
 _AUTOPILOT_ARDUPILOT: int = M.MAV_AUTOPILOT_ARDUPILOTMEGA
+_CALLSIGNS_MAX = 1024
 _NEW_STREAM_MAX_LAG = 6_000_000  # one minute in signing-timestamp units (10 µs)
 # Remote ID's accuracy enums (MAV_ODID_HOR_ACC, _VER_ACC, _SPEED_ACC) as 95 % bounds;
 # 0 is "unknown" (the configured default applies).
@@ -312,6 +313,8 @@ class Decoder:
         self.received: Counter[str] = Counter()
         self.frame: OriginFrame | None = None
         self.home_alt_m: float | None = None  # HOME_POSITION's altitude (mission items)
+        # ADS-B callsigns by track id (what the operator reads), the newest _CALLSIGNS_MAX
+        self.callsigns: dict[str, str] = {}
         self.own_p_ned_m: Arr | None = None
         self.frames: list[bytes] = []
         self.from_peer = False
@@ -518,6 +521,8 @@ class Decoder:
         # report in the middle of that and let the bound cover the other half.
         half = 0.5 * self.traffic.adsb_hidden_latency_s
         t_meas = t - float(msg.tslc) - self.traffic.adsb_latency_s - half
+        if msg.flags & M.ADSB_FLAGS_VALID_CALLSIGN:
+            self._callsign(tracks.adsb(icao), msg.callsign)
         return NeighborReport(
             tracks.adsb(icao),
             t_meas,
@@ -529,6 +534,17 @@ class Decoder:
             half,
             alt_err,
         )
+
+    def _callsign(self, track_id: str, raw: str | bytes) -> None:
+        """Keep a callsign as printable ASCII (hostile bytes cannot reach a STATUSTEXT)."""
+        text = raw.decode("ascii", "replace") if isinstance(raw, bytes) else str(raw)
+        callsign = "".join(c for c in text if c.isascii() and c.isprintable()).strip()
+        if not callsign:
+            return
+        self.callsigns.pop(track_id, None)
+        self.callsigns[track_id] = callsign[:8]
+        if len(self.callsigns) > _CALLSIGNS_MAX:
+            del self.callsigns[next(iter(self.callsigns))]
 
     def _cooperative(self, msg: MavMessage, t: float) -> NeighborReport | None:
         p = self._position(msg.lat, msg.lon, msg.alt)
