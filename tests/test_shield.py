@@ -293,3 +293,28 @@ def test_mavsdks_mission_plugin_uploads_and_flies_a_mission(tmp_path: Path) -> N
     finally:
         sim.stop()
     assert finished and items == 2
+
+
+@pytest.mark.slow
+def test_monitor_mode_over_mavproxy_commands_nothing_and_alerts(tmp_path: Path) -> None:
+    """Monitor mode on real sockets through MAVProxy, beside the mission the autopilot flies
+    into the crossing intruder: the vehicle receives no setpoint and no mode change, while
+    COLLISION and STATUSTEXT reach it (its autopilot forwards them to the ground station)."""
+    cfg = dataclasses.replace(CFG, daemon=dataclasses.replace(CFG.daemon, mode="monitor"))
+    s = run_realtime(_mission("px4"), MISSION, cfg, tmp_path, via_mavproxy=True)
+    assert s["exit_codes"] == {"sim_bridge": 0, "companion": 0}, s
+    got = s["sim_counters"]["received"]
+    assert s["sim_counters"]["setpoints"] == 0 and "SET_POSITION_TARGET_LOCAL_NED" not in got
+    assert got.get("COLLISION", 0) > 3 and got.get("STATUSTEXT", 0) >= 1, got
+    conn = mavutil.mavlink_connection(s["logs"]["tlog"], dialect="common")
+    commands, texts = set(), []
+    while (m := conn.recv_match()) is not None:
+        if m.get_srcComponent() != CFG.link.own_compid:
+            continue
+        if m.get_type() == "COMMAND_LONG":
+            commands.add(m.command)
+        elif m.get_type() == "STATUSTEXT":
+            texts.append(m.text)
+    conn.close()
+    assert M.MAV_CMD_DO_SET_MODE not in commands, commands
+    assert any(t.startswith("Avoidance would act: XING") for t in texts), texts
