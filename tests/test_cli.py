@@ -155,7 +155,7 @@ def test_bench_loop_takes_the_daemons_estimator_from_a_config(
 
 
 @pytest.mark.slow
-def test_bench_loop_json(capsys: pytest.CaptureFixture[str]) -> None:
+def test_bench_loop_json(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     assert main(["bench", "loop", "--json", "--duration", "4"]) == 0
     res = json.loads(capsys.readouterr().out)
     rows = {r["case"]: r for r in res["rows"]}
@@ -167,6 +167,13 @@ def test_bench_loop_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert rows["daemon + live view (10 Hz)"]["ticks"] > 150
     assert 0.0 < d["first_setpoint_s"] < 4.0  # it commanded within the run
     assert res["startup"]["plotting_imported"] == ""  # `companion run` loads no plotting
+    assert res["estimator"] == "kalman" and {"command", "code", "date"} <= set(res["provenance"])
+    from tools.results import render
+
+    (tmp_path / "loop.json").write_text(json.dumps(res))
+    page = render([tmp_path / "loop.json"])
+    assert "## Daemon under a MAVLink flood (estimator `kalman`)" in page
+    assert "| daemon | " in page and "| daemon + live view (10 Hz) | " in page
 
 
 def test_bench_analyze_json(capsys: pytest.CaptureFixture[str]) -> None:
@@ -249,3 +256,15 @@ def test_every_option_says_what_it_does() -> None:
         if not action.help and not isinstance(action, argparse._HelpAction)
     ]
     assert silent == [], silent
+
+
+def test_bench_codec_json(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert main(["bench", "codec", "--json", "--repeats", "500"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    rows = {r["message"]: r for r in res["rows"]}
+    assert {"HEARTBEAT", "LOCAL_POSITION_NED", "ADSB_VEHICLE"} <= set(rows)
+    assert all(r["pymavlink_us"] > 0 and r["fastcodec_us"] > 0 for r in rows.values())
+    from tools.results import render
+
+    (tmp_path / "codec.json").write_text(json.dumps(res))
+    assert "## MAVLink decode" in render([tmp_path / "codec.json"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import itertools
 import math
 import os
@@ -203,6 +204,75 @@ def bench_lockstep(
                 for (f, line, name), v in ranked
             ]
     return {"rows": rows, "profiles": profiles}
+
+
+def _parser(mav: Any) -> Any:
+    parser = mav.MAVLink(None)
+    parser.robust_parsing = True
+    return parser
+
+
+def bench_codec(repeats: int = 20_000) -> list[dict[str, Any]]:
+    """Decoding one datagram of each hot message (the vehicle's and its traffic's), and
+    encoding the setpoint: pymavlink (`link.codec.parse_frames`, `pack`) beside ours
+    (`link.fastcodec`), in one process, alternating, best of five batches each."""
+    from pymavlink.dialects.v20 import common as mav
+
+    from companion.link.codec import parse_frames
+    from companion.link.fastcodec import decode_datagram, encode_setpoint
+
+    ap = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    samples = {
+        "HEARTBEAT": ap.heartbeat_encode(2, 12, 0x9D, 0x40000, 4),
+        "LOCAL_POSITION_NED": ap.local_position_ned_encode(1234, 1.0, 2.0, -50.0, 0.1, 0.2, 0.3),
+        "GLOBAL_POSITION_INT": ap.global_position_int_encode(
+            1234, 473977420, 85455940, 538000, 50000, 100, -20, 3, 9000
+        ),
+        "ADSB_VEHICLE": ap.adsb_vehicle_encode(
+            0xABCDEF, 473987420, 85455940, 1, 538000, 9000, 1000, 0, b"TEST1234\0", 14, 1,
+            0x1F, 1200,
+        ),
+    }  # fmt: skip
+    values = (1234, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x0DC7, 0.0, 0.0, 0.0, 1.5, -2.0, 0.25,
+              0.0, 0.0, 0.0, 0.0, 0.0)  # fmt: skip
+    enc = mav.MAVLink(None, srcSystem=1, srcComponent=191)
+    jobs: list[tuple[str, Callable[[], object], Callable[[], object], int]] = [
+        (
+            name,
+            functools.partial(parse_frames, _parser(mav), data),
+            functools.partial(decode_datagram, data),
+            len(data),
+        )
+        for name, data in ((n, bytes(m.pack(ap))) for n, m in samples.items())
+    ]
+    jobs.append(
+        (
+            "SET_POSITION_TARGET_LOCAL_NED (encode)",
+            lambda: enc.set_position_target_local_ned_encode(*values).pack(enc),
+            functools.partial(encode_setpoint, values, 1, 191, 0),
+            len(encode_setpoint(values, 1, 191, 0)),
+        )
+    )
+    rows = []
+    for name, ours_ref, ours, size in jobs:
+        cases = {"pymavlink": ours_ref, "fastcodec": ours}
+        best = {k: math.inf for k in cases}
+        for _ in range(5):
+            for label, f in cases.items():
+                t0 = time.perf_counter()
+                for _ in range(repeats // 5):
+                    f()
+                best[label] = min(best[label], (time.perf_counter() - t0) / (repeats // 5))
+        rows.append(
+            {
+                "message": name,
+                "bytes": size,
+                "pymavlink_us": best["pymavlink"] * 1e6,
+                "fastcodec_us": best["fastcodec"] * 1e6,
+                "speedup": best["pymavlink"] / best["fastcodec"],
+            }
+        )
+    return rows
 
 
 def format_table(rows: list[dict[str, Any]], columns: Sequence[str]) -> str:

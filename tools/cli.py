@@ -373,16 +373,29 @@ def _cmd_bench_soak(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_codec(args: argparse.Namespace) -> int:
+    from .bench import bench_codec, format_table
+
+    rows = bench_codec(args.repeats)
+    if args.json:
+        print(json.dumps({"provenance": _provenance(), "rows": rows}, indent=2))
+    else:
+        print(format_table(rows, ["message", "bytes", "pymavlink_us", "fastcodec_us", "speedup"]))
+    return 0
+
+
 def _cmd_bench_loop(args: argparse.Namespace) -> int:
+    from companion.config import EstimatorConfig
+
     from .bench import bench_loop, bench_startup, format_table
 
-    rows = bench_loop(
-        duration_s=args.duration,
-        estimator=_estimator_config(args),
-    )
+    estimator = _estimator_config(args)
+    rows = bench_loop(duration_s=args.duration, estimator=estimator)
     startup = bench_startup()
     if args.json:
-        print(json.dumps({"rows": rows, "startup": startup}, indent=2))
+        kind = (estimator or EstimatorConfig()).kind
+        doc = {"provenance": _provenance(), "estimator": kind, "rows": rows, "startup": startup}
+        print(json.dumps(doc, indent=2))
     else:
         print(
             format_table(
@@ -678,6 +691,14 @@ def register(sub: Subparsers) -> None:
         help="the daemon's [estimator] settings from this configuration (default: built-in)",
     )
     lp.set_defaults(func=_cmd_bench_loop)
+    cd = bench_sub.add_parser(
+        "codec",
+        help="decoding a datagram: pymavlink beside our hot-path decoder",
+        epilog=_examples("companion bench codec --json"),
+    )
+    cd.add_argument("--json", action="store_true", help="machine-readable output")
+    cd.add_argument("--repeats", type=int, default=20_000, help="decodes per message and decoder")
+    cd.set_defaults(func=_cmd_bench_codec)
     sk = bench_sub.add_parser(
         "soak",
         help="hours of lockstep flight, traffic coming and going",

@@ -133,6 +133,22 @@ def bench_estimation(doc: Doc) -> str:
     return f"## Estimation\n\n{_source(doc)}\n\n{_table(header, rows)}\n\n{note}\n"
 
 
+def bench_loop(doc: Doc) -> str:
+    """`companion bench loop --json`: the daemon's receive path and tick under a flood."""
+    keys = ["case", "msgs_per_s", "tick_compute_p50_us", "tick_compute_p99_us",
+            "jitter_p99_ms", "overruns", "tracks"]  # fmt: skip
+    rows = [[_cell(r.get(k), k) for k in keys] for r in doc["rows"]]
+    title = f"## Daemon under a MAVLink flood (estimator `{doc.get('estimator', '?')}`)"
+    return f"{title}\n\n{_source(doc)}\n\n{_table(keys, rows)}\n"
+
+
+def bench_codec(doc: Doc) -> str:
+    """`companion bench codec --json`: one datagram's decode, pymavlink beside ours."""
+    keys = ["message", "bytes", "pymavlink_us", "fastcodec_us", "speedup"]
+    rows = [[_cell(r[k], k) for k in keys] for r in doc["rows"]]
+    return f"## MAVLink decode\n\n{_source(doc)}\n\n{_table(keys, rows)}\n"
+
+
 def _kind(doc: Doc) -> Callable[[Doc], str]:
     if "aggregate" in doc and "spec" in doc:
         return campaign
@@ -143,8 +159,13 @@ def _kind(doc: Doc) -> Callable[[Doc], str]:
         return bench_lockstep
     if "pred_err_m" in rows[0]:
         return bench_estimation
+    if "msgs_per_s" in rows[0]:
+        return bench_loop
+    if "fastcodec_us" in rows[0]:
+        return bench_codec
     raise ConfigError(
-        "not a campaign.json, nor `bench tick`, `bench lockstep` or `bench estimation` output"
+        "not a campaign.json, nor `bench tick`, `bench lockstep`, `bench estimation`, "
+        "`bench loop` or `bench codec` output"
     )
 
 

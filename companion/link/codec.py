@@ -33,6 +33,7 @@ from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from companion.geodesy import LocalFrame
 from companion.link import px4
 from companion.link.ardupilot import CopterMode
+from companion.link.fastcodec import decode_datagram, encode_setpoint
 
 Arr = NDArray[np.float64]
 MavMessage = Any  # pymavlink messages are untyped
@@ -339,8 +340,12 @@ class Decoder:
 
     def decode(self, data: bytes, t_rx_s: float) -> list[Event]:
         """Events in received bytes. A datagram holds whole frames: a truncated tail is
-        counted and dropped so one bad datagram cannot corrupt the next."""
-        msgs, refused = parse_frames(self.mav, data, whole=not self.stream)
+        counted and dropped so one bad datagram cannot corrupt the next. An unsigned link's
+        datagram of hot messages is decoded by `fastcodec`, any other by pymavlink."""
+        fast = None if self.stream or self.mav.signing.secret_key else decode_datagram(data)
+        msgs, refused = (
+            (fast, []) if fast is not None else parse_frames(self.mav, data, whole=not self.stream)
+        )
         for reason in refused:
             self._reject("parse error" if reason.startswith("parse error") else reason)
         events: list[Event] = []
@@ -696,7 +701,9 @@ class Decoder:
 
 
 class Encoder:
-    """Messages the companion sends, as the onboard computer of the vehicle's system."""
+    """Messages the companion sends, as the onboard computer of the vehicle's system; each
+    frame takes the link's next sequence number. The setpoint of an unsigned link is packed
+    by `fastcodec` (the same bytes), every other frame by pymavlink."""
 
     def __init__(self, link: LinkConfig, signing: Any = None) -> None:
         self.link = link
@@ -704,36 +711,33 @@ class Encoder:
         if signing is not None:
             self.mav.signing = signing
 
+    def _pack(self, msg: MavMessage) -> bytes:
+        out = bytes(msg.pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return out
+
     def heartbeat(self) -> bytes:
-        return bytes(
+        return self._pack(
             self.mav.heartbeat_encode(
                 M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE
-            ).pack(self.mav)
+            )
         )
 
     def velocity_setpoint(self, t_s: float, v_ned_mps: Arr) -> bytes:
-        msg = self.mav.set_position_target_local_ned_encode(
-            int(t_s * 1000) & 0xFFFFFFFF,
-            self.link.vehicle_sysid,
-            self.link.vehicle_compid,
-            M.MAV_FRAME_LOCAL_NED,
-            VELOCITY_ONLY_MASK,
-            0.0,
-            0.0,
-            0.0,
-            float(v_ned_mps[0]),
-            float(v_ned_mps[1]),
-            float(v_ned_mps[2]),
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-        )
-        return bytes(msg.pack(self.mav))
+        vx, vy, vz = (float(x) for x in v_ned_mps)
+        values = (
+            int(t_s * 1000) & 0xFFFFFFFF, self.link.vehicle_sysid, self.link.vehicle_compid,
+            M.MAV_FRAME_LOCAL_NED, VELOCITY_ONLY_MASK, 0.0, 0.0, 0.0, vx, vy, vz,
+            0.0, 0.0, 0.0, 0.0, 0.0,
+        )  # fmt: skip
+        if self.mav.signing.sign_outgoing:
+            return self._pack(self.mav.set_position_target_local_ned_encode(*values))
+        out = encode_setpoint(values, self.mav.srcSystem, self.mav.srcComponent, self.mav.seq)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return out
 
     def statustext(self, severity: int, text: str) -> bytes:
-        return bytes(self.mav.statustext_encode(severity, text.encode()[:50]).pack(self.mav))
+        return self._pack(self.mav.statustext_encode(severity, text.encode()[:50]))
 
     def _command(self, command: int, *params: float) -> bytes:
         """COMMAND_LONG `command` to the vehicle, its params after the given ones 0."""
@@ -741,7 +745,7 @@ class Encoder:
         msg = self.mav.command_long_encode(
             self.link.vehicle_sysid, self.link.vehicle_compid, command, 0, *p
         )
-        return bytes(msg.pack(self.mav))
+        return self._pack(msg)
 
     def set_mode(self, param2: int, param3: int = 0) -> bytes:
         """MAV_CMD_DO_SET_MODE with a custom mode (`VehicleStatus.mode_request`)."""
@@ -754,14 +758,14 @@ class Encoder:
         msg = self.mav.mission_request_list_encode(
             self.link.vehicle_sysid, self.link.vehicle_compid, M.MAV_MISSION_TYPE_MISSION
         )
-        return bytes(msg.pack(self.mav))
+        return self._pack(msg)
 
     def mission_request_item(self, seq: int) -> bytes:
         """MISSION_REQUEST_INT for item `seq` of the download."""
         msg = self.mav.mission_request_int_encode(
             self.link.vehicle_sysid, self.link.vehicle_compid, seq, M.MAV_MISSION_TYPE_MISSION
         )
-        return bytes(msg.pack(self.mav))
+        return self._pack(msg)
 
     def mission_ack(self) -> bytes:
         """MISSION_ACK (accepted): the download is complete."""
@@ -769,7 +773,7 @@ class Encoder:
             self.link.vehicle_sysid, self.link.vehicle_compid, M.MAV_MISSION_ACCEPTED,
             M.MAV_MISSION_TYPE_MISSION,
         )  # fmt: skip
-        return bytes(msg.pack(self.mav))
+        return self._pack(msg)
 
     def request_origin(self) -> list[bytes]:
         """GPS_GLOBAL_ORIGIN and HOME_POSITION, once each (MAV_CMD_REQUEST_MESSAGE)."""
@@ -785,7 +789,7 @@ class Encoder:
         msg = self.mav.request_data_stream_encode(
             self.link.vehicle_sysid, self.link.vehicle_compid, stream_id, round(rate_hz), 1
         )
-        return bytes(msg.pack(self.mav))
+        return self._pack(msg)
 
     def collision(
         self,
@@ -818,7 +822,7 @@ class Encoder:
             float(d_alt_m),
             float(d_hor_m),
         )
-        return bytes(msg.pack(self.mav))
+        return self._pack(msg)
 
 
 SEVERITY_INFO = M.MAV_SEVERITY_INFO
