@@ -40,6 +40,7 @@ def _await(conn: mavutil.mavfile, kinds: list[str], timeout_s: float = 5.0) -> A
     return msg
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_pymavlinks_mission_tools_upload_a_mission_the_simulator_flies(
     autopilot: str, tmp_path: Path
@@ -129,6 +130,7 @@ def _runs(modes: list[str]) -> list[str]:
     return [m for i, m in enumerate(modes) if i == 0 or modes[i - 1] != m]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_shield_takes_over_once_for_a_crossing_and_hands_the_mission_back(
     autopilot: str, tmp_path: Path
@@ -251,6 +253,7 @@ def test_shield_over_real_sockets(autopilot: str, via_mavproxy: bool, tmp_path: 
     assert [m for m in shown if m in (offboard, auto)] == [auto, offboard, auto], shown
 
 
+@pytest.mark.slow
 def test_mavsdks_mission_plugin_uploads_and_flies_a_mission(tmp_path: Path) -> None:
     """MAVSDK's mission plugin (another client's implementation of the protocol) against a
     sim-bridge process as PX4: upload, start (AUTO.MISSION), finished, download."""
