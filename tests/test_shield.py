@@ -321,3 +321,21 @@ def test_monitor_mode_over_mavproxy_commands_nothing_and_alerts(tmp_path: Path) 
     conn.close()
     assert M.MAV_CMD_DO_SET_MODE not in commands, commands
     assert any(t.startswith("Avoidance would act: XING") for t in texts), texts
+
+
+def test_the_mission_reader_asks_again_then_backs_off() -> None:
+    """A vehicle that never answers MISSION_REQUEST_LIST is asked each second five times,
+    then every 30 s; an answer resets that, and a changed item count reads it again."""
+    from companion.link.codec import MissionCount, MissionCurrent, MissionItem
+    from companion.link.mission import MissionReader
+
+    reader = MissionReader()
+    asked = [t for t in range(0, 120) if reader.poll(float(t)) == "list"]
+    assert asked == [0, 1, 2, 3, 4, 34, 64, 94], asked
+    assert reader.on_count(MissionCount(2), 120.0) == 0
+    assert reader.poll(120.5) is None and reader.poll(121.0) == 0  # item 0 again after 1 s
+    assert reader.on_item(MissionItem(0, 16, None), 121.2) == 1
+    assert reader.on_item(MissionItem(1, 16, None), 121.3) == "ack" and reader.complete
+    reader.on_current(MissionCurrent(122.0, 1, 2))
+    reader.on_current(MissionCurrent(123.0, 0, 3))  # another mission was uploaded
+    assert not reader.complete and reader.poll(123.0) == "list"
