@@ -568,8 +568,11 @@ class CompanionConfig:
     def __post_init__(self) -> None:
         _ = self.filter
         d = self.daemon
-        if d.mode == "shield" and d.avoidance != "cbf":
-            raise ConfigError("daemon.mode = 'shield' needs daemon.avoidance = 'cbf'")
+        if d.mode == "shield" and (d.avoidance != "cbf" or not self.barrier.lag_model):
+            raise ConfigError(
+                "daemon.mode = 'shield' needs daemon.avoidance = 'cbf' and barrier.lag_model = "
+                "true (the takeover's dead time is a term of the lag model's standoff)"
+            )
 
     @property
     def mqtt_id(self) -> str:

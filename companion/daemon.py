@@ -118,10 +118,15 @@ class _LinkWatch:
             self.ignored_since_s = t_s
         elif t_s - self.ignored_since_s >= _IGNORED_S:
             self.ignored_since_s = math.inf  # said once per episode
+            wanted = "GUIDED" if st.ardupilot else "OFFBOARD"
+            hint = (
+                f"the takeover's {wanted} was not accepted"
+                if core.takeover is not None
+                else f"select {wanted} (or set daemon.request_offboard = true)"
+            )
             self.log.warning(
-                "commanding, but the vehicle stays in %s and ignores the setpoints: select "
-                "%s (or set daemon.request_offboard = true)",
-                mode, "GUIDED" if st.ardupilot else "OFFBOARD",
+                "commanding, but the vehicle stays in %s and ignores the setpoints: %s",
+                mode, hint,
             )  # fmt: skip
 
     def _traffic(self, core: CompanionCore) -> None:

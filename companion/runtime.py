@@ -67,7 +67,9 @@ _STREAM_BEFORE_OFFBOARD_S = 1.0
 _OFFBOARD_RETRY_S = 2.0
 _COLLISION_PERIOD_S = 1.0
 _ORIGIN_REQUEST_S = 5.0  # while there is no NED origin, ask for one this often
-_TAKEOVER_RETRY_S = 0.5  # shield: ask for OFFBOARD / GUIDED again this often until it follows
+_TAKEOVER_RETRY_S = 0.2  # shield: ask for OFFBOARD / GUIDED again this often until it follows
+_HAND_BACK_RETRY_S = 1.0  # ... and for the mode handed back, until a HEARTBEAT shows it
+_HAND_BACK_TRIES = 5
 _DO_SET_MODE = 176  # MAV_CMD_DO_SET_MODE
 _EPISODE_END_S = 2.0  # an avoidance or fallback episode ends after this long clear
 
@@ -151,6 +153,7 @@ class _Takeover:
     from_name: str
     v_ned_mps: Arr  # the vehicle's velocity at the takeover: the nominal without a mission
     followed_s: float | None = None
+    seen_offboard: bool = False  # a HEARTBEAT showed OFFBOARD / GUIDED
     clear_since_s: float | None = None
     asked_s: float = -math.inf
 
@@ -243,6 +246,8 @@ class CompanionCore:
         # Shield mode: the vehicle's mission as read from it, and the takeover under way.
         self.mission = MissionReader() if d.mode == "shield" else None
         self.takeover: _Takeover | None = None
+        self._handing_back: tuple[int, float, int] | None = None  # (mode, asked at, times)
+        self._yielded = False  # the pilot ended a takeover: none again until this episode ends
         self.takeover_delays_s: list[float] = []
         self._outbox: list[bytes] = []  # answers to the mission protocol, sent with the tick
         self._last_tracks: tuple[list[str], Any] = ([], None)
@@ -270,7 +275,7 @@ class CompanionCore:
                     self._log.warning(
                         "vehicle refused command %d (result %d)", ev.command, ev.result
                     )
-                elif ev.command == _DO_SET_MODE and self.takeover is not None:
+                elif ev.command == _DO_SET_MODE and ev.to_us and self.takeover is not None:
                     self._followed(t_rx_s)
             elif self.mission is not None:
                 self._mission_event(ev, t_rx_s)
@@ -354,6 +359,14 @@ class CompanionCore:
         if self.decoder.frame is None and t_s - self._origin_asked_s >= _ORIGIN_REQUEST_S:
             out += enc.request_origin()
             self._origin_asked_s = t_s
+        hb = self._handing_back
+        if hb is not None and self.status is not None and t_s - hb[1] >= _HAND_BACK_RETRY_S:
+            if hb[2] >= _HAND_BACK_TRIES:
+                self._log.warning("the vehicle did not return to its mission when asked")
+                self._handing_back = None
+            else:
+                out.append(self.encoder.set_mode(*self.status.request_for(hb[0])))
+                self._handing_back = (hb[0], t_s, hb[2] + 1)
         own_stale = self.own is None or t_s - self.own.t_s > self.cfg.daemon.own_state_timeout_s
         if self.status is not None and self.status.ardupilot and (own_stale or not self._asked):
             out += [enc.data_stream(s, hz) for s, hz in STREAMS_HZ]
@@ -388,9 +401,25 @@ class CompanionCore:
     def _watch_mode(self, st: VehicleStatus) -> None:
         """A mode change away from ours, after the vehicle followed us, wins at once: no
         setpoint and no mode request until the vehicle is put back in OFFBOARD / GUIDED (in
-        shield mode: or back in its mission)."""
-        if st.offboard and self.takeover is not None:
+        shield mode: or back in its mission). During a takeover, a mode other than ours and,
+        before the vehicle was seen in ours, the one taken over from is the pilot's too
+        (while commanding: a failsafe's Hold during lost inputs is no override)."""
+        tk = self.takeover
+        if tk is not None and st.offboard:
             self._followed(st.t_s)
+            tk.seen_offboard = True
+        elif tk is not None and self.commanding:
+            if tk.seen_offboard or st.custom_mode != tk.from_custom_mode:
+                reason = f"pilot took over ({mode_name(st)})"
+                self._drop_takeover(reason)
+                self._yielded = True  # this encounter is the pilot's: no new takeover in it
+                if not st.mission:  # back in its mission, shield watches again at once
+                    self.pilot_override = reason
+                return
+        elif tk is not None:  # not commanding (inputs lost): asked again once ready
+            tk.followed_s, tk.seen_offboard, tk.asked_s = None, False, -math.inf
+        if self._handing_back is not None and st.custom_mode == self._handing_back[0]:
+            self._handing_back = None
         if st.offboard or (self.mission is not None and st.mission):
             self.followed = self.followed or (self.commanding and st.offboard)
             self.pilot_override = ""
@@ -474,8 +503,8 @@ class CompanionCore:
             self.commanding = False
             self.followed = False  # a mode change while we are not commanding is no override
             self.stream_since_s = None
-            if self.takeover is not None:
-                self._event("takeover_end", reason)
+            if self.takeover is not None and reason != "own state lost":
+                self._event("takeover_end", reason)  # kept across a gap in the own state
                 self.takeover = None
         else:
             assert self.own is not None
@@ -505,7 +534,7 @@ class CompanionCore:
                 self.commanding = True
                 packets += self._offboard(t_s) if self.takeover is None else self._take_over(t_s)
             threat = self._threats(ids, res, p, v, est.p_ned_m, est.v_ned_mps)
-            self._episodes(t_s, res, threat, mode)
+            self._episodes(t_s, res, threat)
             if res.action is Action.BRAKE:
                 self.notices.push(SEVERITY_CRITICAL, f"Avoidance braking: {res.reason}"[:50])
             packets += self._collision(t_s, threat)
@@ -534,12 +563,13 @@ class CompanionCore:
         tk = self.takeover
         if tk is None:
             res = self.filter.step(p, v, v, est, None)
-            if not (res.intervened and st.mission):
+            if not (res.intervened and st.mission) or self._yielded:
                 return res, v, None
             tk = self.takeover = _Takeover(t_s, st.custom_mode, mode_name(st), v.copy())
             self._event("takeover_start", f"from {tk.from_name}")
+            self.mission.refresh()  # its current copy (a new mission may count as many items)
             self.notices.push(SEVERITY_WARNING, f"Shield: taking over from {tk.from_name}")
-        goal = self.mission.target_ned_m()
+        goal = self.mission.target_ned_m(self.decoder.locate_item)
         u_nom = tk.v_ned_mps if goal is None else goal_velocity(p, goal, self.cfg.goal)
         res = self.filter.step(p, v, u_nom, est, goal)
         if res.intervened:
@@ -551,7 +581,9 @@ class CompanionCore:
             and t_s - tk.clear_since_s >= self.cfg.daemon.shield_clear_s
         )
         if clear and tk.followed_s is not None:
-            self._hand_back(tk, st)
+            self._hand_back(tk, st, t_s)
+        elif clear:  # it never followed, and no longer needs to: it stays in its mission
+            self._drop_takeover("the vehicle did not follow; clear again")
         return res, u_nom, goal
 
     def _take_over(self, t_s: float) -> list[bytes]:
@@ -561,7 +593,7 @@ class CompanionCore:
         assert tk is not None and st is not None
         if tk.followed_s is not None or t_s - tk.asked_s < _TAKEOVER_RETRY_S:
             return []
-        tk.asked_s = t_s
+        tk.asked_s = self.offboard_requested_s = t_s
         self.we_requested_offboard = True
         return [self.encoder.set_mode(*st.mode_request(offboard=True))]
 
@@ -584,28 +616,38 @@ class CompanionCore:
         else:
             self._log.info("takeover followed after %.2f s", delay)
 
-    def _hand_back(self, tk: _Takeover, st: VehicleStatus) -> None:
-        """Clear: the mode taken over from, asked for; we stop commanding before the vehicle
-        leaves OFFBOARD / GUIDED, so that change is ours, not a pilot's."""
+    def _hand_back(self, tk: _Takeover, st: VehicleStatus, t_s: float) -> None:
+        """Clear: the mode taken over from, asked for (again each `_HAND_BACK_RETRY_S` until
+        a HEARTBEAT shows it, `housekeeping`); we stop commanding before the vehicle leaves
+        OFFBOARD / GUIDED, so that change is ours, not a pilot's."""
         self._outbox.append(self.encoder.set_mode(*st.request_for(tk.from_custom_mode)))
-        self._event("takeover_end", f"handed back to {tk.from_name}")
+        self._handing_back = (tk.from_custom_mode, t_s, 1)
         self.notices.push(SEVERITY_INFO, f"Shield: clear, back to {tk.from_name}")
-        self._event("commanding_stop", "handed back")
+        self._drop_takeover(f"handed back to {tk.from_name}", "handed back")
+        self.we_requested_offboard = False
+
+    def _drop_takeover(self, why: str, stop: str = "") -> None:
+        """The takeover ends (handed back, the pilot's, not needed): commanding stops."""
+        self._event("takeover_end", why)
+        if self.commanding:
+            self._event("commanding_stop", stop or why)
+            if not stop:
+                self.notices.push(SEVERITY_WARNING, f"Companion stops commanding: {why}"[:50])
         self._end_episodes()
         self.takeover = None
         self.commanding = False
         self.followed = False
         self.stream_since_s = None
-        self.we_requested_offboard = False
 
-    def _episodes(self, t_s: float, res: FilterResult, threat: Threat | None, mode: str) -> None:
+    def _episodes(self, t_s: float, res: FilterResult, threat: Threat | None) -> None:
         """Avoidance and fallback episodes: one event (and for avoidance one STATUSTEXT) at
         the start and one at the end, `_EPISODE_END_S` after the last intervening tick."""
         ep = self._avoiding
         if res.intervened:
             if ep is None:
                 ep = self._avoiding = _Episode(threat, self._aircraft_name(threat))
-                self.notices.push(SEVERITY_WARNING, _avoidance_text(mode, threat, ep.name))
+                acting = "goal" if self.commanding else "monitor"  # "would act" when watching
+                self.notices.push(SEVERITY_WARNING, _avoidance_text(acting, threat, ep.name))
                 self._event("intervention_start", threat.detail() if threat else "")
                 self.intervening = True
             ep.clear_since_s = None
@@ -616,13 +658,14 @@ class CompanionCore:
             ep.clear_since_s = t_s if ep.clear_since_s is None else ep.clear_since_s
             if t_s - ep.clear_since_s >= _EPISODE_END_S:
                 last = threat or ep.threat
-                self.notices.push(SEVERITY_INFO, _avoidance_text(mode, last, ep.name, True))
+                self.notices.push(SEVERITY_INFO, _avoidance_text("", last, ep.name, True))
                 who = f"{ep.threat.id}: " if ep.threat else ""
                 self._event(
                     "intervention_end", f"{who}largest deviation {ep.deviation_mps:.1f} m/s"
                 )
                 self._avoiding = None
                 self.intervening = False
+                self._yielded = False
         fallback = res.action in (Action.SOFTENED, Action.BRAKE)
         fb = self._fallback
         if fallback:

@@ -683,6 +683,7 @@ def test_the_operator_hears_each_change_once(caplog: pytest.LogCaptureFixture) -
         status=None, decoder=SimpleNamespace(frame=None), ticks=10, not_ready_reason="no own state",
         bank=SimpleNamespace(source_of=lambda i: "adsb" if i.startswith("icao") else "remote_id"),
         last_tracks=lambda: tracks[0], offboard_requested_s=-math.inf, commanding=False,
+        takeover=None,
     )  # fmt: skip
     hold, offboard = Mode.HOLD.custom_mode, Mode.OFFBOARD.custom_mode
     with caplog.at_level(logging.INFO, logger="companion.test"):

@@ -223,6 +223,29 @@ def test_a_pilots_mode_change_during_a_takeover_ends_it(autopilot: str, tmp_path
     assert s["violations"] == 0, s
 
 
+def test_the_pilot_putting_the_mission_back_during_a_takeover_ends_it(tmp_path: Path) -> None:
+    """Taken over, a ground station selects AUTO.MISSION again: the takeover ends at the
+    next HEARTBEAT and no setpoint follows; shield watches (no override stands) but leaves
+    this encounter to the pilot: no new takeover until its avoidance episode has ended."""
+    sc = _mission("px4")
+    ls = Lockstep(sc, CFG, tmp_path)
+    gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    while ls.sim.mode is not Mode.OFFBOARD and ls.sim.t_s < 10.0:
+        ls.step()
+    _fly(ls, 1.0)
+    assert ls.core.takeover is not None
+    msg = gcs.command_long_encode(
+        1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, *Mode.MISSION.value, 0, 0, 0, 0
+    )
+    ls.sim.receive(msg.pack(gcs))
+    _fly(ls, 1.5)
+    assert ls.core.takeover is None and not ls.core.commanding
+    assert ls.core.pilot_override == "" and ls.core.not_ready_reason == ""
+    sent = ls.core.setpoints_sent
+    assert set(_fly(ls, 3.0)) == {"MISSION"} and ls.core.setpoints_sent == sent
+    ls.finish()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(("autopilot", "via_mavproxy"), [("px4", False), ("ardupilot", True)])
 def test_shield_over_real_sockets(autopilot: str, via_mavproxy: bool, tmp_path: Path) -> None:

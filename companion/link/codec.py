@@ -174,6 +174,7 @@ class UpstreamSetpoint:
 class CommandAck:
     command: int
     result: int
+    to_us: bool = False  # addressed to our component (COMMAND_ACK's target fields)
 
 
 @dataclass(frozen=True)
@@ -195,12 +196,13 @@ class MissionCount:
 
 @dataclass(frozen=True)
 class MissionItem:
-    """A downloaded MISSION_ITEM_INT: its command and, for a global frame, where (local NED;
-    altitudes relative to home taken above the vehicle's home, else its NED origin)."""
+    """A downloaded MISSION_ITEM_INT: its command and, for a global frame with a position
+    (not 0, 0: "here" for ArduPilot's TAKEOFF, LAND, LOITER), where: latitude, longitude,
+    altitude and whether that is above home (`Decoder.locate_item` places it)."""
 
     seq: int
     command: int
-    p_ned_m: Arr | None
+    where: tuple[float, float, float, bool] | None
 
 
 @dataclass(frozen=True)
@@ -429,7 +431,11 @@ class Decoder:
                 t, msg.landed_state in (M.MAV_LANDED_STATE_ON_GROUND, M.MAV_LANDED_STATE_UNDEFINED)
             )
         if kind == "COMMAND_ACK":
-            return CommandAck(int(msg.command), int(msg.result))
+            to_us = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)) == (
+                self.link.vehicle_sysid,
+                self.link.own_compid,
+            )
+            return CommandAck(int(msg.command), int(msg.result), to_us)
         if kind == "MISSION_CURRENT":
             total = getattr(msg, "total", 0)  # MAVLink 2 extension: 0 not said, 65535 none
             return MissionCurrent(t, int(msg.seq), None if total == 0 else total % 65535)
@@ -450,17 +456,24 @@ class Decoder:
             return None
         if kind == "MISSION_COUNT":
             return MissionCount(int(msg.count))
-        p = None
-        if self.frame is not None and msg.frame in (*_MISSION_RELATIVE, *_MISSION_AMSL):
+        where = None
+        if msg.frame in (*_MISSION_RELATIVE, *_MISSION_AMSL) and (msg.x, msg.y) != (0, 0):
             lat, lon, z = msg.x * 1e-7, msg.y * 1e-7, float(msg.z)
             if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and math.isfinite(z)):
                 self._reject("mission item out of range")
                 return None
-            if msg.frame in _MISSION_RELATIVE:
-                home = self.frame.origin.alt_m if self.home_alt_m is None else self.home_alt_m
-                z += home
-            p = self.frame.to_ned(lat, lon, z)
-        return MissionItem(int(msg.seq), int(msg.command), p)
+            where = (lat, lon, z, msg.frame in _MISSION_RELATIVE)
+        return MissionItem(int(msg.seq), int(msg.command), where)
+
+    def locate_item(self, item: MissionItem) -> Arr | None:
+        """A mission item's position in the local NED frame as it is now (None without a
+        position or an origin): relative altitudes above HOME_POSITION's, else the origin's."""
+        if item.where is None or self.frame is None:
+            return None
+        lat, lon, z, relative = item.where
+        if relative:
+            z += self.frame.origin.alt_m if self.home_alt_m is None else self.home_alt_m
+        return self.frame.to_ned(lat, lon, z)
 
     def _utc_from_vehicle(self, time_unix_us: int, t: float) -> None:
         """The autopilot's UTC (GNSS time) as the Remote ID clock: it overrides the host's,

@@ -11,6 +11,7 @@ mission was uploaded).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,8 +48,12 @@ class MissionReader:
         changed = self.current is not None and ev.total != self._total
         self.current, self._total = ev, ev.total
         if changed:  # a new mission: read it again
-            self.count, self.items, self._want = None, {}, -1
-            self._asked_s = -math.inf
+            self.refresh()
+
+    def refresh(self) -> None:
+        """Read the mission again (at each takeover: a new mission may hold as many items)."""
+        self.count, self.items, self._want = None, {}, -1
+        self._asked_s, self._tries = -math.inf, 0
 
     def on_count(self, ev: MissionCount, t_s: float) -> str | int | None:
         """What to send in answer at `t_s` (as `poll` says it)."""
@@ -73,18 +78,23 @@ class MissionReader:
     def poll(self, t_s: float) -> str | int | None:
         """What to send now: "list" (MISSION_REQUEST_LIST), an item's seq
         (MISSION_REQUEST_INT), or None; "ack" answers are returned by `on_*` instead."""
+        if self._want is not None and self._want >= 0 and self._tries >= _RETRIES:
+            self.refresh()  # an item asked for in vain: the vehicle dropped the transfer
         wait = _RETRY_S if self._tries < _RETRIES else _BACKOFF_S
         if self._want is None or t_s - self._asked_s < wait:
             return None
         self._asked_s, self._tries = t_s, self._tries + 1
         return "list" if self._want == -1 else self._want
 
-    def target_ned_m(self) -> Arr | None:
-        """The position of the item flown to now (or the next item with one), if known."""
+    def target_ned_m(self, locate: Callable[[MissionItem], Arr | None]) -> Arr | None:
+        """The position of the item flown to now (or the next item with one), placed by
+        `locate` (`Decoder.locate_item`, the frame as it is now), if known."""
         if self.current is None or not self.complete:
             return None
         for seq in range(self.current.seq, len(self.items)):
             item = self.items.get(seq)
             if item is not None and item.command in _NAV_WITH_POSITION:
-                return item.p_ned_m
+                p = locate(item)
+                if p is not None:
+                    return p
         return None
