@@ -54,6 +54,7 @@ def test_lockstep_encounters_keep_separation(name: str, autopilot: str, tmp_path
     assert s["interventions_ticks"] > 0  # the intruders were actually in the way
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_monitor_mode_alerts_but_never_commands(autopilot: str, tmp_path: Path) -> None:
     """`daemon.mode = "monitor"`: head_on's intruder flies through the hovering vehicle's

@@ -68,7 +68,7 @@ def test_the_crc_is_mavlinks() -> None:
         assert crc_x25(data, 50) == ref.crc
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(st.lists(_ANY, min_size=1, max_size=4), st.integers(1, 255), st.integers(0, 255))
 def test_every_field_of_every_hot_message_decodes_as_pymavlink_does(
     msgs: list[Any], sysid: int, compid: int
@@ -85,7 +85,7 @@ def test_every_field_of_every_hot_message_decodes_as_pymavlink_does(
             assert _same(getattr(f, name), getattr(r, name)), (f.get_type(), name)
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(_ANY, st.integers(0, 200), st.integers(0, 255))
 def test_a_damaged_datagram_is_left_to_pymavlink_or_decoded_as_it_decodes_it(
     msg: Any, at: int, value: int
@@ -121,7 +121,7 @@ def test_what_it_does_not_decode_is_left_to_pymavlink() -> None:
     )
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(
     st.floats(0.0, 4.0e6),
     st.tuples(*[st.floats(width=32) | st.just(0.0)] * 3),

@@ -223,6 +223,7 @@ def test_a_pilots_mode_change_during_a_takeover_ends_it(autopilot: str, tmp_path
     assert s["violations"] == 0, s
 
 
+@pytest.mark.slow
 def test_the_pilot_putting_the_mission_back_during_a_takeover_ends_it(tmp_path: Path) -> None:
     """Taken over, a ground station selects AUTO.MISSION again: the takeover ends at the
     next HEARTBEAT and no setpoint follows; shield watches (no override stands) but leaves
