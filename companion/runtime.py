@@ -118,6 +118,14 @@ class _Episode:
     clear_since_s: float | None = None
     deviation_mps: float = 0.0
 
+    def over(self, active: bool, t_s: float) -> bool:
+        """This tick's part: still on while `active`; over once clear for `_EPISODE_END_S`."""
+        if active:
+            self.clear_since_s = None
+            return False
+        self.clear_since_s = t_s if self.clear_since_s is None else self.clear_since_s
+        return t_s - self.clear_since_s >= _EPISODE_END_S
+
 
 def mode_name(st: VehicleStatus) -> str:
     """The vehicle's mode as its autopilot names it (PX4's, ArduCopter's)."""
@@ -229,7 +237,6 @@ class CompanionCore:
         # commanding: the pilot (or the autopilot's failsafe) decided. Set: we stand back.
         self.followed = False
         self.pilot_override = ""
-        self.intervening = False
         self._avoiding: _Episode | None = None
         self._fallback: _Episode | None = None
         self.not_ready_reason = "starting"
@@ -238,7 +245,6 @@ class CompanionCore:
         self.ticks = 0
         self.setpoints_sent = 0
         self.reports_used = 0
-        self.fallback = False
         self.rejected_fleet: Counter[str] = Counter()
         self._events: list[TickEvent] = []
         self._asked = False  # the ArduPilot streams were requested
@@ -643,44 +649,28 @@ class CompanionCore:
         """Avoidance and fallback episodes: one event (and for avoidance one STATUSTEXT) at
         the start and one at the end, `_EPISODE_END_S` after the last intervening tick."""
         ep = self._avoiding
-        if res.intervened:
-            if ep is None:
-                ep = self._avoiding = _Episode(threat, self._aircraft_name(threat))
-                acting = "goal" if self.commanding else "monitor"  # "would act" when watching
-                self.notices.push(SEVERITY_WARNING, _avoidance_text(acting, threat, ep.name))
-                self._event("intervention_start", threat.detail() if threat else "")
-                self.intervening = True
-            ep.clear_since_s = None
-            ep.deviation_mps = max(
-                ep.deviation_mps, float(np.linalg.norm(res.u_ned_mps - res.u_nom_ned_mps))
-            )
-        elif ep is not None:
-            ep.clear_since_s = t_s if ep.clear_since_s is None else ep.clear_since_s
-            if t_s - ep.clear_since_s >= _EPISODE_END_S:
-                last = threat or ep.threat
-                self.notices.push(SEVERITY_INFO, _avoidance_text("", last, ep.name, True))
-                who = f"{ep.threat.id}: " if ep.threat else ""
-                self._event(
-                    "intervention_end", f"{who}largest deviation {ep.deviation_mps:.1f} m/s"
-                )
-                self._avoiding = None
-                self.intervening = False
-                self._yielded = False
+        if res.intervened and ep is None:
+            ep = self._avoiding = _Episode(threat, self._aircraft_name(threat))
+            acting = "goal" if self.commanding else "monitor"  # "would act" when watching
+            self.notices.push(SEVERITY_WARNING, _avoidance_text(acting, threat, ep.name))
+            self._event("intervention_start", threat.detail() if threat else "")
+        if ep is not None and res.intervened:
+            dev = float(np.linalg.norm(res.u_ned_mps - res.u_nom_ned_mps))
+            ep.deviation_mps = max(ep.deviation_mps, dev)
+        if ep is not None and ep.over(res.intervened, t_s):
+            last = threat or ep.threat
+            self.notices.push(SEVERITY_INFO, _avoidance_text("", last, ep.name, True))
+            who = f"{ep.threat.id}: " if ep.threat else ""
+            self._event("intervention_end", f"{who}largest deviation {ep.deviation_mps:.1f} m/s")
+            self._avoiding = None
+            self._yielded = False
         fallback = res.action in (Action.SOFTENED, Action.BRAKE)
-        fb = self._fallback
-        if fallback:
-            if fb is None:
-                self._fallback = _Episode(threat)
-                self._event("fallback_start", f"{res.action.value}: {res.reason}")
-                self.fallback = True
-            else:
-                fb.clear_since_s = None
-        elif fb is not None:
-            fb.clear_since_s = t_s if fb.clear_since_s is None else fb.clear_since_s
-            if t_s - fb.clear_since_s >= _EPISODE_END_S:
-                self._event("fallback_end")
-                self._fallback = None
-                self.fallback = False
+        if fallback and self._fallback is None:
+            self._fallback = _Episode(threat)
+            self._event("fallback_start", f"{res.action.value}: {res.reason}")
+        if self._fallback is not None and self._fallback.over(fallback, t_s):
+            self._event("fallback_end")
+            self._fallback = None
 
     def _aircraft_name(self, threat: Threat | None) -> str:
         """Its ADS-B callsign if any of its identities has one, else its ICAO address, UAS
@@ -690,15 +680,23 @@ class CompanionCore:
         calls = self.decoder.callsigns
         return next((calls[i] for i in self.bank.heard_as(threat.id) if i in calls), threat.name)
 
+    @property
+    def intervening(self) -> bool:
+        """An avoidance episode is open (`_episodes`)."""
+        return self._avoiding is not None
+
+    @property
+    def fallback(self) -> bool:
+        """A fallback (softened or braking) episode is open."""
+        return self._fallback is not None
+
     def _end_episodes(self) -> None:
         """Close open intervention/fallback episodes when commanding stops."""
-        if self.intervening:
+        if self._avoiding is not None:
             self._event("intervention_end", "not commanding")
-            self.intervening = False
             self._avoiding = None
-        if self.fallback:
+        if self._fallback is not None:
             self._event("fallback_end", "not commanding")
-            self.fallback = False
             self._fallback = None
 
     def _offboard(self, t_s: float) -> list[bytes]:

@@ -431,11 +431,7 @@ class Decoder:
                 t, msg.landed_state in (M.MAV_LANDED_STATE_ON_GROUND, M.MAV_LANDED_STATE_UNDEFINED)
             )
         if kind == "COMMAND_ACK":
-            to_us = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)) == (
-                self.link.vehicle_sysid,
-                self.link.own_compid,
-            )
-            return CommandAck(int(msg.command), int(msg.result), to_us)
+            return CommandAck(int(msg.command), int(msg.result), self._to_us(msg))
         if kind == "MISSION_CURRENT":
             total = getattr(msg, "total", 0)  # MAVLink 2 extension: 0 not said, 65535 none
             return MissionCurrent(t, int(msg.seq), None if total == 0 else total % 65535)
@@ -446,13 +442,14 @@ class Decoder:
             return None
         return None
 
+    def _to_us(self, msg: MavMessage) -> bool:
+        """Addressed to our component (target fields; absent ones count as not)."""
+        target = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))
+        return bool(target == (self.link.vehicle_sysid, self.link.own_compid))
+
     def _mission(self, kind: str, msg: MavMessage) -> Event | None:
         """The mission download's answers, when addressed to us and about the mission."""
-        to_us = (msg.target_system, msg.target_component) == (
-            self.link.vehicle_sysid,
-            self.link.own_compid,
-        )
-        if not to_us or msg.mission_type != M.MAV_MISSION_TYPE_MISSION:
+        if not self._to_us(msg) or msg.mission_type != M.MAV_MISSION_TYPE_MISSION:
             return None
         if kind == "MISSION_COUNT":
             return MissionCount(int(msg.count))
@@ -726,8 +723,11 @@ class Encoder:
 
     def _pack(self, msg: MavMessage) -> bytes:
         out = bytes(msg.pack(self.mav))
-        self.mav.seq = (self.mav.seq + 1) % 256
+        self._next_seq()
         return out
+
+    def _next_seq(self) -> None:
+        self.mav.seq = (self.mav.seq + 1) % 256
 
     def heartbeat(self) -> bytes:
         return self._pack(
@@ -746,7 +746,7 @@ class Encoder:
         if self.mav.signing.sign_outgoing:
             return self._pack(self.mav.set_position_target_local_ned_encode(*values))
         out = encode_setpoint(values, self.mav.srcSystem, self.mav.srcComponent, self.mav.seq)
-        self.mav.seq = (self.mav.seq + 1) % 256
+        self._next_seq()
         return out
 
     def statustext(self, severity: int, text: str) -> bytes:
