@@ -677,8 +677,9 @@ class CompanionCore:
         ID, system id or fleet name."""
         if threat is None:
             return ""
-        calls = self.decoder.callsigns
-        return next((calls[i] for i in self.bank.heard_as(threat.id) if i in calls), threat.name)
+        calls = self.decoder.callsigns  # keyed by identity, without a split's suffix
+        heard = (calls.get(tracks.base(i), "") for i in self.bank.heard_as(threat.id))
+        return next((c for c in heard if c), threat.name)
 
     @property
     def intervening(self) -> bool:
