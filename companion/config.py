@@ -24,6 +24,7 @@ REDACTED = "<redacted>"
 MQTT_PASSWORD_ENV = "COMPANION_MQTT_PASSWORD"  # `companion run` reads the password from here
 # Values never written anywhere (logs, records, configurations the tools write, messages).
 SECRET_KEYS = ("mqtt.password",)
+_ADSB_EMITTER_UAV = 14  # ADSB_EMITTER_TYPE_UAV
 _REFUSED_KEYS = {
     "link.signing_key": "a signing key is never put in the configuration, where logs and "
     "copies would carry it; put it in a file and set link.signing_key_file",
@@ -417,10 +418,34 @@ class TrafficConfig:
     # UTM_GLOBAL_POSITION: its 1-σ accuracies as 95 % radii, these when it states 0.
     utm_accuracy_m: float = field(default=30.0, metadata=rng(0.0, 1e4, open_lo=True))
     utm_velocity_accuracy_mps: float = field(default=3.0, metadata=rng(0.0, 1e3, open_lo=True))
+    # The fastest a neighbor heard on each source flies (3-D ground speed, m/s; 0: no bound).
+    # Between reports its position then lies within speed × age of where it was reported, so
+    # the bound's growth saturates (companion.core.observer: the reachable ball). A claim
+    # about the traffic, like barrier.neighbor_accel_max_mps2: the certificate holds for
+    # traffic inside it. ADS-B's emitter category UAV (14) has its own.
+    adsb_speed_max_mps: float = field(default=0.0, metadata=rng(0.0, 1e3))
+    adsb_uav_speed_max_mps: float = field(default=0.0, metadata=rng(0.0, 1e3))
+    cooperative_speed_max_mps: float = field(default=0.0, metadata=rng(0.0, 1e3))
+    remote_id_speed_max_mps: float = field(default=0.0, metadata=rng(0.0, 1e3))
+    utm_speed_max_mps: float = field(default=0.0, metadata=rng(0.0, 1e3))
     adsb: bool = True
     cooperative: bool = True
     remote_id: bool = True
     utm: bool = True
+
+    def speed_max(self, source: str, emitter_type: int | None = None) -> float | None:
+        """The configured speed bound of a report from `source` (ADS-B: by `emitter_type`
+        too); None where none is configured."""
+        cap = {
+            "adsb": self.adsb_uav_speed_max_mps
+            if emitter_type == _ADSB_EMITTER_UAV
+            else self.adsb_speed_max_mps,
+            "mavlink": self.cooperative_speed_max_mps,
+            "mqtt": self.cooperative_speed_max_mps,
+            "remote_id": self.remote_id_speed_max_mps,
+            "utm": self.utm_speed_max_mps,
+        }[source]
+        return cap if cap > 0.0 else None
 
 
 @dataclass(frozen=True)

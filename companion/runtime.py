@@ -318,7 +318,10 @@ class CompanionCore:
             return
         v = None if rep.v_ned_mps is None else np.asarray(rep.v_ned_mps, dtype=float)
         acc = self.cfg.mqtt.fleet_accuracy_m if rep.accuracy_m is None else rep.accuracy_m
-        nr = NeighborReport(tracks.fleet(rep.sender), t_rx_s - age_s, p, v, acc, "mqtt")
+        nr = NeighborReport(
+            tracks.fleet(rep.sender), t_rx_s - age_s, p, v, acc, "mqtt",
+            speed_max_mps=self.cfg.traffic.speed_max("mqtt"),
+        )  # fmt: skip
         res = self.bank.ingest(nr, t_rx_s)
         if res.accepted:
             self.reports_used += 1

@@ -36,6 +36,7 @@ def _adsb(
     lat: float = HOME[0] + 0.001,
     alt_type: int = 1,
     callsign: bytes = b"TEST\0\0\0\0\0",
+    emitter: int = M.ADSB_EMITTER_TYPE_UAV,
 ) -> bytes:
     msg = ap.adsb_vehicle_encode(
         icao,
@@ -47,7 +48,7 @@ def _adsb(
         1000,
         0,
         callsign,
-        14,
+        emitter,
         tslc,
         flags,
         1200,
@@ -73,6 +74,21 @@ def test_adsb_report_position_time_and_accuracy() -> None:
     # pressure altitude: its offset is vertical only, the horizontal accuracy unchanged
     assert rep_p.accuracy_m == pytest.approx(15.0) and rep.altitude_error_m == 0.0
     assert rep_p.altitude_error_m == pytest.approx(30.0)
+
+
+def test_each_source_states_its_configured_speed_bound() -> None:
+    """ADS-B by emitter category (UAV or not), the others by source; 0 configures none."""
+    dec, ap = _decoder(adsb_uav_speed_max_mps=13.0, adsb_speed_max_mps=130.0)
+    [uav] = dec.decode(_adsb(ap), 10.0)
+    [light] = dec.decode(_adsb(ap, icao=0x123456, emitter=M.ADSB_EMITTER_TYPE_LIGHT), 10.0)
+    assert isinstance(uav, NeighborReport) and isinstance(light, NeighborReport)
+    assert uav.speed_max_mps == 13.0 and light.speed_max_mps == 130.0
+    dec, ap = _decoder()
+    [rep] = dec.decode(_adsb(ap), 10.0)
+    assert isinstance(rep, NeighborReport) and rep.speed_max_mps is None
+    traffic = TrafficConfig(cooperative_speed_max_mps=15.0, utm_speed_max_mps=40.0)
+    assert traffic.speed_max("mavlink") == traffic.speed_max("mqtt") == 15.0
+    assert traffic.speed_max("utm") == 40.0 and traffic.speed_max("remote_id") is None
 
 
 def test_an_adsb_callsign_names_the_track_in_printable_ascii_only() -> None:

@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -12,9 +13,12 @@ from companion.core.observer import EstimatorBank, turn_transition, white_noise_
 from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from sim_bridge import intruders as im
 from sim_bridge.reports import ReportGenerator
-from sim_bridge.scenario import ReportModel, load_scenario
+from sim_bridge.scenario import ReportModel, load_scenario, parse_scenario
 from tools.bench import HINDSIGHT_PSDS, estimation_case, estimation_grid
 from tools.demo import DEFAULT_CONFIG, DEFAULT_SCENARIO, run_observed
+from tools.sitl import run_lockstep
+
+FLIGHT_CFG = load_config(Path(__file__).resolve().parents[1] / "configs" / "companion.toml")
 
 
 def _bank(**kw: object) -> EstimatorBank:
@@ -231,6 +235,7 @@ def test_bad_reports_rejected_with_reasons() -> None:
         "out of order or duplicate": NeighborReport("a", 9.0, np.array([1.0, 0, -50])),
         "future time stamp": NeighborReport("a", 20.0, np.array([100.0, 0.0, -50.0])),
         "invalid accuracy": NeighborReport("a", 11.0, np.zeros(3), None, -1.0),
+        "invalid speed bound": NeighborReport("a", 11.0, np.zeros(3), speed_max_mps=math.nan),
     }
     for reason, rep in cases.items():
         res = bank.ingest(rep, 11.0)
@@ -548,3 +553,111 @@ def test_the_imm_finds_the_turn_and_keeps_the_barriers_assumption(clockwise: boo
         truth.step(0.1)
     assert np.mean(mu_turn) > 0.8
     assert np.mean(pred_err["imm"]) < 0.8 * np.mean(pred_err["kalman"])
+
+
+def _rep(
+    t: float, p: list[float], v: list[float] | None, speed_max: float | None
+) -> NeighborReport:
+    vel = None if v is None else np.array(v)
+    return NeighborReport("a", t, np.array(p), vel, 5.0, speed_max_mps=speed_max)
+
+
+@pytest.mark.parametrize("kind", ["kalman", "imm", "nn"])
+def test_the_reachable_ball_holds_a_neighbor_at_its_speed_bound_and_stops_accelerating(
+    kind: str,
+) -> None:
+    """Tightest case: after its last report the neighbor flies at exactly its speed bound
+    V = 13 m/s, straight away from where it was reported, so it stays on the reachable
+    ball's surface less the report's error. That ball grows at V and no faster (b̈ = 0,
+    still: v̂ = â = 0); after a long silence it is the smaller one (the kinematic ball's
+    rate reaches V after (V − e_v)/a_max s and its radius later)."""
+    bank = _bank(kind=kind, retire_after_s=60.0)
+    for k in range(6):  # reports at 1 Hz of an aircraft flying 10 m/s north
+        t = float(k)
+        assert bank.ingest(_rep(t, [10.0 * t, 0.0, -50.0], [10.0, 0.0, 0.0], 13.0), t).accepted
+        bank.step(t)
+    p0 = np.array([50.0, 0.0, -50.0])
+    away = np.array([0.6, 0.8, 0.0])  # then 13 m/s in another direction, at once
+    smaller_at = None
+    for k in range(1, 301):
+        age = 0.1 * k
+        _, est = bank.step(5.0 + age)
+        reach = est.reach
+        assert reach is not None
+        truth = p0 + 13.0 * age * away
+        assert np.linalg.norm(truth - reach.p_ned_m[0]) <= reach.bound_m[0]
+        assert reach.p_ned_m[0] == pytest.approx(p0, abs=5.0)  # the estimate at the report
+        assert np.all(reach.v_ned_mps[0] == 0.0) and np.all(reach.a_ned_mps2[0] == 0.0)
+        assert reach.bound_rate_mps[0] == 13.0 and reach.bound_accel_mps2[0] == 0.0
+        if smaller_at is None and reach.bound_m[0] < est.bound_m[0]:
+            smaller_at = age
+    assert smaller_at is not None and smaller_at < 15.0
+    _, est = bank.step(35.0)  # 30 s of silence: the kinematic ball is far larger
+    assert est.reach is not None and est.reach.bound_m[0] < 0.5 * est.bound_m[0]
+
+
+def test_the_reachable_ball_is_the_smaller_from_a_first_report_without_velocity() -> None:
+    """A track born from a position alone: its velocity prior (k σ_V = 40 m/s) makes the
+    kinematic ball grow at 40 m/s, the reachable ball at the source's speed bound."""
+    bank = EstimatorBank(EstimatorConfig(kind="imm"), 1.0, 1.5)
+    assert bank.ingest(_rep(0.0, [100.0, 0.0, -50.0], None, 13.0), 0.0).accepted
+    _, est = bank.step(1.0)
+    assert est.reach is not None
+    assert est.bound_rate_mps[0] > 30.0 and est.reach.bound_rate_mps[0] == 13.0
+    assert est.reach.bound_m[0] < est.bound_m[0] - 20.0
+
+
+def test_without_a_speed_bound_there_is_no_reachable_ball() -> None:
+    bank = _bank(kind="kalman")
+    bank.ingest(_rep(0.0, [0.0, 0.0, -50.0], [10.0, 0.0, 0.0], None), 0.0)
+    _, est = bank.step(1.0)
+    assert est.reach is None and est.previous is not None
+    bank.ingest(NeighborReport("b", 1.0, np.zeros(3), None, 5.0, speed_max_mps=13.0), 1.0)
+    ids, est = bank.step(2.0)
+    assert est.reach is not None and ids == ["a", "b"]
+    assert np.isnan(est.reach.bound_m[0]) and np.isfinite(est.reach.bound_m[1])
+
+
+def test_a_report_that_outruns_its_speed_bound_drops_the_reachable_ball() -> None:
+    """A source that states 5 m/s for an aircraft flying 30 m/s: the second report lies
+    outside the reachable ball (beyond its own error), so the bound is wrong for this
+    aircraft and its track never uses it again; the kinematic ball carries on."""
+    bank = _bank(kind="kalman")
+    for k in range(4):
+        t = float(k)
+        assert bank.ingest(_rep(t, [30.0 * t, 0.0, -50.0], [30.0, 0.0, 0.0], 5.0), t).accepted
+        _, est = bank.step(t)
+        dropped = est.reach is None or bool(np.isnan(est.reach.bound_m[0]))
+        assert dropped == (k >= 1)
+    assert bank.too_fast == 1
+    assert np.isfinite(est.bound_m[0])
+
+
+@pytest.mark.parametrize("speed_max", [13.0, 0.0])
+def test_a_track_born_without_velocity_starts_inside_its_certificate(
+    tmp_path: Path, speed_max: float
+) -> None:
+    """Issue 36, finding 2 at a track's birth: a UAV on ADS-B, 1 Hz, no velocity in its
+    reports, crossing 40 m clear. Its first ball grows at k σ_V of the velocity prior
+    (40 m/s): without a speed bound every candidate's h was below zero for the first
+    seconds (h −409 m, softened commands, measured); with the flight configuration's
+    13 m/s the reachable ball certifies from the first report. Full MAVLink path (lockstep),
+    true separation on the simulator's ground truth."""
+    sc = parse_scenario({
+        "name": "born-blind", "duration_s": 5.0,
+        "own": {"start_ned_m": [0, 0, -50], "goal_ned_m": [300, 0, -50]},
+        "intruder": [{
+            "id": "X", "icao": 0xABC123,
+            "motion": {"kind": "crossing", "speed_mps": 10.0, "meet_time_s": 20.0,
+                       "own_speed_mps": 8.0, "angle_deg": 90.0, "lateral_offset_m": 40.0},
+            "report": {"rate_hz": 1.0, "latency_s": 0.5, "pos_noise_m": 5.0,
+                       "velocity_valid": False, "seed": 11},
+        }],
+    })  # fmt: skip
+    traffic = dataclasses.replace(FLIGHT_CFG.traffic, adsb_uav_speed_max_mps=speed_max)
+    s = run_lockstep(sc, dataclasses.replace(FLIGHT_CFG, traffic=traffic), tmp_path)
+    assert s["violations"] == 0 and s["min_true_separation_m"] >= 40.0
+    if speed_max:
+        assert s["actions"] == {"pass": s["ticks"]}
+    else:
+        assert s["actions"].get("softened", 0) > 25

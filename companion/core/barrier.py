@@ -90,38 +90,74 @@ class NeighborEstimates:
     # along a fixed direction m it is |m·L|, not ‖L‖; None: all of bound_m is isotropic.
     latency_ned_m: Arr | None = None
     # The same neighbors as estimated before their last report (NaN rows: none): the row
-    # uses whichever of the two uncertainty balls gives the larger h.
+    # uses whichever of the uncertainty balls gives the larger h.
     previous: NeighborEstimates | None = None
-    # The 2N rows [current; previous] when the producer has them in one piece (`stacked`):
-    # the barrier then assembles both balls without copying them together again.
-    both: NeighborEstimates | None = field(default=None, repr=False, compare=False)
+    # The same neighbors' reachable balls (NaN rows: no speed bound): where each was at its
+    # last report, still (v̂ = â = 0), the bound then plus the neighbor's speed bound times
+    # the age (ḃ = that speed, b̈ = 0): a bound that stops accelerating (companion.core.observer).
+    reach: NeighborEstimates | None = None
+    # All balls' rows [current; previous; reach] when the producer has them in one piece
+    # (`stacked`): the barrier then assembles them without copying them together again.
+    balls: NeighborEstimates | None = field(default=None, repr=False, compare=False)
 
     @staticmethod
-    def stacked(both: NeighborEstimates) -> NeighborEstimates:
-        """Current estimates (rows [0, N)) with `previous` (rows [N, 2N)) of `both`, as views."""
-        n = both.n // 2
-        head, tail = slice(0, n), slice(n, 2 * n)
-        vert, lat = both.vertical_m, both.latency_ned_m
+    def stacked(whole: NeighborEstimates, parts: int) -> NeighborEstimates:
+        """Current estimates (rows [0, N)) with `previous` (rows [N, 2N)) and, with
+        `parts` = 3, `reach` (rows [2N, 3N)) of `whole`, as views."""
+        n = whole.n // parts
+        vert, lat = whole.vertical_m, whole.latency_ned_m
 
         def part(
-            rows: slice,
+            k: int,
             previous: NeighborEstimates | None = None,
-            whole: NeighborEstimates | None = None,
+            reach: NeighborEstimates | None = None,
+            balls: NeighborEstimates | None = None,
         ) -> NeighborEstimates:
+            rows = slice(k * n, (k + 1) * n)
             return NeighborEstimates(
-                both.p_ned_m[rows],
-                both.v_ned_mps[rows],
-                both.bound_m[rows],
-                both.bound_rate_mps[rows],
-                both.bound_accel_mps2[rows],
-                both.a_ned_mps2[rows],
+                whole.p_ned_m[rows],
+                whole.v_ned_mps[rows],
+                whole.bound_m[rows],
+                whole.bound_rate_mps[rows],
+                whole.bound_accel_mps2[rows],
+                whole.a_ned_mps2[rows],
                 None if vert is None else vert[rows],
                 None if lat is None else lat[rows],
                 previous,
-                whole,
+                reach,
+                balls,
             )
 
-        return part(head, part(tail), both)
+        return part(0, part(1), part(2) if parts == 3 else None, whole)
+
+    @staticmethod
+    def concat(*parts: NeighborEstimates) -> NeighborEstimates:
+        """The rows of `parts` one after another (an optional part zero where one lacks it)."""
+
+        def opt(got: list[Arr | None], shape: tuple[int, ...]) -> Arr | None:
+            if all(g is None for g in got):
+                return None
+            return np.concatenate(
+                [
+                    np.zeros((e.n, *shape)) if g is None else g
+                    for e, g in zip(parts, got, strict=True)
+                ]
+            )
+
+        return NeighborEstimates(
+            np.concatenate([e.p_ned_m for e in parts]),
+            np.concatenate([e.v_ned_mps for e in parts]),
+            np.concatenate([e.bound_m for e in parts]),
+            np.concatenate([e.bound_rate_mps for e in parts]),
+            np.concatenate([e.bound_accel_mps2 for e in parts]),
+            np.concatenate([e.a_ned_mps2 for e in parts]),
+            opt([e.vertical_m for e in parts], ()),
+            opt([e.latency_ned_m for e in parts], (3,)),
+        )
+
+    def others(self) -> list[NeighborEstimates]:
+        """The alternative balls of the same neighbors: `previous`, `reach` (where given)."""
+        return [e for e in (self.previous, self.reach) if e is not None]
 
     @property
     def n(self) -> int:
@@ -187,6 +223,7 @@ class NeighborEstimates:
             None if self.vertical_m is None else pick(self.vertical_m),
             None if self.latency_ned_m is None else pick(self.latency_ned_m),
             None if self.previous is None else self.previous.select(idx),
+            None if self.reach is None else self.reach.select(idx),
         )
 
 
@@ -259,30 +296,16 @@ def barrier_rows(
     All candidates are assembled in one pass (numpy's cost is per call, not per row).
     """
     n = est.n
-    prev = est.previous
+    others = est.others()
     if n == 0:
         return _rows(
             p_ned_m, v_ned_mps, est.p_ned_m, est.v_ned_mps, est.a_ned_mps2, est.bound_m,
             est.bound_rate_mps, est.bound_accel_mps2, cfg, vehicle, q_weights(cfg),
             cfg.bound_scale, cfg.brake_accel_mps2,
         )  # fmt: skip
-    balls = est if prev is None else est.both
+    balls = est if not others else est.balls
     if balls is None:
-        assert prev is not None
-        balls = NeighborEstimates(
-            np.concatenate((est.p_ned_m, prev.p_ned_m)),
-            np.concatenate((est.v_ned_mps, prev.v_ned_mps)),
-            np.concatenate((est.bound_m, prev.bound_m)),
-            np.concatenate((est.bound_rate_mps, prev.bound_rate_mps)),
-            np.concatenate((est.bound_accel_mps2, prev.bound_accel_mps2)),
-            np.concatenate((est.a_ned_mps2, prev.a_ned_mps2)),
-            None
-            if est.vertical_m is None and prev.vertical_m is None
-            else np.concatenate([_vertical(e) for e in (est, prev)]),
-            None
-            if est.latency_ned_m is None and prev.latency_ned_m is None
-            else np.concatenate([_latency(e) for e in (est, prev)]),
-        )
+        balls = NeighborEstimates.concat(est, *others)
     m = balls.n
     qw: Arr = q_weights(cfg)
     s: float | Arr = cfg.bound_scale
@@ -507,14 +530,6 @@ def class_k(h: Arr, cfg: BarrierConfig) -> Arr:
     certificate's argument holds as for one slope."""
     out: Arr = np.where(h >= 0.0, cfg.alpha_per_s, cfg.recovery_per_s) * h
     return out
-
-
-def _vertical(est: NeighborEstimates) -> Arr:
-    return np.zeros(est.n) if est.vertical_m is None else est.vertical_m
-
-
-def _latency(est: NeighborEstimates) -> Arr:
-    return np.zeros((est.n, 3)) if est.latency_ned_m is None else est.latency_ned_m
 
 
 def _rows(

@@ -125,6 +125,7 @@ class _Noise:
     velocity_accuracy_mps: float
     time_uncertainty_s: float
     altitude_error_m: float
+    speed_max_mps: float = math.inf  # the report's stated speed bound (inf: none)
 
     @property
     def sigma_m(self) -> float:
@@ -143,11 +144,14 @@ class _NoiseEntry(NamedTuple):
     sigma2_m2: float  # σ² of its position error
     alt_m: float  # its altitude offset bound
     tilt_m: float  # that offset's horizontal part at the report's distance (D / R_min)
+    speed_max_mps: float  # its speed bound (inf: none)
 
     @staticmethod
     def of(hidden: tuple[float, Arr], noise: _Noise, p_ned_m: Arr) -> _NoiseEntry:
         tilt = noise.altitude_error_m * math.hypot(p_ned_m[0], p_ned_m[1]) / _EARTH_RADIUS_MIN_M
-        return _NoiseEntry(*hidden, noise.sigma_m**2, noise.altitude_error_m, tilt)
+        return _NoiseEntry(
+            *hidden, noise.sigma_m**2, noise.altitude_error_m, tilt, noise.speed_max_mps
+        )
 
 
 @dataclass(frozen=True)
@@ -174,6 +178,10 @@ _BOTH: dict[str, int | slice] = {
     # δt v̂ of a single identity's last report: the hidden latency's error lies on the
     # segment ±δt v̂ (its norm is inside hidden_m); zero on a merged track (isotropic).
     "latency_ned_m": slice(17, 20),
+    # The estimate's position at the last report (absolute) and the track's speed bound
+    # (inf: none), for the reachable ball: current rows only.
+    "p_meas": slice(20, 23),
+    "speed_max_mps": 23,
 }
 _BOTH_COLUMNS = max(c.stop if isinstance(c, slice) else c + 1 for c in _BOTH.values())
 
@@ -201,6 +209,8 @@ class _Tracks:
         self.sd, self.prev_sd = cols["sd"][:cap], cols["sd"][cap:]
         lat = cols["latency_ned_m"]
         self.latency_ned_m, self.prev_latency_ned_m = lat[:cap], lat[cap:]
+        self.p_meas, self.speed_max = cols["p_meas"][:cap], cols["speed_max_mps"][:cap]
+        self.too_fast = np.zeros(cap, dtype=bool)  # a report fell outside the reachable ball
         self.cap = cap
         self.z_meas = np.zeros((cap, 6))  # state at the last used report (centred)
         self.t_state = np.zeros(cap)
@@ -244,6 +254,7 @@ class EstimatorBank:
         self.rejected: Counter[str] = Counter()
         self.accepted = 0
         self.retired = 0
+        self.too_fast = 0  # tracks whose reports outran their stated speed bound
         self.t_now = -math.inf
         self._tr = _Tracks(cfg.max_tracks, cfg.hidden)
         self.assoc = Associations(
@@ -370,7 +381,10 @@ class EstimatorBank:
             and 0.0 <= alt_err <= _ACCURACY_MAX_M
         ):
             return self._reject("invalid accuracy")
-        noise = _Noise(acc, v_acc, dt_unc, alt_err)
+        speed_max = math.inf if rep.speed_max_mps is None else float(rep.speed_max_mps)
+        if not 0.0 < speed_max <= math.inf:  # NaN fails too
+            return self._reject("invalid speed bound")
+        noise = _Noise(acc, v_acc, dt_unc, alt_err, speed_max)
         if not rep.t_s <= t_rx_s + self.cfg.future_tolerance_s:
             return self._reject("future time stamp")
         if max(t_rx_s, self.t_now) - rep.t_s > self.cfg.max_report_age_s:
@@ -554,6 +568,7 @@ class EstimatorBank:
         tr.W[slot] = 0.0
         tr.nu_mean[slot] = 0.0
         tr.prev_ok[slot] = False
+        tr.too_fast[slot] = False
         # Unknown velocity: one speed scale per axis; else the report's own velocity noise.
         v_sd = self.cfg.speed_scale_mps if v is None else noise.sigma_v_mps
         tr.cov[slot] = np.diag([noise.sigma_m**2] * 3 + [v_sd**2] * 3)
@@ -565,6 +580,7 @@ class EstimatorBank:
         now = max(self.t_now, rep.t_s)
         tr.z_now[slot] = self._propagate(z[None, :], [slot], now - rep.t_s)[0]
         tr.t_state[slot] = now
+        tr.p_meas[slot] = p
         self.accepted += 1
         return IngestResult(True)
 
@@ -575,6 +591,7 @@ class EstimatorBank:
         bound's hidden-latency and bias terms are the largest over its identities' last
         reports: the estimate still carries what the other sources' reports left in it."""
         tr = self._tr
+        self._check_speed(slot, t_m, p, noise)
         tr.prev_ok[slot] = True
         tr.prev_origin[slot] = tr.origin[slot]
         tr.prev_z_now[slot] = tr.z_now[slot]
@@ -614,6 +631,26 @@ class EstimatorBank:
         now = max(self.t_now, t_m)
         tr.z_now[slot] = self._propagate(z_new[None, :], [slot], now - t_m)[0]
         tr.t_state[slot] = now
+        tr.p_meas[slot] = p + z_new[:3]
+
+    def _check_speed(self, slot: int, t_m: float, p: Arr, noise: _Noise) -> None:
+        """A report farther from the track's reachable ball than its own error (k σ, its
+        time's uncertainty at that speed, its altitude's offset bound) shows that the speed
+        bound its source states is wrong for this aircraft: the track loses its reachable
+        ball for good (counted in `too_fast`)."""
+        tr = self._tr
+        speed = float(tr.speed_max[slot])
+        if tr.too_fast[slot] or not math.isfinite(speed):
+            return
+        one = np.array([slot], dtype=np.intp)
+        b_report = float(self._ball(one, one, t_m)[1][0])
+        reach = b_report + speed * max(t_m - float(tr.t_meas[slot]), 0.0)
+        # The new report's own error: k σ, its time's uncertainty at that speed, its altitude's.
+        own = self.cfg.bound_sigmas * noise.sigma_m + noise.time_uncertainty_s * speed
+        own += noise.altitude_error_m
+        if float(np.linalg.norm(p - tr.p_meas[slot])) > reach + own:
+            tr.too_fast[slot] = True
+            self.too_fast += 1
 
     def _merged_noise(self, slot: int) -> None:
         """The bound's hidden-latency term, σ_P (with its bias part) and altitude offset of
@@ -625,9 +662,11 @@ class EstimatorBank:
         tr.hidden_m[slot] = max(e.hidden_m for e in last)
         tr.latency_ned_m[slot] = next(iter(last)).latency_ned_m if len(last) == 1 else 0.0
         vert, tilt = max(e.alt_m for e in last), max(e.tilt_m for e in last)
+        speed = math.inf if tr.too_fast[slot] else max(e.speed_max_mps for e in last)
         if tr.merge_m[slot] > 0.0:
             vert, tilt = max(vert, float(tr.vert_m[slot])), max(tilt, float(tr.tilt_m[slot]))
-        tr.vert_m[slot], tr.tilt_m[slot] = vert, tilt
+            speed = max(speed, float(tr.speed_max[slot]))
+        tr.vert_m[slot], tr.tilt_m[slot], tr.speed_max[slot] = vert, tilt, speed
         bias_var = self.cfg.bias_share * max(e.sigma2_m2 for e in last)
         tr.sd[slot] = _block_sd(tr.cov[slot], bias_var)
 
@@ -862,26 +901,61 @@ class EstimatorBank:
         if n == 0:
             return NeighborEstimates.empty()
         if self.cfg.bound != "default":
-            return self._ball(slots, slots, t_s)
-        both = self._ball(
+            return self._ball(slots, slots, t_s)[0]
+        both, b_report = self._ball(
             np.concatenate((slots, slots + tr.cap)), np.concatenate((slots, slots)), t_s
         )
         missing = ~tr.prev_ok[slots]
         if missing.any():  # no ball before the last report: NaN rows (the arrays are fresh)
-            rows = n + np.flatnonzero(missing)
-            for a in (both.p_ned_m, both.v_ned_mps, both.a_ned_mps2):
-                a[rows] = np.nan
-            for b in (both.bound_m, both.bound_rate_mps, both.bound_accel_mps2):
-                b[rows] = np.nan
-            if both.vertical_m is not None:
-                both.vertical_m[rows] = np.nan
-        return NeighborEstimates.stacked(both)
+            _nan_rows(both, n + np.flatnonzero(missing))
+        speed = tr.speed_max[slots]
+        if not np.isfinite(speed).any():
+            return NeighborEstimates.stacked(both, 2)
+        reach = self._reach(both, b_report[:n], slots, speed, t_s)
+        return NeighborEstimates.stacked(NeighborEstimates.concat(both, reach), 3)
+
+    def _reach(
+        self,
+        both: NeighborEstimates,
+        b_report: Arr,
+        slots: NDArray[np.intp],
+        speed: Arr,
+        t_s: float,
+    ) -> NeighborEstimates:
+        """The reachable balls of tracks `slots` (the current rows of `both`): where the
+        estimate was at the last report, still, with the bound then plus the speed bound V
+        times the age. Sound whatever the motion model: the true neighbor was within that
+        bound of it at the report (A1 at age 0) and has flown at most V·age since. Its
+        growth ḃ = V does not accelerate (b̈ = 0, â = 0: A2 holds), so it is the smaller
+        ball after a long silence, and from the first report of a track whose reports carry
+        no velocity (there ḃ = k σ_V of the velocity prior, 40 m/s). NaN rows: no bound."""
+        tr = self._tr
+        n = slots.size
+        age = np.maximum(t_s - tr.t_meas[slots], 0.0)
+        with np.errstate(invalid="ignore"):
+            b = b_report + speed * age
+        zeros = np.zeros((n, 3))
+        reach = NeighborEstimates(
+            tr.p_meas[slots],
+            zeros,
+            b,
+            speed.copy(),
+            np.zeros(n),
+            zeros.copy(),
+            None if both.vertical_m is None else both.vertical_m[:n].copy(),
+            None if both.latency_ned_m is None else both.latency_ned_m[:n].copy(),
+        )
+        none = ~np.isfinite(speed)
+        if none.any():
+            _nan_rows(reach, np.flatnonzero(none))
+        return reach
 
     def _ball(
         self, rows: NDArray[np.intp], slots: NDArray[np.intp], t_s: float
-    ) -> NeighborEstimates:
+    ) -> tuple[NeighborEstimates, Arr]:
         """Estimates and bounds at t_s of storage rows `rows` (current track states are rows
-        [0, cap), those before the last report [cap, 2 cap)) of tracks `slots`."""
+        [0, cap), those before the last report [cap, 2 cap)) of tracks `slots`, and each
+        row's bound at its report (age 0; the default bound only, else zeros)."""
         tr = self._tr
         col = tr.both[rows]  # one gather of every column the bound reads (a fresh copy)
         z = col[:, _BOTH["z_now"]]
@@ -907,6 +981,7 @@ class EstimatorBank:
         age = np.maximum(t_s - col[:, _BOTH["t_meas"]], 0.0)
         innov = col[:, _BOTH["innov_m"]] / math.sqrt(self.cfg.gamma)
         b_ddot = np.zeros(rows.size)
+        b_report = np.zeros(rows.size)
         vert = lat = None
         if self.cfg.bound == "none":
             b = np.zeros(rows.size)
@@ -928,13 +1003,24 @@ class EstimatorBank:
             # offset is a solution of the CV model): it adds to the bound, vertically only
             # but for its tilt into the origin's horizontal plane (D/R, in b − b_v).
             vert = col[:, _BOTH["vert_m"]]
-            b = b0 + vert + col[:, _BOTH["tilt_m"]] + eps_v * age + 0.5 * acc * age**2
+            b_report = b0 + vert + col[:, _BOTH["tilt_m"]]
+            b = b_report + eps_v * age + 0.5 * acc * age**2
             b_dot = eps_v + acc * age
             b_ddot = acc
             if not vert.any():
                 vert = None
             lat = col[:, _BOTH["latency_ned_m"]]
-        return NeighborEstimates(p, v, b, b_dot, b_ddot, a, vert, lat)
+        return NeighborEstimates(p, v, b, b_dot, b_ddot, a, vert, lat), b_report
+
+
+def _nan_rows(est: NeighborEstimates, rows: NDArray[np.intp]) -> None:
+    """Mark `rows` of freshly built estimates as none (NaN: the barrier never picks them)."""
+    for a in (est.p_ned_m, est.v_ned_mps, est.a_ned_mps2):
+        a[rows] = np.nan
+    for b in (est.bound_m, est.bound_rate_mps, est.bound_accel_mps2):
+        b[rows] = np.nan
+    if est.vertical_m is not None:
+        est.vertical_m[rows] = np.nan
 
 
 def turn_transition(omega_rps: float, dt_s: float) -> Arr:

@@ -29,6 +29,9 @@ class NeighborReport:
     cannot state, e.g. below `tslc`'s whole second). `altitude_error_m` bounds an error of
     the altitude alone that no filtering averages out (a pressure altitude's offset from the
     geometric height: QNH or standard pressure); the bound carries it as a vertical-only part.
+    `speed_max_mps` bounds the aircraft's 3-D ground speed, as its source or category
+    states it (the configured cap of a traffic source: `TrafficConfig`); None: no bound. With
+    it the estimator also offers the reachable ball about the report (its growth saturates).
     """
 
     id: str
@@ -40,3 +43,4 @@ class NeighborReport:
     velocity_accuracy_mps: float | None = None
     time_uncertainty_s: float = 0.0
     altitude_error_m: float = 0.0
+    speed_max_mps: float | None = None

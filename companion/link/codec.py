@@ -548,6 +548,7 @@ class Decoder:
             self.traffic.adsb_velocity_accuracy_mps,
             half,
             alt_err,
+            self.traffic.speed_max("adsb", int(msg.emitter_type)),
         )
 
     def _callsign(self, track_id: str, raw: str | bytes) -> None:
@@ -574,6 +575,7 @@ class Decoder:
             self.traffic.cooperative_accuracy_m,
             "mavlink",
             self.traffic.cooperative_velocity_accuracy_mps,
+            speed_max_mps=self.traffic.speed_max("mavlink"),
         )
 
     def _remote_id(self, msg: MavMessage, t: float) -> NeighborReport | None:
@@ -623,7 +625,7 @@ class Decoder:
         age_s, half_s = age
         return NeighborReport(
             tracks.remote_id(ident), t - age_s, p, v, accuracy, "remote_id", speed_acc, half_s,
-            alt_err,
+            alt_err, self.traffic.speed_max("remote_id"),
         )  # fmt: skip
 
     def _basic_id(self, msg: MavMessage) -> Identity | None:
@@ -676,7 +678,10 @@ class Decoder:
             age_s, half_s = max(age_s, 0.0), _UTM_TIME_HALF_S
         else:
             age_s = half_s = tr.remote_id_unknown_age_s
-        return NeighborReport(tracks.utm(uas), t - age_s, p, v, accuracy, "utm", v_acc, half_s)
+        return NeighborReport(
+            tracks.utm(uas), t - age_s, p, v, accuracy, "utm", v_acc, half_s,
+            speed_max_mps=self.traffic.speed_max("utm"),
+        )  # fmt: skip
 
     def _odid_age(self, timestamp_s: float, accuracy: int, t: float) -> tuple[float, float] | None:
         """(age, half-width of its uncertainty) of a Remote ID timestamp received at t. The
