@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
 from companion.errors import ConfigError
+from companion.sources import SOURCES
 
 T = TypeVar("T")
 
@@ -433,18 +434,18 @@ class TrafficConfig:
     remote_id: bool = True
     utm: bool = True
 
+    def deaf(self) -> TrafficConfig:
+        """This configuration with every source it switches off (`companion.sources`)."""
+        off: dict[str, Any] = {s.enable: False for s in SOURCES.values() if s.enable}
+        return replace(self, **off)
+
     def speed_max(self, source: str, emitter_type: int | None = None) -> float | None:
         """The configured speed bound of a report from `source` (ADS-B: by `emitter_type`
         too); None where none is configured."""
-        cap = {
-            "adsb": self.adsb_uav_speed_max_mps
-            if emitter_type == _ADSB_EMITTER_UAV
-            else self.adsb_speed_max_mps,
-            "mavlink": self.cooperative_speed_max_mps,
-            "mqtt": self.cooperative_speed_max_mps,
-            "remote_id": self.remote_id_speed_max_mps,
-            "utm": self.utm_speed_max_mps,
-        }[source]
+        key = SOURCES[source].speed_key
+        if source == "adsb" and emitter_type == _ADSB_EMITTER_UAV:
+            key = "adsb_uav_speed_max_mps"
+        cap = float(getattr(self, key))
         return cap if cap > 0.0 else None
 
 

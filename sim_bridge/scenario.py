@@ -48,6 +48,7 @@ from companion.config import VehicleConfig, load_section, read_toml, rng
 from companion.core import tracks
 from companion.errors import ConfigError, ScenarioError
 from companion.link.ardupilot import GUID_TIMEOUT_S
+from companion.sources import PRESSURE_ALTITUDE, SIMULATED
 from sim_bridge import intruders as im
 
 Triple = tuple[float, float, float]
@@ -196,9 +197,6 @@ class OwnSpec:
     # (the mission protocol), starts it in AUTO.MISSION / AUTO and flies the companion in
     # shield mode; goal_ned_m should be its last waypoint.
     mission_ned_m: tuple[Triple, ...] = ()
-
-
-_ANNOUNCE = ("adsb", "mavlink", "remote_id", "utm")
 
 
 @dataclass(frozen=True)
@@ -369,8 +367,8 @@ def parse_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
 
 def _announce(announce: object, prefix: str, ident: str, icao: int, sysid: int) -> str:
     """A checked `announce` value: the source exists and the aircraft has its identity."""
-    if announce not in _ANNOUNCE:
-        raise ConfigError(f"{prefix}.announce = {announce!r} is not one of {list(_ANNOUNCE)}")
+    if announce not in SIMULATED:
+        raise ConfigError(f"{prefix}.announce = {announce!r} is not one of {list(SIMULATED)}")
     assert isinstance(announce, str)
     if announce == "remote_id" and len(ident.encode()) > 20:
         raise ConfigError(f"{prefix}.id must be at most 20 bytes when announce = 'remote_id'")
@@ -417,20 +415,17 @@ def _also(
             _check_altitude_type(model, announce, f"{where}.report")
         else:  # the parent's report model; a source without pressure altitude reports height
             model = dataclasses.replace(report, seed=report.seed + 1 + j)
-            if announce not in _PRESSURE_SOURCES:
+            if announce not in PRESSURE_ALTITUDE:
                 model = dataclasses.replace(model, altitude_type="geometric", altitude_offset_m=0.0)
         out.append((announce, model))
     return tuple(out)
 
 
-_PRESSURE_SOURCES = ("adsb", "remote_id")  # the messages that can carry a pressure altitude
-
-
 def _check_altitude_type(model: ReportModel, announce: str, where: str) -> None:
-    if model.altitude_type == "pressure" and announce not in _PRESSURE_SOURCES:
+    if model.altitude_type == "pressure" and announce not in PRESSURE_ALTITUDE:
         raise ConfigError(
             f"{where}.altitude_type = 'pressure': announce = {announce!r} sends a geometric "
-            f"height (only {list(_PRESSURE_SOURCES)} carry a pressure altitude)"
+            f"height (only {list(PRESSURE_ALTITUDE)} carry a pressure altitude)"
         )
 
 

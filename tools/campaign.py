@@ -51,6 +51,7 @@ from companion.core.barrier import q_distance, q_weights
 from companion.errors import ConfigError
 from companion.geodesy import LocalFrame
 from companion.logs.flightlog import json_safe
+from companion.sources import SOURCES
 from sim_bridge.scenario import (
     IntruderSpec,
     OwnSpec,
@@ -285,25 +286,17 @@ class Draws(Protocol):
 MAX_DRAWS = 200  # draws of one encounter's class before `generate` gives up
 TOO_CLOSE = "intruder too close at start"
 
-_SOURCE_ACCURACY = {  # announce → the TrafficConfig field of its stated 95 % accuracy
-    "adsb": "adsb_accuracy_m",
-    "mavlink": "cooperative_accuracy_m",
-    "remote_id": "remote_id_accuracy_m",
-    "utm": "utm_accuracy_m",
-}
-
 
 def start_margins_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
     """Per intruder: its Q-distance from the own start at t = 0 less what the own vehicle
-    needs there to react from rest, r_h + b0 + τ c + c²/(2 a_b) (≥ 0: the encounter can
-    be flown safely at all). c is the intruder's closing speed towards the own start
-    (≥ 0, the rate at which that Q-distance falls) plus barrier.velocity_error_mps; τ is
-    vehicle.tau_s, a_b barrier.brake_hor_mps2 and r_h barrier.r_h_m of `cfg` (the
-    configuration the spec names, not a method's variant). b0, the bound the first report
-    starts from, is the 95 % accuracy `cfg.traffic` states for the intruder's source
-    (adsb_accuracy_m, cooperative_accuracy_m, remote_id_accuracy_m, utm_accuracy_m); for
-    an aircraft heard on several sources, the smallest of theirs (the best the companion
-    can hold it to)."""
+    needs there to react from rest, r_h + b0 + (δ + τ) c + c²/(2 a_b) (≥ 0: the encounter
+    can be flown safely at all). c is the intruder's closing speed towards the own start
+    (≥ 0, the rate at which that Q-distance falls) plus barrier.velocity_error_mps; δ is
+    barrier.reaction_delay_s, τ vehicle.tau_s, a_b barrier.brake_hor_mps2 and r_h
+    barrier.r_h_m of `cfg` (the configuration the spec names, not a method's variant). b0,
+    the bound the first report starts from, is the 95 % accuracy `cfg.traffic` states for
+    the intruder's source (its `companion.sources` accuracy key); for an aircraft heard on
+    several sources, the smallest of theirs (the best the companion can hold it to)."""
     bar, tau = cfg.barrier, cfg.vehicle.tau_s
     own = np.asarray(sc.own.start_ned_m, dtype=float)
     qw = q_weights(bar)
@@ -315,8 +308,9 @@ def start_margins_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
         c_mps = max(0.0, -rate) + bar.velocity_error_mps
         if not math.isfinite(c_mps):
             c_mps = float(np.linalg.norm(motion.v_ned_mps)) + bar.velocity_error_mps
-        b0_m = min(getattr(cfg.traffic, _SOURCE_ACCURACY[a]) for a, _ in spec_i.sources)
-        need_m = bar.r_h_m + b0_m + tau * c_mps + c_mps**2 / (2.0 * bar.brake_hor_mps2)
+        b0_m = min(getattr(cfg.traffic, SOURCES[a].accuracy_key) for a, _ in spec_i.sources)
+        react_s = bar.reaction_delay_s + tau
+        need_m = bar.r_h_m + b0_m + react_s * c_mps + c_mps**2 / (2.0 * bar.brake_hor_mps2)
         out.append(dist_m - need_m)
     return out
 
@@ -601,12 +595,7 @@ def method_config(base: CompanionConfig, method: str, enc: Encounter) -> Compani
     goal = dataclasses.replace(base.goal, cruise_mps=enc.cruise_mps)
     cfg = dataclasses.replace(base, vehicle=vehicle, goal=goal)
     if method == "nominal":  # deaf: hears no traffic source at all
-        return dataclasses.replace(
-            cfg,
-            traffic=dataclasses.replace(
-                cfg.traffic, adsb=False, cooperative=False, remote_id=False, utm=False
-            ),
-        )
+        return dataclasses.replace(cfg, traffic=cfg.traffic.deaf())
     if method == "raw_cbf":
         return dataclasses.replace(
             cfg, estimator=dataclasses.replace(cfg.estimator, kind="raw", bound="none")

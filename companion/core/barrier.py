@@ -281,7 +281,9 @@ def barrier_rows(
 
     * With `est.previous`, the ball before the last report is a candidate too: the neighbor
       lies in both, and h no longer drops at a report whose correction moves the estimate
-      towards us (h after ≥ h of the ball before).
+      towards us (h after ≥ h of the ball before). With `est.reach`, so is the reachable
+      ball (still, growing at the neighbor's speed bound: v̂ = â = 0, b̈ = 0, so (A2)
+      holds for it whatever a_max), which stops the bound's growth from accelerating.
     * Distance form: each ball has a horizontal-separation candidate, the same barrier with
       Q = diag(1, 1, 0) and s = 1 against the bound less its vertical-only part
       (`est.vertical_m`, a pressure altitude's offset) and braking at
