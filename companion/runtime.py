@@ -31,7 +31,7 @@ from companion.core import tracks
 from companion.core.cpa import CpaSwitch, closest_approach
 from companion.core.filter import Action, Avoidance, FilterResult, SafetyFilter
 from companion.core.nominal import goal_velocity
-from companion.core.observer import EstimatorBank
+from companion.core.observer import EstimatorBank, IngestResult
 from companion.core.report import NeighborReport
 from companion.fleet.feed import FleetReport
 from companion.link import px4
@@ -265,8 +265,7 @@ class CompanionCore:
             if isinstance(ev, OwnState):
                 self.own = ev
             elif isinstance(ev, NeighborReport):
-                if self.bank.ingest(ev, t_rx_s).accepted:
-                    self.reports_used += 1
+                self._use(ev, t_rx_s)
             elif isinstance(ev, Identity):
                 self.bank.declare_identity(ev.track_id, ev.uas_id)
             elif isinstance(ev, VehicleStatus):
@@ -322,11 +321,23 @@ class CompanionCore:
             tracks.fleet(rep.sender), t_rx_s - age_s, p, v, acc, "mqtt",
             speed_max_mps=self.cfg.traffic.speed_max("mqtt"),
         )  # fmt: skip
-        res = self.bank.ingest(nr, t_rx_s)
+        res = self._use(nr, t_rx_s)
+        if not res.accepted:
+            self.rejected_fleet[res.reason] += 1
+
+    def _use(self, rep: NeighborReport, t_rx_s: float) -> IngestResult:
+        """Hand a report to the estimator; say so when it shows its source's speed bound wrong."""
+        too_fast = self.bank.too_fast
+        res = self.bank.ingest(rep, t_rx_s)
         if res.accepted:
             self.reports_used += 1
-        else:
-            self.rejected_fleet[res.reason] += 1
+        if self.bank.too_fast > too_fast:
+            self._log.warning(
+                "%s flies faster than the %.0f m/s its source (%s) states: its track no longer "
+                "uses that speed bound",
+                rep.id, rep.speed_max_mps or math.nan, rep.source,
+            )  # fmt: skip
+        return res
 
     def set_stream_links(self, vehicle: bool, upstream: bool) -> None:
         """Which links are byte streams (serial), where a frame may span two reads; on a
@@ -392,6 +403,7 @@ class CompanionCore:
             "rejected_mavlink": dict(self.decoder.rejected),
             "rejected_upstream": dict(self.upstream_decoder.rejected),
             "rejected_reports": dict(self.bank.rejected),
+            "speed_bound_exceeded": self.bank.too_fast,
             "association": dict(self.bank.assoc.counts),
             "rejected_fleet": dict(self.rejected_fleet),
             "received": dict(self.decoder.received),

@@ -753,3 +753,27 @@ def test_run_exits_non_zero_without_a_vehicle_and_130_on_sigint(tmp_path: Path) 
     assert timed.returncode == 1, err_timed
     assert "no HEARTBEAT from the vehicle" in err_timed and "after 5 s" in err_timed
     assert "no vehicle ever answered" in err_timed
+
+
+def test_a_track_that_outruns_its_sources_speed_bound_is_named_and_counted(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """The flight configuration states 13 m/s for ADS-B UAVs; a UAV reported 100 m further
+    on after 1 s shows that wrong for it: the operator is told which track, the counters
+    say how many, and its track drops the reachable ball (tests/test_observer.py)."""
+    core = CompanionCore(CFG)
+    ap = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    org = ap.gps_global_origin_encode(473977420, 85455940, 488000, 0)
+    core.handle_vehicle(bytes(org.pack(ap)), 0.0)
+    flags = M.ADSB_FLAGS_VALID_COORDS | M.ADSB_FLAGS_VALID_ALTITUDE
+    for k, lat_e7 in enumerate((473987420, 473996420)):  # 111 m, then 100 m north
+        msg = ap.adsb_vehicle_encode(
+            0xABCDEF, lat_e7, 85455940, 1, 538000, 0, 0, 0, b"FAST\0\0\0\0\0",
+            M.ADSB_EMITTER_TYPE_UAV, 0, flags, 0,
+        )  # fmt: skip
+        with caplog.at_level(logging.WARNING, logger="companion.runtime"):
+            core.handle_vehicle(bytes(msg.pack(ap)), 1.0 + k)
+    assert core.counters()["reports_used"] == 2
+    assert core.counters()["speed_bound_exceeded"] == 1
+    [warning] = [r.getMessage() for r in caplog.records if "faster" in r.getMessage()]
+    assert "icao:ABCDEF" in warning and "13 m/s" in warning and "adsb" in warning
