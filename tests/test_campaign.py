@@ -411,7 +411,7 @@ def test_the_envelope_bounds_a_miss_distance_only_when_it_states_one(tmp_path: P
 
 def test_start_margin_is_distance_less_what_reacting_from_rest_needs() -> None:
     """An intruder 100 m north closing at 5 m/s on ADS-B: c = 5 + ε_v; needed
-    r_h + adsb_accuracy + τ c + c²/(2 a_b). Also heard on MAVLink, its better accuracy
+    r_h + adsb_accuracy + (δ + τ) c + c²/(2 a_b). Also heard on MAVLink, its better accuracy
     counts; one flying away closes at ε_v only."""
     _, cfg = load_spec(ENVELOPE)
     bar, tr = cfg.barrier, cfg.traffic
@@ -441,6 +441,10 @@ def test_start_margin_is_distance_less_what_reacting_from_rest_needs() -> None:
     assert m3 == pytest.approx(100.0 - need(bar.velocity_error_mps, tr.adsb_accuracy_m))
     (m4,) = start_margins_m(scenario(-40.0), cfg)
     assert m4 < 0.0  # 100 m at 40 m/s cannot be flown safely from rest
+    # A reaction delay δ (shield mode's takeover) is flown at the closing speed first.
+    late = dataclasses.replace(cfg, barrier=dataclasses.replace(bar, reaction_delay_s=0.5))
+    (m5,) = start_margins_m(scenario(-5.0), late)
+    assert m5 == pytest.approx(m - 0.5 * c)
 
 
 def test_draws_that_cannot_happen_are_drawn_again_in_their_class() -> None:
