@@ -354,35 +354,32 @@ def barrier_rows(
         # neighbor faster than us: the line of sight): hold one that can, where one has h ≥ 0.
         # The kinematic balls' growth is left out: it restarts at every report from e_v, and
         # with it a slow neighbor's line of sight was refused and the vehicle flew beside it
-        # for 40 s. The reachable ball's is not: it is still, its growth V is all its motion
-        # (with it left out, its line of sight was held against a neighbor faster than us
-        # from behind, and envelope encounter 865 lost separation at brake 3 for 5.2 s).
+        # for 40 s. The reachable ball's is not: it is still, and its growth V is all its
+        # motion (at V above our speed none of its candidates can be held).
         k_dirs = (k - k_ball) * n // balls.n
         v_all = np.concatenate((rep(balls.v_ned_mps), np.tile(balls.v_ned_mps, (k_dirs, 1))))
         still = np.zeros(balls.n)
         if est.reach is not None:
             still[balls.n - n :] = np.nan_to_num(est.reach.bound_rate_mps)
         growth_all = np.concatenate((s * rep(still), np.tile(still, k_dirs)))
-        empty = ~rows.coef.any(axis=1)  # c ≤ 0: h cannot fall, nothing to hold
+        empty = rows.coef.any(axis=1) == 0  # c ≤ 0: h cannot fall, nothing to hold
         holdable = (empty | _opens(rows.coef, v_all, growth_all, vehicle)).reshape(k, n)
         held = np.where(holdable, h, -np.inf)
         top_held = held.argmax(axis=0)
         pick = np.where(held[top_held, cols] >= 0.0, top_held, best)
         lost = h[best, cols] < 0.0
-        if lost.any():
-            # Outside every candidate: recover along the largest ball that can open (its
-            # growth counted), else along the largest candidate that can be held (a still
-            # reachable ball growing faster than we fly is neither: with it as the largest,
-            # encounter 865, born inside every candidate, lost separation for 5.2 s).
-            m_ball = k_ball * n
-            growth = np.nan_to_num(s * rep(balls.bound_rate_mps), nan=np.inf)
-            opens = _opens(rows.coef[:m_ball], rep(balls.v_ned_mps), growth, vehicle)
-            open_h = np.where(opens.reshape(k_ball, n), h[:k_ball], -np.inf)
-            ball = open_h.argmax(axis=0)
-            held_any = np.isfinite(held[top_held, cols])
-            fallback = np.where(held_any, top_held, pick)
-            recover = np.where(np.isfinite(open_h[ball, cols]), ball, fallback)
-            pick = np.where(lost, recover, pick)
+        if lost.any():  # outside every candidate: recover along a ball where it can open
+            # A still reachable ball growing faster than we fly can be neither held nor
+            # recovered along: with it as the largest, envelope encounter 865 (born inside
+            # every candidate, brake 3) lost separation for 5.2 s. Leave such rows out here.
+            h_rec = np.where((growth_all > 0.0).reshape(k, n) & ~holdable, -np.inf, h)
+            h_rec = np.where(np.isfinite(h_rec).any(axis=0), h_rec, h)
+            rec_best = h_rec.argmax(axis=0)
+            ball = h_rec[:k_ball].argmax(axis=0)
+            j = ball * n + cols
+            growth = (s * rep(balls.bound_rate_mps))[j]
+            opens = _opens(rows.coef[j], rep(balls.v_ned_mps)[j], growth, vehicle)
+            pick = np.where(lost, np.where(opens, ball, rec_best), pick)
     if u_ref_ned_mps is not None:
         pick = _least_intrusive(rows, h, u_ref_ned_mps, pick, cfg.r_h_m, holdable)
     idx, top = pick * n + cols, best * n + cols
