@@ -187,6 +187,14 @@ class BarrierConfig:
     # normal is horizontal, so only the horizontal limit bounds it (A5: this +
     # neighbor_accel_max ≤ vehicle.accel_hor_max cos 22.5°). None: brake_accel_mps2.
     brake_accel_hor_mps2: float | None = field(default=None, metadata=rng(0.0, 30.0, open_lo=True))
+    # Crowds (core.barrier `barrier_rows`): with two or more neighbors whose h is below
+    # crowded_h_m, each row plans this smaller deceleration wherever it still certifies
+    # (h ≥ 0 at it): their escapes compete for one acceleration, and acting earlier keeps
+    # them jointly feasible. None: no crowd rule.
+    brake_accel_hor_crowded_mps2: float | None = field(
+        default=None, metadata=rng(0.0, 30.0, open_lo=True)
+    )
+    crowded_h_m: float = field(default=100.0, metadata=rng(0.0, 1e5))
     neighbor_accel_max_mps2: float = field(default=0.5, metadata=rng(0.0, 30.0))
     # Sideways escape (core.barrier): this many fixed horizontal directions, evenly spaced
     # from north, each a half-plane candidate beside the line-of-sight ones; 0: none (the
@@ -201,6 +209,13 @@ class BarrierConfig:
     def __post_init__(self) -> None:
         if self.form == "paper" and self.lag_model:
             raise ConfigError("barrier.lag_model = true needs barrier.form = 'distance'")
+        crowded = self.brake_accel_hor_crowded_mps2
+        if crowded is not None and crowded > self.brake_hor_mps2:
+            raise ConfigError(
+                f"barrier.brake_accel_hor_crowded_mps2 ({crowded}) must not exceed "
+                f"barrier.brake_accel_hor_mps2 ({self.brake_hor_mps2}): in a crowd the rows "
+                "plan the smaller deceleration"
+            )
 
     @property
     def brake_hor_mps2(self) -> float:

@@ -14,6 +14,7 @@ from companion.core.barrier import (
     class_k,
     q_distance,
 )
+from companion.errors import ConfigError
 
 VEH = VehicleConfig(tau_s=0.3, accel_hor_max_mps2=5.0)
 
@@ -214,3 +215,59 @@ def test_horizontal_candidate_is_exact_and_taken_only_when_larger(lag: bool) -> 
         assert r1 > 0 and r1 == pytest.approx(r2, rel=1e-4)
         assert rows.coef[0][2] == 0.0  # horizontal: the vertical command is free
         taken += 1
+
+
+def _crowd_cfgs() -> tuple[BarrierConfig, BarrierConfig, BarrierConfig]:
+    """(with the crowd rule, the same alone at 3.0, the same at the crowded 1.5)."""
+    base = BarrierConfig(
+        alpha_per_s=3.0, brake_accel_mps2=1.5, brake_accel_hor_mps2=3.0,
+        neighbor_accel_max_mps2=1.5, escape_directions=16,
+    )  # fmt: skip
+    rule = dataclasses.replace(base, brake_accel_hor_crowded_mps2=1.5, crowded_h_m=100.0)
+    return rule, base, dataclasses.replace(base, brake_accel_hor_mps2=1.5)
+
+
+def _head_on(ahead_m: Arr) -> NeighborEstimates:
+    """Neighbors at `ahead_m` metres north of us (one each), flying south at 10 m/s."""
+    n = ahead_m.size
+    p = np.stack([ahead_m, np.linspace(0.0, 3.0, n), np.zeros(n)], axis=1)
+    v = np.tile([-10.0, 0.0, 0.0], (n, 1))
+    return NeighborEstimates.constant_velocity(
+        p, v, np.full(n, 5.0), np.full(n, 1.0), np.full(n, 1.5)
+    )
+
+
+def test_one_neighbor_alone_takes_the_whole_planned_deceleration() -> None:
+    rule, alone, _ = _crowd_cfgs()
+    p, v = np.zeros(3), np.array([8.0, 0.0, 0.0])
+    for ahead in (60.0, 120.0, 250.0):
+        est = _head_on(np.array([ahead]))
+        got, want = barrier_rows(p, v, est, rule, VEH), barrier_rows(p, v, est, alone, VEH)
+        assert np.array_equal(got.coef, want.coef) and np.array_equal(got.rhs, want.rhs)
+        assert np.array_equal(got.h, want.h)
+
+
+def test_in_a_crowd_rows_plan_the_smaller_deceleration_where_it_still_certifies() -> None:
+    """Two neighbors ahead, both with h < crowded_h_m: the farther has h ≥ 0 at 1.5, so its
+    row is the 1.5 one (it acts earlier); the nearer is at h < 0 at 1.5 but ≥ 0 at 3.0, so
+    it keeps the 3.0 certificate. h is the 3.0 h (the larger), and a lone third far away
+    does not make a crowd."""
+    rule, alone, tight = _crowd_cfgs()
+    p, v = np.zeros(3), np.array([8.0, 0.0, 0.0])
+    est = _head_on(np.array([75.0, 160.0]))
+    got = barrier_rows(p, v, est, rule, VEH)
+    hi, lo = barrier_rows(p, v, est, alone, VEH), barrier_rows(p, v, est, tight, VEH)
+    assert (hi.h < rule.crowded_h_m).all()
+    assert lo.h[0] < 0.0 <= hi.h[0] and lo.h[1] >= 0.0  # the case this test is about
+    assert np.array_equal(got.h, hi.h)
+    assert np.array_equal(got.coef[0], hi.coef[0]) and got.rhs[0] == hi.rhs[0]
+    assert np.array_equal(got.coef[1], lo.coef[1]) and got.rhs[1] == lo.rhs[1]
+    assert lo.rhs[1] > hi.rhs[1]  # the 1.5 row asks more of the command: it acts earlier
+    lone = _head_on(np.array([75.0, 900.0]))
+    got_lone = barrier_rows(p, v, lone, rule, VEH)
+    assert np.array_equal(got_lone.rhs, barrier_rows(p, v, lone, alone, VEH).rhs)
+
+
+def test_crowded_braking_above_the_planned_braking_is_refused() -> None:
+    with pytest.raises(ConfigError, match="brake_accel_hor_crowded_mps2"):
+        BarrierConfig(brake_accel_hor_mps2=1.5, brake_accel_hor_crowded_mps2=3.0)

@@ -445,6 +445,16 @@ def test_start_margin_is_distance_less_what_reacting_from_rest_needs() -> None:
     late = dataclasses.replace(cfg, barrier=dataclasses.replace(bar, reaction_delay_s=0.5))
     (m5,) = start_margins_m(scenario(-5.0), late)
     assert m5 == pytest.approx(m - 0.5 * c)
+    # Two intruders: the rows plan the crowded deceleration, and so does the margin.
+    crowded = bar.brake_accel_hor_crowded_mps2
+    assert crowded is not None and crowded < bar.brake_hor_mps2
+    two = dataclasses.replace(scenario(-5.0), intruders=scenario(-5.0).intruders * 2)
+    want = (
+        100.0
+        - need(c, tr.adsb_accuracy_m)
+        - c * c / 2.0 * (1.0 / crowded - 1.0 / bar.brake_hor_mps2)
+    )
+    assert start_margins_m(two, cfg) == pytest.approx([want, want])
 
 
 def test_draws_that_cannot_happen_are_drawn_again_in_their_class() -> None:

@@ -41,6 +41,16 @@ FLIGHT = BUNDLED["companion"]
 BUNDLED["shield"] = dataclasses.replace(
     FLIGHT, barrier=dataclasses.replace(FLIGHT.barrier, reaction_delay_s=1.0)
 )
+# The flight configuration's rows in a crowd: its smaller planned deceleration.
+assert FLIGHT.barrier.brake_accel_hor_crowded_mps2 is not None
+BUNDLED["crowded"] = dataclasses.replace(
+    FLIGHT,
+    barrier=dataclasses.replace(
+        FLIGHT.barrier,
+        brake_accel_hor_mps2=FLIGHT.barrier.brake_accel_hor_crowded_mps2,
+        brake_accel_hor_crowded_mps2=None,
+    ),
+)
 
 
 def _escape(cfg: FilterConfig, directions: int) -> FilterConfig:
@@ -370,11 +380,14 @@ def test_a_solved_command_that_fails_verification_is_not_sent_as_filter() -> Non
             x[0] = 12.0 * math.cos(math.pi / 8)  # full speed into the neighbor
             return QpSolution(x, QpStatus.SOLVED, 1, 1.0)
 
+    # At a_b,h = a_b the 3-D ball's h = 0 is the largest (at the flight configuration's
+    # 3.0 the horizontal candidate's h > 0 there allows full speed).
+    cfg = BUNDLED["crowded"]
     v = np.array([8.0, 0.0, 0.0])
-    _, est = _at_h_zero(FLIGHT, v, np.array([-1.0, 0.0, 0.0]), np.array([-6.0, 0, 0]), 15.0, 1.6)
-    res = SafetyFilter(FLIGHT, backend=_Liar()).step(np.zeros(3), v, v, est)
+    _, est = _at_h_zero(cfg, v, np.array([-1.0, 0.0, 0.0]), np.array([-6.0, 0, 0]), 15.0, 1.6)
+    res = SafetyFilter(cfg, backend=_Liar()).step(np.zeros(3), v, v, est)
     assert res.action is Action.SOFTENED and "violates" in res.reason
-    _check_leaving_command(FLIGHT, np.zeros(3), v, est, res)
+    _check_leaving_command(cfg, np.zeros(3), v, est, res)
 
 
 def _scenario(name: str, intruders: list[dict[str, object]]) -> object:
@@ -651,7 +664,8 @@ def test_traffic_that_passes_clear_to_the_side_is_left_alone(offset_m: float) ->
         dev = np.linalg.norm(r.u_cmd_ned_mps - r.u_nom_ned_mps, axis=1)
         return int(np.count_nonzero(dev >= 0.5)), r.min_true_separation_m
 
-    old_ticks, _ = deviation(_escape(FLIGHT, 0))
+    # the old code: the line of sight only, braking planned at 1.5 m/s² (as then shipped)
+    old_ticks, _ = deviation(_escape(BUNDLED["crowded"], 0))
     assert old_ticks > 100
     ticks, sep = deviation(ESCAPE)
     assert ticks == 0

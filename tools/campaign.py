@@ -292,12 +292,17 @@ def start_margins_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
     needs there to react from rest, r_h + b0 + (δ + τ) c + c²/(2 a_b) (≥ 0: the encounter
     can be flown safely at all). c is the intruder's closing speed towards the own start
     (≥ 0, the rate at which that Q-distance falls) plus barrier.velocity_error_mps; δ is
-    barrier.reaction_delay_s, τ vehicle.tau_s, a_b barrier.brake_hor_mps2 and r_h
-    barrier.r_h_m of `cfg` (the configuration the spec names, not a method's variant). b0,
+    barrier.reaction_delay_s, τ vehicle.tau_s, a_b barrier.brake_hor_mps2 (with two or
+    more intruders the crowded deceleration, where the configuration has a crowd rule: the
+    rows plan it there) and r_h barrier.r_h_m of `cfg` (the configuration the spec names,
+    not a method's variant). b0,
     the bound the first report starts from, is the 95 % accuracy `cfg.traffic` states for
     the intruder's source (its `companion.sources` accuracy key); for an aircraft heard on
     several sources, the smallest of theirs (the best the companion can hold it to)."""
     bar, tau = cfg.barrier, cfg.vehicle.tau_s
+    a_b = bar.brake_hor_mps2
+    if len(sc.intruders) > 1 and bar.brake_accel_hor_crowded_mps2 is not None:
+        a_b = min(a_b, bar.brake_accel_hor_crowded_mps2)
     own = np.asarray(sc.own.start_ned_m, dtype=float)
     qw = q_weights(bar)
     out = []
@@ -310,7 +315,7 @@ def start_margins_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
             c_mps = float(np.linalg.norm(motion.v_ned_mps)) + bar.velocity_error_mps
         b0_m = min(getattr(cfg.traffic, SOURCES[a].accuracy_key) for a, _ in spec_i.sources)
         react_s = bar.reaction_delay_s + tau
-        need_m = bar.r_h_m + b0_m + react_s * c_mps + c_mps**2 / (2.0 * bar.brake_hor_mps2)
+        need_m = bar.r_h_m + b0_m + react_s * c_mps + c_mps**2 / (2.0 * a_b)
         out.append(dist_m - need_m)
     return out
 
@@ -840,6 +845,7 @@ def run_method(
         "mixed_track_ticks": mixed_ticks,
         "qp_status": dict(qp),
         "actions": dict(actions),
+        "softened_ticks": actions.get("softened", 0),
         "commanding_ticks": commanding_ticks,
         "bad_setpoints": bad_setpoints,
         "stale_setpoints": stale_setpoints,
@@ -1013,6 +1019,16 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
     def fallback(r: dict[str, Any]) -> bool:
         return bool(r["actions"].get("softened", 0) + r["actions"].get("brake", 0) > 0)
 
+    # One intruder slower than our cruise: (A4) holds along the line of sight whatever the
+    # report link, so a softened tick there is a flaw of the bound or the rows (issue 36).
+    slow = [
+        r
+        for r in rs
+        if r.get("intruders") == 1
+        and r.get("params", {}).get("intruder_speed_mps", math.inf)
+        < r.get("params", {}).get("own_speed_mps", 0.0)
+    ]
+
     return {
         "risk_ratio": los.ratio,
         "risk_ratio_ci": [los.lo, los.hi],
@@ -1044,6 +1060,9 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
         if conflicts
         else None,
         "fallback_share": sum(fallback(r) for r in rs) / n,
+        "slow_single_encounters": len(slow),
+        "slow_single_softened": sum(r["actions"].get("softened", 0) > 0 for r in slow),
+        "slow_single_softened_ticks": sum(r["actions"].get("softened", 0) for r in slow),
     }
 
 
@@ -1119,7 +1138,7 @@ CSV_COLUMNS = (
     "time_overhead_s", "path_overhead", "interventions", "intervention_max_s",
     "deviation_episodes", "lead_time_s", "velocity_reported",
     "bound_coverage", "bad_setpoints", "stale_setpoints", "resume_after_fault_s",
-    "merged_track_ticks", "mixed_track_ticks", "expected_held",
+    "merged_track_ticks", "mixed_track_ticks", "expected_held", "softened_ticks",
 )  # fmt: skip
 
 

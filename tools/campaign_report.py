@@ -143,6 +143,7 @@ def write_html(out: Path, doc: dict[str, Any], rows: list[dict[str, Any]]) -> Pa
         "clear_passes_with_velocity", "nuisance_rate_with_velocity",
         "lead_time_p50_s", "lead_time_p95_s", "non_conflicts", "intervened_non_conflicts_rate",
         "interventions_per_conflict", "intervention_s_per_conflict", "fallback_share",
+        "slow_single_encounters", "slow_single_softened", "slow_single_softened_ticks",
     ]  # fmt: skip
     fault_rows = [{"fault": k} | v for k, v in agg["faults"].items()]
     spec_arg = (

@@ -69,12 +69,16 @@ def campaign(doc: Doc) -> str:
                 _ci(m.get("nuisance_rate_with_velocity"), m.get("nuisance_rate_with_velocity_ci"))
                 + f" of {m.get('clear_passes_with_velocity', '?')}",
                 _cell(m.get("lead_time_p50_s")),
+                f"{m['slow_single_softened']} of {m['slow_single_encounters']}"
+                if "slow_single_encounters" in m
+                else "–",
             ]
         )
     header = [
         "method", "encounters", "lost separation", "goal", "min sep / r_min (min / p1 / p50)",
         "time overhead p50, s", "path overhead p50", "nuisance (95 %) of clear passes",
         "... of those with velocity in the reports", "lead time p50, s",
+        "one intruder slower than us: encounters with a softened tick",
     ]  # fmt: skip
     rejected = doc.get("rejected_draws") or {}
     note = (

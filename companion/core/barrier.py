@@ -58,6 +58,7 @@ printed, no lag model, kept as a baseline).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 
@@ -264,6 +265,51 @@ def barrier_rows(
     vehicle: VehicleConfig,
     u_ref_ned_mps: Arr | None = None,
 ) -> BarrierRows:
+    """One AI-CBF row per neighbor (`candidate_rows`), with the crowd rule: where two or
+    more neighbors have h < `cfg.crowded_h_m`, each row is its candidates' at the smaller
+    planned deceleration `cfg.brake_accel_hor_crowded_mps2` wherever one of those has h ≥ 0,
+    and wherever none of either has (the recovery then asks more). Any a_b inside (A5)
+    certifies, and a candidate at the smaller a_b has the smaller h, so holding it ≥ 0
+    holds the returned h (the larger a_b's) ≥ 0; a row whose smaller-a_b candidates are all
+    below zero keeps the larger a_b's certificate. One neighbor may take the whole planned
+    deceleration and be escaped late; several compete for one acceleration, and rows that
+    act earlier kept them jointly feasible (envelope encounters 656 and 880, three and
+    eight converging intruders, lost separation at 3.0 m/s² without the rule)."""
+    rows = candidate_rows(p_ned_m, v_ned_mps, est, cfg, vehicle, u_ref_ned_mps)
+    crowded = _crowded(cfg)
+    if crowded is None or rows.n < 2 or np.count_nonzero(rows.h < cfg.crowded_h_m) < 2:
+        return rows
+    rows = candidate_rows(p_ned_m, v_ned_mps, est, cfg, vehicle, u_ref_ned_mps, crowd=True)
+    tight = candidate_rows(p_ned_m, v_ned_mps, est, crowded, vehicle, u_ref_ned_mps, crowd=True)
+    use = (tight.h >= 0.0) | (rows.h < 0.0)
+    if not use.any():
+        return rows
+    return BarrierRows(
+        np.where(use[:, None], tight.coef, rows.coef),
+        np.where(use, tight.rhs, rows.rhs),
+        rows.h,
+        rows.valid,
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _crowded(cfg: BarrierConfig) -> BarrierConfig | None:
+    """`cfg` planning the crowded deceleration (no crowd rule of its own); None: no rule."""
+    a_b = cfg.brake_accel_hor_crowded_mps2
+    if a_b is None or a_b >= cfg.brake_hor_mps2:
+        return None
+    return dataclasses.replace(cfg, brake_accel_hor_mps2=a_b, brake_accel_hor_crowded_mps2=None)
+
+
+def candidate_rows(
+    p_ned_m: Arr,
+    v_ned_mps: Arr,
+    est: NeighborEstimates,
+    cfg: BarrierConfig,
+    vehicle: VehicleConfig,
+    u_ref_ned_mps: Arr | None = None,
+    crowd: bool = False,
+) -> BarrierRows:
     """One AI-CBF row per neighbor for own position p, velocity v (both (3,)). Each
     candidate barrier certifies on its own, so their maximum h (returned) does, and so does
     the row of any candidate whose h ≥ 0: holding that h ≥ 0 holds the maximum ≥ 0. The row
@@ -352,18 +398,28 @@ def barrier_rows(
         # A candidate whose normal the vehicle cannot open along faster than the neighbor's
         # estimate moves along it fails (A4) before long (overtaken from behind by a
         # neighbor faster than us: the line of sight): hold one that can, where one has h ≥ 0.
-        # The kinematic balls' growth is left out: it restarts at every report from e_v, and
-        # with it a slow neighbor's line of sight was refused and the vehicle flew beside it
-        # for 40 s. The reachable ball's is not: it is still, and its growth V is all its
-        # motion (at V above our speed none of its candidates can be held).
+        # The kinematic balls' growth is left out: it restarts at every report from e_v,
+        # and with it a slow neighbor's line of sight was refused and the vehicle flew
+        # beside it for 40 s. So is the reachable ball's, which restarts too, outside a
+        # crowd (`crowd`): over many reports it moves as the neighbor does, and its rows
+        # are judged by the current estimate's velocity (with V counted, a crossing 40 m
+        # clear was slowed for 1.5 s at a_b,h = 3). In a crowd its growth V counts: there
+        # holding it as it runs down left three converging intruders 10.3 m away (656).
         k_dirs = (k - k_ball) * n // balls.n
-        v_all = np.concatenate((rep(balls.v_ned_mps), np.tile(balls.v_ned_mps, (k_dirs, 1))))
         still = np.zeros(balls.n)
         if est.reach is not None:
             still[balls.n - n :] = np.nan_to_num(est.reach.bound_rate_mps)
         growth_all = np.concatenate((s * rep(still), np.tile(still, k_dirs)))
+        v_est = np.concatenate((rep(balls.v_ned_mps), np.tile(balls.v_ned_mps, (k_dirs, 1))))
         empty = rows.coef.any(axis=1) == 0  # c ≤ 0: h cannot fall, nothing to hold
-        holdable = (empty | _opens(rows.coef, v_all, growth_all, vehicle)).reshape(k, n)
+        keeps = empty | _opens(rows.coef, v_est, growth_all, vehicle)
+        if crowd or est.reach is None:
+            holdable = keeps.reshape(k, n)
+        else:
+            v_move = balls.v_ned_mps.copy()
+            v_move[balls.n - n :] = np.nan_to_num(est.v_ned_mps)
+            v_all = np.concatenate((rep(v_move), np.tile(v_move, (k_dirs, 1))))
+            holdable = (empty | _opens(rows.coef, v_all, 0.0, vehicle)).reshape(k, n)
         held = np.where(holdable, h, -np.inf)
         top_held = held.argmax(axis=0)
         pick = np.where(held[top_held, cols] >= 0.0, top_held, best)
@@ -372,7 +428,7 @@ def barrier_rows(
             # A still reachable ball growing faster than we fly can be neither held nor
             # recovered along: with it as the largest, envelope encounter 865 (born inside
             # every candidate, brake 3) lost separation for 5.2 s. Leave such rows out here.
-            h_rec = np.where((growth_all > 0.0).reshape(k, n) & ~holdable, -np.inf, h)
+            h_rec = np.where(((growth_all > 0.0) & ~keeps).reshape(k, n), -np.inf, h)
             h_rec = np.where(np.isfinite(h_rec).any(axis=0), h_rec, h)
             rec_best = h_rec.argmax(axis=0)
             ball = h_rec[:k_ball].argmax(axis=0)
@@ -386,7 +442,7 @@ def barrier_rows(
     return BarrierRows(rows.coef[idx], rows.rhs[idx], rows.h[top], rows.valid[:n])
 
 
-def _opens(coef: Arr, v_hat: Arr, growth: Arr, vehicle: VehicleConfig) -> NDArray[np.bool_]:
+def _opens(coef: Arr, v_hat: Arr, growth: Arr | float, vehicle: VehicleConfig) -> NDArray[np.bool_]:
     """Whether the vehicle can open the distance along each row's normal n faster than the
     neighbor's estimate moves along it plus `growth` (the bound's rate for the recovery,
     zero for the row choice): the speed part of (A4) along n, with the speed limits alone
