@@ -569,9 +569,7 @@ def test_overtaken_from_behind_with_hard_braking_holds_with_sideways_escape() ->
     behind, model mismatch). With the horizontal candidate braking at 3 m/s², braking along
     the line of sight alone lost separation (6.2 m for 7.7 s: why the flight configuration
     braked at 1.5); with the half-plane candidates the vehicle escapes sideways and the
-    simulator's truth stays ≥ r_min. (The flight configuration still brakes at 1.5: with
-    3.0 a symmetric pinch deadlocks and a 14 m/s overtake from behind, outside the
-    envelope, loses separation; docs/results-archive.md "Sideways escape".)"""
+    simulator's truth stays ≥ r_min."""
     spec, base = load_spec(ENVELOPE)
     enc = generate(spec, 865)  # no configuration: the draw as it was
     assert enc.cls == "overtaking"
@@ -585,6 +583,24 @@ def test_overtaken_from_behind_with_hard_braking_holds_with_sideways_escape() ->
     old = flown(0)
     assert old["violation_s"] > 0
     new = flown(16)
+    assert new["violation_s"] == 0.0 and new["min_sep_m"] >= base.barrier.r_h_m
+
+
+@pytest.mark.slow
+def test_eight_converging_intruders_are_escaped_with_the_crowd_rule() -> None:
+    """Envelope encounter 880: eight intruders converging on our path, no velocity in their
+    reports. Planning 3.0 m/s² for every row lost separation (8.98 m for 1.04 s,
+    measured): the rows bind late and together, and their escapes do not fit one
+    acceleration. With the flight configuration's crowd rule (1.5 where two or more are
+    near and it still certifies) the simulator's truth stays ≥ r_min (20.7 m)."""
+    spec, base = load_spec(ENVELOPE)
+    enc = generate(spec, 880, cfg=base)
+    assert enc.cls == "converging" and len(enc.scenario.intruders) == 8
+    assert base.barrier.brake_accel_hor_crowded_mps2 is not None
+    flat = dataclasses.replace(base.barrier, brake_accel_hor_crowded_mps2=None)
+    old = run_method(enc, dataclasses.replace(base, barrier=flat), "ours")
+    assert old["violation_s"] > 0
+    new = run_method(enc, base, "ours")
     assert new["violation_s"] == 0.0 and new["min_sep_m"] >= base.barrier.r_h_m
 
 

@@ -2,8 +2,10 @@
 h = 0 under the stated assumptions, every command verified, no fallback that ignores the
 rows, and no deadlock in symmetric conflicts (ground-truth separation in the closed loop)."""
 
+import csv
 import dataclasses
 import math
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -28,8 +30,10 @@ from companion.core.filter import VERIFY_TOL, Action, FilterResult, SafetyFilter
 from companion.core.qp import QpProblem, QpSolution, QpStatus
 from companion.core.vehicle import effective_setpoint
 from companion.errors import ConfigError
+from companion.logs.flightlog import iter_log
 from sim_bridge.offline import run_closed_loop
 from sim_bridge.scenario import parse_scenario
+from tools.sitl import run_lockstep
 
 Arr = NDArray[np.float64]
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -702,3 +706,41 @@ def test_outside_every_candidate_the_row_leads_away_from_the_neighbor(
         assert rows.h[0] < 0.0  # the largest candidate's h: no certificate here
         normal = rows.coef[0, :2] / np.linalg.norm(rows.coef[0, :2])
         assert float(normal @ away) > (0.95 if case["ball"] else 0.0), normal
+
+
+@pytest.mark.slow
+def test_a_head_on_at_16_mps_closing_is_first_deviated_at_most_6_s_before_it(
+    tmp_path: Path,
+) -> None:
+    """Issue 36, finding 1 (acts early): `configs/scenarios/head_on.toml` with the intruder
+    at 8 m/s (16 m/s closing, 3 m offset), full MAVLink path in lockstep. Braking planned
+    at 1.5 m/s² for every row (shipped until the crowd rule) first deviated ≥ 0.5 m/s
+    9.4 s before the unmitigated closest approach (measured); the flight configuration
+    (3.0 for a neighbor alone) at most 6 s before it, the truth ≥ r_min."""
+    data = tomllib.loads((CONFIGS / "scenarios" / "head_on.toml").read_text())
+    data["intruder"][0]["motion"]["speed_mps"] = 8.0
+    data["duration_s"] = 30.0
+    sc = parse_scenario(data)
+    cfg = load_config(CONFIGS / "companion.toml")
+    run_lockstep(sc, dataclasses.replace(cfg, traffic=cfg.traffic.deaf()), tmp_path / "deaf")
+    with (tmp_path / "deaf" / "truth.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    own = {r["t_s"]: r for r in rows if r["id"] == "own"}
+    keys = ("north_m", "east_m", "down_m")
+    sep = [
+        (math.dist([float(own[r["t_s"]][k]) for k in keys], [float(r[k]) for k in keys]),
+         float(r["t_s"]))
+        for r in rows if r["id"] != "own" and r["t_s"] in own
+    ]  # fmt: skip
+    d_cpa, t_cpa = min(sep)
+    assert d_cpa < cfg.barrier.r_h_m  # a conflict unmitigated
+    s = run_lockstep(sc, cfg, tmp_path / "ours")
+    assert s["violations"] == 0 and s["min_true_separation_m"] >= cfg.barrier.r_h_m
+    first = next(
+        rec["t_s"]
+        for topic, rec in iter_log(tmp_path / "ours" / "companion.mcap", [])
+        if topic == "/companion/tick"
+        and rec["u_cmd_ned_mps"] is not None
+        and math.dist(rec["u_cmd_ned_mps"], rec["u_nom_ned_mps"]) >= 0.5
+    )
+    assert 0.0 < t_cpa - first <= 6.0

@@ -41,7 +41,7 @@ def test_bench_tick_json(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_bench_lockstep_json(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", "lockstep", "--json", "--duration", "6", "--top", "40"]) == 0
+    assert main(["bench", "lockstep", "--json", "--duration", "6", "--top", "100"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert [r["intruders"] for r in res["rows"]] == [1, 10]
     for r in res["rows"]:
