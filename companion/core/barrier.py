@@ -273,8 +273,8 @@ def barrier_rows(
     holds the returned h (the larger a_b's) ≥ 0; a row whose smaller-a_b candidates are all
     below zero keeps the larger a_b's certificate. One neighbor may take the whole planned
     deceleration and be escaped late; several compete for one acceleration, and rows that
-    act earlier kept them jointly feasible (envelope encounters 656 and 880, three and
-    eight converging intruders, lost separation at 3.0 m/s² without the rule)."""
+    act earlier kept them jointly feasible (envelope encounter 880, eight converging
+    intruders, lost separation at 3.0 m/s² for every row)."""
     rows = candidate_rows(p_ned_m, v_ned_mps, est, cfg, vehicle, u_ref_ned_mps)
     crowded = _crowded(cfg)
     if crowded is None or rows.n < 2 or np.count_nonzero(rows.h < cfg.crowded_h_m) < 2:
@@ -406,20 +406,26 @@ def candidate_rows(
         # clear was slowed for 1.5 s at a_b,h = 3). In a crowd its growth V counts: there
         # holding it as it runs down left three converging intruders 10.3 m away (656).
         k_dirs = (k - k_ball) * n // balls.n
-        still = np.zeros(balls.n)
-        if est.reach is not None:
-            still[balls.n - n :] = np.nan_to_num(est.reach.bound_rate_mps)
-        growth_all = np.concatenate((s * rep(still), np.tile(still, k_dirs)))
-        v_est = np.concatenate((rep(balls.v_ned_mps), np.tile(balls.v_ned_mps, (k_dirs, 1))))
+
+        def per_row(x: Arr) -> Arr:  # per ball (M, ...) to per candidate row (k·n, ...)
+            return np.concatenate((rep(x), np.tile(x, (k_dirs,) + (1,) * (x.ndim - 1))))
+
         empty = rows.coef.any(axis=1) == 0  # c ≤ 0: h cannot fall, nothing to hold
-        keeps = empty | _opens(rows.coef, v_est, growth_all, vehicle)
-        if crowd or est.reach is None:
-            holdable = keeps.reshape(k, n)
+        grows = grown = None  # the reachable ball's rows, and those held with V counted
+        if est.reach is not None:
+            still = np.zeros(balls.n)
+            still[balls.n - n :] = np.nan_to_num(est.reach.bound_rate_mps)
+            speed = np.concatenate((s * rep(still), np.tile(still, k_dirs)))
+            grows = speed > 0.0
+            grown = empty | _opens(rows.coef, per_row(balls.v_ned_mps), speed, vehicle)
+        if grown is not None and crowd:
+            holdable = grown.reshape(k, n)
         else:
-            v_move = balls.v_ned_mps.copy()
-            v_move[balls.n - n :] = np.nan_to_num(est.v_ned_mps)
-            v_all = np.concatenate((rep(v_move), np.tile(v_move, (k_dirs, 1))))
-            holdable = (empty | _opens(rows.coef, v_all, 0.0, vehicle)).reshape(k, n)
+            v_move = balls.v_ned_mps
+            if est.reach is not None:
+                v_move = v_move.copy()
+                v_move[balls.n - n :] = np.nan_to_num(est.v_ned_mps)
+            holdable = (empty | _opens(rows.coef, per_row(v_move), 0.0, vehicle)).reshape(k, n)
         held = np.where(holdable, h, -np.inf)
         top_held = held.argmax(axis=0)
         pick = np.where(held[top_held, cols] >= 0.0, top_held, best)
@@ -428,7 +434,9 @@ def candidate_rows(
             # A still reachable ball growing faster than we fly can be neither held nor
             # recovered along: with it as the largest, envelope encounter 865 (born inside
             # every candidate, brake 3) lost separation for 5.2 s. Leave such rows out here.
-            h_rec = np.where(((growth_all > 0.0) & ~keeps).reshape(k, n), -np.inf, h)
+            h_rec = h
+            if grows is not None and grown is not None:
+                h_rec = np.where((grows & ~grown).reshape(k, n), -np.inf, h)
             h_rec = np.where(np.isfinite(h_rec).any(axis=0), h_rec, h)
             rec_best = h_rec.argmax(axis=0)
             ball = h_rec[:k_ball].argmax(axis=0)
