@@ -539,14 +539,18 @@ def test_nuisance_rate_is_the_share_of_clear_passes_with_a_deviation() -> None:
 
 @pytest.mark.slow
 def test_a_background_encounter_reports_its_deviation_and_lead_time(tmp_path: Path) -> None:
-    """Background encounter 0 (head on, 25.6 m unmitigated miss): the nominal run's closest
+    """Background encounter 55 (head on, 78 m unmitigated miss): the nominal run's closest
     approach comes at the drawn miss near the meeting time; `ours` deviates first well
-    before it. An envelope encounter drawn again reports its refused draws in
-    campaign.json, and encounters.csv carries the new columns."""
+    before it. (Encounter 0, a head-on 25.6 m clear, was this test's case until the
+    flight configuration planned 3.0 m/s² for a neighbor alone: now it is left alone;
+    this one, ours' deviation on a clear pass, is a nuisance the campaign counts.)
+    An envelope encounter drawn again reports its refused draws in campaign.json, and
+    encounters.csv carries the new columns."""
     spec, cfg = load_spec(BACKGROUND)
     spec = dataclasses.replace(spec, methods=("ours",))
-    enc = generate(spec, 0, cfg=cfg)
-    (row,) = run_encounter(spec, cfg, 0)
+    enc = generate(spec, 55, cfg=cfg)
+    assert enc.cls == "head_on"
+    (row,) = run_encounter(spec, cfg, 55)
     assert row["nominal_min_sep_m"] == pytest.approx(enc.params["miss_distance_m"], abs=3.0)
     assert abs(row["nominal_cpa_t_s"] - enc.meet_time_s) < 1.5
     assert row["deviation_episodes"] >= 1 and row["first_deviation_t_s"] is not None

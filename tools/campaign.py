@@ -1019,8 +1019,9 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
     def fallback(r: dict[str, Any]) -> bool:
         return bool(r["actions"].get("softened", 0) + r["actions"].get("brake", 0) > 0)
 
-    # One intruder slower than our cruise: (A4) holds along the line of sight whatever the
-    # report link, so a softened tick there is a flaw of the bound or the rows (issue 36).
+    # One intruder drawn slower than our cruise (a manoeuvring or loitering one may fly
+    # faster): issue 36 asks for no softened tick there at any report link inside the
+    # envelope.
     slow = [
         r
         for r in rs

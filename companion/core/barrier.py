@@ -268,7 +268,8 @@ def barrier_rows(
     """One AI-CBF row per neighbor (`candidate_rows`), with the crowd rule: where two or
     more neighbors have h < `cfg.crowded_h_m`, each row is its candidates' at the smaller
     planned deceleration `cfg.brake_accel_hor_crowded_mps2` wherever one of those has h ≥ 0,
-    and wherever none of either has (the recovery then asks more). Any a_b inside (A5)
+    and wherever none of either has (the recovery then asks more); in a crowd the held
+    choice counts the reachable ball's growth (`candidate_rows`' `crowd`). Any a_b inside (A5)
     certifies, and a candidate at the smaller a_b has the smaller h, so holding it ≥ 0
     holds the returned h (the larger a_b's) ≥ 0; a row whose smaller-a_b candidates are all
     below zero keeps the larger a_b's certificate. One neighbor may take the whole planned
@@ -342,6 +343,8 @@ def candidate_rows(
       escape sideways, and a neighbor that will pass clear to the side.
 
     All candidates are assembled in one pass (numpy's cost is per call, not per row).
+    With `crowd` (`barrier_rows` in a crowd) the held choice counts the reachable ball's
+    growth V; without it the ball's rows are judged by the estimate's velocity.
     """
     n = est.n
     others = est.others()
