@@ -212,9 +212,10 @@ class BarrierConfig:
         crowded = self.brake_accel_hor_crowded_mps2
         if crowded is not None and crowded > self.brake_hor_mps2:
             raise ConfigError(
-                f"barrier.brake_accel_hor_crowded_mps2 ({crowded}) must not exceed "
-                f"barrier.brake_accel_hor_mps2 ({self.brake_hor_mps2}): in a crowd the rows "
-                "plan the smaller deceleration"
+                f"barrier.brake_accel_hor_crowded_mps2 ({crowded}) must not exceed the "
+                f"horizontal planned deceleration ({self.brake_hor_mps2}: "
+                "barrier.brake_accel_hor_mps2, else barrier.brake_accel_mps2): in a crowd the "
+                "rows plan the smaller one"
             )
 
     @property

@@ -294,7 +294,9 @@ def start_margins_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
     (≥ 0, the rate at which that Q-distance falls) plus barrier.velocity_error_mps; δ is
     barrier.reaction_delay_s, τ vehicle.tau_s, a_b barrier.brake_hor_mps2 (with two or
     more intruders the crowded deceleration, where the configuration has a crowd rule: the
-    rows plan it there) and r_h barrier.r_h_m of `cfg` (the configuration the spec names,
+    rows plan it there; stricter than needed, since a start inside the crowded margin but
+    outside the other keeps its certificate at the larger one) and r_h barrier.r_h_m of
+    `cfg` (the configuration the spec names,
     not a method's variant). b0,
     the bound the first report starts from, is the 95 % accuracy `cfg.traffic` states for
     the intruder's source (its `companion.sources` accuracy key); for an aircraft heard on

@@ -268,8 +268,9 @@ def barrier_rows(
     """One AI-CBF row per neighbor (`candidate_rows`), with the crowd rule: where two or
     more neighbors have h < `cfg.crowded_h_m`, each row is its candidates' at the smaller
     planned deceleration `cfg.brake_accel_hor_crowded_mps2` wherever one of those has h ≥ 0,
-    and wherever none of either has (the recovery then asks more); in a crowd the held
-    choice counts the reachable ball's growth (`candidate_rows`' `crowd`). Any a_b inside (A5)
+    and wherever none of either has (the recovery then plans the smaller one); in a crowd the held
+    choice counts the reachable ball's growth (`candidate_rows`' `crowd`). The h returned
+    (and recorded) stays the larger a_b's, the certificate's value. Any a_b inside (A5)
     certifies, and a candidate at the smaller a_b has the smaller h, so holding it ≥ 0
     holds the returned h (the larger a_b's) ≥ 0; a row whose smaller-a_b candidates are all
     below zero keeps the larger a_b's certificate. One neighbor may take the whole planned
