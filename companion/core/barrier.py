@@ -281,7 +281,8 @@ def barrier_rows(
     crowded = _crowded(cfg)
     if crowded is None or rows.n < 2 or np.count_nonzero(rows.h < cfg.crowded_h_m) < 2:
         return rows
-    rows = candidate_rows(p_ned_m, v_ned_mps, est, cfg, vehicle, u_ref_ned_mps, crowd=True)
+    if est.reach is not None:  # `crowd` changes only the reachable ball's held choice
+        rows = candidate_rows(p_ned_m, v_ned_mps, est, cfg, vehicle, u_ref_ned_mps, crowd=True)
     tight = candidate_rows(p_ned_m, v_ned_mps, est, crowded, vehicle, u_ref_ned_mps, crowd=True)
     use = (tight.h >= 0.0) | (rows.h < 0.0)
     if not use.any():
