@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from companion.config import EstimatorConfig, load_config
-from companion.core.observer import EstimatorBank, turn_transition, white_noise_accel_q
+from companion.core.estimators import Imm, turn_transition, white_noise_accel_q
+from companion.core.observer import EstimatorBank
 from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from sim_bridge import intruders as im
 from sim_bridge.reports import ReportGenerator
@@ -477,7 +478,7 @@ def test_the_imm_is_filterpys_imm_on_the_same_reports(velocity_valid: bool) -> N
             dt = t - t_last
             for kf, om, psd in zip(imm.filters, imm.omegas, imm.psds, strict=True):
                 kf.F, kf.Q = turn_transition(om, dt), psd * white_noise_accel_q(dt)
-            imm.M = bank.imm_switching(dt)
+            imm.M = _imm(bank).switching(dt)
             imm._compute_mixing_probabilities()  # filterpy mixes with the M of the last update
             imm.predict()
             imm.update(p - origin if v is None else np.concatenate([p - origin, v]))
@@ -489,15 +490,20 @@ def test_the_imm_is_filterpys_imm_on_the_same_reports(velocity_valid: bool) -> N
         np.testing.assert_allclose(mu, imm.mu, rtol=0.0, atol=1e-10)
 
 
+def _imm(bank: EstimatorBank) -> Imm:
+    assert isinstance(bank.est, Imm)
+    return bank.est
+
+
 def test_the_imm_switches_per_second_not_per_report() -> None:
     """Over one second a model stays in force with p = `imm_stay_per_s` whatever the report
     rate: five 0.2 s switchings compose to one 1 s switching (a Markov chain's semigroup),
     and a tiny interval still has every entry positive (no predicted probability of 0)."""
-    bank = _bank(kind="imm", imm_stay_per_s=0.9)
-    one = bank.imm_switching(1.0)
+    est = _imm(_bank(kind="imm", imm_stay_per_s=0.9))
+    one = est.switching(1.0)
     assert one[0, 0] == pytest.approx(0.9) and one[0, 1] == pytest.approx(0.1 / 3)
-    np.testing.assert_allclose(np.linalg.matrix_power(bank.imm_switching(0.2), 5), one)
-    tiny = bank.imm_switching(1e-12)
+    np.testing.assert_allclose(np.linalg.matrix_power(est.switching(0.2), 5), one)
+    tiny = est.switching(1e-12)
     assert np.all(tiny > 0.0) and np.allclose(tiny.sum(axis=1), 1.0)
 
 

@@ -19,8 +19,9 @@ from numpy.typing import NDArray
 from companion.config import CompanionConfig, EstimatorConfig, FilterConfig, QpConfig
 from companion.core import tracks
 from companion.core.barrier import NeighborEstimates, barrier_rows
+from companion.core.estimators import turn_transition
 from companion.core.filter import Action, SafetyFilter
-from companion.core.observer import EstimatorBank, turn_transition
+from companion.core.observer import EstimatorBank
 from companion.core.qp import make_backend
 from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from companion.errors import CompanionError
