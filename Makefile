@@ -72,6 +72,7 @@ measure: $(DEMO_STAMP)
 	$(VENV)/bin/companion bench tick --json > docs/results/tick.json
 	$(VENV)/bin/companion bench lockstep --json --top 0 > docs/results/lockstep.json
 	$(VENV)/bin/companion bench estimation --json > docs/results/estimation.json
+	$(VENV)/bin/companion bench structured --json > docs/results/structured.json
 	$(VENV)/bin/companion bench loop --json --config configs/companion.toml > docs/results/loop.json
 	$(VENV)/bin/companion bench codec --json > docs/results/codec.json
 	$(VENV)/bin/companion campaign --spec configs/campaigns/background.toml --out out/background --quiet

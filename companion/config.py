@@ -307,7 +307,7 @@ class EstimatorConfig:
     """
 
     # imm: CV + coordinated turns at ±imm_turn_rate_dps; raw: last report held (a baseline only)
-    kind: Literal["nn", "kalman", "imm", "raw"] = "kalman"
+    kind: Literal["nn", "kalman", "imm", "imm_nn", "raw"] = "kalman"
     bound: Literal["default", "paper", "none"] = "default"  # none: zero (a baseline only)
     gamma: float = field(default=1.5, metadata=rng(0.0, 1e6, open_lo=True))
     bound_sigmas: float = field(default=4.0, metadata=rng(0.0, 100.0))
@@ -333,6 +333,19 @@ class EstimatorConfig:
     imm_turn_accel_psd: float = field(default=0.3, metadata=rng(0.0, 1e6, open_lo=True))
     imm_quiet_accel_psd: float = field(default=0.001, metadata=rng(0.0, 1e6, open_lo=True))
     imm_stay_per_s: float = field(default=0.99, metadata=rng(0.26, 0.999))
+    # The IMM with a learned residual acceleration (kind "imm_nn", docs/design.md §4.2):
+    # linear and `residual_hidden` tanh features of the state about the track's mean
+    # position, weights of prior σ `residual_weight_sd` fitted over `residual_memory_s`,
+    # used after `residual_min_reports` reports while what they take off the track's squared
+    # miss is positive by `residual_gate_z` standard errors and not negative over the last
+    # `residual_recent_s`; ‖â‖ at most `residual_accel_max_mps2`.
+    residual_hidden: int = field(default=8, metadata=rng(0, 1024))
+    residual_weight_sd: float = field(default=0.3, metadata=rng(0.0, 1e6, open_lo=True))
+    residual_memory_s: float = field(default=200.0, metadata=rng(0.0, 1e5, open_lo=True))
+    residual_min_reports: int = field(default=20, metadata=rng(0, 100_000))
+    residual_gate_z: float = field(default=2.0, metadata=rng(0.0, 100.0))
+    residual_recent_s: float = field(default=20.0, metadata=rng(0.0, 1e5, open_lo=True))
+    residual_accel_max_mps2: float = field(default=3.0, metadata=rng(0.0, 100.0))
     # The share of a report's stated error variance that may be a slowly varying bias
     # (GNSS-like: no filtering averages it out). The bound's position σ is then never below
     # √(share) × the report's σ; 0 takes every report's error as white.

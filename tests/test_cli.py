@@ -76,7 +76,7 @@ def test_bad_config_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixtu
 def test_bench_estimation_refuses_an_unknown_estimator(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "estimation", "--estimators", "kalman,ekf"]) == 2
     assert (
-        "unknown ekf; known: nn, kalman, imm, filterpy_imm, kalman_hindsight"
+        "unknown ekf; known: nn, kalman, imm, imm_nn, filterpy_imm, kalman_hindsight"
         in capsys.readouterr().err
     )
 
@@ -268,3 +268,22 @@ def test_bench_codec_json(capsys: pytest.CaptureFixture[str], tmp_path: Path) ->
 
     (tmp_path / "codec.json").write_text(json.dumps(res))
     assert "## MAVLink decode" in render([tmp_path / "codec.json"])
+
+
+@pytest.mark.slow
+def test_bench_structured_json_renders_its_ratios(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """`companion bench structured --json` writes one row per case, estimator and horizon,
+    and the results page sets each estimator beside the better model-based kind."""
+    assert main(["bench", "structured", "--json", "--duration", "30"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["bench"] == "structured"
+    keys = {(r["motion"], r["horizon_s"], r["estimator"]) for r in res["rows"]}
+    assert len(keys) == 3 * 3 * 4 and len(res["rows"]) == 8 * len(keys)
+    from tools.results import render
+
+    (tmp_path / "structured.json").write_text(json.dumps(res))
+    page = render([tmp_path / "structured.json"])
+    assert "## Structured motion" in page and "/ better of kalman and imm" in page
+    assert "| orbit | 3 | imm | 8 |" in page

@@ -667,3 +667,81 @@ def test_a_track_born_without_velocity_starts_inside_its_certificate(
         assert s["actions"] == {"pass": s["ticks"]}
     else:
         assert s["actions"].get("softened", 0) > 25
+
+
+def test_the_learned_residual_predicts_an_orbit_3_s_ahead_better_than_the_imm_alone() -> None:
+    """An inspection orbit (80 m at 10 m/s: 1.25 m/s², 7.2°/s, faster than the IMM's turn
+    models), position-only reports at 1 Hz with 3 m noise and 20 % dropout, 300 s: the IMM
+    with a learned residual acceleration predicts 3 s ahead at most 0.7× the IMM's error
+    (0.46× in `bench structured`), and its bound still holds the truth at every tick."""
+    model = ReportModel(rate_hz=1.0, pos_noise_m=3.0, dropout=0.2, velocity_valid=False, seed=5)
+    row = {
+        kind: estimation_case(kind, "orbit", model, 1.0, 3.0, 300.0, seed=1, horizon_s=3.0)
+        for kind in ("imm", "imm_nn")
+    }
+    assert row["imm_nn"]["pred_err_m"] <= 0.7 * row["imm"]["pred_err_m"]
+    assert row["imm_nn"]["coverage"] == 1.0
+
+
+@pytest.mark.parametrize("motion", ["straight", "switching", "random_accel"])
+def test_the_learned_residual_is_never_worse_than_the_imm_where_there_is_nothing_to_learn(
+    motion: str,
+) -> None:
+    """Motion without a repeating structure, 1 Hz, 3 m noise, 0.9 s latency: the gate keeps
+    the learned term to where it predicted better on the track's own reports, so the error
+    one report ahead is within 2 % of the IMM's alone."""
+    model = ReportModel(rate_hz=1.0, latency_s=0.9, pos_noise_m=3.0, dropout=0.2, seed=7)
+    err = {
+        kind: estimation_case(kind, motion, model, 1.0, 3.0, 120.0, seed=2)["pred_err_m"]
+        for kind in ("imm", "imm_nn")
+    }
+    assert err["imm_nn"] <= 1.02 * err["imm"]
+
+
+class _OrbitThenStraight:
+    """An orbit about the origin until `t_switch_s`, then straight along its tangent."""
+
+    def __init__(self, t_switch_s: float) -> None:
+        self._orbit = im.Turning(np.array([0.0, 0.0, -60.0]), 80.0, 10.0)
+        self._straight: im.Straight | None = None
+        self._t, self._t_switch = 0.0, t_switch_s
+        self.p_ned_m, self.v_ned_mps = self._orbit.p_ned_m, self._orbit.v_ned_mps
+
+    def step(self, dt_s: float) -> None:
+        self._t += dt_s
+        if self._straight is None and self._t >= self._t_switch:
+            self._straight = im.Straight(self.p_ned_m, self.v_ned_mps)
+        motion: im.IntruderMotion = self._straight or self._orbit
+        motion.step(dt_s)
+        self.p_ned_m, self.v_ned_mps = motion.p_ned_m, motion.v_ned_mps
+
+
+def test_the_learned_residual_keeps_its_ball_when_the_motion_it_learned_stops() -> None:
+    """Where the learned term is most wrong: it has learned an orbit and is in use when the
+    aircraft straightens out. The ball still holds the truth at every tick (its b̈ counts
+    ‖â‖: the error's second derivative is a − â), and the gate drops the term afterwards."""
+    truth = _OrbitThenStraight(200.0)
+    gen = ReportGenerator(
+        "T", ReportModel(rate_hz=1.0, pos_noise_m=3.0, velocity_valid=False, seed=9), 0
+    )
+    bank = _bank(kind="imm_nn")
+    used_before: list[bool] = []
+    used_after: list[bool] = []
+    for k in range(3001):
+        t = k * 0.1
+        for rep in gen.poll(t, truth.p_ned_m, truth.v_ned_mps):
+            assert bank.ingest(rep, t).accepted
+        ids, est = bank.step(t)
+        if not ids:
+            truth.step(0.1)
+            continue
+        err = float(np.linalg.norm(est.p_ned_m[0] - truth.p_ned_m))
+        assert err <= est.bound_m[0], (
+            f"t = {t:.1f} s: error {err:.2f} m > bound {est.bound_m[0]:.2f} m"
+        )
+        assert est.bound_accel_mps2[0] == pytest.approx(3.0 + np.linalg.norm(est.a_ned_mps2[0]))
+        on = bool(np.any(est.a_ned_mps2[0] != 0.0))
+        (used_before if 150.0 < t < 200.0 else used_after if t > 260.0 else []).append(on)
+        truth.step(0.1)
+    assert np.mean(used_before) > 0.9
+    assert not any(used_after)

@@ -299,7 +299,7 @@ FILTERPY_IMM = "filterpy_imm"  # the library baseline's name in the rows
 KALMAN_HINDSIGHT = "kalman_hindsight"
 HINDSIGHT_PSDS = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0)
 ESTIMATION_MOTIONS = ("straight", "turning", "figure_eight", "random_accel", "switching")
-ESTIMATORS = ("nn", "kalman", "imm", FILTERPY_IMM, KALMAN_HINDSIGHT)
+ESTIMATORS = ("nn", "kalman", "imm", "imm_nn", FILTERPY_IMM, KALMAN_HINDSIGHT)
 # ADS-B dating as the decoder does it: whole-second tslc, the hidden second's middle.
 _HIDDEN_S = 1.0
 
@@ -316,6 +316,12 @@ def _bench_motion(kind: str, seed: int) -> IntruderMotion:
             np.array([0.05, 0.1, 0.0]),
             np.array([0.0, float(seed), 0.0]),
         )
+    if kind == "orbit":  # an inspection orbit: 80 m about a point at 10 m/s (1.25 m/s², 7.2°/s)
+        return im.Turning(np.array([0.0, 0.0, -60.0]), 80.0, 10.0, phase_deg=float(seed * 37))
+    if kind == "survey":  # a lawn-mower survey, 300 m legs 40 m apart at 12 m/s, flown again
+        legs = [(0.0, 0.0), (300.0, 0.0), (300.0, 40.0), (0.0, 40.0), (0.0, 80.0), (300.0, 80.0)]
+        out = [(n, e + 10.0 * seed, -60.0) for n, e in legs]
+        return im.Waypoints(np.array(out + out[-2:0:-1]), 12.0, accel_max_mps2=2.0, loop=True)
     if kind == "switching":  # straight, a 90° turn at 2 m/s², straight
         pts = np.array([[0.0, 0.0, -100.0], [1200.0, 0.0, -100.0], [1200.0, 1200.0, -100.0]])
         return im.Waypoints(pts, 20.0, accel_max_mps2=2.0, loop=False)
@@ -427,11 +433,13 @@ def estimation_case(
     duration_s: float = 120.0,
     dt_s: float = 0.1,
     seed: int = 0,
+    horizon_s: float | None = None,
 ) -> dict[str, Any]:
-    """One intruder, one report model: error, one-interval prediction error, bound coverage.
+    """One intruder, one report model: error, prediction error, bound coverage.
 
     `estimator` is a bank configuration, a bank kind, or FILTERPY_IMM (the library
-    baseline). Reports are dated as the ADS-B decoder dates them: whole-second `tslc`, the
+    baseline). The prediction is `horizon_s` ahead of each used report (None: one report
+    interval). Reports are dated as the ADS-B decoder dates them: whole-second `tslc`, the
     hidden second's middle, so the report model's latency is partly hidden, as in flight."""
     truth = _bench_motion(motion, seed)
     gen = ReportGenerator("X", report, seed)
@@ -450,6 +458,7 @@ def estimation_case(
             "kalman": f"CV Kalman, true R, q = {cfg.kalman_accel_psd:g} (ours)",
             "imm": f"IMM in the bank: CV + CT ±{cfg.imm_turn_rate_dps:g}°/s, true R, CV between "
             "reports (ours)",
+            "imm_nn": "the bank's IMM with a learned residual acceleration (ours)",
         }.get(name, name)
     steps = round(duration_s / dt_s) + 1
     p_true = np.zeros((steps, 3))
@@ -457,7 +466,7 @@ def estimation_case(
     covered: list[bool] = []
     bounds: list[float] = []
     predictions: list[tuple[int, Arr]] = []
-    horizon = round(1.0 / (report.rate_hz * dt_s))
+    horizon = round((horizon_s or 1.0 / report.rate_hz) / dt_s)
     for k in range(steps):
         t = k * dt_s
         p_true[k] = truth.p_ned_m
@@ -484,6 +493,7 @@ def estimation_case(
         "estimator": name,
         "motion": motion,
         "rate_hz": report.rate_hz,
+        "horizon_s": horizon * dt_s,
         "latency_s": report.latency_s,
         "noise_m": report.pos_noise_m,
         "bias_m": report.bias_m,
@@ -584,6 +594,69 @@ def _hindsight_rows(
             r["estimator"] = KALMAN_HINDSIGHT
             r["baseline"] = f"CV Kalman, true R, q = {q_best:g} tuned in hindsight on {motion}"
         out += best
+    return out
+
+
+STRUCTURED_MOTIONS = ("orbit", "figure_eight", "survey")
+STRUCTURED_ESTIMATORS = ("kalman", "imm", "imm_nn", "nn")
+MODEL_BASED = ("kalman", "imm")  # the yardstick of a learned estimator: the better of these
+
+
+def bench_structured(
+    estimators: Sequence[str] = STRUCTURED_ESTIMATORS,
+    horizons_s: Sequence[float] = (1.0, 2.0, 3.0),
+    duration_s: float = 300.0,
+    base: EstimatorConfig | None = None,
+) -> list[Row]:
+    """Repeating motion, where a learned estimator should earn its place: an inspection
+    orbit, a figure-eight and a lawn-mower survey flown again, 1 Hz reports with 20 % and
+    50 % dropout, with and without noise and velocity, predicted 1-3 s ahead of each used
+    report. Each row is one case, one estimator, one horizon."""
+    bank = base or EstimatorConfig()
+    rows = []
+    for i, (motion, dropout, noise, vel) in enumerate(
+        itertools.product(STRUCTURED_MOTIONS, (0.2, 0.5), (0.0, 3.0), (False, True))
+    ):
+        model = ReportModel(
+            rate_hz=1.0,
+            latency_s=0.0,
+            pos_noise_m=noise,
+            vel_noise_mps=noise / 6.0,
+            dropout=dropout,
+            velocity_valid=vel,
+            seed=300 + i,
+        )
+        for kind, h in itertools.product(estimators, horizons_s):
+            cfg = dataclasses.replace(bank, kind=kind)  # type: ignore[arg-type]
+            rows.append(
+                estimation_case(cfg, motion, model, 1.0, 3.0, duration_s, seed=i, horizon_s=h)
+            )
+    return rows
+
+
+def summarise_structured(rows: list[Row]) -> list[Row]:
+    """Per (motion, horizon, estimator): mean prediction error over the cases, its ratio to
+    the better model-based kind (MODEL_BASED) there, and the worst bound coverage."""
+    groups: dict[tuple[str, float, str], list[Row]] = {}
+    for r in rows:
+        groups.setdefault((r["motion"], r["horizon_s"], r["estimator"]), []).append(r)
+    mean = {k: float(np.mean([r["pred_err_m"] for r in rs])) for k, rs in groups.items()}
+    out = []
+    for (motion, h, est), rs in sorted(groups.items()):
+        best = min(
+            (mean[(motion, h, k)] for k in MODEL_BASED if (motion, h, k) in mean), default=math.nan
+        )
+        out.append(
+            {
+                "motion": motion,
+                "horizon_s": h,
+                "estimator": est,
+                "cases": len(rs),
+                "pred_err_m": mean[(motion, h, est)],
+                "vs_model_based": mean[(motion, h, est)] / best,
+                "coverage": float(np.min([r["coverage"] for r in rs])),
+            }
+        )
     return out
 
 

@@ -373,6 +373,20 @@ def _cmd_bench_soak(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_structured(args: argparse.Namespace) -> int:
+    from .bench import bench_structured, format_table, summarise_structured
+
+    rows = bench_structured(duration_s=args.duration, base=_estimator_config(args))
+    if args.json:
+        print(
+            json.dumps({"provenance": _provenance(), "bench": "structured", "rows": rows}, indent=2)
+        )
+        return 0
+    keys = ["motion", "horizon_s", "estimator", "cases", "pred_err_m", "vs_model_based", "coverage"]
+    print(format_table(summarise_structured(rows), keys))
+    return 0
+
+
 def _cmd_bench_codec(args: argparse.Namespace) -> int:
     from .bench import bench_codec, format_table
 
@@ -678,6 +692,19 @@ def register(sub: Subparsers) -> None:
         help="comma-separated bank kinds and filterpy_imm (default: all)",
     )
     est.set_defaults(func=_cmd_bench_estimation)
+    st = bench_sub.add_parser(
+        "structured",
+        help="repeating motion (orbit, figure-eight, survey) 1-3 s ahead: the learned kinds",
+        epilog=_examples("companion bench structured --duration 120"),
+    )
+    st.add_argument("--json", action="store_true", help="machine-readable rows, one per case")
+    st.add_argument("--duration", type=float, default=300.0, help="simulated seconds per case")
+    st.add_argument(
+        "--config",
+        default=None,
+        help="the bank's [estimator] settings from this configuration (default: built-in)",
+    )
+    st.set_defaults(func=_cmd_bench_structured)
     lp = bench_sub.add_parser(
         "loop",
         help="daemon tick compute and jitter under a MAVLink flood",

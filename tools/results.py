@@ -137,6 +137,26 @@ def bench_estimation(doc: Doc) -> str:
     return f"## Estimation\n\n{_source(doc)}\n\n{_table(header, rows)}\n\n{note}\n"
 
 
+def bench_structured(doc: Doc) -> str:
+    """`companion bench structured --json`: repeating motion predicted 1-3 s ahead, each
+    estimator's mean error and its ratio to the better model-based kind."""
+    from .bench import MODEL_BASED, summarise_structured
+
+    rows = [
+        [
+            r["motion"], _cell(r["horizon_s"]), r["estimator"], _cell(r["cases"]),
+            _cell(r["pred_err_m"], "pred_err_m"), _cell(r["vs_model_based"]),
+            _cell(r["coverage"]),
+        ]
+        for r in summarise_structured(doc["rows"])
+    ]  # fmt: skip
+    header = [
+        "motion", "horizon, s", "estimator", "cases", "prediction error, m",
+        f"/ better of {' and '.join(MODEL_BASED)}", "worst bound coverage",
+    ]  # fmt: skip
+    return f"## Structured motion\n\n{_source(doc)}\n\n{_table(header, rows)}\n"
+
+
 def bench_loop(doc: Doc) -> str:
     """`companion bench loop --json`: the daemon's receive path and tick under a flood."""
     keys = ["case", "msgs_per_s", "tick_compute_p50_us", "tick_compute_p99_us",
@@ -161,6 +181,8 @@ def _kind(doc: Doc) -> Callable[[Doc], str]:
         return bench_tick
     if "sim_per_wall" in rows[0]:
         return bench_lockstep
+    if doc.get("bench") == "structured":
+        return bench_structured
     if "pred_err_m" in rows[0]:
         return bench_estimation
     if "msgs_per_s" in rows[0]:
@@ -169,7 +191,7 @@ def _kind(doc: Doc) -> Callable[[Doc], str]:
         return bench_codec
     raise ConfigError(
         "not a campaign.json, nor `bench tick`, `bench lockstep`, `bench estimation`, "
-        "`bench loop` or `bench codec` output"
+        "`bench structured`, `bench loop` or `bench codec` output"
     )
 
 

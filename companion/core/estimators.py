@@ -30,7 +30,10 @@ from companion.config import EstimatorConfig
 from companion.core.bound import Noise, Rates
 
 Arr = NDArray[np.float64]
-Slots = NDArray[np.intp] | list[int]
+# Rows of the track store: slot k's track now is row k, as it was before its last report
+# row k + max_tracks (what an estimator keeps per track it keeps for both where it changes
+# at a report).
+Rows = NDArray[np.intp] | list[int]
 
 _IMM_MODELS = 4  # quiet constant velocity, constant velocity, coordinated turn at +ω, at −ω
 _IMM_MU0 = np.array([0.4, 0.4, 0.1, 0.1])  # a new track: most aircraft fly straight
@@ -86,8 +89,8 @@ class Estimator(Protocol):
     def start(self, slot: int, z: Arr, cov: Arr) -> None:
         """A new track in `slot` with state z (6,) and covariance (6, 6)."""
 
-    def propagate(self, z: Arr, slots: Slots, dt: float | Arr) -> Arr:
-        """States z (k, 6) of tracks `slots` predicted over dt (scalar or (k,)); dt ≤ 0:
+    def propagate(self, z: Arr, rows: Rows, dt: float | Arr) -> Arr:
+        """States z (k, 6) of store rows `rows` predicted over dt (scalar or (k,)); dt ≤ 0:
         no change."""
 
     def update(
@@ -96,8 +99,8 @@ class Estimator(Protocol):
         """(state (6,), covariance (6, 6)) of track `slot` after a report at position y
         (centred on the last report), velocity v, dt after the last one; centred as y is."""
 
-    def rates(self, z: Arr, slots: Slots) -> Rates:
-        """Velocity, acceleration and learned drift of states z (k, 6) of tracks `slots`."""
+    def rates(self, z: Arr, rows: Rows) -> Rates:
+        """Velocity, acceleration and learned drift of states z (k, 6) of store rows `rows`."""
 
 
 def _no_rates(z: Arr) -> Rates:
@@ -122,7 +125,7 @@ class HeldReport:
     def start(self, slot: int, z: Arr, cov: Arr) -> None:
         pass
 
-    def propagate(self, z: Arr, slots: Slots, dt: float | Arr) -> Arr:
+    def propagate(self, z: Arr, rows: Rows, dt: float | Arr) -> Arr:
         return z
 
     def update(
@@ -130,7 +133,7 @@ class HeldReport:
     ) -> tuple[Arr, Arr]:
         return np.concatenate([y, np.zeros(3) if v is None else v]), prior.cov
 
-    def rates(self, z: Arr, slots: Slots) -> Rates:
+    def rates(self, z: Arr, rows: Rows) -> Rates:
         return _no_rates(z)
 
 
@@ -143,7 +146,7 @@ class KalmanFilter:
     def start(self, slot: int, z: Arr, cov: Arr) -> None:
         pass
 
-    def propagate(self, z: Arr, slots: Slots, dt: float | Arr) -> Arr:
+    def propagate(self, z: Arr, rows: Rows, dt: float | Arr) -> Arr:
         return _constant_velocity(z, dt)
 
     def update(
@@ -157,7 +160,7 @@ class KalmanFilter:
         cov: Arr = (_EYE6 - K @ H) @ P
         return z_new, cov
 
-    def rates(self, z: Arr, slots: Slots) -> Rates:
+    def rates(self, z: Arr, rows: Rows) -> Rates:
         return _no_rates(z)
 
 
@@ -192,7 +195,7 @@ class Imm:
     def start(self, slot: int, z: Arr, cov: Arr) -> None:
         self.x[slot], self.P[slot], self.mu[slot] = z, cov, _IMM_MU0
 
-    def propagate(self, z: Arr, slots: Slots, dt: float | Arr) -> Arr:
+    def propagate(self, z: Arr, rows: Rows, dt: float | Arr) -> Arr:
         return _constant_velocity(z, dt)
 
     def update(
@@ -248,7 +251,7 @@ class Imm:
                 _turn_entries(F[j], om, dt)
         return F, self._psd[:, None, None] * white_noise_accel_q(dt)
 
-    def rates(self, z: Arr, slots: Slots) -> Rates:
+    def rates(self, z: Arr, rows: Rows) -> Rates:
         return _no_rates(z)
 
 
@@ -291,11 +294,11 @@ class NnObserver(KalmanFilter):
         dz: Arr = z @ self._A.T + np.einsum("kl,kln->kn", self._features(z), W)
         return dz
 
-    def propagate(self, z: Arr, slots: Slots, dt: float | Arr) -> Arr:
+    def propagate(self, z: Arr, rows: Rows, dt: float | Arr) -> Arr:
         dt_k = np.broadcast_to(np.maximum(np.asarray(dt, dtype=float), 0.0), (z.shape[0],))
         if not (dt_k > 0.0).any():
             return z
-        W = self.W[slots]
+        W = self.W[np.asarray(rows) % self.cfg.max_tracks]  # one Ŵ for both rows
         n_sub = max(1, math.ceil(float(np.max(dt_k)) / 0.1))
         h = (dt_k / n_sub)[:, None]
         for _ in range(n_sub):
@@ -345,12 +348,12 @@ class NnObserver(KalmanFilter):
             W *= cfg.weight_max / norm
         self.W[slot] = W
 
-    def rates(self, z: Arr, slots: Slots) -> Rates:
+    def rates(self, z: Arr, rows: Rows) -> Rates:
         """ṗ̂ of the model (the network corrects the position rows too), its rate v̂̇, and
         what the network adds to the CV model (its rate and acceleration parts widen the
         bound: docs/design.md §4.3, the learned drift inside the bound)."""
         z = np.ascontiguousarray(z)
-        W = self.W[slots]
+        W = self.W[np.asarray(rows) % self.cfg.max_tracks]
         dz = self._f(z, W)
         v = dz[:, :3]
         step = 1e-3
@@ -361,12 +364,134 @@ class NnObserver(KalmanFilter):
         )
 
 
+class LearnedResidual(Imm):
+    """The IMM with a learned residual acceleration: what its constant-velocity
+    extrapolation keeps missing on this track, as a function of where the track is relative
+    to its own history, learned online and used only while it predicts better.
+
+    â = Wᵀφ(x), x = [(p − p̄)/L, v/S] (p̄ the mean of the track's report positions, L and S
+    `length_scale_m` and `speed_scale_mps`), φ = [x, tanh(V x + c)] (the `hidden` random
+    features of the paper's network beside the linear terms: an orbit or a figure-eight
+    about p̄ is a linear field, a survey pattern's turns are not). At each report, W is fitted
+    by recursive least squares (memory `residual_memory_s`) to what the IMM's extrapolation
+    missed, r = y − (p̂ + v̂Δ) = ½ â Δ² + noise, with the features of the state at the
+    previous report. The gate: the track's own mean squared residual with the learned term
+    (as predicted at the previous report) against without, over the same memory; â is
+    used only after `residual_min_reports` reports and while the ratio is below
+    `residual_gate`, else 0 (the IMM alone). ‖â‖ ≤ `residual_accel_max_mps2`.
+
+    Between reports â is held constant (computed at the report): p̂ + v̂ t + ½ â t², and the
+    bound's b̈ grows by ‖â‖ (`Rates.drift_a_mps2`), so the ball stays sound whatever W
+    learned: the error's second derivative is a − â with ‖a‖ ≤ a_max. The barrier's (A2)
+    holds for it as for the NN observer: while ‖â‖ is small (docs/design.md §4.5)."""
+
+    def __init__(self, cfg: EstimatorConfig) -> None:
+        super().__init__(cfg)
+        cap, n = cfg.max_tracks, 6 + cfg.residual_hidden
+        self.cfg = cfg
+        gen = np.random.default_rng(cfg.seed)
+        self._V = gen.normal(0.0, 1.0, (cfg.residual_hidden, 6))
+        self._c = gen.uniform(-1.0, 1.0, cfg.residual_hidden)
+        self._scale = np.array([cfg.length_scale_m] * 3 + [cfg.speed_scale_mps] * 3)
+        self.W = np.zeros((cap, n, 3))
+        self.P_rls = np.zeros((cap, n, n))
+        self.centre = np.zeros((cap, 3))  # p̄ − the newest report's position
+        self.n = np.zeros(cap, dtype=np.int64)
+        self.phi = np.zeros((cap, n))  # features of the state after the last report
+        self.a_cand = np.zeros((cap, 3))  # the learned â there, used or not
+        # The gate's windowed sums: of the weights, their squares, the gain d and d²; and
+        # the gain over the recent `residual_recent_s` alone (the weights' sum, d's).
+        self.gain = np.zeros((cap, 6))
+        self.a_hat = np.zeros((2 * cap, 3))  # the â in use, now and before the last report
+
+    def features(self, z: Arr, centre: Arr) -> Arr:
+        """φ (n,) of a centred state z (6,) about the track's mean position `centre`."""
+        x = np.concatenate([z[:3] - centre, z[3:]]) / self._scale
+        return np.concatenate([x, np.tanh(self._V @ x + self._c)])
+
+    def start(self, slot: int, z: Arr, cov: Arr) -> None:
+        super().start(slot, z, cov)
+        self.W[slot] = 0.0
+        self.P_rls[slot] = np.eye(self.W.shape[1]) * self.cfg.residual_weight_sd**2
+        self.centre[slot] = 0.0
+        self.n[slot] = 1
+        self.phi[slot] = self.features(z, self.centre[slot])
+        self.a_cand[slot] = 0.0
+        self.gain[slot] = 0.0
+        self.a_hat[[slot, slot + self.cfg.max_tracks]] = 0.0
+
+    def propagate(self, z: Arr, rows: Rows, dt: float | Arr) -> Arr:
+        dt_k = np.maximum(np.asarray(dt, dtype=float), 0.0)
+        t = dt_k[:, None] if dt_k.ndim else dt_k
+        a = self.a_hat[rows]
+        out = z.copy()
+        out[:, :3] += t * z[:, 3:] + 0.5 * t * t * a
+        out[:, 3:] += t * a
+        return out
+
+    def update(
+        self, slot: int, prior: Prior, y: Arr, v: Arr | None, meas: Measurement, dt: float
+    ) -> tuple[Arr, Arr]:
+        cfg = self.cfg
+        z_new, cov = super().update(slot, prior, y, v, meas, dt)
+        r = y - prior.z[:3] - dt * prior.z[3:]  # what the IMM's extrapolation missed
+        keep = math.exp(-dt / cfg.residual_memory_s)
+        # The gate, a paired test on the track's own reports: d = what the learned term (as
+        # predicted at the previous report) took off the squared miss.
+        d = float(r @ r - np.sum((r - 0.5 * dt * dt * self.a_cand[slot]) ** 2))
+        w, k_r = 1.0 - keep, math.exp(-dt / cfg.residual_recent_s)
+        decay = np.array([keep, keep * keep, keep, keep, k_r, k_r])
+        new = np.array([w, w * w, w * d, w * d * d, 1.0 - k_r, (1.0 - k_r) * d])
+        self.gain[slot] = decay * self.gain[slot] + new
+        # Recursive least squares with forgetting: r ≈ (½ Δ² φ)ᵀ W.
+        h = 0.5 * dt * dt * self.phi[slot]
+        P = self.P_rls[slot] / keep
+        Ph = P @ h
+        gain = Ph / (1.0 + h @ Ph)
+        self.W[slot] += np.outer(gain, r - h @ self.W[slot])
+        self.P_rls[slot] = P - np.outer(gain, Ph)
+        # The mean position moves to the report, then everything re-centres on it.
+        self.n[slot] += 1
+        step = max(1.0 / float(self.n[slot]), 1.0 - keep)
+        centre = self.centre[slot] + step * (y - self.centre[slot])
+        self.phi[slot] = phi = self.features(z_new, centre)
+        self.centre[slot] = centre - y
+        a = phi @ self.W[slot]
+        norm = float(np.linalg.norm(a))
+        if norm > cfg.residual_accel_max_mps2:
+            a *= cfg.residual_accel_max_mps2 / norm
+        self.a_cand[slot] = a
+        cap = cfg.max_tracks
+        self.a_hat[slot + cap] = self.a_hat[slot]
+        self.a_hat[slot] = a if self._better(slot) else 0.0
+        return z_new, cov
+
+    def _better(self, slot: int) -> bool:
+        """Whether the learned term has taken off the squared miss, over the memory, more
+        than `residual_gate_z` standard errors of that mean, and has not added to it over
+        the last `residual_recent_s` (a motion it learned that has stopped)."""
+        if self.n[slot] <= self.cfg.residual_min_reports:
+            return False
+        w_sum, w2_sum, d_sum, d2_sum, _, recent = map(float, self.gain[slot])
+        mean = d_sum / w_sum
+        var = max(d2_sum / w_sum - mean * mean, 0.0)
+        n_eff = w_sum * w_sum / w2_sum
+        significant = mean > 0.0 and mean * mean * n_eff > self.cfg.residual_gate_z**2 * var
+        return significant and recent >= 0.0
+
+    def rates(self, z: Arr, rows: Rows) -> Rates:
+        a = self.a_hat[rows]
+        return Rates(z[:, 3:], a.copy(), np.zeros(z.shape[0]), np.linalg.norm(a, axis=1))
+
+
 def make_estimator(cfg: EstimatorConfig) -> Estimator:
     """The estimator of `cfg.kind`."""
     if cfg.kind == "nn":
         return NnObserver(cfg)
     if cfg.kind == "imm":
         return Imm(cfg)
+    if cfg.kind == "imm_nn":
+        return LearnedResidual(cfg)
     if cfg.kind == "raw":
         return HeldReport()
     return KalmanFilter()

@@ -480,7 +480,7 @@ class EstimatorBank:
         if tr.too_fast[slot] or not math.isfinite(speed):
             return
         one = np.array([slot], dtype=np.intp)
-        b_report = float(self._ball(one, one, t_m)[1][0])
+        b_report = float(self._ball(one, t_m)[1][0])
         reach = b_report + speed * max(t_m - float(tr.t_meas[slot]), 0.0)
         # The new report's own error: k σ, its time's uncertainty at that speed, its altitude's.
         own = self.cfg.bound_sigmas * noise.sigma_m + noise.time_uncertainty_s * speed
@@ -588,7 +588,7 @@ class EstimatorBank:
             tr.t_state[slots] = np.maximum(tr.t_state[slots], t_s)
             prev = slots[tr.prev_ok[slots]]
             tr.prev_z_now[prev] = self.est.propagate(
-                tr.prev_z_now[prev], prev, t_s - tr.prev_t_state[prev]
+                tr.prev_z_now[prev], prev + tr.cap, t_s - tr.prev_t_state[prev]
             )
             tr.prev_t_state[prev] = np.maximum(tr.prev_t_state[prev], t_s)
         self.t_now = t_s
@@ -600,10 +600,8 @@ class EstimatorBank:
         if n == 0:
             return NeighborEstimates.empty()
         if self.cfg.bound != "default":
-            return self._ball(slots, slots, t_s)[0]
-        both, b_report = self._ball(
-            np.concatenate((slots, slots + tr.cap)), np.concatenate((slots, slots)), t_s
-        )
+            return self._ball(slots, t_s)[0]
+        both, b_report = self._ball(np.concatenate((slots, slots + tr.cap)), t_s)
         missing = ~tr.prev_ok[slots]
         if missing.any():  # no ball before the last report: NaN rows (the arrays are fresh)
             nan_rows(both, n + np.flatnonzero(missing))
@@ -614,12 +612,10 @@ class EstimatorBank:
         reach = reachable(both, b_report[:n], tr.p_meas[slots], age, speed)
         return NeighborEstimates.stacked(NeighborEstimates.concat(both, reach), 3)
 
-    def _ball(
-        self, rows: NDArray[np.intp], slots: NDArray[np.intp], t_s: float
-    ) -> tuple[NeighborEstimates, Arr]:
+    def _ball(self, rows: NDArray[np.intp], t_s: float) -> tuple[NeighborEstimates, Arr]:
         """Estimates and bounds at t_s of storage rows `rows` (current track states are rows
-        [0, cap), those before the last report [cap, 2 cap)) of tracks `slots`, and each
-        row's bound at its report (`companion.core.bound.ball`)."""
+        [0, cap), those before the last report [cap, 2 cap)), and each row's bound at its
+        report (`companion.core.bound.ball`)."""
         col = self._tr.both[rows]  # one gather of every column the bound reads (a fresh copy)
-        rates = self.est.rates(col[:, COLUMNS["z_now"]], slots)
+        rates = self.est.rates(col[:, COLUMNS["z_now"]], rows)
         return ball(col, rates, self._bound, t_s)
