@@ -78,7 +78,7 @@ class _LinkWatch:
                 self.log.warning(msg, self.url, t_s)
         else:
             self._vehicle(core, st, t_s)
-        if core.decoder.frame is not None:
+        if core.placement.frame is not None:
             self._once("origin", logging.INFO, "NED origin received")
         self._traffic(core)
         if core.ticks and core.not_ready_reason != self.reason:

@@ -52,7 +52,6 @@ from companion.link.codec import (
     MissionCount,
     MissionCurrent,
     MissionItem,
-    Origin,
     OwnState,
     UpstreamSetpoint,
     VehicleStatus,
@@ -60,6 +59,7 @@ from companion.link.codec import (
 )
 from companion.link.mission import MissionReader
 from companion.logs.record import EventKind, NeighborRecord, TickEvent, TickRecord
+from companion.placement import Origin, Placement
 
 Arr = NDArray[np.float64]
 
@@ -210,7 +210,10 @@ class CompanionCore:
 
         sign, up_sign = state(), state()  # one per link: each keeps its streams' timestamps
         self.signing = sign  # shared by the vehicle link's decoder and encoder
-        self.decoder = Decoder(link, cfg.traffic, signing=sign)
+        # The vehicle's local frame, own position and UTC clock, for every source: the vehicle
+        # link states them; the upstream link (the ground station) places with its own.
+        self.placement = Placement(cfg.traffic)
+        self.decoder = Decoder(link, cfg.traffic, signing=sign, placement=self.placement)
         self.upstream_decoder = Decoder(link, cfg.traffic, upstream=True, signing=up_sign)
         self.encoder = Encoder(link, sign)
         self.bank = EstimatorBank(
@@ -311,7 +314,7 @@ class CompanionCore:
 
     def handle_fleet(self, rep: FleetReport, t_rx_s: float, age_s: float) -> None:
         """Use a fleet report (MQTT) received at `t_rx_s`, measured `age_s` before."""
-        p = self.decoder.locate(rep.lat_deg, rep.lon_deg, rep.alt_m)
+        p = self.placement.locate(rep.lat_deg, rep.lon_deg, rep.alt_m)
         if isinstance(p, str):
             self.rejected_fleet[p] += 1
             return
@@ -348,13 +351,13 @@ class CompanionCore:
     def set_utc_offset(self, offset_s: float) -> None:
         """UTC (UNIX seconds) = the companion clock + `offset_s`: what turns Remote ID's time
         stamps (seconds after the UTC hour) into ages."""
-        self.decoder.utc_offset_s = offset_s
+        self.placement.utc_offset_s = offset_s
 
     def own_geodetic(self) -> tuple[float, float, float, Arr, float] | None:
         """(lat_deg, lon_deg, alt_m, v_ned_mps, t_s) of the newest own state, if located."""
-        if self.own is None or self.decoder.frame is None:
+        if self.own is None or self.placement.frame is None:
             return None
-        lat, lon, alt = self.decoder.frame.to_geodetic(self.own.p_ned_m)
+        lat, lon, alt = self.placement.frame.to_geodetic(self.own.p_ned_m)
         return lat, lon, alt, self.own.v_ned_mps, self.own.t_s
 
     def _event(self, kind: EventKind, detail: str = "") -> None:
@@ -376,7 +379,7 @@ class CompanionCore:
         has stopped (a rebooted autopilot forgets them)."""
         enc = self.encoder
         out = [enc.heartbeat()]
-        if self.decoder.frame is None and t_s - self._origin_asked_s >= _ORIGIN_REQUEST_S:
+        if self.placement.frame is None and t_s - self._origin_asked_s >= _ORIGIN_REQUEST_S:
             out += enc.request_origin()
             self._origin_asked_s = t_s
         hb = self._handing_back
@@ -456,7 +459,7 @@ class CompanionCore:
             return "no own state"
         if t_s - self.own.t_s > d.own_state_timeout_s:
             return "own state lost"
-        if self.decoder.frame is None:
+        if self.placement.frame is None:
             return "no NED origin"
         if self.status is None or not self.status.armed:
             return "disarmed"
@@ -590,7 +593,7 @@ class CompanionCore:
             self._event("takeover_start", f"from {tk.from_name}")
             self.mission.refresh()  # its current copy (a new mission may count as many items)
             self.notices.push(SEVERITY_WARNING, f"Shield: taking over from {tk.from_name}")
-        goal = self.mission.target_ned_m(self.decoder.locate_item)
+        goal = self.mission.target_ned_m(self.placement.locate_item)
         u_nom = tk.v_ned_mps if goal is None else goal_velocity(p, goal, self.cfg.goal)
         res = self.filter.step(p, v, u_nom, est, goal)
         if res.intervened:

@@ -11,7 +11,8 @@ from pymavlink.dialects.v20 import common as M
 
 from companion.config import LinkConfig, TrafficConfig
 from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
-from companion.link.codec import Decoder, Identity, Origin, OwnState
+from companion.link.codec import Decoder, Identity, OwnState
+from companion.placement import Origin
 
 HOME = (47.397742, 8.545594, 488.0)
 VALID = M.ADSB_FLAGS_VALID_COORDS | M.ADSB_FLAGS_VALID_ALTITUDE
@@ -183,7 +184,7 @@ def _rid(ap: M.MAVLink, **kw: Any) -> bytes:
 
 def test_remote_id_location_becomes_a_report_with_its_stated_accuracy_and_age() -> None:
     dec, ap = _decoder(geoid_height_m=47.0)
-    dec.utc_offset_s = UTC0
+    dec.placement.utc_offset_s = UTC0
     [rep] = dec.decode(_rid(ap), 120.0)  # received 08:02:00.0: 1.5 s after the stamp
     assert isinstance(rep, NeighborReport)
     assert rep.id == "rid:RID-TEST" and rep.source == "remote_id"
@@ -217,7 +218,7 @@ def test_remote_id_unknowns_widen_or_refuse_with_named_reasons() -> None:
     assert baro.altitude_error_m == pytest.approx(150.0)  # standard pressure: vertical only
     [still] = dec.decode(_rid(ap, speed_horizontal=25500), 50.0)
     assert isinstance(still, NeighborReport) and still.v_ned_mps is None
-    dec.utc_offset_s = UTC0
+    dec.placement.utc_offset_s = UTC0
     refused = {
         "remote ID: no id_or_mac (own or unidentified)": _rid(ap, id_or_mac=[0] * 20),
         "remote ID: position unknown": _rid(ap, latitude=0, longitude=0),
@@ -242,19 +243,19 @@ def test_the_autopilots_system_time_is_the_remote_id_clock() -> None:
     """SYSTEM_TIME from the vehicle (its GNSS time) sets the UTC that Remote ID stamps are
     read against, over the host's; from another system it is ignored; nonsense is refused."""
     dec, ap = _decoder()
-    dec.utc_offset_s = UTC0 + 30.0  # a host clock 30 s off
+    dec.placement.utc_offset_s = UTC0 + 30.0  # a host clock 30 s off
     t_rx = 100.0
     st = ap.system_time_encode(round((UTC0 + 120.0) * 1e6), 0)  # the vehicle: 08:02:00 UTC
     assert dec.decode(bytes(st.pack(ap)), t_rx) == []
-    assert dec.utc_offset_s == pytest.approx(UTC0 + 20.0)
+    assert dec.placement.utc_offset_s == pytest.approx(UTC0 + 20.0)
     [rep] = dec.decode(_rid(ap, timestamp=119.0), t_rx)  # stamped 1 s before
     assert isinstance(rep, NeighborReport) and rep.t_s == pytest.approx(t_rx - 1.0 + 0.05)
     other = M.MAVLink(None, srcSystem=42, srcComponent=1)
     dec.decode(bytes(other.system_time_encode(round(UTC0 * 1e6), 0).pack(other)), t_rx)
-    assert dec.utc_offset_s == pytest.approx(UTC0 + 20.0)
+    assert dec.placement.utc_offset_s == pytest.approx(UTC0 + 20.0)
     dec.decode(bytes(ap.system_time_encode(10**9, 0).pack(ap)), t_rx)  # 1970: refused
     assert dec.rejected["SYSTEM_TIME out of range"] == 1
-    assert dec.utc_offset_s == pytest.approx(UTC0 + 20.0)
+    assert dec.placement.utc_offset_s == pytest.approx(UTC0 + 20.0)
 
 
 RELAY = M.MAVLink(None, srcSystem=251, srcComponent=1)  # a UTM client beside the vehicle
@@ -296,7 +297,7 @@ def test_utm_global_position_becomes_a_report_with_its_accuracy_and_age() -> Non
     """UTM's 1-σ accuracies become 95 % radii, its UNIX time an age on the companion's UTC
     (SYSTEM_TIME), its ellipsoidal height AMSL with the site's geoid height."""
     dec, _ = _decoder(geoid_height_m=47.0)
-    dec.utc_offset_s = UTC0
+    dec.placement.utc_offset_s = UTC0
     [rep] = dec.decode(_utm(), 120.0)
     assert isinstance(rep, NeighborReport)
     assert rep.id == "utm:UTM-TEST" and rep.source == "utm"
@@ -325,7 +326,7 @@ def _utm_flags_without(bit: int) -> int:
 
 def test_utm_refusals_are_named_and_counted() -> None:
     dec, ap = _decoder()
-    dec.utc_offset_s = UTC0
+    dec.placement.utc_offset_s = UTC0
     refused = {
         "UTM: position, altitude or UAS ID not available": _utm(
             flags=_utm_flags_without(M.UTM_DATA_AVAIL_FLAGS_POSITION_AVAILABLE)

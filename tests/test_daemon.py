@@ -681,7 +681,8 @@ def test_the_operator_hears_each_change_once(caplog: pytest.LogCaptureFixture) -
     watch = _LinkWatch("udpout:10.0.0.9:14550", logging.getLogger("companion.test"), 1)
     tracks: list[tuple[list[str], list[float]]] = [([], [])]
     core = SimpleNamespace(
-        status=None, decoder=SimpleNamespace(frame=None), ticks=10, not_ready_reason="no own state",
+        status=None, placement=SimpleNamespace(frame=None), ticks=10,
+        not_ready_reason="no own state",
         bank=SimpleNamespace(source_of=lambda i: "adsb" if i.startswith("icao") else "remote_id"),
         last_tracks=lambda: tracks[0], offboard_requested_s=-math.inf, commanding=False,
         takeover=None,
@@ -691,7 +692,7 @@ def test_the_operator_hears_each_change_once(caplog: pytest.LogCaptureFixture) -
         for t in (1.0, 6.0, 7.0, 20.0, 36.0, 37.0):
             watch.check(core, t)  # type: ignore[arg-type]
         core.status = VehicleStatus(37.5, armed=False, custom_mode=hold)
-        core.decoder.frame, core.not_ready_reason = object(), "disarmed"
+        core.placement.frame, core.not_ready_reason = object(), "disarmed"
         watch.check(core, 38.0)  # type: ignore[arg-type]
         core.status = VehicleStatus(38.5, armed=True, custom_mode=hold)
         core.not_ready_reason = ""

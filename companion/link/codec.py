@@ -30,10 +30,10 @@ from pymavlink.dialects.v20 import common as M
 from companion.config import LinkConfig, TrafficConfig
 from companion.core import tracks
 from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
-from companion.geodesy import LocalFrame
 from companion.link import px4
 from companion.link.ardupilot import CopterMode
 from companion.link.fastcodec import decode_datagram, encode_setpoint
+from companion.placement import Origin, Placement
 
 Arr = NDArray[np.float64]
 MavMessage = Any  # pymavlink messages are untyped
@@ -101,14 +101,6 @@ class OwnState:
     t_s: float  # receive time, companion clock
     p_ned_m: Arr
     v_ned_mps: Arr
-
-
-@dataclass(frozen=True)
-class Origin:
-    lat_deg: float
-    lon_deg: float
-    alt_m: float
-    source: str
 
 
 @dataclass(frozen=True)
@@ -198,7 +190,7 @@ class MissionCount:
 class MissionItem:
     """A downloaded MISSION_ITEM_INT: its command and, for a global frame with a position
     (not 0, 0: "here" for ArduPilot's TAKEOFF, LAND, LOITER), where: latitude, longitude,
-    altitude and whether that is above home (`Decoder.locate_item` places it)."""
+    altitude and whether that is above home (`Placement.locate_item` places it)."""
 
     seq: int
     command: int
@@ -230,22 +222,6 @@ Event = (
 )
 _MISSION_RELATIVE = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT)
 _MISSION_AMSL = (M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL)
-
-
-class OriginFrame:
-    """The autopilot's local NED frame about its origin, and where the origin came from."""
-
-    def __init__(self, origin: Origin) -> None:
-        self.origin = origin
-        self._frame = LocalFrame(origin.lat_deg, origin.lon_deg, origin.alt_m)
-
-    def to_ned(self, lat_deg: float, lon_deg: float, alt_m: float) -> Arr:
-        return np.array(self._frame.to_ned(lat_deg, lon_deg, alt_m))
-
-    def to_geodetic(self, p_ned_m: Arr) -> tuple[float, float, float]:
-        """(lat_deg, lon_deg, alt_m AMSL) of a local NED position."""
-        n, e, d = np.asarray(p_ned_m, dtype=float).tolist()
-        return self._frame.to_geodetic(n, e, d)
 
 
 def signing_state(key: bytes, link_id: int, timestamp: int) -> Any:
@@ -303,6 +279,7 @@ class Decoder:
         upstream: bool = False,
         stream: bool = False,
         signing: Any = None,
+        placement: Placement | None = None,
     ) -> None:
         self.link = link
         self.stream = stream  # byte stream (TCP, serial): keep partial frames between reads
@@ -314,20 +291,16 @@ class Decoder:
             self.mav.signing = signing
         self.rejected: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
-        self.frame: OriginFrame | None = None
-        self.home_alt_m: float | None = None  # HOME_POSITION's altitude (mission items)
+        # The frame, home altitude, own position and UTC offset this link states and places
+        # traffic with: the runtime's for the vehicle link (`CompanionCore.placement`).
+        self.placement = placement or Placement(traffic)
         # ADS-B callsigns by track id (what the operator reads), the newest _CALLSIGNS_MAX
         self.callsigns: dict[str, str] = {}
-        self.own_p_ned_m: Arr | None = None
         self.frames: list[bytes] = []
         self.from_peer = False
         self._own_rid = (
             tracks.remote_id(traffic.own_remote_id.encode()) if traffic.own_remote_id else ""
         )
-        # UTC seconds = receive time + this (None: unknown; Remote ID ages then assumed): the
-        # host's clock at start (`CompanionCore.set_utc_offset`), then the autopilot's
-        # SYSTEM_TIME whenever it states one.
-        self.utc_offset_s: float | None = None
 
     def _is_peer(self, msg: MavMessage) -> bool:
         if self.upstream:
@@ -399,7 +372,7 @@ class Decoder:
             if not (np.isfinite(p).all() and np.isfinite(v).all()):
                 self._reject("non-finite own state")
                 return None
-            self.own_p_ned_m = p
+            self.placement.own_p_ned_m = p
             return OwnState(t, p, v)
         if kind in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION"):
             lat, lon = msg.latitude * 1e-7, msg.longitude * 1e-7
@@ -407,14 +380,7 @@ class Decoder:
                 self._reject("origin out of range")
                 return None
             origin = Origin(lat, lon, msg.altitude * 1e-3, kind)
-            if kind == "HOME_POSITION":
-                self.home_alt_m = origin.alt_m
-            if (
-                self.frame is None
-                or kind == "GPS_GLOBAL_ORIGIN"
-                or self.frame.origin.source != "GPS_GLOBAL_ORIGIN"
-            ):
-                self.frame = OriginFrame(origin)
+            self.placement.set_origin(origin)
             return origin
         if kind == "HEARTBEAT":
             if msg.autopilot == M.MAV_AUTOPILOT_INVALID:
@@ -462,16 +428,6 @@ class Decoder:
             where = (lat, lon, z, msg.frame in _MISSION_RELATIVE)
         return MissionItem(int(msg.seq), int(msg.command), where)
 
-    def locate_item(self, item: MissionItem) -> Arr | None:
-        """A mission item's position in the local NED frame as it is now (None without a
-        position or an origin): relative altitudes above HOME_POSITION's, else the origin's."""
-        if item.where is None or self.frame is None:
-            return None
-        lat, lon, z, relative = item.where
-        if relative:
-            z += self.frame.origin.alt_m if self.home_alt_m is None else self.home_alt_m
-        return self.frame.to_ned(lat, lon, z)
-
     def _utc_from_vehicle(self, time_unix_us: int, t: float) -> None:
         """The autopilot's UTC (GNSS time) as the Remote ID clock: it overrides the host's,
         which a companion computer without NTP may not have. 0 means unknown."""
@@ -480,28 +436,11 @@ class Decoder:
         if not _UTC_SANE_US[0] <= time_unix_us <= _UTC_SANE_US[1]:
             self._reject("SYSTEM_TIME out of range")
             return
-        self.utc_offset_s = time_unix_us * 1e-6 - t
-
-    def locate(self, lat_deg: float, lon_deg: float, alt_m: float) -> Arr | str:
-        """A neighbor's geodetic position in local NED, or why it is not used (no origin,
-        out of range, outside the range and altitude gates about own position)."""
-        if self.frame is None:
-            return "no NED origin yet"
-        if not (-90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 180.0):
-            return "lat/lon out of range"
-        p = self.frame.to_ned(lat_deg, lon_deg, alt_m)
-        if self.own_p_ned_m is None:
-            return p
-        d = p - self.own_p_ned_m
-        if float(np.hypot(d[0], d[1])) > self.traffic.max_range_m:
-            return "out of range"
-        if abs(float(d[2])) > self.traffic.max_alt_diff_m:
-            return "out of altitude band"
-        return p
+        self.placement.utc_offset_s = time_unix_us * 1e-6 - t
 
     def _position(self, lat_e7: int, lon_e7: int, alt_mm: int) -> Arr | None:
         """`locate` for MAVLink units (1e-7 deg, mm AMSL); refusals counted."""
-        p = self.locate(lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3)
+        p = self.placement.locate(lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3)
         if isinstance(p, str):
             self._reject(p)
             return None
@@ -608,7 +547,7 @@ class Decoder:
         else:
             self._reject("remote ID: altitude unknown")
             return None
-        p = self.locate(msg.latitude * 1e-7, msg.longitude * 1e-7, alt_amsl)
+        p = self.placement.locate(msg.latitude * 1e-7, msg.longitude * 1e-7, alt_amsl)
         if isinstance(p, str):
             self._reject(p)
             return None
@@ -655,7 +594,9 @@ class Decoder:
             self._reject("UTM: empty UAS ID")
             return None
         tr = self.traffic
-        p = self.locate(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3 - tr.geoid_height_m)
+        p = self.placement.locate(
+            msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3 - tr.geoid_height_m
+        )
         if isinstance(p, str):
             self._reject(p)
             return None
@@ -670,8 +611,8 @@ class Decoder:
             if msg.vel_acc > 0
             else tr.utm_velocity_accuracy_mps
         )
-        if flags & M.UTM_DATA_AVAIL_FLAGS_TIME_VALID and self.utc_offset_s is not None:
-            age_s = t + self.utc_offset_s - int(msg.time) * 1e-6
+        if flags & M.UTM_DATA_AVAIL_FLAGS_TIME_VALID and self.placement.utc_offset_s is not None:
+            age_s = t + self.placement.utc_offset_s - int(msg.time) * 1e-6
             if age_s < -_ODID_FUTURE_TOLERANCE_S:
                 self._reject("UTM: time in the future")
                 return None
@@ -688,9 +629,11 @@ class Decoder:
         stamp is cut to tenths (ASTM F3411), so the position's time lies in [stamp, stamp +
         0.1 s): dated at the middle, ± 0.05 s plus the stated MAV_ODID_TIME_ACC (k × 0.1 s)."""
         tr = self.traffic
-        if self.utc_offset_s is None or not (0.0 <= timestamp_s < 3600.0):  # 0xFFFF: unknown
+        if self.placement.utc_offset_s is None or not (
+            0.0 <= timestamp_s < 3600.0
+        ):  # 0xFFFF: unknown
             return tr.remote_id_unknown_age_s, tr.remote_id_unknown_age_s
-        age = ((t + self.utc_offset_s) % 3600.0 - timestamp_s) % 3600.0
+        age = ((t + self.placement.utc_offset_s) % 3600.0 - timestamp_s) % 3600.0
         if age > 1800.0:  # behind us on the dial: a time stamp from the future
             age -= 3600.0
         if age < -_ODID_FUTURE_TOLERANCE_S:

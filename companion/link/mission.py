@@ -88,7 +88,7 @@ class MissionReader:
 
     def target_ned_m(self, locate: Callable[[MissionItem], Arr | None]) -> Arr | None:
         """The position of the item flown to now (or the next item with one), placed by
-        `locate` (`Decoder.locate_item`, the frame as it is now), if known."""
+        `locate` (`Placement.locate_item`, the frame as it is now), if known."""
         if self.current is None or not self.complete:
             return None
         for seq in range(self.current.seq, len(self.items)):
