@@ -673,7 +673,7 @@ def test_the_learned_residual_predicts_an_orbit_3_s_ahead_better_than_the_imm_al
     """An inspection orbit (80 m at 10 m/s: 1.25 m/s², 7.2°/s, faster than the IMM's turn
     models), position-only reports at 1 Hz with 3 m noise and 20 % dropout, 300 s: the IMM
     with a learned residual acceleration predicts 3 s ahead at most 0.7× the IMM's error
-    (0.46× in `bench structured`), and its bound still holds the truth at every tick."""
+    (0.49× in `bench structured`), and its bound still holds the truth at every tick."""
     model = ReportModel(rate_hz=1.0, pos_noise_m=3.0, dropout=0.2, velocity_valid=False, seed=5)
     row = {
         kind: estimation_case(kind, "orbit", model, 1.0, 3.0, 300.0, seed=1, horizon_s=3.0)
