@@ -152,14 +152,36 @@ class VehicleConfig:
     """The companion's model of its own vehicle (PX4 velocity loop as a first-order lag).
 
     `tau_s` is the velocity-loop time constant; horizontal limits are norms (as PX4's
-    MPC_XY_VEL_MAX / MPC_ACC_HOR), vertical limits are absolute values.
+    MPC_XY_VEL_MAX / MPC_ACC_HOR), vertical limits are absolute values. The certificate
+    covers a true time constant anywhere in [`tau_min_s`, `tau_max_s`] (None: `tau_s`;
+    docs/design.md §4.5, A3): its rows and limit rows take the slowest, or the fastest
+    where that asks more; the standoff plans with `tau_s`.
     """
 
     tau_s: float = field(default=0.3, metadata=rng(0.0, 2.0, open_lo=True))
+    tau_min_s: float | None = field(default=None, metadata=rng(0.0, 2.0, open_lo=True))
+    tau_max_s: float | None = field(default=None, metadata=rng(0.0, 2.0, open_lo=True))
     speed_hor_max_mps: float = field(default=12.0, metadata=rng(0.0, 50.0, open_lo=True))
     speed_vert_max_mps: float = field(default=3.0, metadata=rng(0.0, 20.0, open_lo=True))
     accel_hor_max_mps2: float = field(default=5.0, metadata=rng(0.0, 30.0, open_lo=True))
     accel_vert_max_mps2: float = field(default=3.0, metadata=rng(0.0, 30.0, open_lo=True))
+
+    def __post_init__(self) -> None:
+        if not self.tau_lo_s <= self.tau_s <= self.tau_hi_s:
+            raise ConfigError(
+                f"vehicle.tau_min_s ({self.tau_lo_s}) ≤ vehicle.tau_s ({self.tau_s}) ≤ "
+                f"vehicle.tau_max_s ({self.tau_hi_s}) does not hold"
+            )
+
+    @property
+    def tau_lo_s(self) -> float:
+        """The fastest velocity-loop time constant the certificate covers."""
+        return self.tau_s if self.tau_min_s is None else self.tau_min_s
+
+    @property
+    def tau_hi_s(self) -> float:
+        """The slowest velocity-loop time constant the certificate covers."""
+        return self.tau_s if self.tau_max_s is None else self.tau_max_s
 
 
 @dataclass(frozen=True)

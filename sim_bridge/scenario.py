@@ -178,10 +178,13 @@ class SimSpec:
     speed_scale: float = field(default=1.0, metadata=rng(0.0, 10.0, open_lo=True))
 
     def truth_vehicle(self, model: VehicleConfig) -> VehicleConfig:
-        """The vehicle the simulator flies, given the model the companion is configured with."""
+        """The vehicle the simulator flies, given the model the companion is configured with
+        (one lag: not the interval the companion's certificate covers)."""
         return dataclasses.replace(
             model,
             tau_s=model.tau_s if self.vehicle_tau_s is None else self.vehicle_tau_s,
+            tau_min_s=None,
+            tau_max_s=None,
             accel_hor_max_mps2=model.accel_hor_max_mps2 * self.accel_scale,
             accel_vert_max_mps2=model.accel_vert_max_mps2 * self.accel_scale,
             speed_hor_max_mps=model.speed_hor_max_mps * self.speed_scale,

@@ -609,6 +609,28 @@ def test_eight_converging_intruders_are_escaped_with_the_crowd_rule() -> None:
 
 
 @pytest.mark.slow
+def test_a_vehicle_slower_than_its_model_beside_a_slower_intruder_is_never_softened() -> None:
+    """Envelope encounter 510 (a vertical encounter, one intruder at 4.4 m/s, slower than our
+    4.8, reports with velocity at 4 Hz; the simulated vehicle's lag 0.41 s against the 0.3 s
+    the companion plans with). Rows for the 0.3 s lag alone promise the slower vehicle more
+    than it delivers: h ran below zero as the rows bound and 93 ticks were SOFTENED
+    (measured). With the flight configuration's lag interval (0.2-0.5 s: `tau_min_s`,
+    `tau_max_s`) the rows ask what the slowest lag needs: no softened tick, the truth
+    ≥ r_min."""
+    spec, base = load_spec(ENVELOPE)
+    enc = generate(spec, 510, cfg=base)
+    assert enc.cls == "vertical" and len(enc.scenario.intruders) == 1
+    assert enc.params["intruder_speed_mps"] < enc.params["own_speed_mps"]
+    assert (base.vehicle.tau_lo_s, base.vehicle.tau_s, base.vehicle.tau_hi_s) == (0.2, 0.3, 0.5)
+    exact = dataclasses.replace(base.vehicle, tau_min_s=None, tau_max_s=None)
+    old = run_method(enc, dataclasses.replace(base, vehicle=exact), "ours")
+    assert old["actions"].get("softened", 0) > 0
+    new = run_method(enc, base, "ours")
+    assert new["actions"].get("softened", 0) == 0
+    assert new["violation_s"] == 0.0 and new["min_sep_m"] >= base.barrier.r_h_m
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("alpha", [1.0, 3.0])
 def test_a_slow_crossing_neighbor_is_passed_not_flown_beside(alpha: float) -> None:
     """Envelope encounter 368 (a 4.6 m/s crossing, model mismatch): while the row choice

@@ -21,14 +21,16 @@ from companion.core.barrier import (
     NeighborEstimates,
     _escape_directions,
     _half_plane_rows,
+    _rows,
     barrier_rows,
     class_k,
     floor_row,
+    lag_part_rows,
     q_weights,
 )
 from companion.core.filter import VERIFY_TOL, Action, FilterResult, SafetyFilter
 from companion.core.qp import QpProblem, QpSolution, QpStatus
-from companion.core.vehicle import effective_setpoint
+from companion.core.vehicle import effective_setpoint, velocity_rate
 from companion.errors import ConfigError
 from companion.logs.flightlog import iter_log
 from sim_bridge.offline import run_closed_loop
@@ -57,6 +59,11 @@ BUNDLED["crowded"] = dataclasses.replace(
 )
 
 
+def _slow(cfg: FilterConfig) -> Any:
+    """The vehicle as the filter checks a command's response: the slowest lag it covers."""
+    return dataclasses.replace(cfg.vehicle, tau_s=cfg.vehicle.tau_hi_s)
+
+
 def _escape(cfg: FilterConfig, directions: int) -> FilterConfig:
     return dataclasses.replace(
         cfg, barrier=dataclasses.replace(cfg.barrier, escape_directions=directions)
@@ -64,6 +71,10 @@ def _escape(cfg: FilterConfig, directions: int) -> FilterConfig:
 
 
 ESCAPE = _escape(FLIGHT, 16)  # the flight configuration with sideways escape
+# ... with its lag known exactly (no interval of time constants): the rows' ḣ is exact there.
+EXACT_LAG = dataclasses.replace(
+    ESCAPE, vehicle=dataclasses.replace(ESCAPE.vehicle, tau_min_s=None, tau_max_s=None)
+)
 
 
 def _lp_max(filt: SafetyFilter, v: Arr, c: Arr) -> float:
@@ -138,7 +149,7 @@ def _satisfiable_at_zero(
     rows = barrier_rows(np.zeros(3), v, est, bar, veh)
     assume(abs(rows.h[0]) <= 1e-9 * (1 + bar.r_h_m))  # this candidate is the row
     filt = SafetyFilter(cfg)
-    assume(_lp_max(filt, v, n) - float(n @ v) >= veh.tau_s * need_mps2)  # (A4)
+    assume(_lp_max(filt, v, n) - float(n @ v) >= veh.tau_hi_s * need_mps2)  # (A4), slowest lag
     assert _lp_max(filt, v, rows.coef[0]) - float(rows.rhs[0]) >= -1e-9
 
 
@@ -242,6 +253,17 @@ def test_config_refuses_an_invalid_barrier_and_names_the_keys() -> None:
     assert FilterConfig(barrier=ok, vehicle=FLIGHT.vehicle).barrier.brake_hor_mps2 == 3.1
 
 
+def test_a_lag_interval_that_excludes_the_planned_lag_is_refused() -> None:
+    """The certificate's interval of time constants must hold the one the standoff plans
+    with: otherwise refused, naming the keys."""
+    with pytest.raises(ConfigError) as err:
+        dataclasses.replace(FLIGHT.vehicle, tau_min_s=0.35)
+    for key in ("vehicle.tau_min_s", "vehicle.tau_s", "vehicle.tau_max_s"):
+        assert key in str(err.value)
+    with pytest.raises(ConfigError):
+        dataclasses.replace(FLIGHT.vehicle, tau_max_s=0.25)
+
+
 def _independent_violation(
     cfg: FilterConfig, p: Arr, v: Arr, u: Arr, est: NeighborEstimates, u_ref: Arr | None
 ) -> float:
@@ -253,7 +275,9 @@ def _independent_violation(
     if cfg.barrier.floor_alt_m is not None:
         f_coef, f_rhs, _ = floor_row(p, v, cfg.barrier, cfg.vehicle)
         coef, rhs = np.vstack([coef, f_coef]), np.append(rhs, f_rhs)
-    gap = rhs - coef @ effective_setpoint(u, v, cfg.vehicle)
+    parts = lag_part_rows(coef, rhs, v, cfg.vehicle)
+    coef, rhs = np.vstack([coef, parts.coef]), np.append(rhs, parts.rhs)
+    gap = rhs - coef @ effective_setpoint(u, v, _slow(cfg))
     return max(float(np.max(gap)), 0.0) if gap.size else 0.0
 
 
@@ -267,7 +291,7 @@ def _check_leaving_command(
     # The rows the filter chose for its nominal (with sideways escape the least intrusive
     # certifying candidates, else the largest h's).
     u_ref = (
-        effective_setpoint(res.u_nom_ned_mps, v, cfg.vehicle)
+        effective_setpoint(res.u_nom_ned_mps, v, _slow(cfg))
         if cfg.barrier.escape_directions
         else None
     )
@@ -278,7 +302,7 @@ def _check_leaving_command(
         tol = VERIFY_TOL * (1 + float(np.max(np.abs(rows.rhs), initial=0)))
         assert res.violation_mps <= tol
         # Whatever the choice: per neighbor, some candidate that certifies holds at u.
-        u_eff = effective_setpoint(u, v, cfg.vehicle)
+        u_eff = effective_setpoint(u, v, _slow(cfg))
         assert _independent_violation(cfg, p, v, u, est, u_eff) <= tol
     if res.action is Action.PASS:
         assert np.all(res.h[res.valid] >= 0.0) and res.valid.all()
@@ -367,8 +391,8 @@ def test_a_non_finite_estimate_is_never_passed_over() -> None:
     res = SafetyFilter(FLIGHT).step(np.zeros(3), v, v, est)
     assert res.action is not Action.PASS and "non-finite" in res.reason
     assert res.valid.tolist() == [False, True]
-    # The stop as fast as the modelled vehicle delivers it: v − τ A cos 22.5° along v.
-    decel = FLIGHT.vehicle.tau_s * FLIGHT.vehicle.accel_hor_max_mps2 * math.cos(math.pi / 8)
+    # The stop as fast as the slowest modelled lag delivers it: v − τ_hi A cos 22.5° along v.
+    decel = FLIGHT.vehicle.tau_hi_s * FLIGHT.vehicle.accel_hor_max_mps2 * math.cos(math.pi / 8)
     assert res.u_ned_mps == pytest.approx([8.0 - decel, 0.0, 0.0], abs=1e-5)
     _check_leaving_command(FLIGHT, np.zeros(3), v, est.select(np.array([1])), res)
 
@@ -532,7 +556,7 @@ def test_the_sideways_candidate_is_satisfiable_at_h_zero(
     assert abs(h) <= 1e-9 * (1 + sigma)
     filt = SafetyFilter(cfg)
     need = bar.brake_hor_mps2 + bar.neighbor_accel_max_mps2
-    assume(_lp_max(filt, v, mdir) - float(mdir @ v) >= veh.tau_s * need)  # (A4) along m
+    assume(_lp_max(filt, v, mdir) - float(mdir @ v) >= veh.tau_hi_s * need)  # (A4) along m
     assert _lp_max(filt, v, coef) - rhs >= -1e-9
 
 
@@ -542,12 +566,12 @@ def _half_plane_along(
     """Direction j's half-plane h after s seconds of the lagged motion u starts, the estimate
     at constant velocity and the bound b(s) = b + ḃ s + ½ b̈ s²."""
     (p, v), (p_hat, v_hat) = own, nb
-    v_dot = (u - v) / ESCAPE.vehicle.tau_s
+    v_dot = (u - v) / EXACT_LAG.vehicle.tau_s
     est = NeighborEstimates.constant_velocity(
         (p_hat + s * v_hat)[None, :], v_hat[None, :],
         [b[0] + s * b[1] + 0.5 * b[2] * s * s], [b[1] + s * b[2]], [b[2]],
     )  # fmt: skip
-    return _half_plane(ESCAPE, p + s * v + 0.5 * s * s * v_dot, v + s * v_dot, est, j)[2]
+    return _half_plane(EXACT_LAG, p + s * v + 0.5 * s * s * v_dot, v + s * v_dot, est, j)[2]
 
 
 def test_a_half_plane_counts_the_hidden_latency_along_its_normal_only() -> None:
@@ -594,8 +618,9 @@ def test_a_half_plane_counts_the_hidden_latency_along_its_normal_only() -> None:
 def test_the_sideways_row_is_exact_hdot_along_worst_case_motion() -> None:
     """coef·u − rhs = λ(ḣ + α h), one λ > 0 for every u, for the half-plane candidates: ḣ
     by central differences along the lagged motion u starts, the estimate at constant
-    velocity and the bound growing at ḃ, b̈ (nothing counted twice)."""
-    cfg = ESCAPE
+    velocity and the bound growing at ḃ, b̈ (nothing counted twice), with the lag known
+    exactly (the interval of time constants: the next test)."""
+    cfg = EXACT_LAG
     rng = np.random.default_rng(7)
     checked = 0
     while checked < 40:
@@ -625,6 +650,90 @@ def test_the_sideways_row_is_exact_hdot_along_worst_case_motion() -> None:
         assert float(np.ptp(ratios)) < 1e-4 * max(1.0, abs(float(np.mean(ratios))))
         assert coef[2] == 0.0  # the vertical command stays free
         checked += 1
+
+
+def _ball_row(cfg: FilterConfig, p: Arr, v: Arr, nb: tuple[Arr, Arr], b: tuple[float, ...]):  # type: ignore[no-untyped-def]
+    """The 3-D ball candidate's row for one constant-velocity estimate (no other candidate)."""
+    bar = cfg.barrier
+    return _rows(
+        p, v, nb[0][None, :], nb[1][None, :], np.zeros((1, 3)), np.array([b[0]]),
+        np.array([b[1]]), np.array([b[2]]), bar, cfg.vehicle, q_weights(bar),
+        bar.bound_scale, bar.brake_accel_mps2,
+    )  # fmt: skip
+
+
+def _worst_hdot_over_lags(
+    cfg: FilterConfig, lags_s: tuple[float, float], rng: np.random.Generator, j: int | None
+) -> float:
+    """Over random states, the most negative ḣ + γ(h) of a candidate (the 3-D ball, or
+    half-plane j) at a command on its row's boundary (and its part rows), flown by a
+    vehicle whose true time constant is either of `lags_s` (saturated response, the limits
+    of the configuration): what the row promises for those lags, by central differences
+    along the true motion, the estimate at constant velocity and the bound growing at ḃ, b̈."""
+    veh = cfg.vehicle
+    worst, checked = math.inf, 0
+    while checked < 60:
+        p, v = rng.normal(0, 20, 3), rng.normal(0, 4, 3) * np.array([1.0, 1.0, 0.3])
+        nb = (p + rng.normal(0, 40, 3), rng.normal(0, 4, 3))
+        b = (float(rng.uniform(0, 20)), float(rng.uniform(0, 3)), 1.5)
+
+        def row(
+            s: float, v_dot: Arr, p: Arr = p, v: Arr = v, nb: tuple[Arr, Arr] = nb, b: Any = b
+        ) -> tuple[Arr, float, float]:
+            ps, vs = p + s * v + 0.5 * s * s * v_dot, v + s * v_dot
+            nbs = (nb[0] + s * nb[1], nb[1])
+            bs = (b[0] + s * b[1] + 0.5 * b[2] * s * s, b[1] + s * b[2], b[2])
+            if j is None:
+                r = _ball_row(cfg, ps, vs, nbs, bs)
+                return r.coef[0], float(r.rhs[0]), float(r.h[0])
+            est = NeighborEstimates.constant_velocity(
+                nbs[0][None, :], nbs[1][None, :], [bs[0]], [bs[1]], [bs[2]]
+            )
+            return _half_plane(cfg, ps, vs, est, j)
+
+        coef, rhs, h0 = row(0.0, np.zeros(3))
+        if not np.any(coef):
+            continue  # opening: the row is empty and h cannot fall
+        # A command on the row's boundary (off its normal by a random step along it, which
+        # may set the horizontal and vertical parts of n·(u − v) against each other), inside
+        # the slowest lag's limit rows and the speed limits (A3's U(v)) and the rows that
+        # keep those parts apart (`lag_part_rows`), outside the protection volume.
+        u = v + (rhs - float(coef @ v)) / float(coef @ coef) * coef
+        step = rng.normal(0.0, 2.0, 3)
+        u = u + step - float(step @ coef) / float(coef @ coef) * coef
+        parts = lag_part_rows(coef[None, :], np.array([rhs]), v, veh)
+        if parts.n and np.any(parts.coef @ u < parts.rhs - 1e-9):
+            continue
+        if not (
+            np.linalg.norm(u[:2] - v[:2]) <= veh.tau_hi_s * veh.accel_hor_max_mps2 * 0.9
+            and abs(u[2] - v[2]) <= veh.tau_hi_s * veh.accel_vert_max_mps2 * 0.9
+            and max(np.linalg.norm(u[:2]), np.linalg.norm(v[:2])) <= veh.speed_hor_max_mps * 0.9
+            and max(abs(u[2]), abs(v[2])) <= veh.speed_vert_max_mps * 0.9
+            and np.linalg.norm(p - nb[0]) > cfg.barrier.r_h_m
+        ):
+            continue
+        for tau in lags_s:
+            true = dataclasses.replace(veh, tau_s=tau, tau_min_s=None, tau_max_s=None)
+            v_dot = velocity_rate(u, v, true)
+            eps = 1e-5
+            h_dot = (row(eps, v_dot)[2] - row(-eps, v_dot)[2]) / (2 * eps)
+            worst = min(worst, h_dot + float(class_k(np.array(h0), cfg.barrier)))
+        checked += 1
+    return worst
+
+
+@pytest.mark.parametrize("j", [None, 0, 5])
+def test_the_row_holds_for_every_lag_in_the_configured_interval(j: int | None) -> None:
+    """(A3) with the vehicle's true time constant anywhere in [tau_min_s, tau_max_s] (the
+    flight configuration: 0.2-0.5 s about the 0.3 s its standoff plans with, the envelope
+    campaign's range): a command on the row's boundary keeps ḣ ≥ −γ(h) whichever end the
+    vehicle is, for the 3-D ball and a half-plane. The same rows for the 0.3 s lag alone
+    promise too much to a vehicle at either end (the campaign's softened ticks: envelope
+    encounter 510, a 0.41 s vehicle beside a slower intruder, had 93)."""
+    lags = (ESCAPE.vehicle.tau_lo_s, ESCAPE.vehicle.tau_hi_s)
+    assert lags == (0.2, 0.5)
+    assert _worst_hdot_over_lags(ESCAPE, lags, np.random.default_rng(11), j) >= -1e-4
+    assert _worst_hdot_over_lags(EXACT_LAG, lags, np.random.default_rng(11), j) < -0.1
 
 
 @pytest.mark.parametrize("alpha", [1.0, 3.0])

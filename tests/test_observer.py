@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from companion.config import EstimatorConfig, load_config
-from companion.core.estimators import Imm, turn_transition, white_noise_accel_q
+from companion.core.estimators import Imm, LearnedResidual, turn_transition, white_noise_accel_q
 from companion.core.observer import EstimatorBank
 from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from sim_bridge import intruders as im
@@ -719,7 +719,8 @@ class _OrbitThenStraight:
 def test_the_learned_residual_keeps_its_ball_when_the_motion_it_learned_stops() -> None:
     """Where the learned term is most wrong: it has learned an orbit and is in use when the
     aircraft straightens out. The ball still holds the truth at every tick (its b̈ counts
-    ‖â‖: the error's second derivative is a − â), and the gate drops the term afterwards."""
+    ‖â‖: the error's second derivative is a − â), so does the ball from before each report
+    (predicted with the â then in use), and the gate drops the term afterwards."""
     truth = _OrbitThenStraight(200.0)
     gen = ReportGenerator(
         "T", ReportModel(rate_hz=1.0, pos_noise_m=3.0, velocity_valid=False, seed=9), 0
@@ -740,8 +741,31 @@ def test_the_learned_residual_keeps_its_ball_when_the_motion_it_learned_stops() 
             f"t = {t:.1f} s: error {err:.2f} m > bound {est.bound_m[0]:.2f} m"
         )
         assert est.bound_accel_mps2[0] == pytest.approx(3.0 + np.linalg.norm(est.a_ned_mps2[0]))
+        prev = est.previous
+        if prev is not None and np.isfinite(prev.bound_m[0]):  # the ball before the report
+            err_prev = float(np.linalg.norm(prev.p_ned_m[0] - truth.p_ned_m))
+            assert err_prev <= prev.bound_m[0], f"t = {t:.1f} s: the previous ball misses"
         on = bool(np.any(est.a_ned_mps2[0] != 0.0))
         (used_before if 150.0 < t < 200.0 else used_after if t > 260.0 else []).append(on)
         truth.step(0.1)
     assert np.mean(used_before) > 0.9
     assert not any(used_after)
+
+
+def test_the_learned_residual_forgets_without_growing_unbounded() -> None:
+    """Twenty minutes of straight flight at 1 Hz: forgetting would grow the fit's covariance
+    in the directions the reports never excite by e^{Δ/memory} per report (400× here, then
+    huge gains at the next manoeuvre and NaN); it stays within the weights' prior, finite."""
+    truth = im.Straight(np.array([0.0, 0.0, -60.0]), np.array([12.0, 3.0, 0.0]))
+    gen = ReportGenerator("S", ReportModel(rate_hz=1.0, pos_noise_m=3.0, seed=4), 0)
+    bank = _bank(kind="imm_nn")
+    for k in range(1201):
+        for rep in gen.poll(float(k), truth.p_ned_m, truth.v_ned_mps):
+            assert bank.ingest(rep, float(k)).accepted
+        bank.step(float(k))
+        truth.step(1.0)
+    est = bank.est
+    assert isinstance(est, LearnedResidual)
+    P = est.P_rls[bank._tr.ids["S"]]
+    assert np.isfinite(P).all()
+    assert float(np.linalg.eigvalsh(P)[-1]) <= est.cfg.residual_weight_sd**2 * (1 + 1e-9)

@@ -596,8 +596,10 @@ def _fault(cls: str, g: Draws, t_meet: float) -> dict[str, Any]:
 def method_config(base: CompanionConfig, method: str, enc: Encounter) -> CompanionConfig:
     """The companion configuration of one method for one encounter: its mission's cruise
     speed; its configured vehicle model unless the spec turns model mismatch off."""
-    vehicle = (
-        base.vehicle if enc.tau_s is None else dataclasses.replace(base.vehicle, tau_s=enc.tau_s)
+    vehicle = (  # told the drawn lag, the companion needs no interval of lags
+        base.vehicle
+        if enc.tau_s is None
+        else dataclasses.replace(base.vehicle, tau_s=enc.tau_s, tau_min_s=None, tau_max_s=None)
     )
     goal = dataclasses.replace(base.goal, cruise_mps=enc.cruise_mps)
     cfg = dataclasses.replace(base, vehicle=vehicle, goal=goal)

@@ -561,8 +561,11 @@ def _half_plane_rows(
             inv_ab = 1.0 / cfg.brake_hor_mps2
             beta, scale = _standoff(closing, tau, cfg.reaction_delay_s, inv_ab)
             h = sigma - (cfg.r_h_m + b_hor) - beta
-            rhs = (dirs @ v_ned_mps)[:, None] + scale * (closing - class_k(h, cfg))
-            rhs = rhs + tau * (dirs @ balls.a_ned_mps2.T + b_ddot)
+            gamma = class_k(h, cfg)
+            rest = dirs @ balls.a_ned_mps2.T + b_ddot
+            rhs = (dirs @ v_ned_mps)[:, None] + scale * (closing - gamma)
+            rhs = rhs + tau * rest
+            rhs = _lag_interval(rhs, closing - gamma, scale, rest, vehicle)
             live = closing > 0.0
         else:
             h = sigma - (cfg.r_h_m + b_hor)
@@ -688,13 +691,10 @@ def _rows(
         turn = np.maximum(row_dot(w * w, qw) - n_w * n_w, 0.0) / np.maximum(rho, cfg.r_h_m)
         closing_row = closing > 0.0
         coef = n_vec * closing_row[:, None]
-        rhs = np.where(
-            closing_row,
-            n_vec @ v_ned_mps
-            + scale * (closing - class_k(h, cfg))
-            + tau * (row_dot(n_vec, a_hat) + b_ddot - turn),
-            0.0,
-        )
+        gamma = class_k(h, cfg)
+        rest = row_dot(n_vec, a_hat) + b_ddot - turn
+        rhs = n_vec @ v_ned_mps + scale * (closing - gamma) + tau * rest
+        rhs = np.where(closing_row, _lag_interval(rhs, closing - gamma, scale, rest, vehicle), 0.0)
     if all_valid:
         return BarrierRows(coef=coef, rhs=rhs, h=h, valid=valid)
     return BarrierRows(
@@ -703,6 +703,46 @@ def _rows(
         h=np.where(valid, h, np.nan),
         valid=valid,
     )
+
+
+def _lag_interval(
+    rhs: Arr, lead: Arr, scale: Arr, rest: Arr | float, vehicle: VehicleConfig
+) -> Arr:
+    """A lagged row n·u ≥ n·v + τX (`rhs`: τ = `vehicle.tau_s`, X = (c − γ(h))/β' + `rest`
+    the acceleration along n it asks of the vehicle, `lead` = c − γ(h), `scale` = τ/β')
+    for any true time constant τ' in [τ_lo, τ_hi]: n·v̇ = n·(u − v)/τ' ≥ X needs τ_hi X
+    where X > 0 (a slower vehicle gets there later) and τ_lo X where X < 0 (a faster one
+    closes sooner). The rows unchanged where the interval is τ alone."""
+    lo, hi, tau = vehicle.tau_lo_s, vehicle.tau_hi_s, vehicle.tau_s
+    if lo == tau == hi:
+        return rhs
+    x = lead * (scale / tau) + rest
+    out: Arr = rhs + np.where(x > 0.0, (hi - tau) * x, (lo - tau) * x)
+    return out
+
+
+def lag_part_rows(coef: Arr, rhs: Arr, v_ned_mps: Arr, vehicle: VehicleConfig) -> BarrierRows:
+    """The rows that keep a lagged row n·u ≥ rhs (as `_lag_interval` wrote it, so that
+    X = (rhs − n·v)/τ_hi where positive, /τ_lo where negative) for a vehicle whose
+    horizontal or vertical part saturates alone: each part's rate k (u − v) has k anywhere
+    in [1/τ_hi, 1/τ_lo] (any τ' in the interval; a saturated part inside the limit rows of
+    the slowest lag), so n·v̇ ≥ X for every pair (k_h, k_z) of the interval's ends, and
+    the rows for the pairs other than (1/τ_hi, 1/τ_hi) and (1/τ_lo, 1/τ_lo) (the row itself
+    where X > 0 or X < 0) are added: k_h n_h·u_h + k_z n_z u_z ≥ X + k_h n_h·v_h + k_z n_z v_z.
+    Only rows with both a horizontal and a vertical part need them (the 3-D ball's); none
+    where the interval is one lag. Along n both parts of n·(u − v) have n's sign, so a
+    command along n that satisfies the row satisfies these (A4 as it was)."""
+    lo, hi = vehicle.tau_lo_s, vehicle.tau_hi_s
+    mixed = (coef[:, 2] != 0.0) & ((coef[:, 0] != 0.0) | (coef[:, 1] != 0.0))
+    if lo == hi or not mixed.any():
+        return BarrierRows(np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))
+    c, d = coef[mixed], rhs[mixed] - coef[mixed] @ v_ned_mps
+    x = np.where(d > 0.0, d / hi, d / lo)
+    rates = np.array([[1.0 / lo, 1.0 / lo, 1.0 / hi], [1.0 / hi, 1.0 / hi, 1.0 / lo]])
+    parts = (c[None, :, :] * rates[:, None, :]).reshape(-1, 3)  # [pair][row]
+    out_rhs = np.tile(x, 2) + parts @ v_ned_mps
+    m = parts.shape[0]
+    return BarrierRows(parts, out_rhs, np.zeros(m), np.ones(m, dtype=bool))
 
 
 def _standoff(closing: Arr, tau: float, delay: float, inv_ab: Arr | float) -> tuple[Arr, Arr]:
@@ -731,5 +771,7 @@ def floor_row(
     if closing <= 0.0:
         return np.zeros(3), 0.0, h
     # n·v = −v_d = −closing
-    rhs = -closing + tau / (lead + c_pos / a_b) * (closing - float(class_k(np.array(h), cfg)))
+    scale, gap = tau / (lead + c_pos / a_b), closing - float(class_k(np.array(h), cfg))
+    rhs = -closing + scale * gap
+    rhs = float(_lag_interval(np.array(rhs), np.array(gap), np.array(scale), 0.0, vehicle))
     return np.array((0.0, 0.0, -1.0)), rhs, h

@@ -400,8 +400,8 @@ class LearnedResidual(Imm):
         self.phi = np.zeros((cap, n))  # features of the state after the last report
         self.a_cand = np.zeros((cap, 3))  # the learned â there, used or not
         # The gate's windowed sums: of the weights, their squares, the gain d and d²; and
-        # the gain over the recent `residual_recent_s` alone (the weights' sum, d's).
-        self.gain = np.zeros((cap, 6))
+        # d's over the recent `residual_recent_s` alone (its sign is all the gate reads).
+        self.gain = np.zeros((cap, 5))
         self.a_hat = np.zeros((2 * cap, 3))  # the â in use, now and before the last report
 
     def features(self, z: Arr, centre: Arr) -> Arr:
@@ -440,8 +440,8 @@ class LearnedResidual(Imm):
         # predicted at the previous report) took off the squared miss.
         d = float(r @ r - np.sum((r - 0.5 * dt * dt * self.a_cand[slot]) ** 2))
         w, k_r = 1.0 - keep, math.exp(-dt / cfg.residual_recent_s)
-        decay = np.array([keep, keep * keep, keep, keep, k_r, k_r])
-        new = np.array([w, w * w, w * d, w * d * d, 1.0 - k_r, (1.0 - k_r) * d])
+        decay = np.array([keep, keep * keep, keep, keep, k_r])
+        new = np.array([w, w * w, w * d, w * d * d, (1.0 - k_r) * d])
         self.gain[slot] = decay * self.gain[slot] + new
         # Recursive least squares with forgetting: r ≈ (½ Δ² φ)ᵀ W.
         h = 0.5 * dt * dt * self.phi[slot]
@@ -449,7 +449,7 @@ class LearnedResidual(Imm):
         Ph = P @ h
         gain = Ph / (1.0 + h @ Ph)
         self.W[slot] += np.outer(gain, r - h @ self.W[slot])
-        self.P_rls[slot] = P - np.outer(gain, Ph)
+        self.P_rls[slot] = self._capped(P - np.outer(gain, Ph))
         # The mean position moves to the report, then everything re-centres on it.
         self.n[slot] += 1
         step = max(1.0 / float(self.n[slot]), 1.0 - keep)
@@ -466,13 +466,25 @@ class LearnedResidual(Imm):
         self.a_hat[slot] = a if self._better(slot) else 0.0
         return z_new, cov
 
+    def _capped(self, P: Arr) -> Arr:
+        """P symmetric with no variance above the prior's: forgetting grows the directions
+        the reports never excite (steady flight) by e^{Δ/memory} each report, without
+        limit, and a later manoeuvre would then meet huge gains (then NaN)."""
+        P = 0.5 * (P + P.T)
+        prior = self.cfg.residual_weight_sd**2
+        lam, vec = np.linalg.eigh(P)
+        if lam[-1] <= prior:
+            return P
+        out: Arr = (vec * np.minimum(lam, prior)) @ vec.T
+        return out
+
     def _better(self, slot: int) -> bool:
         """Whether the learned term has taken off the squared miss, over the memory, more
         than `residual_gate_z` standard errors of that mean, and has not added to it over
         the last `residual_recent_s` (a motion it learned that has stopped)."""
         if self.n[slot] <= self.cfg.residual_min_reports:
             return False
-        w_sum, w2_sum, d_sum, d2_sum, _, recent = map(float, self.gain[slot])
+        w_sum, w2_sum, d_sum, d2_sum, recent = map(float, self.gain[slot])
         mean = d_sum / w_sum
         var = max(d2_sum / w_sum - mean * mean, 0.0)
         n_eff = w_sum * w_sum / w2_sum

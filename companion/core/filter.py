@@ -33,14 +33,14 @@ from __future__ import annotations
 import enum
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import FilterConfig
-from companion.core.barrier import NeighborEstimates, barrier_rows, floor_row
+from companion.core.barrier import NeighborEstimates, barrier_rows, floor_row, lag_part_rows
 from companion.core.qp import QpBackend, QpProblem, QpSolution, QpStatus, make_backend
 from companion.core.vehicle import clip_setpoint, effective_setpoint
 from companion.errors import SolverError
@@ -135,6 +135,11 @@ class SafetyFilter:
         logger: logging.Logger | None = None,
     ) -> None:
         self.cfg = cfg
+        # The vehicle as the rows' lag takes it: the slowest time constant the certificate
+        # covers (`VehicleConfig.tau_max_s`), for the limit rows and every check of a
+        # command's response; the rows themselves plan their standoff with `tau_s`.
+        veh = cfg.vehicle
+        self._slow = replace(veh, tau_s=veh.tau_hi_s) if veh.tau_hi_s != veh.tau_s else veh
         self._log = logger or logging.getLogger(__name__)
         self._qp = backend or make_backend(cfg.qp.backend, cfg.qp.max_iter)
         self._soft = make_backend(self._qp.name, cfg.qp.max_iter)
@@ -153,7 +158,7 @@ class SafetyFilter:
         and the vertical speed box to what one lag can shed, so that speed and acceleration
         sets always intersect (u = v shrunk by τA towards zero lies in both).
         """
-        veh = self.cfg.vehicle
+        veh = self._slow
         r_speed = veh.speed_hor_max_mps * _OCT_APOTHEM
         vh, vv = veh.speed_hor_max_mps, veh.speed_vert_max_mps
         if not self.cfg.barrier.lag_model:
@@ -181,7 +186,7 @@ class SafetyFilter:
         if coef.shape[0] == 0:
             return 0.0, True
         u_eff = (
-            effective_setpoint(u_ned_mps, v_ned_mps, self.cfg.vehicle)
+            effective_setpoint(u_ned_mps, v_ned_mps, self._slow)
             if self.cfg.barrier.lag_model
             else clip_setpoint(u_ned_mps, self.cfg.vehicle)
         )
@@ -280,7 +285,7 @@ class SafetyFilter:
         # the least intrusive; without it, the largest h's (as before the half-planes).
         u_ref = None
         if bar.escape_directions:
-            u_ref = effective_setpoint(u_nom, v, veh) if bar.lag_model else u_nom
+            u_ref = effective_setpoint(u_nom, v, self._slow) if bar.lag_model else u_nom
         rows_all = barrier_rows(p, v, neighbors, bar, veh, u_ref)
         n_valid = int(np.count_nonzero(rows_all.valid))
         considered = rows_all.valid
@@ -300,6 +305,10 @@ class SafetyFilter:
             f_coef, f_rhs, f_h = floor_row(p, v, bar, veh)
             coef, rhs = np.concatenate((coef, f_coef[None])), np.concatenate((rhs, (f_rhs,)))
             inside = inside or f_h < 0.0
+        if bar.lag_model:  # a 3-D row's parts for a vehicle saturating in one (after the others)
+            parts = lag_part_rows(coef, rhs, v, veh)
+            if parts.n:
+                coef, rhs = np.concatenate((coef, parts.coef)), np.concatenate((rhs, parts.rhs))
         n_invalid = n_all - n_valid
         target = u_nom
         reason = ""
@@ -307,7 +316,7 @@ class SafetyFilter:
             target = np.zeros(3)
             reason = f"{n_invalid} neighbor estimate(s) non-finite: stopping"
 
-        u_eff = effective_setpoint(target, v, veh) if bar.lag_model else target
+        u_eff = effective_setpoint(target, v, self._slow) if bar.lag_model else target
         violated = coef @ u_eff < rhs - _ROW_TOL * (1 + np.abs(rhs))
         toward = neighbors.p_ned_m[idx] - p  # the bearings, whatever candidate each row is
         ahead = violated[:n_used] | self._on_our_path(target, neighbors.v_ned_mps[idx], toward)
