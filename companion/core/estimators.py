@@ -370,15 +370,17 @@ class LearnedResidual(Imm):
     to its own history, learned online and used only while it predicts better.
 
     â = Wᵀφ(x), x = [(p − p̄)/L, v/S] (p̄ the mean of the track's report positions, L and S
-    `length_scale_m` and `speed_scale_mps`), φ = [x, tanh(V x + c)] (the `hidden` random
-    features of the paper's network beside the linear terms: an orbit or a figure-eight
-    about p̄ is a linear field, a survey pattern's turns are not). At each report, W is fitted
-    by recursive least squares (memory `residual_memory_s`) to what the IMM's extrapolation
+    `length_scale_m` and `speed_scale_mps`), φ = [x, tanh(V x + c)] (`residual_hidden`
+    random features, as the paper's network has, beside the linear terms: an orbit or a
+    figure-eight about p̄ is a linear field, a survey pattern's turns are not). At each
+    report, W (prior σ `residual_weight_sd`, its covariance never above it) is fitted by
+    recursive least squares (memory `residual_memory_s`) to what the IMM's extrapolation
     missed, r = y − (p̂ + v̂Δ) = ½ â Δ² + noise, with the features of the state at the
-    previous report. The gate: the track's own mean squared residual with the learned term
-    (as predicted at the previous report) against without, over the same memory; â is
-    used only after `residual_min_reports` reports and while the ratio is below
-    `residual_gate`, else 0 (the IMM alone). ‖â‖ ≤ `residual_accel_max_mps2`.
+    previous report. The gate is a paired test on the track's own reports:
+    d = ‖r‖² − ‖r − ½ â Δ²‖² with â as predicted at the previous report; â is used only
+    after `residual_min_reports` reports, while d's windowed mean is positive by
+    `residual_gate_z` standard errors and its mean over `residual_recent_s` is not
+    negative, else â = 0 (the IMM alone). ‖â‖ ≤ `residual_accel_max_mps2`.
 
     Between reports â is held constant (computed at the report): p̂ + v̂ t + ½ â t², and the
     bound's b̈ grows by ‖â‖ (`Rates.drift_a_mps2`), so the ball stays sound whatever W
