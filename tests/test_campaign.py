@@ -593,16 +593,18 @@ def test_overtaken_from_behind_with_hard_braking_holds_with_sideways_escape() ->
 @pytest.mark.slow
 def test_eight_converging_intruders_are_escaped_with_the_crowd_rule() -> None:
     """Envelope encounter 880: eight intruders converging on our path, no velocity in their
-    reports. Planning 3.0 m/s² for every row lost separation (8.98 m for 1.04 s,
-    measured): the rows bind late and together, and their escapes do not fit one
-    acceleration. With the flight configuration's crowd rule (1.5 where two or more are
-    near and it still certifies) the simulator's truth stays ≥ r_min (20.7 m)."""
+    reports. Planning 3.0 m/s² for every row, with rows for the 0.3 s lag alone, lost
+    separation (8.98 m for 1.04 s, measured): the rows bind late and together, and their
+    escapes do not fit one acceleration. (With the lag interval and no crowd rule the truth
+    keeps 12.0 m: barely.) With the flight configuration's crowd rule (1.5 where two or
+    more are near and it still certifies) the simulator's truth stays ≥ r_min (28.8 m)."""
     spec, base = load_spec(ENVELOPE)
     enc = generate(spec, 880, cfg=base)
     assert enc.cls == "converging" and len(enc.scenario.intruders) == 8
     assert base.barrier.brake_accel_hor_crowded_mps2 is not None
     flat = dataclasses.replace(base.barrier, brake_accel_hor_crowded_mps2=None)
-    old = run_method(enc, dataclasses.replace(base, barrier=flat), "ours")
+    exact = dataclasses.replace(base.vehicle, tau_min_s=None, tau_max_s=None)
+    old = run_method(enc, dataclasses.replace(base, barrier=flat, vehicle=exact), "ours")
     assert old["violation_s"] > 0
     new = run_method(enc, base, "ours")
     assert new["violation_s"] == 0.0 and new["min_sep_m"] >= base.barrier.r_h_m

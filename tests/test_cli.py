@@ -112,6 +112,7 @@ def test_bench_estimation_json(capsys: pytest.CaptureFixture[str]) -> None:
         "nn",
         "kalman",
         "imm",
+        "imm_nn",
         "filterpy_imm",
         "kalman_hindsight",
     }
