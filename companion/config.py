@@ -472,7 +472,7 @@ class TrafficConfig:
     utm_velocity_accuracy_mps: float = field(default=3.0, metadata=rng(0.0, 1e3, open_lo=True))
     # The fastest a neighbor heard on each source flies (3-D ground speed, m/s; 0: no bound).
     # Between reports its position then lies within speed × age of where it was reported, so
-    # the bound's growth saturates (companion.core.observer: the reachable ball). A claim
+    # the bound's growth saturates (companion.core.bound: the reachable ball). A claim
     # about the traffic, like barrier.neighbor_accel_max_mps2: the certificate holds for
     # traffic inside it. ADS-B's emitter category UAV (14) has its own.
     adsb_speed_max_mps: float = field(default=0.0, metadata=rng(0.0, 1e3))

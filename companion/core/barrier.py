@@ -95,7 +95,7 @@ class NeighborEstimates:
     previous: NeighborEstimates | None = None
     # The same neighbors' reachable balls (NaN rows: no speed bound): where each was at its
     # last report, still (v̂ = â = 0), the bound then plus the neighbor's speed bound times
-    # the age (ḃ = that speed, b̈ = 0): a bound that stops accelerating (companion.core.observer).
+    # the age (ḃ = that speed, b̈ = 0): a bound that stops accelerating (companion.core.bound).
     reach: NeighborEstimates | None = None
     # All balls' rows [current; previous; reach] when the producer has them in one piece
     # (`stacked`): the barrier then assembles them without copying them together again.
