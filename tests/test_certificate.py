@@ -18,6 +18,7 @@ from scipy.optimize import linprog
 
 from companion.config import FilterConfig, load_config
 from companion.core.barrier import (
+    BarrierRows,
     NeighborEstimates,
     _escape_directions,
     _half_plane_rows,
@@ -652,7 +653,9 @@ def test_the_sideways_row_is_exact_hdot_along_worst_case_motion() -> None:
         checked += 1
 
 
-def _ball_row(cfg: FilterConfig, p: Arr, v: Arr, nb: tuple[Arr, Arr], b: tuple[float, ...]):  # type: ignore[no-untyped-def]
+def _ball_row(
+    cfg: FilterConfig, p: Arr, v: Arr, nb: tuple[Arr, Arr], b: tuple[float, ...]
+) -> BarrierRows:
     """The 3-D ball candidate's row for one constant-velocity estimate (no other candidate)."""
     bar = cfg.barrier
     return _rows(

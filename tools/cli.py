@@ -102,6 +102,15 @@ def _cmd_bench_lockstep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bank_config(parser: argparse.ArgumentParser) -> None:
+    """`--config`: the estimator bank's settings from a configuration file."""
+    parser.add_argument(
+        "--config",
+        default=None,
+        help="the bank's [estimator] settings from this configuration (default: built-in)",
+    )
+
+
 def _estimator_config(args: argparse.Namespace) -> EstimatorConfig | None:
     """The [estimator] of `--config`, or None (the bench's built-in settings)."""
     from companion.config import load_config
@@ -680,11 +689,7 @@ def register(sub: Subparsers) -> None:
         default=None,
         help="the bank's estimator.bias_share (default: that of --config, else 0)",
     )
-    est.add_argument(
-        "--config",
-        default=None,
-        help="the bank's [estimator] settings from this configuration (default: built-in)",
-    )
+    _bank_config(est)
     est.add_argument(
         "--estimators",
         type=lambda s: s.split(","),
@@ -699,11 +704,7 @@ def register(sub: Subparsers) -> None:
     )
     st.add_argument("--json", action="store_true", help="machine-readable rows, one per case")
     st.add_argument("--duration", type=float, default=300.0, help="simulated seconds per case")
-    st.add_argument(
-        "--config",
-        default=None,
-        help="the bank's [estimator] settings from this configuration (default: built-in)",
-    )
+    _bank_config(st)
     st.set_defaults(func=_cmd_bench_structured)
     lp = bench_sub.add_parser(
         "loop",

@@ -115,6 +115,15 @@ def _constant_velocity(z: Arr, dt: float | Arr) -> Arr:
     return out
 
 
+def _random_features(cfg: EstimatorConfig, count: int) -> tuple[Arr, Arr, Arr]:
+    """(V (count, 6), c (count,), the state's scale (6,)) of tanh(V z/scale + c): fixed
+    random features, seeded by `cfg.seed`, of a state scaled by a length and a speed."""
+    gen = np.random.default_rng(cfg.seed)
+    V = gen.normal(0.0, 1.0, (count, 6))
+    c = gen.uniform(-1.0, 1.0, count)
+    return V, c, np.array([cfg.length_scale_m] * 3 + [cfg.speed_scale_mps] * 3)
+
+
 class HeldReport:
     """The raw baseline, not for flight: the last report's position and velocity, held
     until the next (no observer). With `bound = "none"` (b ≡ 0) it is the raw-report CBF the
@@ -266,10 +275,7 @@ class NnObserver(KalmanFilter):
     def __init__(self, cfg: EstimatorConfig) -> None:
         self.cfg = cfg
         self.W = np.zeros((cfg.max_tracks, cfg.hidden, 6))
-        gen = np.random.default_rng(cfg.seed)
-        self._V = gen.normal(0.0, 1.0, (cfg.hidden, 6))
-        self._c = gen.uniform(-1.0, 1.0, cfg.hidden)
-        self._scale = np.array([cfg.length_scale_m] * 3 + [cfg.speed_scale_mps] * 3)
+        self._V, self._c, self._scale = _random_features(cfg, cfg.hidden)
         a = cfg.cv_damping_per_s
         self._A = np.block([[-a * np.eye(3), np.eye(3)], [np.zeros((3, 3)), -a * np.eye(3)]])
         # Output maps for position-only and position+velocity reports, and C A C⁺ for each
@@ -391,10 +397,7 @@ class LearnedResidual(Imm):
         super().__init__(cfg)
         cap, n = cfg.max_tracks, 6 + cfg.residual_hidden
         self.cfg = cfg
-        gen = np.random.default_rng(cfg.seed)
-        self._V = gen.normal(0.0, 1.0, (cfg.residual_hidden, 6))
-        self._c = gen.uniform(-1.0, 1.0, cfg.residual_hidden)
-        self._scale = np.array([cfg.length_scale_m] * 3 + [cfg.speed_scale_mps] * 3)
+        self._V, self._c, self._scale = _random_features(cfg, cfg.residual_hidden)
         self.W = np.zeros((cap, n, 3))
         self.P_rls = np.zeros((cap, n, n))
         self.centre = np.zeros((cap, 3))  # p̄ − the newest report's position
