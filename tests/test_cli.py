@@ -276,15 +276,34 @@ def test_bench_structured_json_renders_its_ratios(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
     """`companion bench structured --json` writes one row per case, estimator and horizon,
-    and the results page sets each estimator beside the better model-based kind."""
+    and the results page sets each estimator beside the best model-based one."""
     assert main(["bench", "structured", "--json", "--duration", "30"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["bench"] == "structured"
     keys = {(r["motion"], r["horizon_s"], r["estimator"]) for r in res["rows"]}
-    assert len(keys) == 3 * 3 * 4 and len(res["rows"]) == 8 * len(keys)
+    assert len(keys) == 3 * 3 * 6 and len(res["rows"]) == 8 * len(keys)
     from tools.results import render
 
     (tmp_path / "structured.json").write_text(json.dumps(res))
     page = render([tmp_path / "structured.json"])
-    assert "## Structured motion" in page and "/ better of kalman and imm" in page
+    assert (
+        "## Structured motion" in page and "/ best of kalman_hindsight, imm, filterpy_imm" in page
+    )
     assert "| orbit | 3 | imm | 8 |" in page
+    # The ratio is to the best model-based estimator of that motion and horizon.
+    from tools.bench import MODEL_BASED, summarise_structured
+
+    def mean(est: str) -> float:
+        errs = [
+            r["pred_err_m"]
+            for r in res["rows"]
+            if (r["motion"], r["horizon_s"]) == ("orbit", 3.0) and r["estimator"] == est
+        ]
+        return sum(errs) / len(errs)
+
+    row = next(
+        r
+        for r in summarise_structured(res["rows"])
+        if (r["motion"], r["horizon_s"], r["estimator"]) == ("orbit", 3.0, "imm_nn")
+    )
+    assert row["vs_model_based"] == pytest.approx(mean("imm_nn") / min(map(mean, MODEL_BASED)))

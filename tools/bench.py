@@ -598,8 +598,10 @@ def _hindsight_rows(
 
 
 STRUCTURED_MOTIONS = ("orbit", "figure_eight", "survey")
-STRUCTURED_ESTIMATORS = ("kalman", "imm", "imm_nn", "nn")
-MODEL_BASED = ("kalman", "imm")  # the yardstick of a learned estimator: the better of these
+STRUCTURED_ESTIMATORS = ("kalman", "imm", "imm_nn", "nn", FILTERPY_IMM, KALMAN_HINDSIGHT)
+# The yardstick of a learned estimator: the best of these (the bank's IMM, filterpy's IMM
+# extrapolating with its models' mixture, the CV Kalman filter tuned in hindsight).
+MODEL_BASED = (KALMAN_HINDSIGHT, "imm", FILTERPY_IMM)
 
 
 def bench_structured(
@@ -611,32 +613,48 @@ def bench_structured(
     """Repeating motion, where a learned estimator should earn its place: an inspection
     orbit, a figure-eight and a lawn-mower survey flown again, 1 Hz reports with 20 % and
     50 % dropout, with and without noise and velocity, predicted 1-3 s ahead of each used
-    report. Each row is one case, one estimator, one horizon."""
+    report. Each row is one case, one estimator, one horizon; KALMAN_HINDSIGHT's are the CV
+    Kalman filter's at the PSD of HINDSIGHT_PSDS least in error on that motion and horizon."""
     bank = base or EstimatorConfig()
-    rows = []
-    for i, (motion, dropout, noise, vel) in enumerate(
-        itertools.product(STRUCTURED_MOTIONS, (0.2, 0.5), (0.0, 3.0), (False, True))
-    ):
-        model = ReportModel(
-            rate_hz=1.0,
-            latency_s=0.0,
-            pos_noise_m=noise,
-            vel_noise_mps=noise / 6.0,
-            dropout=dropout,
-            velocity_valid=vel,
-            seed=300 + i,
+    cases = [
+        (i, motion, ReportModel(
+            rate_hz=1.0, latency_s=0.0, pos_noise_m=noise, vel_noise_mps=noise / 6.0,
+            dropout=dropout, velocity_valid=vel, seed=300 + i,
+        ))
+        for i, (motion, dropout, noise, vel) in enumerate(
+            itertools.product(STRUCTURED_MOTIONS, (0.2, 0.5), (0.0, 3.0), (False, True))
         )
+    ]  # fmt: skip
+
+    def run(est: EstimatorConfig | str, i: int, motion: str, model: ReportModel, h: float) -> Row:
+        return estimation_case(est, motion, model, 1.0, 3.0, duration_s, seed=i, horizon_s=h)
+
+    rows = []
+    for i, motion, model in cases:
         for kind, h in itertools.product(estimators, horizons_s):
-            cfg = dataclasses.replace(bank, kind=kind)  # type: ignore[arg-type]
-            rows.append(
-                estimation_case(cfg, motion, model, 1.0, 3.0, duration_s, seed=i, horizon_s=h)
-            )
+            if kind == KALMAN_HINDSIGHT:
+                continue
+            est = kind if kind == FILTERPY_IMM else dataclasses.replace(bank, kind=kind)  # type: ignore[arg-type]
+            rows.append(run(est, i, motion, model, h))
+    if KALMAN_HINDSIGHT in estimators:
+        for motion, h in itertools.product(STRUCTURED_MOTIONS, horizons_s):
+            mine = [c for c in cases if c[1] == motion]
+            tried = []
+            for q in HINDSIGHT_PSDS:
+                cfg = dataclasses.replace(bank, kind="kalman", kalman_accel_psd=q)
+                rs = [run(cfg, i, motion, model, h) for i, _, model in mine]
+                tried.append((float(np.mean([r["pred_err_m"] for r in rs])), q, rs))
+            _, q_best, best = min(tried, key=lambda x: x[0])
+            for r in best:
+                r["estimator"] = KALMAN_HINDSIGHT
+                r["baseline"] = f"CV Kalman, true R, q = {q_best:g} tuned in hindsight"
+            rows += best
     return rows
 
 
 def summarise_structured(rows: list[Row]) -> list[Row]:
     """Per (motion, horizon, estimator): mean prediction error over the cases, its ratio to
-    the better model-based kind (MODEL_BASED) there, and the worst bound coverage."""
+    the best model-based one (MODEL_BASED) there, and the worst bound coverage."""
     groups: dict[tuple[str, float, str], list[Row]] = {}
     for r in rows:
         groups.setdefault((r["motion"], r["horizon_s"], r["estimator"]), []).append(r)

@@ -139,7 +139,7 @@ def bench_estimation(doc: Doc) -> str:
 
 def bench_structured(doc: Doc) -> str:
     """`companion bench structured --json`: repeating motion predicted 1-3 s ahead, each
-    estimator's mean error and its ratio to the better model-based kind."""
+    estimator's mean error and its ratio to the best model-based one."""
     from .bench import MODEL_BASED, summarise_structured
 
     rows = [
@@ -152,7 +152,7 @@ def bench_structured(doc: Doc) -> str:
     ]  # fmt: skip
     header = [
         "motion", "horizon, s", "estimator", "cases", "prediction error, m",
-        f"/ better of {' and '.join(MODEL_BASED)}", "worst bound coverage",
+        f"/ best of {', '.join(MODEL_BASED)}", "worst bound coverage",
     ]  # fmt: skip
     return f"## Structured motion\n\n{_source(doc)}\n\n{_table(header, rows)}\n"
 
