@@ -604,6 +604,18 @@ STRUCTURED_ESTIMATORS = ("kalman", "imm", "imm_nn", "nn", FILTERPY_IMM, KALMAN_H
 MODEL_BASED = (KALMAN_HINDSIGHT, "imm", FILTERPY_IMM)
 
 
+def _at_horizon(
+    run: Callable[[EstimatorConfig | str, int, str, ReportModel, float], Row],
+    h: float,
+    cfg: EstimatorConfig,
+    motion: str,
+    model: ReportModel,
+    seed: int,
+) -> Row:
+    """`run` at horizon h, called as `_hindsight_rows` calls its cases."""
+    return run(cfg, seed, motion, model, h)
+
+
 def bench_structured(
     estimators: Sequence[str] = STRUCTURED_ESTIMATORS,
     horizons_s: Sequence[float] = (1.0, 2.0, 3.0),
@@ -614,7 +626,7 @@ def bench_structured(
     orbit, a figure-eight and a lawn-mower survey flown again, 1 Hz reports with 20 % and
     50 % dropout, with and without noise and velocity, predicted 1-3 s ahead of each used
     report. Each row is one case, one estimator, one horizon; KALMAN_HINDSIGHT's are the CV
-    Kalman filter's at the PSD of HINDSIGHT_PSDS least in error on that motion and horizon."""
+    Kalman filter's tuned in hindsight on that motion and horizon (`_hindsight_rows`)."""
     bank = base or EstimatorConfig()
     cases = [
         (i, motion, ReportModel(
@@ -637,18 +649,9 @@ def bench_structured(
             est = kind if kind == FILTERPY_IMM else dataclasses.replace(bank, kind=kind)  # type: ignore[arg-type]
             rows.append(run(est, i, motion, model, h))
     if KALMAN_HINDSIGHT in estimators:
-        for motion, h in itertools.product(STRUCTURED_MOTIONS, horizons_s):
-            mine = [c for c in cases if c[1] == motion]
-            tried = []
-            for q in HINDSIGHT_PSDS:
-                cfg = dataclasses.replace(bank, kind="kalman", kalman_accel_psd=q)
-                rs = [run(cfg, i, motion, model, h) for i, _, model in mine]
-                tried.append((float(np.mean([r["pred_err_m"] for r in rs])), q, rs))
-            _, q_best, best = min(tried, key=lambda x: x[0])
-            for r in best:
-                r["estimator"] = KALMAN_HINDSIGHT
-                r["baseline"] = f"CV Kalman, true R, q = {q_best:g} tuned in hindsight"
-            rows += best
+        grid = [(motion, model, i) for i, motion, model in cases]
+        for h in horizons_s:
+            rows += _hindsight_rows(grid, bank, functools.partial(_at_horizon, run, h))
     return rows
 
 
