@@ -299,7 +299,7 @@ def test_bench_structured_json_renders_its_ratios(
             for r in res["rows"]
             if (r["motion"], r["horizon_s"]) == ("orbit", 3.0) and r["estimator"] == est
         ]
-        return sum(errs) / len(errs)
+        return float(sum(errs)) / len(errs)
 
     row = next(
         r
