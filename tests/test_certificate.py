@@ -653,6 +653,165 @@ def test_the_sideways_row_is_exact_hdot_along_worst_case_motion() -> None:
         checked += 1
 
 
+def _capped(
+    p_hat: Arr, v_hat: Arr, b: tuple[float, float, float], age_s: float, v_max_mps: float
+) -> NeighborEstimates:
+    """One constant-velocity ball of report-time bound b₀, rate ė₀ and b̈ = b, `age_s` after
+    its report, for a neighbor whose speed is at most `v_max_mps`."""
+    b0, e0, a = b
+    return dataclasses.replace(
+        NeighborEstimates.constant_velocity(
+            p_hat[None, :], v_hat[None, :], [b0 + e0 * age_s + 0.5 * a * age_s**2],
+            [e0 + a * age_s], [a],
+        ),
+        speed_max_mps=np.array([v_max_mps]), age_s=np.array([age_s]),
+    )  # fmt: skip
+
+
+def test_a_speed_bound_caps_a_half_planes_growth_and_stays_sound() -> None:
+    """Under a speed bound V the half-plane along m grows at min(ė₀ + b̈ t, V − m·v̂)₊, not
+    at the ball's rate: h rises by exactly the integral of what the ball's rate has above
+    that (trapezoid on a fine grid, independent of the code's closed form), and no neighbor
+    that starts inside the ball, accelerates at most b̈ and never flies faster than V gets
+    past the capped line (the worst of them, pushing along m from the start, and random
+    ones, on a time grid)."""
+    cfg = EXACT_LAG
+    bar = cfg.barrier
+    rng = np.random.default_rng(11)
+    dirs = _escape_directions(bar.escape_directions)
+    capped_seen = 0
+    for _ in range(30):
+        v_max = float(rng.uniform(3.0, 15.0))
+        v_hat = rng.normal(0, 1, 3) * np.array([1.0, 1.0, 0.2])
+        v_hat *= rng.uniform(0.0, v_max) / max(float(np.linalg.norm(v_hat)), 1e-9)
+        b = (float(rng.uniform(0, 30)), float(rng.uniform(1, 12)), 1.5)
+        age = float(rng.uniform(0, 12))
+        p, v = np.zeros(3), rng.normal(0, 4, 3)
+        p_hat = p + rng.normal(0, 80, 3) * np.array([1.0, 1.0, 0.1])
+        free = _capped(p_hat, v_hat, b, age, math.inf)
+        cap = _capped(p_hat, v_hat, b, age, v_max)
+        for j, m in enumerate(dirs):
+            h_free = _half_plane(cfg, p, v, free, j)[2]
+            h_cap = _half_plane(cfg, p, v, cap, j)[2]
+            if not math.isfinite(h_free):
+                assert not math.isfinite(h_cap)
+                continue
+            s = np.linspace(0.0, age, 4001)
+            rate = b[1] + b[2] * s
+            limited = np.minimum(rate, max(v_max - float(m @ v_hat), 0.0))
+            gain = float(np.trapezoid(rate - limited, s))
+            # h also gains through β: the closing speed falls by what ḃ loses
+            c_free = max(b[1] + b[2] * age - float(m @ (v - v_hat)), 0.0)
+            c_cap = max(float(limited[-1]) - float(m @ (v - v_hat)), 0.0)
+            lead, ab = cfg.vehicle.tau_s + bar.reaction_delay_s, bar.brake_hor_mps2
+            d_beta = lead * (c_free - c_cap) + (c_free**2 - c_cap**2) / (2 * ab)
+            assert h_cap - h_free == pytest.approx(gain + d_beta, abs=1e-4 * (1 + gain))
+            capped_seen += gain > 1e-6
+            if j % 6:
+                continue  # the motions below: three directions per draw
+            # The worst neighbor along m, and random ones, stepped at the velocity it has at
+            # the start of each step: m·e(t) never passes the capped line.
+            bound = b[0] + np.concatenate(
+                ([0.0], np.cumsum(0.5 * (limited[1:] + limited[:-1]) * np.diff(s)))
+            )
+            e = np.vstack((m * b[0], rng.normal(0, 1, (3, 3))))
+            e *= b[0] / np.maximum(np.linalg.norm(e, axis=1), 1e-9)[:, None]
+            push = np.vstack((m, rng.normal(0, 1, (3, 3))))
+            push /= np.linalg.norm(push, axis=1)[:, None]
+            vel = v_hat + push * b[1] * np.array([1.0, *rng.uniform(0, 1, 3)])[:, None]
+            for k in range(1, s.size, 4):
+                dt = s[min(k + 3, s.size - 1)] - s[k - 1]
+                speed = np.linalg.norm(vel, axis=1)
+                vel = vel * np.minimum(1.0, v_max / np.maximum(speed, 1e-12))[:, None]
+                e = e + (vel - v_hat) * dt
+                vel = vel + b[2] * dt * push
+                top = bound[min(k + 3, s.size - 1)]
+                assert float(np.max(e @ m)) <= top + 1e-6 * (1 + top)
+    assert capped_seen > 50
+
+
+def _capped_along(
+    t: float,
+    u: Arr,
+    own: tuple[Arr, Arr],
+    nb: tuple[Arr, Arr],
+    ball: tuple[tuple[float, float, float], float, float],
+    j: int,
+) -> float:
+    """Direction j's capped half-plane h after t seconds of the lagged motion u starts (as
+    `_half_plane_along`), the ball (b, age, V) of `_capped` ageing with it."""
+    (p, v), (p_hat, v_hat), (b, age, v_max) = own, nb, ball
+    v_dot = (u - v) / EXACT_LAG.vehicle.tau_s
+    est = _capped(p_hat + t * v_hat, v_hat, b, age + t, v_max)
+    return _half_plane(EXACT_LAG, p + t * v + 0.5 * t * t * v_dot, v + t * v_dot, est, j)[2]
+
+
+def test_the_capped_sideways_row_is_exact_hdot_along_worst_case_motion() -> None:
+    """The row of a half-plane whose growth the speed bound caps is ḣ + α h ≥ 0 exactly
+    (as `test_the_sideways_row_is_exact_hdot_along_worst_case_motion`), with ḣ by central
+    differences of h as the ball ages along the lagged motion: ḃ and b̈ are the capped
+    bound's, before and after its rate reaches the cap."""
+    cfg = EXACT_LAG
+    rng = np.random.default_rng(13)
+    checked = capped = 0
+    while checked < 60:
+        j = int(rng.integers(16))
+        p, v = rng.normal(0, 20, 3), rng.normal(0, 4, 3)
+        p_hat = p + rng.normal(0, 40, 3)
+        v_max = float(rng.uniform(3.0, 15.0))
+        v_hat = rng.normal(0, 1, 3)
+        v_hat *= rng.uniform(0.0, v_max) / float(np.linalg.norm(v_hat))
+        b = (float(rng.uniform(0, 20)), float(rng.uniform(1, 10)), 1.5)
+        age = float(rng.uniform(0.1, 8.0))
+        coef, rhs, h0 = _half_plane(cfg, p, v, _capped(p_hat, v_hat, b, age, v_max), j)
+        if not np.any(coef):
+            continue
+        m = _escape_directions(16)[j]
+        capped += max(v_max - float(m @ v_hat), 0.0) < b[1] + b[2] * age
+        ratios = []
+        for _ in range(4):
+            u = rng.normal(0, 5, 3)
+            own, nb, ball = (p, v), (p_hat, v_hat), (b, age, v_max)
+            eps = 1e-5
+            h_dot = (
+                _capped_along(eps, u, own, nb, ball, j) - _capped_along(-eps, u, own, nb, ball, j)
+            ) / (2 * eps)
+            ratios.append(
+                float(coef @ u - rhs) / (h_dot + float(class_k(np.array(h0), cfg.barrier)))
+            )
+        assert min(ratios) > 0
+        assert float(np.ptp(ratios)) < 1e-4 * max(1.0, abs(float(np.mean(ratios))))
+        checked += 1
+    assert capped >= 20
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(j=st.integers(0, 15), m=_MOTION, v_max=st.floats(0.0, 20.0), age=st.floats(0.0, 15.0))
+def test_the_capped_sideways_candidate_is_satisfiable_at_h_zero(
+    j: int, m: tuple[float, ...], v_max: float, age: float
+) -> None:
+    """As `test_the_sideways_candidate_is_satisfiable_at_h_zero`, for a neighbor with a
+    speed bound V ≥ ‖v̂‖ whose ball is `age` old: placed where direction j's capped h is
+    0, some u ∈ U(v) satisfies its row under (A4) along m (the cap only lowers ḃ and b̈)."""
+    cfg = ESCAPE
+    veh, bar = cfg.vehicle, cfg.barrier
+    v, v_hat, b, b_dot = _motion(cfg, m)
+    v_max = float(np.linalg.norm(v_hat)) + v_max
+    mdir = _escape_directions(bar.escape_directions)[j]
+    e0 = max(b_dot - bar.neighbor_accel_max_mps2 * age, 0.0)
+    p_hat = -60.0 * mdir
+    est = _capped(p_hat, v_hat, (b, e0, bar.neighbor_accel_max_mps2), age, v_max)
+    h = _half_plane(cfg, np.zeros(3), v, est, j)[2]
+    assume(math.isfinite(h) and h < 60.0)  # the line stays on our side of the neighbor
+    est = dataclasses.replace(est, p_ned_m=est.p_ned_m + h * mdir)
+    coef, rhs, h = _half_plane(cfg, np.zeros(3), v, est, j)
+    assert abs(h) <= 1e-9 * (1 + abs(b) + 60.0)
+    filt = SafetyFilter(cfg)
+    need = bar.brake_hor_mps2 + bar.neighbor_accel_max_mps2
+    assume(_lp_max(filt, v, mdir) - float(mdir @ v) >= veh.tau_hi_s * need)  # (A4) along m
+    assert _lp_max(filt, v, coef) - rhs >= -1e-9
+
+
 def _ball_row(
     cfg: FilterConfig, p: Arr, v: Arr, nb: tuple[Arr, Arr], b: tuple[float, ...]
 ) -> BarrierRows:
