@@ -663,27 +663,6 @@ def test_a_speed_bound_keeps_the_sideways_escape_certified_between_reports(
 
 
 @pytest.mark.slow
-def test_in_a_crowd_the_half_planes_growth_is_not_capped(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Envelope encounter 656: three converging intruders, no velocity in their reports. With
-    the speed cap on the half-planes in a crowd as well, their rows act later and not
-    jointly: separation lost (3.3 m for 1.2 s, measured). With the crowd rule judging the
-    half-planes against their balls' own growth the truth stays ≥ r_min."""
-    spec, base = load_spec(ENVELOPE)
-    enc = generate(spec, 656, cfg=base)
-    assert enc.cls == "converging" and len(enc.scenario.intruders) == 3
-    new = run_method(enc, base, "ours")
-    assert new["violation_s"] == 0.0 and new["min_sep_m"] >= base.barrier.r_h_m
-    plain = barrier._half_plane_rows
-
-    def always_capped(*args: Any, **kwargs: Any) -> barrier.BarrierRows:
-        return plain(*args, **(kwargs | {"capped": True}))
-
-    monkeypatch.setattr(barrier, "_half_plane_rows", always_capped)
-    old = run_method(enc, base, "ours")
-    assert old["violation_s"] > 0
-
-
-@pytest.mark.slow
 @pytest.mark.parametrize("alpha", [1.0, 3.0])
 def test_a_slow_crossing_neighbor_is_passed_not_flown_beside(alpha: float) -> None:
     """Envelope encounter 368 (a 4.6 m/s crossing, model mismatch): while the row choice

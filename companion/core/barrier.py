@@ -281,8 +281,7 @@ def barrier_rows(
     more neighbors have h < `cfg.crowded_h_m`, each row is its candidates' at the smaller
     planned deceleration `cfg.brake_accel_hor_crowded_mps2` wherever one of those has h ≥ 0,
     and wherever none of either has (the recovery then plans the smaller one); in a crowd the held
-    choice counts the reachable ball's growth and the half-planes keep their balls' growth
-    uncapped (`candidate_rows`' `crowd`). The h returned
+    choice counts the reachable ball's growth (`candidate_rows`' `crowd`). The h returned
     (and recorded) stays the larger a_b's, the certificate's value. Any a_b inside (A5)
     certifies, and a candidate at the smaller a_b has the smaller h, so holding it ≥ 0
     holds the returned h (the larger a_b's) ≥ 0; a row whose smaller-a_b candidates are all
@@ -359,11 +358,7 @@ def candidate_rows(
 
     All candidates are assembled in one pass (numpy's cost is per call, not per row).
     With `crowd` (`barrier_rows` in a crowd) the held choice counts the reachable ball's
-    growth V, and the half-planes are judged against their balls' own growth, not capped by
-    the speed bound (`_capped_growth`): rows that act earlier, as the crowd rule wants
-    (with the cap there too, envelope encounter 656, three converging intruders without
-    velocity, lost separation: 3.3 m); without it the ball's rows are judged by the
-    estimate's velocity.
+    growth V; without it the ball's rows are judged by the estimate's velocity.
     """
     n = est.n
     others = est.others()
@@ -398,7 +393,7 @@ def candidate_rows(
     if twice and cfg.escape_directions:
         hp = _half_plane_rows(
             p_ned_m, v_ned_mps, balls, b[m:], rows.valid[:m], cfg, vehicle,
-            _escape_directions(cfg.escape_directions), capped=not crowd,
+            _escape_directions(cfg.escape_directions),
         )  # fmt: skip
         rows = BarrierRows(
             np.concatenate((rows.coef, hp.coef)),
@@ -539,7 +534,6 @@ def _half_plane_rows(
     cfg: BarrierConfig,
     vehicle: VehicleConfig,
     dirs: Arr,
-    capped: bool = True,
 ) -> BarrierRows:
     """Sideways-escape candidates: for each of the M balls and each fixed horizontal unit
     direction m (K of them), the half-plane barrier
@@ -560,9 +554,8 @@ def _half_plane_rows(
 
     At h = 0 it asks at most m·(u − v) ≥ τ(a_b,h + a_max): (A4) along m, which a sideways
     m provides where the line of sight's cannot (a neighbor faster than us from behind),
-    and (A5) of the horizontal candidate. With `capped` the speed bound caps the growth
-    along m (`_capped_growth`). Rows (K·M,) in the order [direction][ball]; an invalid
-    ball's rows are 0·u ≥ 0 with h = NaN.
+    and (A5) of the horizontal candidate. Rows (K·M,) in the order [direction][ball]; an
+    invalid ball's rows are 0·u ≥ 0 with h = NaN.
     """
     k_dirs, m = dirs.shape[0], balls.n
     with np.errstate(invalid="ignore", over="ignore"):
@@ -574,7 +567,7 @@ def _half_plane_rows(
         if lat is not None:  # the hidden latency's segment ±L along m: |m·L|, not ‖L‖
             b_hor = b_hor - np.sqrt(row_dot(lat * lat, _ONES)) + np.abs(dirs @ lat.T)
         b_dot, b_ddot = balls.bound_rate_mps, balls.bound_accel_mps2
-        if capped and balls.speed_max_mps is not None and balls.age_s is not None:
+        if balls.speed_max_mps is not None and balls.age_s is not None:
             b_hor, b_dot, b_ddot = _capped_growth(dirs, balls, b_hor)
         closing = b_dot - m_w
         if cfg.lag_model:
