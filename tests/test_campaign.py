@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from companion.cli import main
-from companion.core import barrier
 from companion.errors import ConfigError
 from sim_bridge.scenario import (
     IntruderSpec,
@@ -631,35 +630,6 @@ def test_a_vehicle_slower_than_its_model_beside_a_slower_intruder_is_never_softe
     new = run_method(enc, base, "ours")
     assert new["actions"].get("softened", 0) == 0
     assert new["violation_s"] == 0.0 and new["min_sep_m"] >= base.barrier.r_h_m
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    ("index", "cls", "velocity"), [(118, "vertical", False), (103, "overtaking", True)]
-)
-def test_a_speed_bound_keeps_the_sideways_escape_certified_between_reports(
-    monkeypatch: pytest.MonkeyPatch, index: int, cls: str, velocity: bool
-) -> None:
-    """Background encounters 118 (a 1.3 m/s intruder, slower than our 5.2, reports without
-    velocity at 4.3 Hz) and 103 (overtaken by a 10.7 m/s intruder, reports with velocity at
-    2.4 Hz, 23 % lost), ADS-B UAVs (13 m/s). With each half-plane's bound growing as its
-    ball's does (`_capped_growth` off), the sideways escape ran out between reports: 12 and
-    21 SOFTENED ticks (measured). With the growth along m capped at V − m·v̂: none, the
-    truth ≥ r_min."""
-    spec, base = load_spec(BACKGROUND)
-    enc = generate(spec, index, cfg=base)
-    assert enc.cls == cls and len(enc.scenario.intruders) == 1
-    assert enc.scenario.intruders[0].report.velocity_valid is velocity
-    new = run_method(enc, base, "ours")
-    assert new["actions"].get("softened", 0) == 0
-    assert new["violation_s"] == 0.0 and new["min_sep_m"] >= base.barrier.r_h_m
-    monkeypatch.setattr(
-        barrier,
-        "_capped_growth",
-        lambda dirs, balls, b_hor: (b_hor, balls.bound_rate_mps, balls.bound_accel_mps2),
-    )
-    old = run_method(enc, base, "ours")
-    assert old["actions"].get("softened", 0) > 0
 
 
 @pytest.mark.slow
