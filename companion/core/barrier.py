@@ -100,11 +100,6 @@ class NeighborEstimates:
     # All balls' rows [current; previous; reach] when the producer has them in one piece
     # (`stacked`): the barrier then assembles them without copying them together again.
     balls: NeighborEstimates | None = field(default=None, repr=False, compare=False)
-    # (N,) the neighbor's speed bound V (inf or None: none) and (N,) the time since the report
-    # the ball grew from (s): a half-plane caps the ball's growth along its normal m at
-    # V − m·v̂ (`_capped_growth`).
-    speed_max_mps: Arr | None = None
-    age_s: Arr | None = None
 
     @staticmethod
     def stacked(whole: NeighborEstimates, parts: int) -> NeighborEstimates:
@@ -112,7 +107,6 @@ class NeighborEstimates:
         `parts` = 3, `reach` (rows [2N, 3N)) of `whole`, as views."""
         n = whole.n // parts
         vert, lat = whole.vertical_m, whole.latency_ned_m
-        speed, age = whole.speed_max_mps, whole.age_s
 
         def part(
             k: int,
@@ -133,8 +127,6 @@ class NeighborEstimates:
                 previous,
                 reach,
                 balls,
-                None if speed is None else speed[rows],
-                None if age is None else age[rows],
             )
 
         return part(0, part(1), part(2) if parts == 3 else None, whole)
@@ -143,12 +135,12 @@ class NeighborEstimates:
     def concat(*parts: NeighborEstimates) -> NeighborEstimates:
         """The rows of `parts` one after another (an optional part zero where one lacks it)."""
 
-        def opt(got: list[Arr | None], shape: tuple[int, ...], fill: float = 0.0) -> Arr | None:
+        def opt(got: list[Arr | None], shape: tuple[int, ...]) -> Arr | None:
             if all(g is None for g in got):
                 return None
             return np.concatenate(
                 [
-                    np.full((e.n, *shape), fill) if g is None else g
+                    np.zeros((e.n, *shape)) if g is None else g
                     for e, g in zip(parts, got, strict=True)
                 ]
             )
@@ -162,8 +154,6 @@ class NeighborEstimates:
             np.concatenate([e.a_ned_mps2 for e in parts]),
             opt([e.vertical_m for e in parts], ()),
             opt([e.latency_ned_m for e in parts], (3,)),
-            speed_max_mps=opt([e.speed_max_mps for e in parts], (), np.inf),
-            age_s=opt([e.age_s for e in parts], ()),
         )
 
     def others(self) -> list[NeighborEstimates]:
@@ -235,8 +225,6 @@ class NeighborEstimates:
             None if self.latency_ned_m is None else pick(self.latency_ned_m),
             None if self.previous is None else self.previous.select(idx),
             None if self.reach is None else self.reach.select(idx),
-            speed_max_mps=None if self.speed_max_mps is None else pick(self.speed_max_mps),
-            age_s=None if self.age_s is None else pick(self.age_s),
         )
 
 
@@ -567,8 +555,6 @@ def _half_plane_rows(
         if lat is not None:  # the hidden latency's segment ±L along m: |m·L|, not ‖L‖
             b_hor = b_hor - np.sqrt(row_dot(lat * lat, _ONES)) + np.abs(dirs @ lat.T)
         b_dot, b_ddot = balls.bound_rate_mps, balls.bound_accel_mps2
-        if balls.speed_max_mps is not None and balls.age_s is not None:
-            b_hor, b_dot, b_ddot = _capped_growth(dirs, balls, b_hor)
         closing = b_dot - m_w
         if cfg.lag_model:
             tau = vehicle.tau_s
@@ -596,38 +582,6 @@ def _half_plane_rows(
         np.where(live, rhs, 0.0).reshape(-1),
         np.where(ok, np.where(near, h, -np.inf), np.nan).reshape(-1),
         ok.reshape(-1).copy(),
-    )
-
-
-def _capped_growth(dirs: Arr, balls: NeighborEstimates, b_hor: Arr) -> tuple[Arr, Arr, Arr]:
-    """Each ball's bound along each half-plane normal m under the neighbor's speed bound V,
-    with its rates: (b_h, ḃ, b̈), (K, M) or as given where nothing is capped.
-
-    Between reports the estimate moves at a constant v̂ (â = 0) and the error e = p − p̂
-    grows along m at m·(v − v̂) ≤ min(ė₀ + b̈ t, V − m·v̂)₊: the first is the ball's own
-    rate (ė₀ its rate at the report: the velocity error then, plus a_max t since), the
-    second holds because m·v ≤ ‖v‖ ≤ V. So m·e is at most the bound at the report plus the
-    integral of that minimum: the ball's own growth until its rate reaches the cap, at
-    t* = (cap − ė₀)/b̈ (0 if it starts above), then the cap, with ḃ = cap and b̈ = 0 from
-    there. b is continuous and ḃ continuous and nondecreasing, so the half-plane's ḣ and
-    row hold as for the ball's own growth, with less to hold: the bound stops growing
-    faster than the neighbor can fly along m, however long the silence. Rows with â ≠ 0 (v̂
-    not constant: the NN), no speed bound or no estimate keep the ball's growth."""
-    age, v_max = balls.age_s, balls.speed_max_mps
-    assert age is not None and v_max is not None
-    b_dot, b_ddot = balls.bound_rate_mps, balls.bound_accel_mps2
-    cap = np.maximum(v_max - dirs @ balls.v_ned_mps.T, 0.0)  # (K, M); NaN rows stay NaN
-    capped = (cap < b_dot) & ~balls.a_ned_mps2.any(axis=1)
-    if not capped.any():
-        return b_hor, b_dot, b_ddot
-    e0 = b_dot - b_ddot * age
-    t_star = np.clip((cap - e0) / np.where(b_ddot > 0.0, b_ddot, np.inf), 0.0, age)
-    grown = e0 * age + 0.5 * b_ddot * age * age
-    grown_capped = e0 * t_star + 0.5 * b_ddot * t_star * t_star + cap * (age - t_star)
-    return (
-        np.where(capped, b_hor - (grown - grown_capped), b_hor),
-        np.where(capped, cap, b_dot),
-        np.where(capped, 0.0, b_ddot),
     )
 
 

@@ -136,13 +136,10 @@ COLUMNS: dict[str, int | slice] = {
 COLUMNS_N = max(c.stop if isinstance(c, slice) else c + 1 for c in COLUMNS.values())
 
 
-def ball(
-    col: Arr, rates: Rates, model: BoundModel, t_s: float, speed_max_mps: Arr | None = None
-) -> tuple[NeighborEstimates, Arr]:
+def ball(col: Arr, rates: Rates, model: BoundModel, t_s: float) -> tuple[NeighborEstimates, Arr]:
     """Estimates and bounds at t_s of gathered store rows `col` (k, COLUMNS_N) whose states'
     rates are `rates`, and each row's bound at its report (age 0; the default form only,
-    else zeros). `speed_max_mps` (k,), the neighbors' speed bounds, lets the half-planes
-    cap the default form's growth (`companion.core.barrier._capped_growth`)."""
+    else zeros)."""
     n = col.shape[0]
     z = col[:, COLUMNS["z_now"]]
     p = z[:, :3] + col[:, COLUMNS["origin"]]
@@ -178,10 +175,7 @@ def ball(
         if not vert.any():
             vert = None
         lat = col[:, COLUMNS["latency_ned_m"]]
-    est = NeighborEstimates(
-        p, rates.v_ned_mps, b, b_dot, b_ddot, rates.a_ned_mps2, vert, lat,
-        speed_max_mps=speed_max_mps if model.form == "default" else None, age_s=age,
-    )  # fmt: skip
+    est = NeighborEstimates(p, rates.v_ned_mps, b, b_dot, b_ddot, rates.a_ned_mps2, vert, lat)
     return est, b_report
 
 
@@ -213,8 +207,6 @@ def reachable(
         zeros.copy(),
         None if current.vertical_m is None else current.vertical_m[:n].copy(),
         None if current.latency_ned_m is None else current.latency_ned_m[:n].copy(),
-        speed_max_mps=speed_max_mps.copy(),
-        age_s=age_s.copy(),
     )
     none = ~np.isfinite(speed_max_mps)
     if none.any():

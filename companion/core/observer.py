@@ -601,28 +601,21 @@ class EstimatorBank:
             return NeighborEstimates.empty()
         if self.cfg.bound != "default":
             return self._ball(slots, t_s)[0]
-        speed = tr.speed_max[slots]
-        bounded = bool(np.isfinite(speed).any())
-        both, b_report = self._ball(
-            np.concatenate((slots, slots + tr.cap)),
-            t_s,
-            np.concatenate((speed, speed)) if bounded else None,
-        )
+        both, b_report = self._ball(np.concatenate((slots, slots + tr.cap)), t_s)
         missing = ~tr.prev_ok[slots]
         if missing.any():  # no ball before the last report: NaN rows (the arrays are fresh)
             nan_rows(both, n + np.flatnonzero(missing))
-        if not bounded:
+        speed = tr.speed_max[slots]
+        if not np.isfinite(speed).any():
             return NeighborEstimates.stacked(both, 2)
         age = np.maximum(t_s - tr.t_meas[slots], 0.0)
         reach = reachable(both, b_report[:n], tr.p_meas[slots], age, speed)
         return NeighborEstimates.stacked(NeighborEstimates.concat(both, reach), 3)
 
-    def _ball(
-        self, rows: NDArray[np.intp], t_s: float, speed_max_mps: Arr | None = None
-    ) -> tuple[NeighborEstimates, Arr]:
+    def _ball(self, rows: NDArray[np.intp], t_s: float) -> tuple[NeighborEstimates, Arr]:
         """Estimates and bounds at t_s of storage rows `rows` (current track states are rows
         [0, cap), those before the last report [cap, 2 cap)), and each row's bound at its
-        report (`companion.core.bound.ball`; `speed_max_mps` the rows' speed bounds)."""
+        report (`companion.core.bound.ball`)."""
         col = self._tr.both[rows]  # one gather of every column the bound reads (a fresh copy)
         rates = self.est.rates(col[:, COLUMNS["z_now"]], rows)
-        return ball(col, rates, self._bound, t_s, speed_max_mps)
+        return ball(col, rates, self._bound, t_s)
