@@ -276,14 +276,17 @@ def barrier_rows(
     below zero keeps the larger a_b's certificate. One neighbor may take the whole planned
     deceleration and be escaped late; several compete for one acceleration, and rows that
     act earlier kept them jointly feasible (envelope encounter 880, eight converging
-    intruders, lost separation at 3.0 m/s² for every row)."""
-    rows = candidate_rows(p_ned_m, v_ned_mps, est, cfg, vehicle, u_ref_ned_mps)
+    intruders, lost separation at 3.0 m/s² for every row). The candidates are computed once
+    per deceleration and chosen from as often as the rule asks."""
+    if est.n == 0:
+        return _no_rows()
+    cands = _candidates(p_ned_m, v_ned_mps, est, cfg, vehicle)
     crowded = _crowded(cfg)
-    if crowded is None or rows.n < 2 or np.count_nonzero(rows.h < cfg.crowded_h_m) < 2:
-        return rows
-    if est.reach is not None:  # `crowd` changes only the reachable ball's held choice
-        rows = candidate_rows(p_ned_m, v_ned_mps, est, cfg, vehicle, u_ref_ned_mps, crowd=True)
-    tight = candidate_rows(p_ned_m, v_ned_mps, est, crowded, vehicle, u_ref_ned_mps, crowd=True)
+    if crowded is None or est.n < 2 or np.count_nonzero(cands.h_top < cfg.crowded_h_m) < 2:
+        return _choose(cands, est, vehicle, u_ref_ned_mps)
+    rows = _choose(cands, est, vehicle, u_ref_ned_mps, crowd=True)
+    tight_cands = _candidates(p_ned_m, v_ned_mps, est, crowded, vehicle)
+    tight = _choose(tight_cands, est, vehicle, u_ref_ned_mps, crowd=True)
     use = (tight.h >= 0.0) | (rows.h < 0.0)
     if not use.any():
         return rows
@@ -293,6 +296,10 @@ def barrier_rows(
         rows.h,
         rows.valid,
     )
+
+
+def _no_rows() -> BarrierRows:
+    return BarrierRows(np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))
 
 
 @functools.lru_cache(maxsize=8)
@@ -320,12 +327,12 @@ def candidate_rows(
     unchanged, as the rows see it: u_eff under the lag model) that of the candidate, among
     the largest and those with h ≥ r_h, whose row it violates least: the least intrusive
     escape that still certifies. With the half-planes on, only candidates the vehicle can
-    open along faster than the estimate moves along them (`_opens` with the speed limits;
+    open along faster than the estimate moves along them (`_Opening` with the speed limits;
     empty rows) are chosen wherever one of them has h ≥ 0: one that fails (A4) cannot be
     held for long. Where every
     candidate of a neighbor has h < 0 (no certificate, only a violation to shrink) the row
     is the largest ball candidate's, away along the line of sight, wherever the vehicle can
-    open the distance along it (`_opens`); a half-plane through or beyond the neighbor
+    open the distance along it (`_Opening`); a half-plane through or beyond the neighbor
     (σ ≤ 0) is never a candidate.
 
     * With `est.previous`, the ball before the last report is a candidate too: the neighbor
@@ -348,14 +355,59 @@ def candidate_rows(
     With `crowd` (`barrier_rows` in a crowd) the held choice counts the reachable ball's
     growth V; without it the ball's rows are judged by the estimate's velocity.
     """
+    if est.n == 0:
+        return _no_rows()
+    cands = _candidates(p_ned_m, v_ned_mps, est, cfg, vehicle)
+    return _choose(cands, est, vehicle, u_ref_ned_mps, crowd)
+
+
+@dataclass(frozen=True)
+class _Candidates:
+    """Every candidate row of n neighbors (k per neighbor, k·n rows in the order
+    [candidate][neighbor]: the balls' 3-D rows, their horizontal rows, then the half-planes
+    [direction][ball]), and what the choice between them reads."""
+
+    rows: BarrierRows
+    n: int
+    k_ball: int  # candidates per neighbor before the half-planes
+    balls: NeighborEstimates  # the M = k_ball·n / (2 in the distance form) balls behind them
+    scale: float | Arr  # the Q-scale s of each ball row (k_ball·n,), or one for all
+    cfg: BarrierConfig
+    h: Arr  # (k, n) the candidates' h, −inf where invalid
+    best: NDArray[np.intp]  # (n,) the largest h's candidate
+    h_top: Arr  # (n,) that h (NaN where every candidate is invalid): the certificate's
+
+    @property
+    def k(self) -> int:
+        return int(self.h.shape[0])
+
+    def per_row(self, x: Arr) -> Arr:
+        """Per ball (M, ...) to per candidate row (k·n, ...)."""
+        return x[_tile_index(self.balls.n, self.rows.n // self.balls.n)]
+
+    def rep(self, x: Arr) -> Arr:
+        """Per ball (M, ...) to per ball row (k_ball·n, ...)."""
+        return x[_tile_index(self.balls.n, self.k_ball * self.n // self.balls.n)]
+
+
+@functools.lru_cache(maxsize=64)
+def _tile_index(m: int, times: int) -> NDArray[np.intp]:
+    """[0, m) repeated `times` times (read-only: shared between calls)."""
+    idx = np.tile(np.arange(m, dtype=np.intp), times)
+    idx.flags.writeable = False
+    return idx
+
+
+def _candidates(
+    p_ned_m: Arr,
+    v_ned_mps: Arr,
+    est: NeighborEstimates,
+    cfg: BarrierConfig,
+    vehicle: VehicleConfig,
+) -> _Candidates:
+    """Every candidate row of `est` (n ≥ 1 neighbors), see `candidate_rows`."""
     n = est.n
     others = est.others()
-    if n == 0:
-        return _rows(
-            p_ned_m, v_ned_mps, est.p_ned_m, est.v_ned_mps, est.a_ned_mps2, est.bound_m,
-            est.bound_rate_mps, est.bound_accel_mps2, cfg, vehicle, q_weights(cfg),
-            cfg.bound_scale, cfg.brake_accel_mps2,
-        )  # fmt: skip
     balls = est if not others else est.balls
     if balls is None:
         balls = NeighborEstimates.concat(est, *others)
@@ -369,15 +421,16 @@ def candidate_rows(
         vert = balls.vertical_m
         b = np.concatenate((b, b if vert is None else b - vert))
         qw, s, a_b = _candidate_constants(cfg, m)
-
-    def rep(x: Arr) -> Arr:
-        return np.concatenate((x, x)) if twice else x
-
+        idx = _tile_index(m, 2)
+        p_hat, v_hat, a_hat = balls.p_ned_m[idx], balls.v_ned_mps[idx], balls.a_ned_mps2[idx]
+        b_dot, b_ddot = balls.bound_rate_mps[idx], balls.bound_accel_mps2[idx]
+    else:
+        p_hat, v_hat, a_hat = balls.p_ned_m, balls.v_ned_mps, balls.a_ned_mps2
+        b_dot, b_ddot = balls.bound_rate_mps, balls.bound_accel_mps2
     rows = _rows(
-        p_ned_m, v_ned_mps, rep(balls.p_ned_m), rep(balls.v_ned_mps), rep(balls.a_ned_mps2),
-        b, rep(balls.bound_rate_mps), rep(balls.bound_accel_mps2), cfg, vehicle, qw, s, a_b,
-    )  # fmt: skip
-    k = k_ball = rows.n // n
+        p_ned_m, v_ned_mps, p_hat, v_hat, a_hat, b, b_dot, b_ddot, cfg, vehicle, qw, s, a_b
+    )
+    k_ball = rows.n // n
     if twice and cfg.escape_directions:
         hp = _half_plane_rows(
             p_ned_m, v_ned_mps, balls, b[m:], rows.valid[:m], cfg, vehicle,
@@ -389,16 +442,31 @@ def candidate_rows(
             np.concatenate((rows.h, hp.h)),
             np.concatenate((rows.valid, hp.valid)),
         )
-        k = rows.n // n
-    if k == 1:
-        return rows
+    k = rows.n // n
     h = rows.h.reshape(k, n)
-    if not rows.valid.all():  # NaN rows are never picked; all NaN: the first (invalid)
+    if k > 1 and not rows.valid.all():  # NaN rows are never picked; all NaN: the first
         h = np.where(rows.valid.reshape(k, n), h, -np.inf)
     best = h.argmax(axis=0)
+    h_top = rows.h[best * n + np.arange(n)] if k > 1 else rows.h
+    return _Candidates(rows, n, k_ball, balls, s, cfg, h, best, h_top)
+
+
+def _choose(
+    cands: _Candidates,
+    est: NeighborEstimates,
+    vehicle: VehicleConfig,
+    u_ref_ned_mps: Arr | None = None,
+    crowd: bool = False,
+) -> BarrierRows:
+    """Each neighbor's row among its candidates (`candidate_rows`)."""
+    rows, n, k, k_ball, h, best = cands.rows, cands.n, cands.k, cands.k_ball, cands.h, cands.best
+    if k == 1:
+        return rows
+    balls, s, rep = cands.balls, cands.scale, cands.rep
     cols = np.arange(n)
     pick = best
     holdable = None
+    opening = None
     if k > k_ball:
         # A candidate whose normal the vehicle cannot open along faster than the neighbor's
         # estimate moves along it fails (A4) before long (overtaken from behind by a
@@ -410,27 +478,25 @@ def candidate_rows(
         # are judged by the current estimate's velocity (with V counted, a crossing 40 m
         # clear was slowed for 1.5 s at a_b,h = 3). In a crowd its growth V counts: there
         # holding it as it runs down left three converging intruders 10.3 m away (656).
-        k_dirs = (k - k_ball) * n // balls.n
-
-        def per_row(x: Arr) -> Arr:  # per ball (M, ...) to per candidate row (k·n, ...)
-            return np.concatenate((rep(x), np.tile(x, (k_dirs,) + (1,) * (x.ndim - 1))))
-
-        empty = rows.coef.any(axis=1) == 0  # c ≤ 0: h cannot fall, nothing to hold
+        opening = _Opening(rows.coef, vehicle)
+        empty = opening.empty  # c ≤ 0: h cannot fall, nothing to hold
         grows = grown = None  # the reachable ball's rows, and those held with V counted
         if est.reach is not None:
             still = np.zeros(balls.n)
-            still[balls.n - n :] = np.nan_to_num(est.reach.bound_rate_mps)
-            speed = np.concatenate((s * rep(still), np.tile(still, k_dirs)))
+            still[balls.n - n :] = _finite(est.reach.bound_rate_mps)
+            speed = cands.per_row(still)
+            if isinstance(s, np.ndarray):  # the ball rows' Q-scale (else 1)
+                speed[: s.shape[0]] *= s
             grows = speed > 0.0
-            grown = empty | _opens(rows.coef, per_row(balls.v_ned_mps), speed, vehicle)
+            grown = empty | opening.opens(cands.per_row(balls.v_ned_mps), speed)
         if grown is not None and crowd:
             holdable = grown.reshape(k, n)
         else:
             v_move = balls.v_ned_mps
             if est.reach is not None:
                 v_move = v_move.copy()
-                v_move[balls.n - n :] = np.nan_to_num(est.v_ned_mps)
-            holdable = (empty | _opens(rows.coef, per_row(v_move), 0.0, vehicle)).reshape(k, n)
+                v_move[balls.n - n :] = _finite(est.v_ned_mps)
+            holdable = (empty | opening.opens(cands.per_row(v_move), 0.0)).reshape(k, n)
         held = np.where(holdable, h, -np.inf)
         top_held = held.argmax(axis=0)
         pick = np.where(held[top_held, cols] >= 0.0, top_held, best)
@@ -447,27 +513,46 @@ def candidate_rows(
             ball = h_rec[:k_ball].argmax(axis=0)
             j = ball * n + cols
             growth = (s * rep(balls.bound_rate_mps))[j]
-            opens = _opens(rows.coef[j], rep(balls.v_ned_mps)[j], growth, vehicle)
+            opens = opening.opens(rep(balls.v_ned_mps)[j], growth, j)
             pick = np.where(lost, np.where(opens, ball, rec_best), pick)
     if u_ref_ned_mps is not None:
-        pick = _least_intrusive(rows, h, u_ref_ned_mps, pick, cfg.r_h_m, holdable)
-    idx, top = pick * n + cols, best * n + cols
-    return BarrierRows(rows.coef[idx], rows.rhs[idx], rows.h[top], rows.valid[:n])
+        norm = None if opening is None else opening.norm
+        pick = _least_intrusive(rows, h, u_ref_ned_mps, pick, cands.cfg.r_h_m, holdable, norm)
+    idx = pick * n + cols
+    return BarrierRows(rows.coef[idx], rows.rhs[idx], cands.h_top, rows.valid[:n])
 
 
-def _opens(coef: Arr, v_hat: Arr, growth: Arr | float, vehicle: VehicleConfig) -> NDArray[np.bool_]:
+def _finite(x: Arr) -> Arr:
+    """x with NaN as 0 (and ±inf as the largest floats), as `np.nan_to_num`."""
+    return x if np.isfinite(x).all() else np.nan_to_num(x)
+
+
+class _Opening:
     """Whether the vehicle can open the distance along each row's normal n faster than the
-    neighbor's estimate moves along it plus `growth` (the bound's rate for the recovery,
+    neighbor's estimate moves along it plus a growth (the bound's rate for the recovery,
     zero for the row choice): the speed part of (A4) along n, with the speed limits alone
     (octagon apothem horizontally, the box vertically). A heuristic, not a certificate:
     where it fails (a neighbor faster than us from behind, a bound growing at 40 m/s) the
-    line of sight cannot recover or be held, and a half-plane may."""
-    norm = np.sqrt(row_dot(coef * coef, _ONES))
-    nhat = coef / np.maximum(norm, 1e-12)[:, None]
-    ours = vehicle.speed_hor_max_mps * _COS_22_5 * np.hypot(nhat[:, 0], nhat[:, 1])
-    ours = ours + vehicle.speed_vert_max_mps * np.abs(nhat[:, 2])
-    out: NDArray[np.bool_] = (norm > 0.0) & (ours > row_dot(nhat, v_hat) + growth)
-    return out
+    line of sight cannot recover or be held, and a half-plane may. The rows' norms, unit
+    normals and our speed along them are computed once for every question asked."""
+
+    def __init__(self, coef: Arr, vehicle: VehicleConfig) -> None:
+        self.norm = np.sqrt(row_dot(coef * coef, _ONES))
+        self.empty = coef.any(axis=1) == 0  # 0·u ≥ 0 (c ≤ 0: h cannot fall)
+        nhat = coef / np.maximum(self.norm, 1e-12)[:, None]
+        ours = vehicle.speed_hor_max_mps * _COS_22_5 * np.hypot(nhat[:, 0], nhat[:, 1])
+        self.ours = ours + vehicle.speed_vert_max_mps * np.abs(nhat[:, 2])
+        self.nhat = nhat
+
+    def opens(
+        self, v_hat: Arr, growth: Arr | float, rows: NDArray[np.intp] | None = None
+    ) -> NDArray[np.bool_]:
+        """Per row (or per row of `rows`), for estimate velocities `v_hat` and `growth`."""
+        norm, nhat, ours = self.norm, self.nhat, self.ours
+        if rows is not None:
+            norm, nhat, ours = norm[rows], nhat[rows], ours[rows]
+        out: NDArray[np.bool_] = (norm > 0.0) & (ours > row_dot(nhat, v_hat) + growth)
+        return out
 
 
 def _least_intrusive(
@@ -477,11 +562,12 @@ def _least_intrusive(
     best: NDArray[np.intp],
     min_h_m: float,
     holdable: NDArray[np.bool_] | None = None,
+    norm: Arr | None = None,
 ) -> NDArray[np.intp]:
     """Per neighbor, among the candidates with h ≥ `min_h_m` (and `holdable`, if given)
     and `best` (the largest held, or the recovery's choice where every h is negative), the
     one whose row `u_ref` violates least (violation over ‖coef‖: the distance to its
-    half-space), the larger h on ties.
+    half-space), the larger h on ties. `norm`: the rows' ‖coef‖, where already known.
 
     `min_h_m` (r_h) keeps the choice off the boundary: at 0 it followed the nominal from
     tick to tick, PASS and FILTER alternated at h ≈ 0 beside a neighbor static on the path
@@ -490,7 +576,8 @@ def _least_intrusive(
     """
     k, n = h.shape
     gap = rows.rhs - rows.coef @ u_ref
-    norm = np.sqrt(row_dot(rows.coef * rows.coef, _ONES))
+    if norm is None:
+        norm = np.sqrt(row_dot(rows.coef * rows.coef, _ONES))
     viol = np.where(gap > 0.0, gap / np.maximum(norm, 1e-12), 0.0).reshape(k, n)
     ok = h >= min_h_m
     if holdable is not None:
