@@ -4,11 +4,13 @@ import logging
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.optimize import Bounds, LinearConstraint, minimize
 
 from companion.config import BarrierConfig, FilterConfig, QpConfig
 from companion.core.barrier import NeighborEstimates, barrier_rows
-from companion.core.filter import Action, SafetyFilter
+from companion.core.filter import Action, SafetyFilter, on_our_path, on_our_path_floats
 from companion.core.qp import DaqpBackend, PiqpBackend, QpProblem, QpStatus
 from companion.errors import SolverError
 
@@ -158,3 +160,29 @@ def test_backend_rejects_wrong_shapes(backend_cls: type) -> None:
     )
     with pytest.raises(SolverError, match="G has shape"):
         backend_cls().solve(qp)
+
+
+_COORD = st.floats(-300.0, 300.0, allow_nan=False) | st.sampled_from([0.0, 10.0, -10.0])
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.tuples(_COORD, _COORD, _COORD),
+    st.lists(st.tuples(*[_COORD] * 6), min_size=0, max_size=4),
+    st.sets(st.integers(0, 3), max_size=2),
+)
+def test_the_float_path_check_is_the_numpy_one(
+    u: tuple[float, ...], rows: list[tuple[float, ...]], nan_rows: set[int]
+) -> None:
+    """`on_our_path_floats` (a few neighbors) says what `on_our_path` (numpy) says, on
+    random states, a neighbor moving with us (w = 0) and non-finite estimates."""
+    arr = np.array(rows, dtype=float).reshape(-1, 6)
+    arr[[i for i in nan_rows if i < len(arr)]] = np.nan
+    arr = np.vstack([arr, np.concatenate([u, np.zeros(3)])[None]])  # our own velocity
+    v_hat, toward = arr[:, :3], arr[:, 3:]
+    un = np.array(u)
+    floats = on_our_path_floats(un, v_hat, toward, 10.0, 10.0)
+    assert (
+        floats.dtype == bool
+        and floats.tolist() == on_our_path(un, v_hat, toward, 10.0, 10.0).tolist()
+    )

@@ -480,16 +480,20 @@ def _choose(
         # holding it as it runs down left three converging intruders 10.3 m away (656).
         opening = _Opening(rows.coef, vehicle)
         empty = opening.empty  # c ≤ 0: h cannot fall, nothing to hold
-        grows = grown = None  # the reachable ball's rows, and those held with V counted
-        if est.reach is not None:
+
+        def reach_growth() -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+            """The reachable ball's rows (growing at V), and the rows held with V counted."""
+            assert est.reach is not None
             still = np.zeros(balls.n)
             still[balls.n - n :] = _finite(est.reach.bound_rate_mps)
             speed = cands.per_row(still)
             if isinstance(s, np.ndarray):  # the ball rows' Q-scale (else 1)
                 speed[: s.shape[0]] *= s
-            grows = speed > 0.0
-            grown = empty | opening.opens(cands.per_row(balls.v_ned_mps), speed)
-        if grown is not None and crowd:
+            return speed > 0.0, empty | opening.opens(cands.per_row(balls.v_ned_mps), speed)
+
+        grows = grown = None
+        if est.reach is not None and crowd:
+            grows, grown = reach_growth()
             holdable = grown.reshape(k, n)
         else:
             v_move = balls.v_ned_mps
@@ -506,6 +510,8 @@ def _choose(
             # recovered along: with it as the largest, envelope encounter 865 (born inside
             # every candidate, brake 3) lost separation for 5.2 s. Leave such rows out here.
             h_rec = h
+            if est.reach is not None and grown is None:
+                grows, grown = reach_growth()
             if grows is not None and grown is not None:
                 h_rec = np.where((grows & ~grown).reshape(k, n), -np.inf, h)
             h_rec = np.where(np.isfinite(h_rec).any(axis=0), h_rec, h)
@@ -633,14 +639,17 @@ def _half_plane_rows(
     invalid ball's rows are 0·u ≥ 0 with h = NaN.
     """
     k_dirs, m = dirs.shape[0], balls.n
+    lat = balls.latency_ned_m
     with np.errstate(invalid="ignore", over="ignore"):
-        d = p_ned_m - balls.p_ned_m
-        w = v_ned_mps - balls.v_ned_mps
-        sigma = dirs @ d.T  # (K, M)
-        m_w = dirs @ w.T
-        lat = balls.latency_ned_m
+        # One product for every projection onto the directions (numpy's cost is per call):
+        # σ = m·d, m·w, m·â and, with it, |m·L| (K, M) each.
+        parts = [p_ned_m - balls.p_ned_m, v_ned_mps - balls.v_ned_mps, balls.a_ned_mps2]
+        if lat is not None:
+            parts.append(lat)
+        proj = dirs @ np.concatenate(parts).T
+        sigma, m_w, m_a = proj[:, :m], proj[:, m : 2 * m], proj[:, 2 * m : 3 * m]
         if lat is not None:  # the hidden latency's segment ±L along m: |m·L|, not ‖L‖
-            b_hor = b_hor - np.sqrt(row_dot(lat * lat, _ONES)) + np.abs(dirs @ lat.T)
+            b_hor = b_hor - np.sqrt(row_dot(lat * lat, _ONES)) + np.abs(proj[:, 3 * m :])
         b_dot, b_ddot = balls.bound_rate_mps, balls.bound_accel_mps2
         closing = b_dot - m_w
         if cfg.lag_model:
@@ -649,7 +658,7 @@ def _half_plane_rows(
             beta, scale = _standoff(closing, tau, cfg.reaction_delay_s, inv_ab)
             h = sigma - (cfg.r_h_m + b_hor) - beta
             gamma = class_k(h, cfg)
-            rest = dirs @ balls.a_ned_mps2.T + b_ddot
+            rest = m_a + b_ddot
             rhs = (dirs @ v_ned_mps)[:, None] + scale * (closing - gamma)
             rhs = rhs + tau * rest
             rhs = _lag_interval(rhs, closing - gamma, scale, rest, vehicle)
@@ -658,17 +667,19 @@ def _half_plane_rows(
             h = sigma - (cfg.r_h_m + b_hor)
             rhs = dirs @ balls.v_ned_mps.T + b_dot - class_k(h, cfg)
             live = np.ones((k_dirs, m), dtype=bool)
-    ok = np.broadcast_to(valid, (k_dirs, m))
     # A line through or beyond the neighbor (σ ≤ 0) can never have h ≥ 0: never a candidate,
     # and outside every candidate its row would lead the recovery past the neighbor.
     near = sigma > 0.0
-    live = live & ok & near
+    live = live & near & valid
     coef = np.where(live[..., None], dirs[:, None, :], 0.0)
+    h = np.where(near, h, -np.inf)
+    if not valid.all():
+        h = np.where(valid, h, np.nan)
     return BarrierRows(
         coef.reshape(k_dirs * m, 3),
         np.where(live, rhs, 0.0).reshape(-1),
-        np.where(ok, np.where(near, h, -np.inf), np.nan).reshape(-1),
-        ok.reshape(-1).copy(),
+        h.reshape(-1),
+        valid[_tile_index(m, k_dirs)],
     )
 
 

@@ -60,6 +60,7 @@ _TIE_TURN_RAD = math.radians(35.0)
 # whether or not its row binds yet: at α = 1 the rows bound about 5 s ahead of a symmetric
 # pinch and the turn cleared it; at α = 3 they bound 2 s ahead, too late to turn.
 _TIE_LOOKAHEAD_S = 6.0
+_FLOATS_MAX_N = 4  # up to this many neighbors, small checks compute with plain floats
 
 
 class Action(enum.Enum):
@@ -196,23 +197,11 @@ class SafetyFilter:
 
     # -- tie-break ------------------------------------------------------------------------
     def _on_our_path(self, u: Arr, v_hat: Arr, toward_ned_m: Arr) -> NDArray[np.bool_]:
-        """Per neighbor (estimated velocity `v_hat`, `toward_ned_m` from us to it): whether
-        flying u at constant velocity would bring us within r_h horizontally (and r_v
-        vertically) of its estimate within `_TIE_LOOKAHEAD_S`."""
+        """`on_our_path` with this filter's protection radii, in plain floats for a few
+        neighbors (numpy's cost is per call) and in numpy for more."""
         bar = self.cfg.barrier
-        w = u[None, :] - v_hat  # our velocity relative to each neighbor
-        ww = np.einsum("ij,ij->i", w[:, :2], w[:, :2])
-        with np.errstate(invalid="ignore", divide="ignore"):
-            t = np.einsum("ij,ij->i", toward_ned_m[:, :2], w[:, :2]) / ww
-            gap = toward_ned_m - w * t[:, None]  # at the closest horizontal approach
-            out: NDArray[np.bool_] = (
-                (ww > 1e-12)
-                & (t > 0.0)
-                & (t <= _TIE_LOOKAHEAD_S)
-                & (np.hypot(gap[:, 0], gap[:, 1]) < bar.r_h_m)
-                & (np.abs(gap[:, 2]) < bar.r_v_m)
-            )
-        return out
+        on_path = on_our_path_floats if v_hat.shape[0] <= _FLOATS_MAX_N else on_our_path
+        return on_path(u, v_hat, toward_ned_m, bar.r_h_m, bar.r_v_m)
 
     def _pass_right(self, u: Arr, toward_ned_m: Arr, violated: NDArray[np.bool_]) -> Arr:
         """The nominal turned right by 35° when the neighbors marked (rows the nominal
@@ -256,7 +245,7 @@ class SafetyFilter:
         u_in = np.asarray(u_nom_ned_mps, dtype=float)
         own_ok = all(map(math.isfinite, p.tolist() + v.tolist()))
         nom_ok = all(map(math.isfinite, u_in.tolist()))
-        goal_ok = goal_ned_m is None or bool(np.isfinite(goal_ned_m).all())
+        goal_ok = goal_ned_m is None or all(map(math.isfinite, np.ravel(goal_ned_m).tolist()))
         if not (own_ok and nom_ok and goal_ok):
             what = "own state" if not own_ok else ("nominal command" if not nom_ok else "goal")
             self._log.warning("safety filter braking: non-finite %s", what)
@@ -316,7 +305,10 @@ class SafetyFilter:
             target = np.zeros(3)
             reason = f"{n_invalid} neighbor estimate(s) non-finite: stopping"
 
-        u_eff = effective_setpoint(target, v, self._slow) if bar.lag_model else target
+        if u_ref is not None and target is u_nom:
+            u_eff = u_ref  # the target as the rows see it
+        else:
+            u_eff = effective_setpoint(target, v, self._slow) if bar.lag_model else target
         violated = coef @ u_eff < rhs - _ROW_TOL * (1 + np.abs(rhs))
         toward = neighbors.p_ned_m[idx] - p  # the bearings, whatever candidate each row is
         ahead = violated[:n_used] | self._on_our_path(target, neighbors.v_ned_mps[idx], toward)
@@ -455,6 +447,45 @@ class SafetyFilter:
             np.append(u_hi, np.inf),
         )
         return self._soft.solve(problem)
+
+
+def on_our_path(
+    u: Arr, v_hat: Arr, toward_ned_m: Arr, r_h_m: float, r_v_m: float
+) -> NDArray[np.bool_]:
+    """Per neighbor (estimated velocity `v_hat`, `toward_ned_m` from us to it, (N, 3)):
+    whether flying u at constant velocity would bring us within r_h horizontally (and r_v
+    vertically) of its estimate within `_TIE_LOOKAHEAD_S`."""
+    w = u[None, :] - v_hat  # our velocity relative to each neighbor
+    ww = np.einsum("ij,ij->i", w[:, :2], w[:, :2])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.einsum("ij,ij->i", toward_ned_m[:, :2], w[:, :2]) / ww
+        gap = toward_ned_m - w * t[:, None]  # at the closest horizontal approach
+        out: NDArray[np.bool_] = (
+            (ww > 1e-12)
+            & (t > 0.0)
+            & (t <= _TIE_LOOKAHEAD_S)
+            & (np.hypot(gap[:, 0], gap[:, 1]) < r_h_m)
+            & (np.abs(gap[:, 2]) < r_v_m)
+        )
+    return out
+
+
+def on_our_path_floats(
+    u: Arr, v_hat: Arr, toward_ned_m: Arr, r_h_m: float, r_v_m: float
+) -> NDArray[np.bool_]:
+    """`on_our_path` in plain floats, the same arithmetic (`tests/test_filter.py`)."""
+    ux, uy, uz = u.tolist()
+    near: list[bool] = []
+    for (vx, vy, vz), (dx, dy, dz) in zip(v_hat.tolist(), toward_ned_m.tolist(), strict=True):
+        wx, wy, wz = ux - vx, uy - vy, uz - vz
+        ww = wx * wx + wy * wy
+        t = (dx * wx + dy * wy) / ww if ww > 1e-12 else 0.0
+        near.append(
+            0.0 < t <= _TIE_LOOKAHEAD_S
+            and math.hypot(dx - wx * t, dy - wy * t) < r_h_m
+            and abs(dz - wz * t) < r_v_m
+        )
+    return np.array(near, dtype=bool)
 
 
 def _binding(coef: Arr, rhs: Arr, u: Arr) -> NDArray[np.bool_]:
