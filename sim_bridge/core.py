@@ -34,7 +34,7 @@ from companion.link.codec import (
     parse_frames,
     signing_state,
 )
-from companion.link.fastcodec import decode_datagram
+from companion.link.fastcodec import decode_datagram, pack
 from companion.link.px4 import Mode
 from companion.link.signing import wall_timestamp
 from sim_bridge.cascade import CascadeVehicle
@@ -533,7 +533,9 @@ class SimBridge:
 
     # -- output -----------------------------------------------------------------------------
     def _send(self, msg: MavMessage, mav: Any = None) -> None:
-        self._pending.append(msg.pack(mav or self.mav))
+        """Queue `msg` packed for `mav` (the vehicle's link by default): a hot message on an
+        unsigned link by the companion's `fastcodec` (the bytes pymavlink packs)."""
+        self._pending.append(pack(msg, mav or self.mav))
 
     def statustext(self, severity: int, text: str) -> None:
         self._log.info("STATUSTEXT %s", text)

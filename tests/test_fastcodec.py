@@ -1,6 +1,7 @@
-"""The hot-path decoder (companion.link.fastcodec) against pymavlink, its reference: every
-field of every hot message on random values, MAVLink 2's zero truncation, and anything it
-does not decode left to pymavlink (signed frames, other messages, damage)."""
+"""The hot-path codec (companion.link.fastcodec) against pymavlink, its reference: every
+field of every hot message on random values decoded and packed, MAVLink 2's zero
+truncation, and anything it does not handle left to pymavlink (signed frames, other
+messages, damage)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from pymavlink.dialects.v20 import common as M
 
 from companion.config import LinkConfig
 from companion.link.codec import VELOCITY_ONLY_MASK, Encoder
-from companion.link.fastcodec import HOT, crc_x25, decode_datagram
+from companion.link.fastcodec import HOT, crc_x25, decode_datagram, pack
 
 _INTS = {
     "uint8_t": (0, 2**8 - 1), "int8_t": (-(2**7), 2**7 - 1),
@@ -83,6 +84,25 @@ def test_every_field_of_every_hot_message_decodes_as_pymavlink_does(
         assert f.get_msgbuf() == bytes(r.get_msgbuf())
         for name in r.get_fieldnames():
             assert _same(getattr(f, name), getattr(r, name)), (f.get_type(), name)
+
+
+@settings(max_examples=200, deadline=None)
+@given(_ANY, st.integers(1, 255), st.integers(0, 255), st.integers(0, 255))
+def test_every_hot_message_is_packed_as_pymavlink_packs_it(
+    msg: Any, sysid: int, compid: int, seq: int
+) -> None:
+    """Every byte on any sequence number, also through a signing link (then pymavlink's)."""
+    mav = M.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    mav.seq = seq
+    ref = M.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    ref.seq = seq
+    assert pack(msg, mav) == bytes(msg.pack(ref))
+    assert mav.seq == seq  # packing takes no sequence number: sending does
+    for link in (mav, ref):
+        link.signing.secret_key = bytes(range(32))
+        link.signing.sign_outgoing = True
+        link.signing.timestamp = 1000
+    assert pack(msg, mav) == bytes(msg.pack(ref))
 
 
 @settings(max_examples=150, deadline=None)

@@ -220,7 +220,7 @@ def bench_codec(repeats: int = 20_000) -> list[dict[str, Any]]:
     from pymavlink.dialects.v20 import common as mav
 
     from companion.link.codec import parse_frames
-    from companion.link.fastcodec import decode_datagram, encode_setpoint
+    from companion.link.fastcodec import SETPOINT, decode_datagram, encode
 
     ap = mav.MAVLink(None, srcSystem=1, srcComponent=1)
     samples = {
@@ -250,8 +250,8 @@ def bench_codec(repeats: int = 20_000) -> list[dict[str, Any]]:
         (
             "SET_POSITION_TARGET_LOCAL_NED (encode)",
             lambda: enc.set_position_target_local_ned_encode(*values).pack(enc),
-            functools.partial(encode_setpoint, values, 1, 191, 0),
-            len(encode_setpoint(values, 1, 191, 0)),
+            functools.partial(encode, SETPOINT, values, 1, 191, 0),
+            len(encode(SETPOINT, values, 1, 191, 0)),
         )
     )
     rows = []

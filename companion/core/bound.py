@@ -179,39 +179,33 @@ def ball(col: Arr, rates: Rates, model: BoundModel, t_s: float) -> tuple[Neighbo
     return est, b_report
 
 
-def reachable(
-    current: NeighborEstimates,
+def reach_rows(
+    est: NeighborEstimates,
+    rows: slice,
     b_report: Arr,
     p_meas_ned_m: Arr,
     age_s: Arr,
     speed_max_mps: Arr,
-) -> NeighborEstimates:
-    """The reachable balls of tracks whose current estimates are `current`: where the
-    estimate was at the last report (`p_meas_ned_m`), still, with the bound then
-    (`b_report`) plus the speed bound V times the age. Sound whatever the motion model: the
-    true neighbor was within that bound of it at the report (A1 at age 0) and has flown at
-    most V·age since. Its growth ḃ = V does not accelerate (b̈ = 0, â = 0: A2 holds), so it
-    is the smaller ball after a long silence, and from the first report of a track whose
-    reports carry no velocity (there ḃ = k σ_V of the velocity prior, 40 m/s). NaN rows:
-    no bound (V infinite)."""
-    n = b_report.size
+) -> None:
+    """Make `rows` of freshly built estimates (gathered from the tracks' current rows, so
+    their vertical and latency parts are the current ones) the reachable balls of those
+    tracks: where the estimate was at the last report (`p_meas_ned_m`), still, with the
+    bound then (`b_report`) plus the speed bound V times the age. Sound whatever the motion
+    model: the true neighbor was within that bound of it at the report (A1 at age 0) and
+    has flown at most V·age since. Its growth ḃ = V does not accelerate (b̈ = 0, â = 0: A2
+    holds), so it is the smaller ball after a long silence, and from the first report of a
+    track whose reports carry no velocity (there ḃ = k σ_V of the velocity prior, 40 m/s).
+    NaN rows: no bound (V infinite)."""
     with np.errstate(invalid="ignore"):
-        b = b_report + speed_max_mps * age_s
-    zeros = np.zeros((n, 3))
-    reach = NeighborEstimates(
-        p_meas_ned_m,
-        zeros,
-        b,
-        speed_max_mps.copy(),
-        np.zeros(n),
-        zeros.copy(),
-        None if current.vertical_m is None else current.vertical_m[:n].copy(),
-        None if current.latency_ned_m is None else current.latency_ned_m[:n].copy(),
-    )
+        est.bound_m[rows] = b_report + speed_max_mps * age_s
+    est.p_ned_m[rows] = p_meas_ned_m
+    est.v_ned_mps[rows] = 0.0
+    est.a_ned_mps2[rows] = 0.0
+    est.bound_rate_mps[rows] = speed_max_mps
+    est.bound_accel_mps2[rows] = 0.0
     none = ~np.isfinite(speed_max_mps)
     if none.any():
-        nan_rows(reach, np.flatnonzero(none))
-    return reach
+        nan_rows(est, rows.start + np.flatnonzero(none))
 
 
 def nan_rows(est: NeighborEstimates, rows: NDArray[np.intp]) -> None:

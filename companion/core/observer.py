@@ -49,7 +49,7 @@ from companion.core.bound import (
     block_sd,
     hidden_m,
     nan_rows,
-    reachable,
+    reach_rows,
 )
 from companion.core.estimators import (
     Imm,
@@ -601,16 +601,18 @@ class EstimatorBank:
             return NeighborEstimates.empty()
         if self.cfg.bound != "default":
             return self._ball(slots, t_s)[0]
-        both, b_report = self._ball(np.concatenate((slots, slots + tr.cap)), t_s)
+        speed = tr.speed_max[slots]
+        reach = bool(np.isfinite(speed).any())  # rows [2n, 3n): the reachable balls
+        rows = (slots, slots + tr.cap, slots) if reach else (slots, slots + tr.cap)
+        whole, b_report = self._ball(np.concatenate(rows), t_s)
         missing = ~tr.prev_ok[slots]
         if missing.any():  # no ball before the last report: NaN rows (the arrays are fresh)
-            nan_rows(both, n + np.flatnonzero(missing))
-        speed = tr.speed_max[slots]
-        if not np.isfinite(speed).any():
-            return NeighborEstimates.stacked(both, 2)
+            nan_rows(whole, n + np.flatnonzero(missing))
+        if not reach:
+            return NeighborEstimates.stacked(whole, 2)
         age = np.maximum(t_s - tr.t_meas[slots], 0.0)
-        reach = reachable(both, b_report[:n], tr.p_meas[slots], age, speed)
-        return NeighborEstimates.stacked(NeighborEstimates.concat(both, reach), 3)
+        reach_rows(whole, slice(2 * n, 3 * n), b_report[:n], tr.p_meas[slots], age, speed)
+        return NeighborEstimates.stacked(whole, 3)
 
     def _ball(self, rows: NDArray[np.intp], t_s: float) -> tuple[NeighborEstimates, Arr]:
         """Estimates and bounds at t_s of storage rows `rows` (current track states are rows

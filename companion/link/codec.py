@@ -32,7 +32,7 @@ from companion.core import tracks
 from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from companion.link import px4
 from companion.link.ardupilot import CopterMode
-from companion.link.fastcodec import decode_datagram, encode_setpoint
+from companion.link.fastcodec import SETPOINT, decode_datagram, encode
 from companion.placement import Origin, Placement
 
 Arr = NDArray[np.float64]
@@ -693,7 +693,7 @@ class Encoder:
         )  # fmt: skip
         if self.mav.signing.sign_outgoing:
             return self._pack(self.mav.set_position_target_local_ned_encode(*values))
-        out = encode_setpoint(values, self.mav.srcSystem, self.mav.srcComponent, self.mav.seq)
+        out = encode(SETPOINT, values, self.mav.srcSystem, self.mav.srcComponent, self.mav.seq)
         self._next_seq()
         return out
 

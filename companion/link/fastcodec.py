@@ -83,6 +83,9 @@ class _Layout:
         self.size: int = cls.unpacker.size
         self.names: tuple[str, ...] = tuple(cls.fieldnames)
         self.ordered = operator.itemgetter(*cls.orders)  # wire order → pymavlink's order
+        self.wire_names: tuple[str, ...] = tuple(cls.ordered_fieldnames)
+        # pymavlink's order → wire order
+        self.wire = operator.itemgetter(*(self.names.index(n) for n in self.wire_names))
         self.chars: tuple[str, ...] = tuple(
             name for name, t in zip(cls.fieldnames, cls.fieldtypes, strict=True) if t == "char"
         )
@@ -90,24 +93,34 @@ class _Layout:
 
 _LAYOUTS = {i: _Layout(M.mavlink_map[i]) for i in HOT}
 SETPOINT = M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
-_SETPOINT = M.mavlink_map[SETPOINT]
-# The setpoint's fields in wire order, as indices into its fields in pymavlink's order
-_SETPOINT_WIRE = operator.itemgetter(
-    *(_SETPOINT.fieldnames.index(n) for n in _SETPOINT.ordered_fieldnames)
-)
 
 
-def encode_setpoint(values: tuple[Any, ...], sysid: int, compid: int, seq: int) -> bytes:
-    """SET_POSITION_TARGET_LOCAL_NED (fields in pymavlink's order, as its `_encode` takes
-    them) as an unsigned MAVLink 2 frame, trailing payload zeros dropped as MAVLink 2 asks:
-    the bytes pymavlink packs (`tests/test_fastcodec.py`)."""
-    payload = _SETPOINT.unpacker.pack(*_SETPOINT_WIRE(values)).rstrip(b"\0") or b"\0"
+def _frame(msg_id: int, lay: _Layout, wire_values: Any, sysid: int, compid: int, seq: int) -> bytes:
+    payload = lay.unpacker.pack(*wire_values).rstrip(b"\0") or b"\0"
     head = struct.pack(
-        "<BBBBBBBHB", _STX_V2, len(payload), 0, 0, seq, sysid, compid, SETPOINT & 0xFFFF,
-        SETPOINT >> 16,
+        "<BBBBBBBHB", _STX_V2, len(payload), 0, 0, seq, sysid, compid, msg_id & 0xFFFF,
+        msg_id >> 16,
     )  # fmt: skip
-    crc = crc_x25(head[1:] + payload, _SETPOINT.crc_extra)
-    return head + payload + struct.pack("<H", crc)
+    return head + payload + struct.pack("<H", crc_x25(head[1:] + payload, lay.crc_extra))
+
+
+def encode(msg_id: int, values: tuple[Any, ...], sysid: int, compid: int, seq: int) -> bytes:
+    """Hot message `msg_id` (fields in pymavlink's order, as its `_encode` takes them; no
+    char fields) as an unsigned MAVLink 2 frame, trailing payload zeros dropped as MAVLink 2
+    asks: the bytes pymavlink packs (`tests/test_fastcodec.py`)."""
+    lay = _LAYOUTS[msg_id]
+    return _frame(msg_id, lay, lay.wire(values), sysid, compid, seq)
+
+
+def pack(msg: Any, mav: Any) -> bytes:
+    """`msg.pack(mav)`'s bytes (pymavlink's message and link objects): here where the link
+    is unsigned MAVLink 2 and the message a hot one without char fields, else by pymavlink."""
+    msg_id = msg.get_msgId()  # not `msg.id`: COLLISION has a field of that name
+    lay = _LAYOUTS.get(msg_id)
+    if lay is None or lay.chars or mav.signing.sign_outgoing or M.WIRE_PROTOCOL_VERSION != "2.0":
+        return bytes(msg.pack(mav))
+    values = [getattr(msg, name) for name in lay.wire_names]
+    return _frame(msg_id, lay, values, mav.srcSystem, mav.srcComponent, mav.seq)
 
 
 def decode_datagram(data: bytes) -> list[FastMessage] | None:
