@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.config import CompanionConfig, EstimatorConfig, FilterConfig, QpConfig
+from companion.config import CompanionConfig, EstimatorConfig, FilterConfig
 from companion.core import tracks
 from companion.core.barrier import NeighborEstimates, barrier_rows
 from companion.core.estimators import turn_transition
@@ -35,11 +35,11 @@ Arr = NDArray[np.float64]
 
 
 def _neighbor_sets(
-    n: int, ticks: int, rng: np.random.Generator, kind: str = "qp"
+    n: int, ticks: int, rng: np.random.Generator, kind: str, own_ned_m: Arr
 ) -> list[NeighborEstimates]:
-    """Neighbors 150-1500 m away; for `kind` "qp" one closes head-on near its braking
-    distance (the QP runs every tick), for "pass" all are 400-1500 m away (the nominal is
-    safe: the pass-through tick, the common case in flight)."""
+    """Neighbors 150-1500 m from `own_ned_m`; for `kind` "qp" one closes head-on near its
+    braking distance (the QP runs every tick), for "pass" all are 400-1500 m away (the
+    nominal is safe: the pass-through tick, the common case in flight)."""
     sets = []
     for _ in range(ticks):
         r = rng.uniform(150.0 if kind == "qp" else 400.0, 1500.0, n)
@@ -50,7 +50,9 @@ def _neighbor_sets(
             p[0] = [rng.uniform(95.0, 105.0), rng.uniform(-3, 3), 0.0]
             v[0] = [-10.0, 0.0, 0.0]
         b = rng.uniform(0.0, 5.0, n)
-        sets.append(NeighborEstimates.constant_velocity(p, v, b, np.full(n, 0.5), np.zeros(n)))
+        sets.append(
+            NeighborEstimates.constant_velocity(p + own_ned_m, v, b, np.full(n, 0.5), np.zeros(n))
+        )
     return sets
 
 
@@ -59,24 +61,29 @@ def _pct(samples: list[float], q: float) -> float:
 
 
 def bench_tick(
+    base: FilterConfig | None = None,
     ns: Sequence[int] = (1, 2, 10, 50, 200),
     ticks: int = 2000,
     backends: Sequence[str] = ("piqp", "daqp"),
     seed: int = 7,
 ) -> list[dict[str, Any]]:
     """Per-tick cost of `SafetyFilter.step` (row assembly, pass-through check, QP,
-    verification) beside the bare solve of the same problem, timed tick by tick in one
-    run; and the pass-through tick (`kind` "pass", no QP: the backend does not matter)."""
+    verification) with filter configuration `base` (built in: `FilterConfig()`) and each
+    backend, beside the bare solve of the same problem, timed tick by tick in one run; and
+    the pass-through tick (`kind` "pass", no QP: the backend does not matter). Each
+    neighbor is one ball (no ball before its last report, no reachable ball): with the
+    flight configuration's half-planes, 18 candidates a neighbor, not a track's 54."""
     rows_out: list[dict[str, Any]] = []
-    p = np.zeros(3)
+    p = np.array([0.0, 0.0, -50.0])  # 50 m up: above any floor
     v = np.array([8.0, 0.0, 0.0])
     u_nom = np.array([10.0, 0.0, 0.0])
     cases = [(b, "qp") for b in backends] + [(backends[0], "pass")]
     for backend, kind in cases:
-        cfg = FilterConfig(qp=QpConfig(backend=backend))  # type: ignore[arg-type]
+        start = base or FilterConfig()
+        cfg = dataclasses.replace(start, qp=dataclasses.replace(start.qp, backend=backend))  # type: ignore[arg-type]
         for n in ns:
             rng = np.random.default_rng(seed + n)
-            sets = _neighbor_sets(n, ticks, rng, kind)
+            sets = _neighbor_sets(n, ticks, rng, kind, p)
             filt = SafetyFilter(cfg)
             bare = make_backend(backend, cfg.qp.max_iter)
             tick_us: list[float] = []

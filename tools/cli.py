@@ -59,9 +59,12 @@ def _provenance() -> dict[str, str]:
 
 
 def _cmd_bench_tick(args: argparse.Namespace) -> int:
+    from companion.config import load_config
+
     from .bench import bench_tick, format_table
 
-    rows = bench_tick(ticks=args.ticks, backends=args.backend or ("piqp", "daqp"))
+    base = load_config(Path(args.config)).filter
+    rows = bench_tick(base, ticks=args.ticks, backends=args.backend or ("piqp", "daqp"))
     if args.json:
         print(json.dumps({"provenance": _provenance(), "rows": rows}, indent=2))
     else:
@@ -662,6 +665,7 @@ def register(sub: Subparsers) -> None:
     tick.add_argument(
         "--backend", action="append", choices=["piqp", "daqp"], help="QP solver (default: both)"
     )
+    tick.add_argument("--config", default=_FLIGHT_CONFIG, help="companion TOML: its filter")
     tick.set_defaults(func=_cmd_bench_tick)
     ls = bench_sub.add_parser(
         "lockstep",
