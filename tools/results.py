@@ -87,7 +87,9 @@ def campaign(doc: Doc) -> str:
         if rejected
         else ""
     )
-    return f"## Campaign `{name}`\n\n{_source(doc)}\n\n{_table(header, rows)}{note}\n"
+    took = doc.get("elapsed_s")
+    wall = f" It took {took / 60:.1f} min of wall time." if took is not None else ""
+    return f"## Campaign `{name}`\n\n{_source(doc)}.{wall}\n\n{_table(header, rows)}{note}\n"
 
 
 def bench_tick(doc: Doc) -> str:

@@ -302,6 +302,11 @@ def _no_rows() -> BarrierRows:
     return BarrierRows(np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))
 
 
+_NO_ROWS = _no_rows()  # shared: read-only
+for _a in (_NO_ROWS.coef, _NO_ROWS.rhs, _NO_ROWS.h, _NO_ROWS.valid):
+    _a.flags.writeable = False
+
+
 @functools.lru_cache(maxsize=8)
 def _crowded(cfg: BarrierConfig) -> BarrierConfig | None:
     """`cfg` planning the crowded deceleration (no crowd rule of its own); None: no rule."""
@@ -697,6 +702,8 @@ def _candidate_constants(cfg: BarrierConfig, m: int) -> tuple[Arr, float | Arr, 
 
 
 _HORIZONTAL = np.array([1.0, 1.0, 0.0])  # Q of the horizontal-separation candidate
+_UP, _ZERO3 = np.array((0.0, 0.0, -1.0)), np.zeros(3)  # the floor's row normals (read-only)
+_UP.flags.writeable = _ZERO3.flags.writeable = False
 _ONES = np.ones(3)
 _COS_22_5 = float(np.cos(np.pi / 8))  # the speed octagon's apothem over its limit
 
@@ -831,9 +838,11 @@ def lag_part_rows(coef: Arr, rhs: Arr, v_ned_mps: Arr, vehicle: VehicleConfig) -
     where the interval is one lag. Along n both parts of n·(u − v) have n's sign, so a
     command along n that satisfies the row satisfies these (A4 as it was)."""
     lo, hi = vehicle.tau_lo_s, vehicle.tau_hi_s
+    if lo == hi:
+        return _NO_ROWS
     mixed = (coef[:, 2] != 0.0) & ((coef[:, 0] != 0.0) | (coef[:, 1] != 0.0))
-    if lo == hi or not mixed.any():
-        return BarrierRows(np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))
+    if not mixed.any():
+        return _NO_ROWS
     c, d = coef[mixed], rhs[mixed] - coef[mixed] @ v_ned_mps
     x = np.where(d > 0.0, d / hi, d / lo)
     rates = np.array([[1.0 / lo, 1.0 / lo, 1.0 / hi], [1.0 / hi, 1.0 / hi, 1.0 / lo]])
@@ -867,9 +876,13 @@ def floor_row(
     c_pos = max(closing, 0.0)
     h = float(-p_ned_m[2] - cfg.floor_alt_m) - (lead * c_pos + c_pos**2 / (2.0 * a_b))
     if closing <= 0.0:
-        return np.zeros(3), 0.0, h
-    # n·v = −v_d = −closing
-    scale, gap = tau / (lead + c_pos / a_b), closing - float(class_k(np.array(h), cfg))
+        return _ZERO3, 0.0, h
+    # n·v = −v_d = −closing; γ and the lag interval as `class_k` and `_lag_interval` (floats)
+    gamma = (cfg.alpha_per_s if h >= 0.0 else cfg.recovery_per_s) * h
+    scale, gap = tau / (lead + c_pos / a_b), closing - gamma
     rhs = -closing + scale * gap
-    rhs = float(_lag_interval(np.array(rhs), np.array(gap), np.array(scale), 0.0, vehicle))
-    return np.array((0.0, 0.0, -1.0)), rhs, h
+    lo, hi = vehicle.tau_lo_s, vehicle.tau_hi_s
+    if not lo == tau == hi:
+        x = gap * (scale / tau) + 0.0
+        rhs = rhs + ((hi - tau) * x if x > 0.0 else (lo - tau) * x)
+    return _UP, rhs, h
