@@ -285,7 +285,11 @@ def barrier_rows(
     if crowded is None or est.n < 2 or np.count_nonzero(cands.h_top < cfg.crowded_h_m) < 2:
         return _choose(cands, est, vehicle, u_ref_ned_mps)
     rows = _choose(cands, est, vehicle, u_ref_ned_mps, crowd=True)
-    tight_cands = _candidates(p_ned_m, v_ned_mps, est, crowded, vehicle)
+    tight_cands = (
+        _candidates(p_ned_m, v_ned_mps, est, crowded, vehicle)
+        if cands.parts is None
+        else _planned_again(cands, crowded, vehicle)
+    )
     tight = _choose(tight_cands, est, vehicle, u_ref_ned_mps, crowd=True)
     use = (tight.h >= 0.0) | (rows.h < 0.0)
     if not use.any():
@@ -381,6 +385,7 @@ class _Candidates:
     h: Arr  # (k, n) the candidates' h, −inf where invalid
     best: NDArray[np.intp]  # (n,) the largest h's candidate
     h_top: Arr  # (n,) that h (NaN where every candidate is invalid): the certificate's
+    parts: _Lagged | None = None  # the lagged rows' geometry (another a_b costs only a tail)
 
     @property
     def k(self) -> int:
@@ -432,28 +437,69 @@ def _candidates(
     else:
         p_hat, v_hat, a_hat = balls.p_ned_m, balls.v_ned_mps, balls.a_ned_mps2
         b_dot, b_ddot = balls.bound_rate_mps, balls.bound_accel_mps2
+    parts = None
+    if twice and cfg.lag_model:  # one lagged tail for every candidate (`_Lagged`)
+        parts = _ball_parts(p_ned_m, v_ned_mps, p_hat, v_hat, a_hat, b, b_dot, b_ddot, cfg, qw, s)
+        k_ball = 2 * m // n
+        if cfg.escape_directions:
+            dirs = _escape_directions(cfg.escape_directions)
+            hp = _half_plane_parts(p_ned_m, v_ned_mps, balls, b[m:], parts.valid[:m], dirs)
+            parts = _Lagged.concat(parts, hp)
+        rows = _lagged_rows(parts, _inverse_decelerations(cfg, m), cfg, vehicle)
+        return _chosen_from(rows, n, k_ball, balls, s, cfg, parts)
     rows = _rows(
         p_ned_m, v_ned_mps, p_hat, v_hat, a_hat, b, b_dot, b_ddot, cfg, vehicle, qw, s, a_b
     )
     k_ball = rows.n // n
     if twice and cfg.escape_directions:
-        hp = _half_plane_rows(
+        hp_rows = _half_plane_rows(
             p_ned_m, v_ned_mps, balls, b[m:], rows.valid[:m], cfg, vehicle,
             _escape_directions(cfg.escape_directions),
         )  # fmt: skip
         rows = BarrierRows(
-            np.concatenate((rows.coef, hp.coef)),
-            np.concatenate((rows.rhs, hp.rhs)),
-            np.concatenate((rows.h, hp.h)),
-            np.concatenate((rows.valid, hp.valid)),
+            np.concatenate((rows.coef, hp_rows.coef)),
+            np.concatenate((rows.rhs, hp_rows.rhs)),
+            np.concatenate((rows.h, hp_rows.h)),
+            np.concatenate((rows.valid, hp_rows.valid)),
         )
+    return _chosen_from(rows, n, k_ball, balls, s, cfg, None)
+
+
+def _chosen_from(
+    rows: BarrierRows,
+    n: int,
+    k_ball: int,
+    balls: NeighborEstimates,
+    s: float | Arr,
+    cfg: BarrierConfig,
+    parts: _Lagged | None,
+) -> _Candidates:
+    """The candidates of `rows` with what the choice reads (the largest h's)."""
     k = rows.n // n
     h = rows.h.reshape(k, n)
     if k > 1 and not rows.valid.all():  # NaN rows are never picked; all NaN: the first
         h = np.where(rows.valid.reshape(k, n), h, -np.inf)
     best = h.argmax(axis=0)
     h_top = rows.h[best * n + np.arange(n)] if k > 1 else rows.h
-    return _Candidates(rows, n, k_ball, balls, s, cfg, h, best, h_top)
+    return _Candidates(rows, n, k_ball, balls, s, cfg, h, best, h_top, parts)
+
+
+def _planned_again(cands: _Candidates, cfg: BarrierConfig, vehicle: VehicleConfig) -> _Candidates:
+    """The candidates of `cands` at `cfg`'s planned decelerations (the same geometry)."""
+    assert cands.parts is not None
+    rows = _lagged_rows(cands.parts, _inverse_decelerations(cfg, cands.balls.n), cfg, vehicle)
+    return _chosen_from(rows, cands.n, cands.k_ball, cands.balls, cands.scale, cfg, cands.parts)
+
+
+@functools.lru_cache(maxsize=64)
+def _inverse_decelerations(cfg: BarrierConfig, m: int) -> Arr:
+    """1/a_b per candidate row of m balls: the 3-D rows', then the horizontal and the
+    half-plane rows' (read-only: shared between ticks)."""
+    hor = 1.0 / cfg.brake_hor_mps2
+    k_dirs = cfg.escape_directions
+    out = np.array([1.0 / cfg.brake_accel_mps2] * m + [hor] * m + [hor] * (k_dirs * m))
+    out.flags.writeable = False
+    return out
 
 
 def _choose(
@@ -643,39 +689,18 @@ def _half_plane_rows(
     and (A5) of the horizontal candidate. Rows (K·M,) in the order [direction][ball]; an
     invalid ball's rows are 0·u ≥ 0 with h = NaN.
     """
+    if cfg.lag_model:
+        parts = _half_plane_parts(p_ned_m, v_ned_mps, balls, b_hor, valid, dirs)
+        return _lagged_rows(parts, 1.0 / cfg.brake_hor_mps2, cfg, vehicle)
     k_dirs, m = dirs.shape[0], balls.n
-    lat = balls.latency_ned_m
     with np.errstate(invalid="ignore", over="ignore"):
-        # One product for every projection onto the directions (numpy's cost is per call):
-        # σ = m·d, m·w, m·â and, with it, |m·L| (K, M) each.
-        parts = [p_ned_m - balls.p_ned_m, v_ned_mps - balls.v_ned_mps, balls.a_ned_mps2]
-        if lat is not None:
-            parts.append(lat)
-        proj = dirs @ np.concatenate(parts).T
-        sigma, m_w, m_a = proj[:, :m], proj[:, m : 2 * m], proj[:, 2 * m : 3 * m]
-        if lat is not None:  # the hidden latency's segment ±L along m: |m·L|, not ‖L‖
-            b_hor = b_hor - np.sqrt(row_dot(lat * lat, _ONES)) + np.abs(proj[:, 3 * m :])
-        b_dot, b_ddot = balls.bound_rate_mps, balls.bound_accel_mps2
-        closing = b_dot - m_w
-        if cfg.lag_model:
-            tau = vehicle.tau_s
-            inv_ab = 1.0 / cfg.brake_hor_mps2
-            beta, scale = _standoff(closing, tau, cfg.reaction_delay_s, inv_ab)
-            h = sigma - (cfg.r_h_m + b_hor) - beta
-            gamma = class_k(h, cfg)
-            rest = m_a + b_ddot
-            rhs = (dirs @ v_ned_mps)[:, None] + scale * (closing - gamma)
-            rhs = rhs + tau * rest
-            rhs = _lag_interval(rhs, closing - gamma, scale, rest, vehicle)
-            live = closing > 0.0
-        else:
-            h = sigma - (cfg.r_h_m + b_hor)
-            rhs = dirs @ balls.v_ned_mps.T + b_dot - class_k(h, cfg)
-            live = np.ones((k_dirs, m), dtype=bool)
+        sigma, _, _, b_hor = _projections(p_ned_m, v_ned_mps, balls, b_hor, dirs)
+        h = sigma - (cfg.r_h_m + b_hor)
+        rhs = dirs @ balls.v_ned_mps.T + balls.bound_rate_mps - class_k(h, cfg)
     # A line through or beyond the neighbor (σ ≤ 0) can never have h ≥ 0: never a candidate,
     # and outside every candidate its row would lead the recovery past the neighbor.
     near = sigma > 0.0
-    live = live & near & valid
+    live = near & valid
     coef = np.where(live[..., None], dirs[:, None, :], 0.0)
     h = np.where(near, h, -np.inf)
     if not valid.all():
@@ -684,6 +709,51 @@ def _half_plane_rows(
         coef.reshape(k_dirs * m, 3),
         np.where(live, rhs, 0.0).reshape(-1),
         h.reshape(-1),
+        valid[_tile_index(m, k_dirs)],
+    )
+
+
+def _projections(
+    p_ned_m: Arr, v_ned_mps: Arr, balls: NeighborEstimates, b_hor: Arr, dirs: Arr
+) -> tuple[Arr, Arr, Arr, Arr]:
+    """(σ = m·d, m·w, m·â, b_h) per direction and ball (K, M) each, b_h with the hidden
+    latency's segment ±L along m (|m·L|, not ‖L‖); one product for every projection
+    (numpy's cost is per call)."""
+    m = balls.n
+    lat = balls.latency_ned_m
+    parts = [p_ned_m - balls.p_ned_m, v_ned_mps - balls.v_ned_mps, balls.a_ned_mps2]
+    if lat is not None:
+        parts.append(lat)
+    proj = dirs @ np.concatenate(parts).T
+    if lat is not None:
+        b_hor = b_hor - np.sqrt(row_dot(lat * lat, _ONES)) + np.abs(proj[:, 3 * m :])
+    return proj[:, :m], proj[:, m : 2 * m], proj[:, 2 * m : 3 * m], b_hor
+
+
+def _half_plane_parts(
+    p_ned_m: Arr,
+    v_ned_mps: Arr,
+    balls: NeighborEstimates,
+    b_hor: Arr,
+    valid: NDArray[np.bool_],
+    dirs: Arr,
+) -> _Lagged:
+    """The lagged half-planes' parts (`_half_plane_rows`), rows [direction][ball]."""
+    k_dirs, m = dirs.shape[0], balls.n
+    with np.errstate(invalid="ignore", over="ignore"):
+        sigma, m_w, m_a, b_hor = _projections(p_ned_m, v_ned_mps, balls, b_hor, dirs)
+        closing = balls.bound_rate_mps - m_w
+        rest = m_a + balls.bound_accel_mps2
+    if b_hor.ndim == 1:
+        b_hor = np.broadcast_to(b_hor, (k_dirs, m))
+    return _Lagged(
+        np.repeat(dirs, m, axis=0),
+        sigma.reshape(-1),
+        b_hor.reshape(-1),
+        closing.reshape(-1),
+        np.repeat(dirs @ v_ned_mps, m),
+        rest.reshape(-1),
+        (sigma > 0.0).reshape(-1),
         valid[_tile_index(m, k_dirs)],
     )
 
@@ -747,9 +817,42 @@ def _rows(
     sum of finite values that overflows marks the row invalid too, which only stops the
     vehicle). Invalid rows are computed on zeros and returned as 0·u ≥ 0 with h = NaN.
     """
-    n_nb = p_hat.shape[0]
-    if n_nb == 0:
-        return BarrierRows(np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))
+    if p_hat.shape[0] == 0:
+        return _no_rows()
+    if cfg.form == "distance" and cfg.lag_model:
+        parts = _ball_parts(p_ned_m, v_ned_mps, p_hat, v_hat, a_hat, b, b_dot, b_ddot, cfg, qw, s)
+        return _lagged_rows(parts, 1.0 / brake_mps2, cfg, vehicle)
+    valid, all_valid, (p_hat, v_hat, a_hat, b, b_dot, b_ddot) = _valid_inputs(
+        p_hat, v_hat, a_hat, b, b_dot, b_ddot, s
+    )
+    rho, qd, n_vec = _normals(p_ned_m, p_hat, qw)
+    if cfg.form == "paper":
+        grad = 2.0 * qd
+        g_norm = np.linalg.norm(grad, axis=1)
+        h = rho**2 - b - cfg.r_h_m
+        coef = grad
+        rhs = (
+            np.sum(grad * v_hat, axis=1) + g_norm * cfg.velocity_error_mps + b_dot - class_k(h, cfg)
+        )
+    else:
+        h = rho - (cfg.r_h_m + b)
+        coef = n_vec
+        rhs = row_dot(n_vec, v_hat) + b_dot - class_k(h, cfg)
+    if all_valid:
+        return BarrierRows(coef=coef, rhs=rhs, h=h, valid=valid)
+    return BarrierRows(
+        coef=np.where(valid[:, None], coef, 0.0),
+        rhs=np.where(valid, rhs, 0.0),
+        h=np.where(valid, h, np.nan),
+        valid=valid,
+    )
+
+
+def _valid_inputs(
+    p_hat: Arr, v_hat: Arr, a_hat: Arr, b: Arr, b_dot: Arr, b_ddot: Arr, s: float | Arr
+) -> tuple[NDArray[np.bool_], bool, tuple[Arr, Arr, Arr, Arr, Arr, Arr]]:
+    """(valid per row, all valid, the inputs with invalid rows zeroed and the bound's three
+    parts scaled by s): `_rows`' validity."""
     with np.errstate(invalid="ignore", over="ignore"):
         total = (p_hat + v_hat + a_hat) @ _ONES + b + b_dot + b_ddot
         valid = np.isfinite(total) & (b >= 0.0)
@@ -760,7 +863,11 @@ def _rows(
         b, b_dot, b_ddot = (np.where(valid, x, 0.0) for x in (b, b_dot, b_ddot))
     if isinstance(s, np.ndarray) or s != 1.0:
         b, b_dot, b_ddot = s * b, s * b_dot, s * b_ddot
+    return valid, all_valid, (p_hat, v_hat, a_hat, b, b_dot, b_ddot)
 
+
+def _normals(p_ned_m: Arr, p_hat: Arr, qw: Arr) -> tuple[Arr, Arr, Arr]:
+    """(ρ, Q d, n = Q d / ρ) of d = p − p̂; coincident positions get a northward d."""
     d = p_ned_m - p_hat
     rho = np.sqrt(row_dot(d * d, qw))
     coincident = rho < _EPS_DIST_M
@@ -769,44 +876,101 @@ def _rows(
         d = np.where(coincident[:, None], np.array([_EPS_DIST_M, 0.0, 0.0]), d)
         rho = np.maximum(rho, _EPS_DIST_M)
     qd = d * qw
-    n_vec = qd / rho[:, None]
+    return rho, qd, qd / rho[:, None]
 
-    if cfg.form == "paper":
-        grad = 2.0 * qd
-        g_norm = np.linalg.norm(grad, axis=1)
-        h = rho**2 - b - cfg.r_h_m
-        coef = grad
-        rhs = (
-            np.sum(grad * v_hat, axis=1) + g_norm * cfg.velocity_error_mps + b_dot - class_k(h, cfg)
+
+@dataclass(frozen=True)
+class _Lagged:
+    """The parts of lagged rows that do not depend on the planned deceleration, per
+    candidate row (R,): the normal n (R, 3), the distance along it (ρ, or σ of a
+    half-plane), the bound (b_Q, or b_h), the closing speed c = ḃ − n·w, n·v, the
+    acceleration asked beyond the closing (`rest` = n·â + b̈ − ṅ·w), whether the line is
+    short of the neighbor (`near`, σ > 0; None: every row) and the validity. The barrier's
+    candidates share one tail (`_lagged_rows`), and a second planned deceleration (the
+    crowd rule) costs only that tail."""
+
+    normal: Arr
+    dist: Arr
+    bound: Arr
+    closing: Arr
+    n_v: Arr
+    rest: Arr
+    near: NDArray[np.bool_] | None
+    valid: NDArray[np.bool_]
+
+    @staticmethod
+    def concat(first: _Lagged, second: _Lagged) -> _Lagged:
+        near = None
+        if first.near is not None or second.near is not None:
+            near = np.concatenate(
+                [
+                    np.ones(x.valid.shape[0], dtype=bool) if x.near is None else x.near
+                    for x in (first, second)
+                ]
+            )
+        return _Lagged(
+            np.concatenate((first.normal, second.normal)),
+            np.concatenate((first.dist, second.dist)),
+            np.concatenate((first.bound, second.bound)),
+            np.concatenate((first.closing, second.closing)),
+            np.concatenate((first.n_v, second.n_v)),
+            np.concatenate((first.rest, second.rest)),
+            near,
+            np.concatenate((first.valid, second.valid)),
         )
-    elif not cfg.lag_model:
-        h = rho - (cfg.r_h_m + b)
-        coef = n_vec
-        rhs = row_dot(n_vec, v_hat) + b_dot - class_k(h, cfg)
-    else:
-        tau = vehicle.tau_s
-        inv_ab = 1.0 / brake_mps2
-        w = v_ned_mps - v_hat
-        n_w = row_dot(n_vec, w)
-        closing = b_dot - n_w
+
+
+def _ball_parts(
+    p_ned_m: Arr,
+    v_ned_mps: Arr,
+    p_hat: Arr,
+    v_hat: Arr,
+    a_hat: Arr,
+    b: Arr,
+    b_dot: Arr,
+    b_ddot: Arr,
+    cfg: BarrierConfig,
+    qw: Arr,
+    s: float | Arr,
+) -> _Lagged:
+    """The lagged distance form's parts for balls given as in `_rows`."""
+    valid, _, (p_hat, v_hat, a_hat, b, b_dot, b_ddot) = _valid_inputs(
+        p_hat, v_hat, a_hat, b, b_dot, b_ddot, s
+    )
+    rho, _, n_vec = _normals(p_ned_m, p_hat, qw)
+    w = v_ned_mps - v_hat
+    n_w = row_dot(n_vec, w)
+    # ṅ·w ≥ 0: turning the relative velocity away lowers the closing speed. Its 1/ρ is
+    # bounded by 1/r_h so that the row stays meaningful near coincidence.
+    turn = np.maximum(row_dot(w * w, qw) - n_w * n_w, 0.0) / np.maximum(rho, cfg.r_h_m)
+    rest = row_dot(n_vec, a_hat) + b_ddot - turn
+    return _Lagged(n_vec, rho, b, b_dot - n_w, n_vec @ v_ned_mps, rest, None, valid)
+
+
+def _lagged_rows(
+    parts: _Lagged, inv_ab: float | Arr, cfg: BarrierConfig, vehicle: VehicleConfig
+) -> BarrierRows:
+    """Lagged rows from their parts and the planned deceleration's inverse 1/a_b (one, or
+    per row): h = dist − r_h − bound − β(c), and for c > 0 (and near, and valid)
+    n·u ≥ n·v + (τ/β')(c − γ(h)) + τ rest over the lag interval (`_lag_interval`); else
+    0·u ≥ 0. h is −inf where the line is not near, NaN where the row is invalid."""
+    tau = vehicle.tau_s
+    closing = parts.closing
+    with np.errstate(invalid="ignore", over="ignore"):  # invalid half-planes are raw NaN
         beta, scale = _standoff(closing, tau, cfg.reaction_delay_s, inv_ab)
-        h = rho - (cfg.r_h_m + b) - beta
-        # ṅ·w ≥ 0: turning the relative velocity away lowers the closing speed. Its 1/ρ is
-        # bounded by 1/r_h so that the row stays meaningful near coincidence.
-        turn = np.maximum(row_dot(w * w, qw) - n_w * n_w, 0.0) / np.maximum(rho, cfg.r_h_m)
-        closing_row = closing > 0.0
-        coef = n_vec * closing_row[:, None]
+        h = parts.dist - (cfg.r_h_m + parts.bound) - beta
         gamma = class_k(h, cfg)
-        rest = row_dot(n_vec, a_hat) + b_ddot - turn
-        rhs = n_vec @ v_ned_mps + scale * (closing - gamma) + tau * rest
-        rhs = np.where(closing_row, _lag_interval(rhs, closing - gamma, scale, rest, vehicle), 0.0)
-    if all_valid:
-        return BarrierRows(coef=coef, rhs=rhs, h=h, valid=valid)
+        rhs = parts.n_v + scale * (closing - gamma) + tau * parts.rest
+        rhs = _lag_interval(rhs, closing - gamma, scale, parts.rest, vehicle)
+        live = closing > 0.0
+    if parts.near is not None:
+        live &= parts.near
+        h = np.where(parts.near, h, -np.inf)
+    if not parts.valid.all():
+        live &= parts.valid
+        h = np.where(parts.valid, h, np.nan)
     return BarrierRows(
-        coef=np.where(valid[:, None], coef, 0.0),
-        rhs=np.where(valid, rhs, 0.0),
-        h=np.where(valid, h, np.nan),
-        valid=valid,
+        np.where(live[:, None], parts.normal, 0.0), np.where(live, rhs, 0.0), h, parts.valid
     )
 
 
