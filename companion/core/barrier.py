@@ -276,8 +276,9 @@ def barrier_rows(
     below zero keeps the larger a_b's certificate. One neighbor may take the whole planned
     deceleration and be escaped late; several compete for one acceleration, and rows that
     act earlier kept them jointly feasible (envelope encounter 880, eight converging
-    intruders, lost separation at 3.0 m/s² for every row). The candidates are computed once
-    per deceleration and chosen from as often as the rule asks."""
+    intruders, lost separation at 3.0 m/s² for every row). The candidates' geometry is
+    computed once (`_Lagged`), each planned deceleration costs one tail, and the choice is
+    made as often as the rule asks."""
     if est.n == 0:
         return _no_rows()
     cands = _candidates(p_ned_m, v_ned_mps, est, cfg, vehicle)
@@ -446,7 +447,7 @@ def _candidates(
             hp = _half_plane_parts(p_ned_m, v_ned_mps, balls, b[m:], parts.valid[:m], dirs)
             parts = _Lagged.concat(parts, hp)
         rows = _lagged_rows(parts, _inverse_decelerations(cfg, m), cfg, vehicle)
-        return _chosen_from(rows, n, k_ball, balls, s, cfg, parts)
+        return _with_choice_inputs(rows, n, k_ball, balls, s, cfg, parts)
     rows = _rows(
         p_ned_m, v_ned_mps, p_hat, v_hat, a_hat, b, b_dot, b_ddot, cfg, vehicle, qw, s, a_b
     )
@@ -462,10 +463,10 @@ def _candidates(
             np.concatenate((rows.h, hp_rows.h)),
             np.concatenate((rows.valid, hp_rows.valid)),
         )
-    return _chosen_from(rows, n, k_ball, balls, s, cfg, None)
+    return _with_choice_inputs(rows, n, k_ball, balls, s, cfg, None)
 
 
-def _chosen_from(
+def _with_choice_inputs(
     rows: BarrierRows,
     n: int,
     k_ball: int,
@@ -488,7 +489,8 @@ def _planned_again(cands: _Candidates, cfg: BarrierConfig, vehicle: VehicleConfi
     """The candidates of `cands` at `cfg`'s planned decelerations (the same geometry)."""
     assert cands.parts is not None
     rows = _lagged_rows(cands.parts, _inverse_decelerations(cfg, cands.balls.n), cfg, vehicle)
-    return _chosen_from(rows, cands.n, cands.k_ball, cands.balls, cands.scale, cfg, cands.parts)
+    c = cands
+    return _with_choice_inputs(rows, c.n, c.k_ball, c.balls, c.scale, cfg, c.parts)
 
 
 @functools.lru_cache(maxsize=64)
