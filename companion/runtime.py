@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from companion.config import CompanionConfig
 from companion.core import tracks
-from companion.core.cpa import CpaSwitch, closest_approach
+from companion.core.cpa import CpaSwitch, closest_approach, closest_approach_floats
 from companion.core.filter import Action, Avoidance, FilterResult, SafetyFilter
 from companion.core.nominal import goal_velocity
 from companion.core.observer import EstimatorBank, IngestResult
@@ -477,9 +477,10 @@ class CompanionCore:
     def _threats(
         self, ids: list[str], res: FilterResult, p: Arr, v: Arr, est_p: Arr, est_v: Arr
     ) -> Threat | None:
-        """The most urgent neighbor (highest threat level, then lowest h), vectorised. Level
-        high: its barrier is at or past its boundary or its row binds; low: a CPA conflict
-        (`closest_approach`, the `[daemon] cpa_*` box and horizon)."""
+        """The most urgent neighbor (highest threat level, then lowest h; in plain floats for
+        up to four, vectorised for more). Level high: its barrier is at or past its boundary
+        or its row binds; low: a CPA conflict (`closest_approach`, the `[daemon] cpa_*` box
+        and horizon)."""
         valid = np.flatnonzero(res.valid)
         if valid.size == 0:
             return None
@@ -487,20 +488,38 @@ class CompanionCore:
             d, w, h, act = est_p - p, est_v - v, res.h, res.active
         else:
             d, w, h, act = est_p[valid] - p, est_v[valid] - v, res.h[valid], res.active[valid]
-        cpa = closest_approach(d, w)
         b, dm = self.cfg.barrier, self.cfg.daemon
         f = dm.cpa_distance_factor
-        low = cpa.conflict(dm.cpa_horizon_s, f * b.r_h_m, f * b.r_v_m)
-        level = np.where((h <= 0.0) | act, THREAT_HIGH, np.where(low, THREAT_LOW, THREAT_NONE))
-        k = 0 if valid.size == 1 else int(np.lexsort((np.arange(valid.size), h, -level))[0])
+        box = (dm.cpa_horizon_s, f * b.r_h_m, f * b.r_v_m)
+        if valid.size <= 4:  # plain floats: numpy's cost is per call
+            cpas = closest_approach_floats(d, w)
+            levels = [
+                THREAT_HIGH
+                if h_i <= 0.0 or act_i
+                else THREAT_LOW
+                if c[0] < box[0] and c[1] < box[1] and c[2] < box[2]
+                else THREAT_NONE
+                for c, h_i, act_i in zip(cpas, h.tolist(), act.tolist(), strict=True)
+            ]
+            hs = h.tolist()
+            k = min(range(valid.size), key=lambda i: (-levels[i], hs[i], i))
+            t_cpa, d_hor, d_alt = cpas[k]
+            level_k, h_k = levels[k], hs[k]
+        else:
+            cpa = closest_approach(d, w)
+            low = cpa.conflict(*box)
+            level = np.where((h <= 0.0) | act, THREAT_HIGH, np.where(low, THREAT_LOW, THREAT_NONE))
+            k = int(np.lexsort((np.arange(valid.size), h, -level))[0])
+            t_cpa, d_hor, d_alt = cpa.t_cpa_s[k], cpa.d_hor_m[k], cpa.d_alt_m[k]
+            level_k, h_k = int(level[k]), float(h[k])
         dn, de = float(d[k, 0]), float(d[k, 1])
         return Threat(
             ids[int(valid[k])],
-            int(level[k]),
-            float(h[k]),
-            float(cpa.t_cpa_s[k]),
-            float(cpa.d_hor_m[k]),
-            float(cpa.d_alt_m[k]),
+            int(level_k),
+            float(h_k),
+            float(t_cpa),
+            float(d_hor),
+            float(d_alt),
             math.hypot(dn, de),
             math.degrees(math.atan2(de, dn)) % 360.0,
         )

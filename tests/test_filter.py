@@ -10,6 +10,7 @@ from scipy.optimize import Bounds, LinearConstraint, minimize
 
 from companion.config import BarrierConfig, FilterConfig, QpConfig
 from companion.core.barrier import NeighborEstimates, barrier_rows
+from companion.core.cpa import closest_approach, closest_approach_floats
 from companion.core.filter import Action, SafetyFilter, on_our_path, on_our_path_floats
 from companion.core.qp import DaqpBackend, PiqpBackend, QpProblem, QpStatus
 from companion.errors import SolverError
@@ -186,3 +187,16 @@ def test_the_float_path_check_is_the_numpy_one(
         floats.dtype == bool
         and floats.tolist() == on_our_path(un, v_hat, toward, 10.0, 10.0).tolist()
     )
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(*[_COORD] * 6), min_size=1, max_size=4))
+def test_the_float_path_closest_approach_is_the_numpy_one(rows: list[tuple[float, ...]]) -> None:
+    """`closest_approach_floats` gives `closest_approach`'s time and separations to
+    rounding, receding and relatively still neighbors included."""
+    arr = np.array([*rows, (5.0, 0.0, 0.0, 0.0, 0.0, 0.0)], dtype=float)  # still: t = 0
+    d, w = arr[:, :3], arr[:, 3:]
+    ref = closest_approach(d, w)
+    got = np.array(closest_approach_floats(d, w))
+    want = np.stack([ref.t_cpa_s, ref.d_hor_m, ref.d_alt_m], axis=1)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)

@@ -46,6 +46,17 @@ class ClosestApproach:
         return (self.t_cpa_s < horizon_s) & (self.d_hor_m < d_hor_m) & (self.d_alt_m < d_alt_m)
 
 
+def closest_approach_floats(d_ned_m: Arr, w_ned_mps: Arr) -> list[tuple[float, float, float]]:
+    """`closest_approach` in plain floats for a few neighbors (numpy's cost is per call):
+    per neighbor (t_cpa_s, d_hor_m, d_alt_m), to rounding (`tests/test_filter.py`)."""
+    out = []
+    for (dx, dy, dz), (wx, wy, wz) in zip(d_ned_m.tolist(), w_ned_mps.tolist(), strict=True):
+        ww = wx * wx + wy * wy + wz * wz
+        t = max(0.0, -(dx * wx + dy * wy + dz * wz) / ww) if ww > 1e-9 else 0.0
+        out.append((t, math.hypot(dx + wx * t, dy + wy * t), abs(dz + wz * t)))
+    return out
+
+
 def closest_approach(d_ned_m: Arr, w_ned_mps: Arr) -> ClosestApproach:
     """d (N, 3): neighbor minus own position; w (N, 3): neighbor minus own velocity."""
     ww = row_dot(w_ned_mps, w_ned_mps)
