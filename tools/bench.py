@@ -70,11 +70,13 @@ def bench_tick(
     """Per-tick cost of `SafetyFilter.step` (row assembly, pass-through check, QP,
     verification) with filter configuration `base` (built in: `FilterConfig()`) and each
     backend, beside the bare solve of the same problem, timed tick by tick in one run; and
-    the pass-through tick (`kind` "pass", no QP: the backend does not matter). Each
-    neighbor is one ball (no ball before its last report, no reachable ball): with the
-    flight configuration's half-planes, 18 candidates a neighbor, not a track's 54."""
+    the pass-through tick (`kind` "pass", no QP: the backend does not matter). The bare
+    solve's problem has the neighbors' rows (each neighbor's largest-h candidate), not the
+    floor's or the lag interval's part rows. Each neighbor is one ball (no ball before its
+    last report, no reachable ball): with the flight configuration's half-planes, 18
+    candidates a neighbor, not a track's 54."""
     rows_out: list[dict[str, Any]] = []
-    p = np.array([0.0, 0.0, -50.0])  # 50 m up: above any floor
+    p = np.array([0.0, 0.0, -50.0])  # 50 m up: above the flight configuration's 10 m floor
     v = np.array([8.0, 0.0, 0.0])
     u_nom = np.array([10.0, 0.0, 0.0])
     cases = [(b, "qp") for b in backends] + [(backends[0], "pass")]
