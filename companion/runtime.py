@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from companion.config import CompanionConfig
 from companion.core import tracks
 from companion.core.cpa import CpaSwitch, closest_approach, closest_approach_floats
-from companion.core.filter import Action, Avoidance, FilterResult, SafetyFilter
+from companion.core.filter import FLOATS_MAX_N, Action, Avoidance, FilterResult, SafetyFilter
 from companion.core.nominal import goal_velocity
 from companion.core.observer import EstimatorBank, IngestResult
 from companion.core.report import NeighborReport
@@ -491,17 +491,14 @@ class CompanionCore:
         b, dm = self.cfg.barrier, self.cfg.daemon
         f = dm.cpa_distance_factor
         box = (dm.cpa_horizon_s, f * b.r_h_m, f * b.r_v_m)
-        if valid.size <= 4:  # plain floats: numpy's cost is per call
+        if valid.size <= FLOATS_MAX_N:  # plain floats: numpy's cost is per call
             cpas = closest_approach_floats(d, w)
-            levels = [
-                THREAT_HIGH
-                if h_i <= 0.0 or act_i
-                else THREAT_LOW
-                if c[0] < box[0] and c[1] < box[1] and c[2] < box[2]
-                else THREAT_NONE
-                for c, h_i, act_i in zip(cpas, h.tolist(), act.tolist(), strict=True)
-            ]
-            hs = h.tolist()
+            hs, acts = h.tolist(), act.tolist()
+            levels = []
+            for (t_i, hor_i, alt_i), h_i, act_i in zip(cpas, hs, acts, strict=True):
+                low_i = t_i < box[0] and hor_i < box[1] and alt_i < box[2]
+                high_i = h_i <= 0.0 or act_i
+                levels.append(THREAT_HIGH if high_i else THREAT_LOW if low_i else THREAT_NONE)
             k = min(range(valid.size), key=lambda i: (-levels[i], hs[i], i))
             t_cpa, d_hor, d_alt = cpas[k]
             level_k, h_k = levels[k], hs[k]

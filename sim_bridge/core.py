@@ -34,7 +34,7 @@ from companion.link.codec import (
     parse_frames,
     signing_state,
 )
-from companion.link.fastcodec import decode_datagram, pack
+from companion.link.fastcodec import pack
 from companion.link.px4 import Mode
 from companion.link.signing import wall_timestamp
 from sim_bridge.cascade import CascadeVehicle
@@ -281,11 +281,9 @@ class SimBridge:
         A datagram holds whole frames: bytes left over at its end are a truncated frame and
         are dropped, so one bad datagram cannot corrupt the next. An unsigned link's datagram
         of hot messages (the companion's setpoints and heartbeats) is decoded by the
-        companion's `fastcodec` (tested field by field against pymavlink), any other by
-        pymavlink.
+        companion's `fastcodec` (`parse_frames`), any other by pymavlink.
         """
-        fast = None if self.mav.signing.secret_key else decode_datagram(data)
-        msgs, refused = (fast, []) if fast is not None else parse_frames(self.mav, data)
+        msgs, refused = parse_frames(self.mav, data)
         for reason in refused:
             self.counters.rejected[reason[:60]] += 1
         for msg in msgs:

@@ -307,11 +307,6 @@ def _no_rows() -> BarrierRows:
     return BarrierRows(np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))
 
 
-_NO_ROWS = _no_rows()  # shared: read-only
-for _a in (_NO_ROWS.coef, _NO_ROWS.rhs, _NO_ROWS.h, _NO_ROWS.valid):
-    _a.flags.writeable = False
-
-
 @functools.lru_cache(maxsize=8)
 def _crowded(cfg: BarrierConfig) -> BarrierConfig | None:
     """`cfg` planning the crowded deceleration (no crowd rule of its own); None: no rule."""
@@ -1005,10 +1000,10 @@ def lag_part_rows(coef: Arr, rhs: Arr, v_ned_mps: Arr, vehicle: VehicleConfig) -
     command along n that satisfies the row satisfies these (A4 as it was)."""
     lo, hi = vehicle.tau_lo_s, vehicle.tau_hi_s
     if lo == hi:
-        return _NO_ROWS
+        return _no_rows()
     mixed = (coef[:, 2] != 0.0) & ((coef[:, 0] != 0.0) | (coef[:, 1] != 0.0))
     if not mixed.any():
-        return _NO_ROWS
+        return _no_rows()
     c, d = coef[mixed], rhs[mixed] - coef[mixed] @ v_ned_mps
     x = np.where(d > 0.0, d / hi, d / lo)
     rates = np.array([[1.0 / lo, 1.0 / lo, 1.0 / hi], [1.0 / hi, 1.0 / hi, 1.0 / lo]])
@@ -1043,12 +1038,8 @@ def floor_row(
     h = float(-p_ned_m[2] - cfg.floor_alt_m) - (lead * c_pos + c_pos**2 / (2.0 * a_b))
     if closing <= 0.0:
         return _ZERO3, 0.0, h
-    # n·v = −v_d = −closing; γ and the lag interval as `class_k` and `_lag_interval` (floats)
-    gamma = (cfg.alpha_per_s if h >= 0.0 else cfg.recovery_per_s) * h
-    scale, gap = tau / (lead + c_pos / a_b), closing - gamma
+    # n·v = −v_d = −closing
+    scale, gap = tau / (lead + c_pos / a_b), closing - float(class_k(np.array(h), cfg))
     rhs = -closing + scale * gap
-    lo, hi = vehicle.tau_lo_s, vehicle.tau_hi_s
-    if not lo == tau == hi:
-        x = gap * (scale / tau) + 0.0
-        rhs = rhs + ((hi - tau) * x if x > 0.0 else (lo - tau) * x)
+    rhs = float(_lag_interval(np.array(rhs), np.array(gap), np.array(scale), 0.0, vehicle))
     return _UP, rhs, h

@@ -60,7 +60,7 @@ _TIE_TURN_RAD = math.radians(35.0)
 # whether or not its row binds yet: at α = 1 the rows bound about 5 s ahead of a symmetric
 # pinch and the turn cleared it; at α = 3 they bound 2 s ahead, too late to turn.
 _TIE_LOOKAHEAD_S = 6.0
-_FLOATS_MAX_N = 4  # up to this many neighbors, small checks compute with plain floats
+FLOATS_MAX_N = 4  # up to this many neighbors, small checks compute with plain floats
 
 
 class Action(enum.Enum):
@@ -200,7 +200,7 @@ class SafetyFilter:
         """`on_our_path` with this filter's protection radii, in plain floats for a few
         neighbors (numpy's cost is per call) and in numpy for more."""
         bar = self.cfg.barrier
-        on_path = on_our_path_floats if v_hat.shape[0] <= _FLOATS_MAX_N else on_our_path
+        on_path = on_our_path_floats if v_hat.shape[0] <= FLOATS_MAX_N else on_our_path
         return on_path(u, v_hat, toward_ned_m, bar.r_h_m, bar.r_v_m)
 
     def _pass_right(self, u: Arr, toward_ned_m: Arr, violated: NDArray[np.bool_]) -> Arr:

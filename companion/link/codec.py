@@ -32,7 +32,7 @@ from companion.core import tracks
 from companion.core.report import SIGMAS_PER_ACCURACY, NeighborReport
 from companion.link import px4
 from companion.link.ardupilot import CopterMode
-from companion.link.fastcodec import SETPOINT, decode_datagram, encode
+from companion.link.fastcodec import SETPOINT, decode_datagram, encode, pack
 from companion.placement import Origin, Placement
 
 Arr = NDArray[np.float64]
@@ -80,7 +80,13 @@ def parse_frames(
     """The messages in `data` and the reasons for what was refused ("parse error: …",
     "truncated frame"). `whole`: `data` is a datagram of whole frames, so bytes left over
     are a truncated frame, dropped with the parser reset, and one bad datagram cannot
-    corrupt the next; otherwise (a serial stream) the parser keeps them for the next call."""
+    corrupt the next; otherwise (a serial stream) the parser keeps them for the next call.
+    A whole datagram of hot messages on an unsigned link is decoded by `fastcodec` (the
+    same messages, `tests/test_fastcodec.py`), any other by pymavlink."""
+    if whole and not mav.signing.secret_key:
+        fast = decode_datagram(data)
+        if fast is not None:
+            return fast, []
     reasons: list[str] = []
     try:
         msgs = mav.parse_buffer(data) or []
@@ -316,11 +322,9 @@ class Decoder:
     def decode(self, data: bytes, t_rx_s: float) -> list[Event]:
         """Events in received bytes. A datagram holds whole frames: a truncated tail is
         counted and dropped so one bad datagram cannot corrupt the next. An unsigned link's
-        datagram of hot messages is decoded by `fastcodec`, any other by pymavlink."""
-        fast = None if self.stream or self.mav.signing.secret_key else decode_datagram(data)
-        msgs, refused = (
-            (fast, []) if fast is not None else parse_frames(self.mav, data, whole=not self.stream)
-        )
+        datagram of hot messages is decoded by `fastcodec`, any other by pymavlink
+        (`parse_frames`)."""
+        msgs, refused = parse_frames(self.mav, data, whole=not self.stream)
         for reason in refused:
             self._reject("parse error" if reason.startswith("parse error") else reason)
         events: list[Event] = []
@@ -660,8 +664,9 @@ class Decoder:
 
 class Encoder:
     """Messages the companion sends, as the onboard computer of the vehicle's system; each
-    frame takes the link's next sequence number. The setpoint of an unsigned link is packed
-    by `fastcodec` (the same bytes), every other frame by pymavlink."""
+    frame takes the link's next sequence number. A hot message of an unsigned link is packed
+    by `fastcodec` (the same bytes; the setpoint from its values, without a message object),
+    every other frame by pymavlink."""
 
     def __init__(self, link: LinkConfig, signing: Any = None) -> None:
         self.link = link
@@ -670,7 +675,7 @@ class Encoder:
             self.mav.signing = signing
 
     def _pack(self, msg: MavMessage) -> bytes:
-        out = bytes(msg.pack(self.mav))
+        out = pack(msg, self.mav)
         self._next_seq()
         return out
 

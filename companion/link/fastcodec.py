@@ -117,7 +117,7 @@ def pack(msg: Any, mav: Any) -> bytes:
     is unsigned MAVLink 2 and the message a hot one without char fields, else by pymavlink."""
     msg_id = msg.get_msgId()  # not `msg.id`: COLLISION has a field of that name
     lay = _LAYOUTS.get(msg_id)
-    if lay is None or lay.chars or mav.signing.sign_outgoing or M.WIRE_PROTOCOL_VERSION != "2.0":
+    if lay is None or lay.chars or mav.signing.sign_outgoing:
         return bytes(msg.pack(mav))
     values = [getattr(msg, name) for name in lay.wire_names]
     return _frame(msg_id, lay, values, mav.srcSystem, mav.srcComponent, mav.seq)
