@@ -350,11 +350,14 @@ class EstimatorConfig:
     # ± `imm_turn_rate_dps` with white-noise acceleration of `imm_turn_accel_psd`. Each
     # model stays in force over one second with probability `imm_stay_per_s`, else
     # switches to any other alike (a continuous-time chain: the same whatever the report
-    # rate; above 1/4, which would be no memory at all).
+    # rate; above 1/M, 1/5, which would be no memory at all).
     imm_turn_rate_dps: float = field(default=4.0, metadata=rng(0.0, 90.0, open_lo=True))
     imm_turn_accel_psd: float = field(default=0.3, metadata=rng(0.0, 1e6, open_lo=True))
     imm_quiet_accel_psd: float = field(default=0.001, metadata=rng(0.0, 1e6, open_lo=True))
     imm_stay_per_s: float = field(default=0.99, metadata=rng(0.26, 0.999))
+    # ... and a horizontal constant acceleration with white jerk of this PSD (m²/s⁵),
+    # vertically a constant velocity of `imm_quiet_accel_psd`.
+    imm_jerk_psd: float = field(default=0.1, metadata=rng(0.0, 1e6, open_lo=True))
     # The IMM with a learned residual acceleration (kind "imm_nn", docs/design.md §4.2):
     # linear and `residual_hidden` tanh features of the state about the track's mean
     # position, weights of prior σ `residual_weight_sd` fitted over `residual_memory_s`,

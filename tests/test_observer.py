@@ -423,30 +423,53 @@ def test_an_altitude_offset_tilts_into_the_horizontal_with_distance() -> None:
 
 
 def _filterpy_imm(cfg: EstimatorConfig, sigma_m: float, sigma_v_mps: float, v0: Any) -> Any:
-    """filterpy's IMM with the bank's models (quiet CV, CV, turns at ±ω north to east,
-    continuous white-noise acceleration), R and first-report covariance (velocity `v0`, or None for
-    position-only reports): the yardstick written by someone else."""
+    """filterpy's IMM with the bank's R, first-report covariance (velocity `v0`, or None for
+    position-only reports) and five models on the state [p, v, a_h] (quiet CV, CV, turns at
+    ±ω north to east, continuous white-noise acceleration; a horizontal constant
+    acceleration with white jerk, its first a_h of σ 1 m/s²), each F and Q written out here
+    from the textbook forms: the yardstick written by someone else."""
     from filterpy.kalman import IMMEstimator, KalmanFilter
 
-    omega = math.radians(cfg.imm_turn_rate_dps)
     filters = []
-    for _ in range(4):
-        kf = KalmanFilter(dim_x=6, dim_z=3 if v0 is None else 6)
-        kf.x = np.concatenate([np.zeros(3), np.zeros(3) if v0 is None else v0])
+    for j in range(5):
+        kf = KalmanFilter(dim_x=8, dim_z=3 if v0 is None else 6)
+        kf.x = np.concatenate([np.zeros(3), np.zeros(3) if v0 is None else v0, np.zeros(2)])
         v_sd = cfg.speed_scale_mps if v0 is None else sigma_v_mps
-        kf.P = np.diag([sigma_m**2] * 3 + [v_sd**2] * 3)
-        if v0 is None:
-            kf.H, kf.R = np.hstack([np.eye(3), np.zeros((3, 3))]), np.eye(3) * sigma_m**2
-        else:
-            kf.H, kf.R = np.eye(6), np.diag([sigma_m**2] * 3 + [sigma_v_mps**2] * 3)
+        kf.P = np.diag([sigma_m**2] * 3 + [v_sd**2] * 3 + [1.0 if j == 4 else 0.0] * 2)
+        H = np.hstack([np.eye(3), np.zeros((3, 5))]) if v0 is None else np.eye(6, 8)
+        kf.H = H
+        kf.R = (
+            np.eye(3) * sigma_m**2
+            if v0 is None
+            else np.diag([sigma_m**2] * 3 + [sigma_v_mps**2] * 3)
+        )
         filters.append(kf)
-    imm = IMMEstimator(filters, np.array([0.4, 0.4, 0.1, 0.1]), np.eye(4))
-    imm.omegas = (0.0, 0.0, omega, -omega)
-    imm.psds = (
-        cfg.imm_quiet_accel_psd, cfg.kalman_accel_psd, cfg.imm_turn_accel_psd,
-        cfg.imm_turn_accel_psd,
-    )  # fmt: skip
-    return imm
+    return IMMEstimator(filters, np.array([0.35, 0.35, 0.1, 0.1, 0.1]), np.eye(5))
+
+
+def _filterpy_models(cfg: EstimatorConfig, dt: float) -> list[tuple[Any, Any]]:
+    """(F, Q) of the five models over dt on [p, v, a_h], from the textbook forms."""
+    omega = math.radians(cfg.imm_turn_rate_dps)
+    out = []
+    psds = (cfg.imm_quiet_accel_psd, cfg.kalman_accel_psd, *[cfg.imm_turn_accel_psd] * 2)
+    for om, psd in zip((0.0, 0.0, omega, -omega), psds, strict=True):
+        F, Q = np.zeros((8, 8)), np.zeros((8, 8))
+        F[:6, :6], Q[:6, :6] = turn_transition(om, dt), psd * white_noise_accel_q(dt)
+        out.append((F, Q))
+    F, Q = np.eye(8), np.zeros((8, 8))
+    for p, v, a in ((0, 3, 6), (1, 4, 7)):
+        F[p, v], F[p, a], F[v, a] = dt, 0.5 * dt * dt, dt
+        blk = cfg.imm_jerk_psd * np.array(
+            [[dt**5 / 20, dt**4 / 8, dt**3 / 6], [dt**4 / 8, dt**3 / 3, dt**2 / 2],
+             [dt**3 / 6, dt**2 / 2, dt]]
+        )  # fmt: skip
+        Q[np.ix_((p, v, a), (p, v, a))] = blk
+    F[2, 5] = dt
+    Q[np.ix_((2, 5), (2, 5))] = cfg.imm_quiet_accel_psd * np.array(
+        [[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]
+    )
+    out.append((F, Q))
+    return out
 
 
 @pytest.mark.parametrize("velocity_valid", [True, False])
@@ -476,8 +499,8 @@ def test_the_imm_is_filterpys_imm_on_the_same_reports(velocity_valid: bool) -> N
             origin, imm = p.copy(), _filterpy_imm(cfg, sigma, sigma_v, v)
         else:
             dt = t - t_last
-            for kf, om, psd in zip(imm.filters, imm.omegas, imm.psds, strict=True):
-                kf.F, kf.Q = turn_transition(om, dt), psd * white_noise_accel_q(dt)
+            for kf, (F, Q) in zip(imm.filters, _filterpy_models(cfg, dt), strict=True):
+                kf.F, kf.Q = F, Q
             imm.M = _imm(bank).switching(dt)
             imm._compute_mixing_probabilities()  # filterpy mixes with the M of the last update
             imm.predict()
@@ -485,8 +508,8 @@ def test_the_imm_is_filterpys_imm_on_the_same_reports(velocity_valid: bool) -> N
         t_last = t
         z, cov, mu = bank.imm_state("X")
         z[:3] -= origin
-        np.testing.assert_allclose(z, imm.x, rtol=0.0, atol=1e-8)
-        np.testing.assert_allclose(cov, imm.P, rtol=0.0, atol=1e-8)
+        np.testing.assert_allclose(z, imm.x[:6], rtol=0.0, atol=1e-8)
+        np.testing.assert_allclose(cov, imm.P[:6, :6], rtol=0.0, atol=1e-8)
         np.testing.assert_allclose(mu, imm.mu, rtol=0.0, atol=1e-10)
 
 
@@ -501,7 +524,7 @@ def test_the_imm_switches_per_second_not_per_report() -> None:
     and a tiny interval still has every entry positive (no predicted probability of 0)."""
     est = _imm(_bank(kind="imm", imm_stay_per_s=0.9))
     one = est.switching(1.0)
-    assert one[0, 0] == pytest.approx(0.9) and one[0, 1] == pytest.approx(0.1 / 3)
+    assert one[0, 0] == pytest.approx(0.9) and one[0, 1] == pytest.approx(0.1 / 4)
     np.testing.assert_allclose(np.linalg.matrix_power(est.switching(0.2), 5), one)
     tiny = est.switching(1e-12)
     assert np.all(tiny > 0.0) and np.allclose(tiny.sum(axis=1), 1.0)
@@ -529,6 +552,34 @@ def test_the_imm_flies_straight_as_well_as_a_kalman_filter_tuned_in_hindsight() 
 
     tuned = min(err(EstimatorConfig(kind="kalman", kalman_accel_psd=q)) for q in HINDSIGHT_PSDS)
     assert err(EstimatorConfig(kind="imm")) <= 1.10 * tuned
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rate_hz", [1.0, 5.0])
+def test_the_imm_predicts_a_figure_eight_better_than_a_kalman_filter_tuned_in_hindsight(
+    rate_hz: float,
+) -> None:
+    """The figure-eight (a Lissajous at up to 15 m/s and 1.5 m/s²: speed and turn rate
+    changing all the time), reports with 3 m noise or none, with and without velocity, at
+    0 or 0.9 s latency: the IMM's horizontal constant-acceleration model brings its
+    one-report-ahead error to at most 0.90× that of the CV Kalman filter whose PSD was
+    chosen, with the truth in hand, as the best of HINDSIGHT_PSDS on these cases, with its
+    bound holding the truth at every tick (issue 35; without that model 0.999× at 1 Hz and
+    0.972× at 5 Hz, with it 0.79× and 0.82×)."""
+    cases = estimation_grid(rates=(rate_hz,), motions=("figure_eight",))
+
+    def rows(cfg: EstimatorConfig) -> list[dict[str, Any]]:
+        return [estimation_case(cfg, m, r, 1.0, 3.0, 120.0, seed=s) for m, r, s in cases]
+
+    def err(rs: list[dict[str, Any]]) -> float:
+        return float(np.mean([r["pred_err_m"] for r in rs]))
+
+    tuned = min(
+        err(rows(EstimatorConfig(kind="kalman", kalman_accel_psd=q))) for q in HINDSIGHT_PSDS
+    )
+    imm = rows(EstimatorConfig(kind="imm"))
+    assert err(imm) <= 0.90 * tuned
+    assert min(r["coverage"] for r in imm) >= 0.999
 
 
 @pytest.mark.parametrize("clockwise", [True, False])
@@ -672,14 +723,16 @@ def test_a_track_born_without_velocity_starts_inside_its_certificate(
 def test_the_learned_residual_predicts_an_orbit_3_s_ahead_better_than_the_imm_alone() -> None:
     """An inspection orbit (80 m at 10 m/s: 1.25 m/s², 7.2°/s, faster than the IMM's turn
     models), position-only reports at 1 Hz with 3 m noise and 20 % dropout, 300 s: the IMM
-    with a learned residual acceleration predicts 3 s ahead at most 0.7× the IMM's error
-    (0.49× in `bench structured`), and its bound still holds the truth at every tick."""
+    with a learned residual acceleration predicts 3 s ahead at most 0.8× the IMM's error
+    (issue 35's bar for the network; 0.71× here and 0.58× over `bench structured`'s orbits,
+    against 0.47× and 0.49× before the IMM had its constant-acceleration model), and its
+    bound still holds the truth at every tick."""
     model = ReportModel(rate_hz=1.0, pos_noise_m=3.0, dropout=0.2, velocity_valid=False, seed=5)
     row = {
         kind: estimation_case(kind, "orbit", model, 1.0, 3.0, 300.0, seed=1, horizon_s=3.0)
         for kind in ("imm", "imm_nn")
     }
-    assert row["imm_nn"]["pred_err_m"] <= 0.7 * row["imm"]["pred_err_m"]
+    assert row["imm_nn"]["pred_err_m"] <= 0.8 * row["imm"]["pred_err_m"]
     assert row["imm_nn"]["coverage"] == 1.0
 
 

@@ -11,10 +11,11 @@ predictor and updater of the tracking literature's split (Stone Soup's parts):
 * `start` sets up a new track's own storage (each kind allocates only what it needs).
 
 Kinds: `KalmanFilter` (constant velocity), `Imm` (quiet constant velocity, constant velocity,
-coordinated turns at ±ω; constant velocity between reports), `NnObserver` (the paper's
-observer (12), (18) on the Kalman gain) and `HeldReport` (the raw baseline: the last report,
-held; no model, so nothing to test a report against or to fuse identities on). The state is
-track-centred: z = [p − p₀, v] (6,), p₀ the newest report's position.
+coordinated turns at ±ω, horizontal constant acceleration; constant velocity between
+reports), `NnObserver` (the paper's observer (12), (18) on the Kalman gain) and
+`HeldReport` (the raw baseline: the last report, held; no model, so nothing to test a report
+against or to fuse identities on). The state is track-centred: z = [p − p₀, v] (6,), p₀ the
+newest report's position.
 """
 
 from __future__ import annotations
@@ -35,16 +36,47 @@ Arr = NDArray[np.float64]
 # at a report).
 Rows = NDArray[np.intp] | list[int]
 
-_IMM_MODELS = 4  # quiet constant velocity, constant velocity, coordinated turn at +ω, at −ω
-_IMM_MU0 = np.array([0.4, 0.4, 0.1, 0.1])  # a new track: most aircraft fly straight
+# The IMM's models: quiet constant velocity, constant velocity, coordinated turns at +ω and
+# −ω, and a horizontal constant acceleration (its vertical at the quiet model's PSD).
+_IMM_MODELS = 5
+_IMM_MU0 = np.array([0.35, 0.35, 0.1, 0.1, 0.1])  # a new track: most aircraft fly straight
+# The models' common state: [p, v] and the horizontal acceleration a_h (north, east), the
+# last model's; the others have none (a_h ≡ 0: their F zeroes it, their Q adds none).
+_IMM_DIM = 8
+_CA_ACCEL0_SD_MPS2 = (
+    1.0  # a new track's a_h σ per axis in that model: a manoeuvre of the envelope's order
+)
 _EYE6 = np.eye(6)
+_EYE8 = np.eye(_IMM_DIM)
 _H_POS = np.hstack([np.eye(3), np.zeros((3, 3))])  # a position-only report's H
 # white_noise_accel_q's blocks as disjoint 0/1 masks: position, cross and velocity terms.
 _Q_PP, _Q_PV, _Q_VV = (
     np.kron(np.array(m, dtype=float), np.eye(3))
     for m in ([[1, 0], [0, 0]], [[0, 1], [1, 0]], [[0, 0], [0, 1]])
 )
-for _a in (_EYE6, _H_POS, _Q_PP, _Q_PV, _Q_VV, _IMM_MU0):
+
+
+def _jerk_masks() -> tuple[Arr, ...]:
+    """The horizontal white-jerk Q's blocks in the IMM's state as disjoint 0/1 masks (8, 8):
+    pp, pv, pa, vv, va, aa (the off-diagonal pairs symmetric)."""
+    idx = {"p": (0, 1), "v": (3, 4), "a": (6, 7)}
+    out = []
+    for a, b in (("p", "p"), ("p", "v"), ("p", "a"), ("v", "v"), ("v", "a"), ("a", "a")):
+        m = np.zeros((_IMM_DIM, _IMM_DIM))
+        for i, j in zip(idx[a], idx[b], strict=True):
+            m[i, j] = m[j, i] = 1.0
+        out.append(m)
+    return tuple(out)
+
+
+_J_PP, _J_PV, _J_PA, _J_VV, _J_VA, _J_AA = _jerk_masks()
+# white_noise_accel_q's vertical entries alone, in the IMM's state (the CA model's vertical).
+_QZ_PP, _QZ_PV, _QZ_VV = (np.zeros((_IMM_DIM, _IMM_DIM)) for _ in range(3))
+_QZ_PP[2, 2] = _QZ_VV[5, 5] = _QZ_PV[2, 5] = _QZ_PV[5, 2] = 1.0
+for _a in (
+    _EYE6, _EYE8, _H_POS, _Q_PP, _Q_PV, _Q_VV, _IMM_MU0,
+    _J_PP, _J_PV, _J_PA, _J_VV, _J_VA, _J_AA, _QZ_PP, _QZ_PV, _QZ_VV,
+):  # fmt: skip
     _a.flags.writeable = False
 del _a
 
@@ -175,21 +207,24 @@ class KalmanFilter:
 
 class Imm:
     """Interacting multiple models (Blom & Bar-Shalom): quiet constant velocity (PSD
-    `imm_quiet_accel_psd`), constant velocity (`kalman_accel_psd`) and coordinated turns at
-    ±`imm_turn_rate_dps` (PSD `imm_turn_accel_psd`), each a linear Kalman filter for its
-    fixed rate, mixed and reweighed at every report. Between reports its combined state is
-    extrapolated at constant velocity, as the Kalman filter's: â = 0, so the barrier's (A2)
-    holds as it does there (the bound rests on the true aircraft's acceleration ≤ a_max,
-    not on the models)."""
+    `imm_quiet_accel_psd`), constant velocity (`kalman_accel_psd`), coordinated turns at
+    ±`imm_turn_rate_dps` (PSD `imm_turn_accel_psd`) and a horizontal constant acceleration
+    (white jerk of PSD `imm_jerk_psd`, its vertical as the quiet model's: a speed change or a
+    turn of changing rate, as a figure-eight or a waypoint's turn flies them), each a linear
+    Kalman filter, mixed and reweighed at every report. The models share one state, [p, v]
+    and the horizontal acceleration, which only the last one has (the others' F zeroes it).
+    Between reports the combined [p, v] is extrapolated at constant velocity, as the Kalman
+    filter's: â = 0, so the barrier's (A2) holds as it does there (the bound rests on the
+    true aircraft's acceleration ≤ a_max, not on the models)."""
 
     model_based = True
 
     def __init__(self, cfg: EstimatorConfig) -> None:
         cap, m = cfg.max_tracks, _IMM_MODELS
         # Per track, after its last report: each model's state (centred), covariance, and
-        # the model probabilities (quiet CV, CV, turn +ω, turn −ω).
-        self.x = np.zeros((cap, m, 6))
-        self.P = np.zeros((cap, m, 6, 6))
+        # the model probabilities (in the order above).
+        self.x = np.zeros((cap, m, _IMM_DIM))
+        self.P = np.zeros((cap, m, _IMM_DIM, _IMM_DIM))
         self.mu = np.zeros((cap, m))
         # The switching chain in continuous time: each of the M models is left at rate r, to
         # every other alike, so P_stay(t) = 1/M + (M−1)/M g^t with g = e^{−Mr/(M−1)} =
@@ -200,9 +235,17 @@ class Imm:
         self._psd = np.array(
             [cfg.imm_quiet_accel_psd, cfg.kalman_accel_psd, *[cfg.imm_turn_accel_psd] * 2]
         )
+        self._jerk_psd = cfg.imm_jerk_psd
+        self._quiet_psd = cfg.imm_quiet_accel_psd
+        self._P_a0 = np.zeros((m, _IMM_DIM, _IMM_DIM))
+        self._P_a0[-1, 6:, 6:] = np.eye(2) * _CA_ACCEL0_SD_MPS2**2
 
     def start(self, slot: int, z: Arr, cov: Arr) -> None:
-        self.x[slot], self.P[slot], self.mu[slot] = z, cov, _IMM_MU0
+        self.x[slot] = 0.0
+        self.x[slot, :, :6] = z
+        self.P[slot] = self._P_a0
+        self.P[slot, :, :6, :6] = cov
+        self.mu[slot] = _IMM_MU0
 
     def propagate(self, z: Arr, rows: Rows, dt: float | Arr) -> Arr:
         return _constant_velocity(z, dt)
@@ -211,8 +254,8 @@ class Imm:
         self, slot: int, prior: Prior, y: Arr, v: Arr | None, meas: Measurement, dt: float
     ) -> tuple[Arr, Arr]:
         """One cycle: mix, predict each model, update each with the report's true R,
-        reweigh by the likelihoods, combine (the models' spread is part of the covariance
-        returned, for the bound)."""
+        reweigh by the likelihoods, combine [p, v] (the models' spread is part of the
+        covariance returned, for the bound)."""
         x, P, mu = self.x[slot], self.P[slot], self.mu[slot]
         pi = self.switching(dt)
         c = mu @ pi  # predicted model probabilities (M,), each > 0 (pi's entries are)
@@ -220,21 +263,22 @@ class Imm:
         x0 = w.T @ x
         d = x[:, None, :] - x0[None, :, :]
         P0 = np.einsum("ij,iab->jab", w, P) + np.einsum("ij,ija,ijb->jab", w, d, d)
-        F, Q = self._transition(dt)
+        F, Q = self.models(dt)
         xp = np.einsum("jab,jb->ja", F, x0)
         Pp = F @ P0 @ F.transpose(0, 2, 1) + Q
-        Hm, R = meas.H, meas.R
+        Hm = np.hstack([meas.H, np.zeros((meas.H.shape[0], _IMM_DIM - 6))])
+        R = meas.R
         S = Hm @ Pp @ Hm.T + R
         innov = meas.z - xp @ Hm.T
         sol = np.linalg.solve(S, innov[..., None])[..., 0]
         log_lik = -0.5 * (np.einsum("ja,ja->j", innov, sol) + np.linalg.slogdet(S)[1])
         K = np.linalg.solve(S, Hm @ Pp).transpose(0, 2, 1)
         x_new = xp + np.einsum("jam,jm->ja", K, innov)
-        I_KH = _EYE6 - K @ Hm
+        I_KH = _EYE8 - K @ Hm
         P_new = I_KH @ Pp @ I_KH.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)  # Joseph
         mu_new = c * np.exp(log_lik - log_lik.max())
         mu_new /= mu_new.sum()
-        z_new, cov = _mixture(mu_new, x_new, P_new)
+        z_new, cov = _mixture(mu_new, x_new[:, :6], P_new[:, :6, :6])
         x_new[:, :3] -= y  # re-centred on the report, as the bank re-centres z
         self.x[slot], self.P[slot], self.mu[slot] = x_new, P_new, mu_new
         return z_new, cov
@@ -250,15 +294,30 @@ class Imm:
         np.fill_diagonal(pi, 1.0 - (_IMM_MODELS - 1) * switch)
         return pi
 
-    def _transition(self, dt: float) -> tuple[Arr, Arr]:
-        """(F, Q) of the models over dt, (M, 6, 6) each (`turn_transition` at each model's
-        rate; white-noise acceleration of each model's PSD)."""
-        # One constant-velocity F copied per model, the turns' entries written in place.
-        F = np.repeat(turn_transition(0.0, dt)[None], _IMM_MODELS, axis=0)
+    def models(self, dt: float) -> tuple[Arr, Arr]:
+        """(F, Q) of the models over dt, (M, 8, 8) each, on the state [p, v, a_h]:
+        `turn_transition` at each constant-velocity or turn model's rate with white-noise
+        acceleration of its PSD, a_h zeroed; the last, constant acceleration horizontally
+        (p += v dt + ½ a_h dt², v += a_h dt) with white jerk of `imm_jerk_psd`, and constant
+        velocity vertically with white-noise acceleration of the quiet model's PSD."""
+        m = _IMM_MODELS
+        F = np.zeros((m, _IMM_DIM, _IMM_DIM))
+        F[:, :6, :6] = turn_transition(0.0, dt)
+        Q = np.zeros_like(F)
+        Q[: m - 1, :6, :6] = self._psd[:, None, None] * white_noise_accel_q(dt)
         for j, om in enumerate(self._omega_rps):
             if om != 0.0:
                 _turn_entries(F[j], om, dt)
-        return F, self._psd[:, None, None] * white_noise_accel_q(dt)
+        ca = F[-1]
+        ca[6, 6] = ca[7, 7] = 1.0
+        ca[0, 6] = ca[1, 7] = 0.5 * dt * dt
+        ca[3, 6] = ca[4, 7] = dt
+        a = abs(dt)
+        Q[-1] = self._jerk_psd * (
+            (a**5 / 20) * _J_PP + (a**4 / 8) * _J_PV + (a**3 / 6) * _J_PA
+            + (a**3 / 3) * _J_VV + (a**2 / 2) * _J_VA + a * _J_AA
+        ) + self._quiet_psd * ((a**3 / 3) * _QZ_PP + (a**2 / 2) * _QZ_PV + a * _QZ_VV)  # fmt: skip
+        return F, Q
 
     def rates(self, z: Arr, rows: Rows) -> Rates:
         return _no_rates(z)

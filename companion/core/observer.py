@@ -527,8 +527,8 @@ class EstimatorBank:
 
     def imm_state(self, ident: str) -> tuple[Arr, Arr, Arr]:
         """Track `ident`'s combined state [p_ned_m, v_ned_mps] (6,), covariance (6, 6) and
-        model probabilities (quiet CV, CV, turn +ω, turn −ω) (4,) after its last report (kind
-        "imm")."""
+        model probabilities (quiet CV, CV, turn +ω, turn −ω, horizontal constant acceleration)
+        (5,) after its last report (kind "imm")."""
         tr = self._tr
         slot = tr.ids[ident]
         if not isinstance(self.est, Imm):
