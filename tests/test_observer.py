@@ -158,6 +158,38 @@ def test_the_hidden_latency_lies_along_the_velocity(speed: float) -> None:
     assert np.median(gain) == pytest.approx(0.5 * speed, rel=0.05)
 
 
+def test_a_speed_bound_caps_the_hidden_latency_of_a_track_whose_velocity_is_unknown() -> None:
+    """Position-only reports of a neighbor at 12 m/s, 0.99 s of real latency (the edge of
+    the second `tslc` hides, dated at its middle), fed to two banks, one told the source's
+    speed bound V = 13 m/s: at the first report its hidden-latency term is δt V = 6.5 m
+    instead of δt k σ_V of the velocity prior (20 m), so its bound is 13.5 m smaller, with no
+    part along the (unknown) velocity; it still holds the truth at every tick."""
+    model = ReportModel(rate_hz=1.0, latency_s=0.99, pos_noise_m=3.0, velocity_valid=False, seed=4)
+    motion = im.Straight(np.array([0.0, 0.0, -300.0]), np.array([12.0, 0.0, 0.0]))
+    banks = {v: _bank(kind="imm") for v in (13.0, None)}
+    gen = ReportGenerator("X", model, 0)
+    covered: list[bool] = []
+    first: list[float] = []
+    for k in range(601):
+        t = k * 0.1
+        for rep in gen.poll(t, motion.p_ned_m, motion.v_ned_mps):
+            tslc = math.floor(t - rep.t_s)
+            dated = dataclasses.replace(rep, t_s=t - tslc - 0.5, time_uncertainty_s=0.5)
+            for v, bank in banks.items():
+                bank.ingest(dataclasses.replace(dated, speed_max_mps=v), t)
+            if not first:
+                ests = [bank.step(t)[1] for bank in banks.values()]
+                first = [float(e.bound_m[0]) for e in ests]
+                assert ests[0].latency_ned_m is not None
+                assert not ests[0].latency_ned_m[0].any()
+        ids, est = banks[13.0].step(t)
+        if ids:
+            covered.append(np.linalg.norm(motion.p_ned_m - est.p_ned_m[0]) <= est.bound_m[0])
+        motion.step(0.1)
+    assert first[1] - first[0] == pytest.approx(0.5 * 4.0 * 10.0 - 0.5 * 13.0)
+    assert np.mean(covered) >= 0.999
+
+
 def test_paper_bound_is_innovation_over_sqrt_gamma() -> None:
     bank = _bank(kind="kalman", bound="paper", gamma=4.0)
     bank.ingest(NeighborReport("a", 0.0, np.zeros(3), np.array([1.0, 0, 0]), 1.0), 0.0)

@@ -233,7 +233,12 @@ def block_sd(cov: Arr, bias_var: float) -> Arr:
 def hidden_m(noise: Noise, v_ned_mps: Arr, vel_sd: float, sigmas: float) -> tuple[float, Arr]:
     """Position error from a report's time uncertainty: δt (‖v̂‖ + k σ_V), and its part
     along the velocity, δt v̂ (3,): the true error δt' v (|δt'| ≤ δt, ‖v − v̂‖ ≤ k σ_V) lies
-    on the segment ±δt v̂ plus a ball of δt k σ_V."""
+    on the segment ±δt v̂ plus a ball of δt k σ_V. It also lies in the ball of δt V, V the
+    report's speed bound; where V ≤ k σ_V (a track whose velocity is still unknown) that
+    ball is inside the other form along every direction, and it is returned, with no part
+    along the velocity."""
     speed = float(np.linalg.norm(v_ned_mps)) + sigmas * vel_sd
+    if noise.speed_max_mps <= sigmas * vel_sd:
+        return noise.time_uncertainty_s * noise.speed_max_mps, np.zeros(3)
     along: Arr = noise.time_uncertainty_s * np.array(v_ned_mps, dtype=float)
     return noise.time_uncertainty_s * speed, along

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -278,7 +278,7 @@ class EstimatorBank:
         dt = t_s - tr.t_meas[slot]
         z_pred, P = predict_cov(tr.z_meas[slot], tr.cov[slot], dt, self.cfg.kalman_accel_psd)
         Hm, meas, R = measurement(p - tr.origin[slot], v, noise)
-        mine = self._hidden(noise, z_pred[3:], float(tr.sd[slot, 1]))[0]
+        mine = self._hidden(slot, noise, z_pred[3:], float(tr.sd[slot, 1]))[0]
         hidden = mine**2 + float(tr.hidden_m[slot]) ** 2  # m²: both reports' hidden latency
         S = Hm @ P @ Hm.T + R
         S[:3, :3] += hidden * np.eye(3)
@@ -404,7 +404,7 @@ class EstimatorBank:
         tr.cov[slot] = np.diag([noise.sigma_m**2] * 3 + [v_sd**2] * 3)
         tr.sd[slot] = block_sd(tr.cov[slot], 0.0)
         self.est.start(slot, z, tr.cov[slot])
-        hidden = self._hidden(noise, z[3:], float(tr.sd[slot, 1]))
+        hidden = self._hidden(slot, noise, z[3:], float(tr.sd[slot, 1]))
         tr.last_noise[slot] = {name: NoiseEntry.of(hidden, noise, p)}
         self._merged_noise(slot)
         now = max(self.t_now, rep.t_s)
@@ -460,7 +460,7 @@ class EstimatorBank:
         tr.z_meas[slot] = z_new
         tr.t_meas[slot] = t_m
         tr.accuracy[slot] = noise.accuracy_m
-        hidden = self._hidden(noise, z_new[3:], float(tr.sd[slot, 1]))
+        hidden = self._hidden(slot, noise, z_new[3:], float(tr.sd[slot, 1]))
         tr.last_noise[slot][ident] = NoiseEntry.of(hidden, noise, p)
         self._merged_noise(slot)
         tr.has_vel[slot] = v is not None
@@ -511,7 +511,11 @@ class EstimatorBank:
         """Whether identity `ident` carries more than one aircraft (split tracks alive)."""
         return any(tracks.split(ident, k) in self._tr.ids for k in range(2, _SPLITS + 2))
 
-    def _hidden(self, noise: Noise, v_ned_mps: Arr, vel_sd: float) -> tuple[float, Arr]:
+    def _hidden(self, slot: int, noise: Noise, v_ned_mps: Arr, vel_sd: float) -> tuple[float, Arr]:
+        """`hidden_m` of a report to track `slot`: with its speed bound unless the track has
+        been shown faster than it."""
+        if self._tr.too_fast[slot]:
+            noise = replace(noise, speed_max_mps=math.inf)
         return hidden_m(noise, v_ned_mps, vel_sd, self.cfg.bound_sigmas)
 
     def learning_on(self, slot: int) -> bool:
