@@ -328,7 +328,8 @@ class EstimatorConfig:
     barrier.neighbor_accel_max_mps2 (a_max), so barrier and bound assume the same envelope.
     """
 
-    # imm: CV + coordinated turns at ±imm_turn_rate_dps; raw: last report held (a baseline only)
+    # imm: quiet CV, CV, coordinated turns at ±imm_turn_rate_dps and a horizontal constant
+    # acceleration; raw: last report held (a baseline only)
     kind: Literal["nn", "kalman", "imm", "imm_nn", "raw"] = "kalman"
     bound: Literal["default", "paper", "none"] = "default"  # none: zero (a baseline only)
     gamma: float = field(default=1.5, metadata=rng(0.0, 1e6, open_lo=True))
@@ -350,7 +351,7 @@ class EstimatorConfig:
     # ± `imm_turn_rate_dps` with white-noise acceleration of `imm_turn_accel_psd`. Each
     # model stays in force over one second with probability `imm_stay_per_s`, else
     # switches to any other alike (a continuous-time chain: the same whatever the report
-    # rate; above 1/M, 1/5, which would be no memory at all).
+    # rate; above 1/M = 1/5, which would be no memory at all).
     imm_turn_rate_dps: float = field(default=4.0, metadata=rng(0.0, 90.0, open_lo=True))
     imm_turn_accel_psd: float = field(default=0.3, metadata=rng(0.0, 1e6, open_lo=True))
     imm_quiet_accel_psd: float = field(default=0.001, metadata=rng(0.0, 1e6, open_lo=True))

@@ -458,8 +458,8 @@ def _filterpy_imm(cfg: EstimatorConfig, sigma_m: float, sigma_v_mps: float, v0: 
     """filterpy's IMM with the bank's R, first-report covariance (velocity `v0`, or None for
     position-only reports) and five models on the state [p, v, a_h] (quiet CV, CV, turns at
     ±ω north to east, continuous white-noise acceleration; a horizontal constant
-    acceleration with white jerk, its first a_h of σ 1 m/s²), each F and Q written out here
-    from the textbook forms: the yardstick written by someone else."""
+    acceleration with white jerk, its first a_h of σ 1 m/s²): the yardstick written by
+    someone else (`_filterpy_models` gives each model's F and Q)."""
     from filterpy.kalman import IMMEstimator, KalmanFilter
 
     filters = []
@@ -480,7 +480,9 @@ def _filterpy_imm(cfg: EstimatorConfig, sigma_m: float, sigma_v_mps: float, v0: 
 
 
 def _filterpy_models(cfg: EstimatorConfig, dt: float) -> list[tuple[Any, Any]]:
-    """(F, Q) of the five models over dt on [p, v, a_h], from the textbook forms."""
+    """(F, Q) of the five models over dt on [p, v, a_h]: the constant-velocity and turn
+    models' from `turn_transition` and `white_noise_accel_q` (tested apart), the
+    acceleration model's written out from the textbook white-jerk form."""
     omega = math.radians(cfg.imm_turn_rate_dps)
     out = []
     psds = (cfg.imm_quiet_accel_psd, cfg.kalman_accel_psd, *[cfg.imm_turn_accel_psd] * 2)

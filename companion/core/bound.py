@@ -10,11 +10,12 @@ Error bound b on the *position* error of the estimate (`form = "default"`):
     b = max(k σ_P, ‖ỹ‖/√γ) + δt (‖v̂‖ + k σ_V) + D + e_v a + ½ a a²,   e_v = max(ε_v, k σ_V) + ‖F̂_p‖
     ḃ = e_v + a·age,   b̈ = a = a_max + ‖F̂_v‖
 
-ỹ the last innovation, a the age of the newest used report, σ_P and σ_V the largest standard
-deviations (√λ_max) of the filter's position and velocity covariance blocks after that
-report (σ_P² plus `bias_share` × the report's σ²: the slowly varying part of its error,
-which no filtering averages out), D = association_resolution_m on a track that another
-source's identity was ever merged into (two aircraft closer than D may be one track:
+(δt V instead of the hidden-latency term where the report's speed bound V ≤ k σ_V:
+`hidden_m`), ỹ the last innovation, a the age of the newest used report, σ_P and σ_V the
+largest standard deviations (√λ_max) of the filter's position and velocity covariance blocks
+after that report (σ_P² plus `bias_share` × the report's σ²: the slowly varying part of its
+error, which no filtering averages out), D = association_resolution_m on a track that
+another source's identity was ever merged into (two aircraft closer than D may be one track:
 companion.core.association; else 0), k = bound_sigmas (4: 99.9 % of a 3-D Gaussian error
 norm), and δt the report time's uncertainty (half the whole-second `tslc` resolution for
 ADS-B: the latency it hides), F̂ = Ŵᵀφ the network's learned term (rate and acceleration
@@ -73,8 +74,8 @@ class Noise:
 class NoiseEntry(NamedTuple):
     """One identity's last report, as the bound of its track reads it."""
 
-    hidden_m: float  # hidden-latency term δt (‖v̂‖ + k σ_V)
-    latency_ned_m: Arr  # its part along the velocity, δt v̂ (3,)
+    hidden_m: float  # hidden-latency term δt (‖v̂‖ + k σ_V), or δt V (`hidden_m`)
+    latency_ned_m: Arr  # its part along the velocity, δt v̂ (3,); zero for δt V
     sigma2_m2: float  # σ² of its position error
     alt_m: float  # its altitude offset bound
     tilt_m: float  # that offset's horizontal part at the report's distance (D / R_min)
@@ -126,7 +127,8 @@ COLUMNS: dict[str, int | slice] = {
     # change only at a report, so they are computed there and not every tick.
     "sd": slice(15, 17),
     # δt v̂ of a single identity's last report: the hidden latency's error lies on the
-    # segment ±δt v̂ (its norm is inside hidden_m); zero on a merged track (isotropic).
+    # segment ±δt v̂ (its norm is inside hidden_m); zero on a merged track and where the
+    # speed bound replaced the term (isotropic).
     "latency_ned_m": slice(17, 20),
     # The estimate's position at the last report (absolute) and the track's speed bound
     # (inf: none), for the reachable ball: current rows only.

@@ -43,12 +43,13 @@ _IMM_MU0 = np.array([0.35, 0.35, 0.1, 0.1, 0.1])  # a new track: most aircraft f
 # The models' common state: [p, v] and the horizontal acceleration a_h (north, east), the
 # last model's; the others have none (a_h ≡ 0: their F zeroes it, their Q adds none).
 _IMM_DIM = 8
-_CA_ACCEL0_SD_MPS2 = (
-    1.0  # a new track's a_h σ per axis in that model: a manoeuvre of the envelope's order
-)
+# A new track's a_h σ per axis in that model: a manoeuvre of the envelope's order.
+_CA_ACCEL0_SD_MPS2 = 1.0
 _EYE6 = np.eye(6)
 _EYE8 = np.eye(_IMM_DIM)
 _H_POS = np.hstack([np.eye(3), np.zeros((3, 3))])  # a position-only report's H
+# The same H on the IMM's state (position only, or with velocity), keyed by H's rows.
+_H_IMM = {k: np.eye(k, _IMM_DIM) for k in (3, 6)}
 # white_noise_accel_q's blocks as disjoint 0/1 masks: position, cross and velocity terms.
 _Q_PP, _Q_PV, _Q_VV = (
     np.kron(np.array(m, dtype=float), np.eye(3))
@@ -74,7 +75,7 @@ _J_PP, _J_PV, _J_PA, _J_VV, _J_VA, _J_AA = _jerk_masks()
 _QZ_PP, _QZ_PV, _QZ_VV = (np.zeros((_IMM_DIM, _IMM_DIM)) for _ in range(3))
 _QZ_PP[2, 2] = _QZ_VV[5, 5] = _QZ_PV[2, 5] = _QZ_PV[5, 2] = 1.0
 for _a in (
-    _EYE6, _EYE8, _H_POS, _Q_PP, _Q_PV, _Q_VV, _IMM_MU0,
+    _EYE6, _EYE8, _H_POS, *_H_IMM.values(), _Q_PP, _Q_PV, _Q_VV, _IMM_MU0,
     _J_PP, _J_PV, _J_PA, _J_VV, _J_VA, _J_AA, _QZ_PP, _QZ_PV, _QZ_VV,
 ):  # fmt: skip
     _a.flags.writeable = False
@@ -236,7 +237,6 @@ class Imm:
             [cfg.imm_quiet_accel_psd, cfg.kalman_accel_psd, *[cfg.imm_turn_accel_psd] * 2]
         )
         self._jerk_psd = cfg.imm_jerk_psd
-        self._quiet_psd = cfg.imm_quiet_accel_psd
         self._P_a0 = np.zeros((m, _IMM_DIM, _IMM_DIM))
         self._P_a0[-1, 6:, 6:] = np.eye(2) * _CA_ACCEL0_SD_MPS2**2
 
@@ -266,7 +266,7 @@ class Imm:
         F, Q = self.models(dt)
         xp = np.einsum("jab,jb->ja", F, x0)
         Pp = F @ P0 @ F.transpose(0, 2, 1) + Q
-        Hm = np.hstack([meas.H, np.zeros((meas.H.shape[0], _IMM_DIM - 6))])
+        Hm = _H_IMM[meas.H.shape[0]]
         R = meas.R
         S = Hm @ Pp @ Hm.T + R
         innov = meas.z - xp @ Hm.T
@@ -316,7 +316,7 @@ class Imm:
         Q[-1] = self._jerk_psd * (
             (a**5 / 20) * _J_PP + (a**4 / 8) * _J_PV + (a**3 / 6) * _J_PA
             + (a**3 / 3) * _J_VV + (a**2 / 2) * _J_VA + a * _J_AA
-        ) + self._quiet_psd * ((a**3 / 3) * _QZ_PP + (a**2 / 2) * _QZ_PV + a * _QZ_VV)  # fmt: skip
+        ) + self._psd[0] * ((a**3 / 3) * _QZ_PP + (a**2 / 2) * _QZ_PV + a * _QZ_VV)  # fmt: skip
         return F, Q
 
     def rates(self, z: Arr, rows: Rows) -> Rates:

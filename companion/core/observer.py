@@ -512,9 +512,10 @@ class EstimatorBank:
         return any(tracks.split(ident, k) in self._tr.ids for k in range(2, _SPLITS + 2))
 
     def _hidden(self, slot: int, noise: Noise, v_ned_mps: Arr, vel_sd: float) -> tuple[float, Arr]:
-        """`hidden_m` of a report to track `slot`: with its speed bound unless the track has
-        been shown faster than it."""
-        if self._tr.too_fast[slot]:
+        """`hidden_m` of a report to track `slot`: with its speed bound only on a track of
+        one identity not shown faster than it (a merged track's bound is checked only
+        against the largest of its identities' bounds, and not at all if one has none)."""
+        if self._tr.too_fast[slot] or self._tr.merge_m[slot] > 0.0:
             noise = replace(noise, speed_max_mps=math.inf)
         return hidden_m(noise, v_ned_mps, vel_sd, self.cfg.bound_sigmas)
 
