@@ -465,8 +465,8 @@ def estimation_case(
         baseline = {
             "nn": "the paper's observer (on the CV Kalman gain)",
             "kalman": f"CV Kalman, true R, q = {cfg.kalman_accel_psd:g} (ours)",
-            "imm": f"IMM in the bank: CV + CT ±{cfg.imm_turn_rate_dps:g}°/s, true R, CV between "
-            "reports (ours)",
+            "imm": f"IMM in the bank: CV + CT ±{cfg.imm_turn_rate_dps:g}°/s + horizontal CA, "
+            "true R, CV between reports (ours)",
             "imm_nn": "the bank's IMM with a learned residual acceleration (ours)",
         }.get(name, name)
     steps = round(duration_s / dt_s) + 1

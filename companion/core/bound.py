@@ -239,8 +239,8 @@ def hidden_m(noise: Noise, v_ned_mps: Arr, vel_sd: float, sigmas: float) -> tupl
     report's speed bound; where V ≤ k σ_V (a track whose velocity is still unknown) that
     ball is inside the other form along every direction, and it is returned, with no part
     along the velocity."""
-    speed = float(np.linalg.norm(v_ned_mps)) + sigmas * vel_sd
     if noise.speed_max_mps <= sigmas * vel_sd:
         return noise.time_uncertainty_s * noise.speed_max_mps, np.zeros(3)
+    speed = float(np.linalg.norm(v_ned_mps)) + sigmas * vel_sd
     along: Arr = noise.time_uncertainty_s * np.array(v_ned_mps, dtype=float)
     return noise.time_uncertainty_s * speed, along

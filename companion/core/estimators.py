@@ -55,29 +55,10 @@ _Q_PP, _Q_PV, _Q_VV = (
     np.kron(np.array(m, dtype=float), np.eye(3))
     for m in ([[1, 0], [0, 0]], [[0, 1], [1, 0]], [[0, 0], [0, 1]])
 )
-
-
-def _jerk_masks() -> tuple[Arr, ...]:
-    """The horizontal white-jerk Q's blocks in the IMM's state as disjoint 0/1 masks (8, 8):
-    pp, pv, pa, vv, va, aa (the off-diagonal pairs symmetric)."""
-    idx = {"p": (0, 1), "v": (3, 4), "a": (6, 7)}
-    out = []
-    for a, b in (("p", "p"), ("p", "v"), ("p", "a"), ("v", "v"), ("v", "a"), ("a", "a")):
-        m = np.zeros((_IMM_DIM, _IMM_DIM))
-        for i, j in zip(idx[a], idx[b], strict=True):
-            m[i, j] = m[j, i] = 1.0
-        out.append(m)
-    return tuple(out)
-
-
-_J_PP, _J_PV, _J_PA, _J_VV, _J_VA, _J_AA = _jerk_masks()
-# white_noise_accel_q's vertical entries alone, in the IMM's state (the CA model's vertical).
-_QZ_PP, _QZ_PV, _QZ_VV = (np.zeros((_IMM_DIM, _IMM_DIM)) for _ in range(3))
-_QZ_PP[2, 2] = _QZ_VV[5, 5] = _QZ_PV[2, 5] = _QZ_PV[5, 2] = 1.0
-for _a in (
-    _EYE6, _EYE8, _H_POS, *_H_IMM.values(), _Q_PP, _Q_PV, _Q_VV, _IMM_MU0,
-    _J_PP, _J_PV, _J_PA, _J_VV, _J_VA, _J_AA, _QZ_PP, _QZ_PV, _QZ_VV,
-):  # fmt: skip
+# The constant-acceleration model's horizontal axes in that state: (p, v, a_h) per axis.
+_CA_AXES = (np.ix_((0, 3, 6), (0, 3, 6)), np.ix_((1, 4, 7), (1, 4, 7)))
+_VERT = np.ix_((2, 5), (2, 5))  # the vertical (p, v) of the state
+for _a in (_EYE6, _EYE8, _H_POS, *_H_IMM.values(), _Q_PP, _Q_PV, _Q_VV, _IMM_MU0):
     _a.flags.writeable = False
 del _a
 
@@ -263,7 +244,7 @@ class Imm:
         x0 = w.T @ x
         d = x[:, None, :] - x0[None, :, :]
         P0 = np.einsum("ij,iab->jab", w, P) + np.einsum("ij,ija,ijb->jab", w, d, d)
-        F, Q = self.models(dt)
+        F, Q = self._transition(dt)
         xp = np.einsum("jab,jb->ja", F, x0)
         Pp = F @ P0 @ F.transpose(0, 2, 1) + Q
         Hm = _H_IMM[meas.H.shape[0]]
@@ -294,7 +275,7 @@ class Imm:
         np.fill_diagonal(pi, 1.0 - (_IMM_MODELS - 1) * switch)
         return pi
 
-    def models(self, dt: float) -> tuple[Arr, Arr]:
+    def _transition(self, dt: float) -> tuple[Arr, Arr]:
         """(F, Q) of the models over dt, (M, 8, 8) each, on the state [p, v, a_h]:
         `turn_transition` at each constant-velocity or turn model's rate with white-noise
         acceleration of its PSD, a_h zeroed; the last, constant acceleration horizontally
@@ -304,7 +285,8 @@ class Imm:
         F = np.zeros((m, _IMM_DIM, _IMM_DIM))
         F[:, :6, :6] = turn_transition(0.0, dt)
         Q = np.zeros_like(F)
-        Q[: m - 1, :6, :6] = self._psd[:, None, None] * white_noise_accel_q(dt)
+        wq = white_noise_accel_q(dt)
+        Q[: m - 1, :6, :6] = self._psd[:, None, None] * wq
         for j, om in enumerate(self._omega_rps):
             if om != 0.0:
                 _turn_entries(F[j], om, dt)
@@ -313,10 +295,13 @@ class Imm:
         ca[0, 6] = ca[1, 7] = 0.5 * dt * dt
         ca[3, 6] = ca[4, 7] = dt
         a = abs(dt)
-        Q[-1] = self._jerk_psd * (
-            (a**5 / 20) * _J_PP + (a**4 / 8) * _J_PV + (a**3 / 6) * _J_PA
-            + (a**3 / 3) * _J_VV + (a**2 / 2) * _J_VA + a * _J_AA
-        ) + self._psd[0] * ((a**3 / 3) * _QZ_PP + (a**2 / 2) * _QZ_PV + a * _QZ_VV)  # fmt: skip
+        jerk = self._jerk_psd * np.array(
+            [[a**5 / 20, a**4 / 8, a**3 / 6], [a**4 / 8, a**3 / 3, a**2 / 2],
+             [a**3 / 6, a**2 / 2, a]]
+        )  # fmt: skip
+        for axis in _CA_AXES:
+            Q[-1][axis] = jerk
+        Q[-1][_VERT] = self._psd[0] * wq[_VERT]
         return F, Q
 
     def rates(self, z: Arr, rows: Rows) -> Rates:
