@@ -109,7 +109,7 @@ def _convert(key: str, tp: Any, value: Any, meta: Mapping[str, Any]) -> Any:
 def load_section(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
     """Build dataclass `cls` from `data`, rejecting unknown keys by their dotted name."""
     hints = typing.get_type_hints(cls)
-    known = {f.name: f for f in fields(cls)}  # type: ignore[arg-type]
+    known = {f.name: f for f in fields(cls) if not f.metadata.get("derived")}  # type: ignore[arg-type]
     for key in data:
         if key not in known:
             dotted = f"{prefix}.{key}" if prefix else key
@@ -154,8 +154,11 @@ class VehicleConfig:
     `tau_s` is the velocity-loop time constant; horizontal limits are norms (as PX4's
     MPC_XY_VEL_MAX / MPC_ACC_HOR), vertical limits are absolute values. The certificate
     covers a true time constant anywhere in [`tau_min_s`, `tau_max_s`] (None: `tau_s`;
-    docs/design.md §4.5, A3): its rows and limit rows take the slowest, or the fastest
-    where that asks more; the standoff plans with `tau_s`.
+    docs/design.md §4.5, A3): its rows and limit rows take the slowest (`tau_slow_s`), or
+    the fastest where that asks more; the standoff plans with `tau_s`. `hold_s` is how
+    long each command is held before the next (not a key: the tick period, which
+    `CompanionConfig.filter` sets from `daemon.tick_hz`; 0: the continuous-time
+    certificate).
     """
 
     tau_s: float = field(default=0.3, metadata=rng(0.0, 2.0, open_lo=True))
@@ -165,12 +168,19 @@ class VehicleConfig:
     speed_vert_max_mps: float = field(default=3.0, metadata=rng(0.0, 20.0, open_lo=True))
     accel_hor_max_mps2: float = field(default=5.0, metadata=rng(0.0, 30.0, open_lo=True))
     accel_vert_max_mps2: float = field(default=3.0, metadata=rng(0.0, 30.0, open_lo=True))
+    hold_s: float = field(default=0.0, metadata={"derived": True})
 
     def __post_init__(self) -> None:
         if not self.tau_lo_s <= self.tau_s <= self.tau_hi_s:
             raise ConfigError(
                 f"vehicle.tau_min_s ({self.tau_lo_s}) ≤ vehicle.tau_s ({self.tau_s}) ≤ "
                 f"vehicle.tau_max_s ({self.tau_hi_s}) does not hold"
+            )
+        if not 0.0 <= self.hold_s <= self.tau_lo_s:
+            raise ConfigError(
+                f"the tick period ({self.hold_s:.3g} s = 1 / daemon.tick_hz) must not exceed "
+                f"the fastest velocity-loop time constant, vehicle.tau_min_s (or tau_s) "
+                f"({self.tau_lo_s} s): the sampled-data certificate needs it"
             )
 
     @property
@@ -182,6 +192,16 @@ class VehicleConfig:
     def tau_hi_s(self) -> float:
         """The slowest velocity-loop time constant the certificate covers."""
         return self.tau_s if self.tau_max_s is None else self.tau_max_s
+
+    @property
+    def tau_slow_s(self) -> float:
+        """The slowest lag the rows, the limit rows and every check of a command plan for:
+        τ_hi·e^(T/τ_hi) for a command held T = `hold_s`. While v nears the held u the
+        lag's acceleration decays as e^(−s/τ'), and by the hold's end a vehicle of any τ'
+        in the interval answers at least as a lag of τ_hi·e^(T/τ_hi) does at once
+        (docs/design.md §4.5, "Sampled data"); τ_hi itself at T = 0."""
+        hi = self.tau_hi_s
+        return hi if self.hold_s == 0.0 else hi * math.exp(self.hold_s / hi)
 
 
 @dataclass(frozen=True)
@@ -639,12 +659,14 @@ class CompanionConfig:
 
     @property
     def filter(self) -> FilterConfig:
-        """The filter's parameters; in shield mode the barrier's dead time covers the takeover
-        (at least `daemon.takeover_delay_s`)."""
+        """The filter's parameters: the vehicle holds each command for a tick
+        (`VehicleConfig.hold_s`), and in shield mode the barrier's dead time covers the
+        takeover (at least `daemon.takeover_delay_s`)."""
         bar = self.barrier
         if self.daemon.mode == "shield" and bar.reaction_delay_s < self.daemon.takeover_delay_s:
             bar = replace(bar, reaction_delay_s=self.daemon.takeover_delay_s)
-        return FilterConfig(self.vehicle, bar, self.qp, self.goal)
+        veh = replace(self.vehicle, hold_s=1.0 / self.daemon.tick_hz)
+        return FilterConfig(veh, bar, self.qp, self.goal)
 
     def __post_init__(self) -> None:
         _ = self.filter

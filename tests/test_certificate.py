@@ -31,7 +31,7 @@ from companion.core.barrier import (
 )
 from companion.core.filter import VERIFY_TOL, Action, FilterResult, SafetyFilter
 from companion.core.qp import QpProblem, QpSolution, QpStatus
-from companion.core.vehicle import effective_setpoint, velocity_rate
+from companion.core.vehicle import PointMassVehicle, effective_setpoint, velocity_rate
 from companion.errors import ConfigError
 from companion.logs.flightlog import iter_log
 from sim_bridge.offline import run_closed_loop
@@ -61,8 +61,12 @@ BUNDLED["crowded"] = dataclasses.replace(
 
 
 def _slow(cfg: FilterConfig) -> Any:
-    """The vehicle as the filter checks a command's response: the slowest lag it covers."""
-    return dataclasses.replace(cfg.vehicle, tau_s=cfg.vehicle.tau_hi_s)
+    """The vehicle as the filter checks a command's response: the slowest lag it covers,
+    stretched by the command's hold (`VehicleConfig.tau_slow_s`)."""
+    veh = cfg.vehicle
+    return dataclasses.replace(
+        veh, tau_s=veh.tau_slow_s, tau_min_s=None, tau_max_s=None, hold_s=0.0
+    )
 
 
 def _escape(cfg: FilterConfig, directions: int) -> FilterConfig:
@@ -72,9 +76,11 @@ def _escape(cfg: FilterConfig, directions: int) -> FilterConfig:
 
 
 ESCAPE = _escape(FLIGHT, 16)  # the flight configuration with sideways escape
-# ... with its lag known exactly (no interval of time constants): the rows' ḣ is exact there.
+# ... with its lag known exactly (no interval of time constants) and the command acting at
+# once (no hold): the rows' ḣ is exact there.
 EXACT_LAG = dataclasses.replace(
-    ESCAPE, vehicle=dataclasses.replace(ESCAPE.vehicle, tau_min_s=None, tau_max_s=None)
+    ESCAPE,
+    vehicle=dataclasses.replace(ESCAPE.vehicle, tau_min_s=None, tau_max_s=None, hold_s=0.0),
 )
 
 
@@ -150,7 +156,7 @@ def _satisfiable_at_zero(
     rows = barrier_rows(np.zeros(3), v, est, bar, veh)
     assume(abs(rows.h[0]) <= 1e-9 * (1 + bar.r_h_m))  # this candidate is the row
     filt = SafetyFilter(cfg)
-    assume(_lp_max(filt, v, n) - float(n @ v) >= veh.tau_hi_s * need_mps2)  # (A4), slowest lag
+    assume(_lp_max(filt, v, n) - float(n @ v) >= veh.tau_slow_s * need_mps2)  # (A4), slowest lag
     assert _lp_max(filt, v, rows.coef[0]) - float(rows.rhs[0]) >= -1e-9
 
 
@@ -271,12 +277,13 @@ def _independent_violation(
     """max(rhs − coef·u_eff)₊ over every valid neighbor row and the floor row, if any, each
     neighbor's row the certifying candidate that `u_ref` (as the rows see it) violates least
     (None: the largest h's)."""
-    rows = barrier_rows(p, v, est, cfg.barrier, cfg.vehicle, u_ref)
+    veh = cfg.vehicle
+    rows = barrier_rows(p, v, est, cfg.barrier, veh, u_ref)
     coef, rhs = rows.coef[rows.valid], rows.rhs[rows.valid]
     if cfg.barrier.floor_alt_m is not None:
-        f_coef, f_rhs, _ = floor_row(p, v, cfg.barrier, cfg.vehicle)
+        f_coef, f_rhs, _ = floor_row(p, v, cfg.barrier, veh)
         coef, rhs = np.vstack([coef, f_coef]), np.append(rhs, f_rhs)
-    parts = lag_part_rows(coef, rhs, v, cfg.vehicle)
+    parts = lag_part_rows(coef, rhs, v, veh)
     coef, rhs = np.vstack([coef, parts.coef]), np.append(rhs, parts.rhs)
     gap = rhs - coef @ effective_setpoint(u, v, _slow(cfg))
     return max(float(np.max(gap)), 0.0) if gap.size else 0.0
@@ -392,9 +399,12 @@ def test_a_non_finite_estimate_is_never_passed_over() -> None:
     res = SafetyFilter(FLIGHT).step(np.zeros(3), v, v, est)
     assert res.action is not Action.PASS and "non-finite" in res.reason
     assert res.valid.tolist() == [False, True]
-    # The stop as fast as the slowest modelled lag delivers it: v − τ_hi A cos 22.5° along v.
-    decel = FLIGHT.vehicle.tau_hi_s * FLIGHT.vehicle.accel_hor_max_mps2 * math.cos(math.pi / 8)
-    assert res.u_ned_mps == pytest.approx([8.0 - decel, 0.0, 0.0], abs=1e-5)
+    # The stop as fast as the slowest modelled lag delivers it (the interval's, stretched by
+    # the hold): v − τ_slow A cos 22.5° along v. We are below the floor (p_d = 0) and do not
+    # descend: its row (held command, c = 0) binds at u_d = 0, met to the solver's accuracy.
+    decel = FLIGHT.vehicle.tau_slow_s * FLIGHT.vehicle.accel_hor_max_mps2 * math.cos(math.pi / 8)
+    assert res.u_ned_mps[:2] == pytest.approx([8.0 - decel, 0.0], abs=1e-5)
+    assert -1e-4 <= res.u_ned_mps[2] <= 0.0
     _check_leaving_command(FLIGHT, np.zeros(3), v, est.select(np.array([1])), res)
 
 
@@ -557,7 +567,7 @@ def test_the_sideways_candidate_is_satisfiable_at_h_zero(
     assert abs(h) <= 1e-9 * (1 + sigma)
     filt = SafetyFilter(cfg)
     need = bar.brake_hor_mps2 + bar.neighbor_accel_max_mps2
-    assume(_lp_max(filt, v, mdir) - float(mdir @ v) >= veh.tau_hi_s * need)  # (A4) along m
+    assume(_lp_max(filt, v, mdir) - float(mdir @ v) >= veh.tau_slow_s * need)  # (A4) along m
     assert _lp_max(filt, v, coef) - rhs >= -1e-9
 
 
@@ -695,8 +705,14 @@ def _worst_hdot_over_lags(
             return _half_plane(cfg, ps, vs, est, j)
 
         coef, rhs, h0 = row(0.0, np.zeros(3))
-        if not np.any(coef):
-            continue  # opening: the row is empty and h cannot fall
+        d = p - nb[0]
+        if j is None:
+            normal, growth = q_weights(cfg.barrier) * d, cfg.barrier.bound_scale * b[1]
+            normal /= math.sqrt(float(normal @ d))
+        else:
+            normal, growth = _escape_directions(16)[j], b[1]
+        if not np.any(coef) or growth - float(normal @ (v - nb[1])) <= 0.0:
+            continue  # an empty row, or opening (c ≤ 0: h cannot fall; held: the next test)
         # A command on the row's boundary (off its normal by a random step along it, which
         # may set the horizontal and vertical parts of n·(u − v) against each other), inside
         # the slowest lag's limit rows and the speed limits (A3's U(v)) and the rows that
@@ -737,6 +753,130 @@ def test_the_row_holds_for_every_lag_in_the_configured_interval(j: int | None) -
     assert lags == (0.2, 0.5)
     assert _worst_hdot_over_lags(ESCAPE, lags, np.random.default_rng(11), j) >= -1e-4
     assert _worst_hdot_over_lags(EXACT_LAG, lags, np.random.default_rng(11), j) < -0.1
+
+
+def _held(cfg: FilterConfig, hold_s: float) -> FilterConfig:
+    """`cfg` with its vehicle holding each command for `hold_s` (0: continuous time)."""
+    return dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle, hold_s=hold_s))
+
+
+def _lowest_h_over_held_ticks(cfg: FilterConfig, seed: int, cases: int) -> tuple[float, float]:
+    """The lowest certificate h (the largest candidate's, `barrier_rows`) over one command
+    hold of the flight configuration's tick, from states placed so that the largest h is 0:
+    the filter's command for a nominal into the neighbor, held by a vehicle whose true lag
+    is either end of the interval (saturated, the configured limits), the estimate at
+    constant velocity and the bound growing at ḃ, b̈ meanwhile. Returned apart for the
+    states whose largest candidate at the tick is a half-plane (a fixed normal) and those
+    where it is the 3-D ball or the horizontal candidate (a normal that turns)."""
+    bar, hold = cfg.barrier, FLIGHT.vehicle.hold_s
+    rng = np.random.default_rng(seed)
+    filt = SafetyFilter(cfg)
+    lowest = {True: math.inf, False: math.inf}
+    flown = {True: 0, False: 0}
+    while min(flown.values()) < cases:
+        v = rng.normal(0.0, 4.0, 3) * np.array([1.0, 1.0, 0.3])
+        v_hat = rng.normal(0.0, 4.0, 3) * np.array([1.0, 1.0, 0.3])
+        b = (float(rng.uniform(0, 20)), float(rng.uniform(0, 3)), bar.neighbor_accel_max_mps2)
+        ray = rng.normal(0.0, 1.0, 3) * np.array([1.0, 1.0, 0.3])
+        ray /= np.linalg.norm(ray)
+
+        def est(dist: float, t: float, ray: Arr = ray, v_hat: Arr = v_hat, b: Any = b) -> Any:
+            return NeighborEstimates.constant_velocity(
+                (dist * ray + t * v_hat)[None, :], v_hat[None, :],
+                [b[0] + t * b[1] + 0.5 * t * t * b[2]], [b[1] + t * b[2]], [b[2]],
+            )  # fmt: skip
+
+        def rows(p: Arr, v: Arr, dist: float, t: float) -> BarrierRows:
+            return barrier_rows(p, v, est(dist, t), bar, cfg.vehicle)
+
+        lo, hi = bar.r_h_m, 400.0
+        if not rows(np.zeros(3), v, lo, 0.0).h[0] < 0.0 < rows(np.zeros(3), v, hi, 0.0).h[0]:
+            continue
+        for _ in range(60):  # the largest h is 0 at the neighbor's distance along the ray
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if rows(np.zeros(3), v, mid, 0.0).h[0] < 0.0 else (lo, mid)
+        dist = hi
+        res = filt.step(np.zeros(3), v, 8.0 * ray, est(dist, 0.0))
+        coef = rows(np.zeros(3), v, dist, 0.0).coef[0]
+        fixed = coef[2] == 0.0 and bool(
+            np.any(np.all(np.isclose(_escape_directions(16), coef), axis=1))
+        )
+        if res.action is not Action.FILTER or flown[fixed] >= cases:
+            continue
+        for tau in (cfg.vehicle.tau_lo_s, cfg.vehicle.tau_hi_s):
+            true = dataclasses.replace(cfg.vehicle, tau_s=tau, tau_min_s=None, tau_max_s=None)
+            car = PointMassVehicle(true, np.zeros(3), v)
+            for i in range(1, 26):
+                car.step(res.u_ned_mps, hold / 25)
+                h = float(rows(car.state.p_ned_m, car.state.v_ned_mps, dist, i * hold / 25).h[0])
+                lowest[fixed] = min(lowest[fixed], h)
+        flown[fixed] += 1
+    return lowest[True], lowest[False]
+
+
+@pytest.mark.slow
+def test_a_command_held_until_the_next_tick_keeps_the_certificate() -> None:
+    """Sampled data (docs/design.md §4.5): a command is held for a tick, and as v nears u the
+    lag's acceleration decays, so a row met at the tick with the slowest lag's rate asks
+    too little by its end. Rows for τ_hi·e^(T/τ_hi) (`VehicleConfig.tau_slow_s`, the flight
+    configuration's 50 Hz) keep a half-plane's h ≥ 0 until the next tick from h = 0, at
+    either end of the lag interval (the theorem); where the 3-D ball or the horizontal
+    candidate is the row, its normal turns during the hold and that second-order part is
+    not covered (measured here: under 1 mm per tick in the tightest geometry, ρ near r_h).
+    The same rows for the instantaneous rate (T = 0) lose up to 2 cm per tick."""
+    assert FLIGHT.vehicle.hold_s == pytest.approx(0.02)
+    fixed, turning = _lowest_h_over_held_ticks(FLIGHT, 3, 25)
+    assert fixed >= -1e-9
+    assert turning >= -1e-3
+    old_fixed, old_turning = _lowest_h_over_held_ticks(_held(FLIGHT, 0.0), 3, 25)
+    assert min(old_fixed, old_turning) < -2e-3
+
+
+def _lowest_h_after_an_opening_row(cfg: FilterConfig) -> float:
+    """A still neighbor 15 m ahead of a vehicle at rest, its bound 5 m (h = 0 and c = 0 for
+    the 3-D ball, the horizontal candidate and the half-plane towards it: empty rows in
+    continuous time) and the nominal at 8 m/s into it: the lowest h over the flight
+    configuration's hold of the filter's command, at either end of the lag interval."""
+    bar, hold, a = cfg.barrier, FLIGHT.vehicle.hold_s, cfg.barrier.neighbor_accel_max_mps2
+    p, v = np.array([0.0, 0.0, -30.0]), np.zeros(3)
+
+    def est(t: float) -> NeighborEstimates:
+        return NeighborEstimates.constant_velocity(
+            [[bar.r_h_m + 5.0, 0.0, -30.0]], [[0.0, 0.0, 0.0]], [5.0 + 0.5 * a * t * t],
+            [a * t], [a],
+        )  # fmt: skip
+
+    res = SafetyFilter(cfg).step(p, v, np.array([8.0, 0.0, 0.0]), est(0.0))
+    assert float(res.h[0]) == pytest.approx(0.0, abs=1e-12)
+    lowest = math.inf
+    for tau in (cfg.vehicle.tau_lo_s, cfg.vehicle.tau_hi_s):
+        true = dataclasses.replace(cfg.vehicle, tau_s=tau, tau_min_s=None, tau_max_s=None)
+        car = PointMassVehicle(dataclasses.replace(true, hold_s=0.0), p, v)
+        for i in range(1, 26):
+            car.step(res.u_ned_mps, hold / 25)
+            rows = barrier_rows(
+                car.state.p_ned_m, car.state.v_ned_mps, est(i * hold / 25), bar, cfg.vehicle
+            )
+            lowest = min(lowest, float(rows.h[0]))
+    return lowest
+
+
+def test_a_held_command_cannot_start_closing_unseen() -> None:
+    """Sampled data: at c ≤ 0 a row is empty in continuous time (h cannot fall), but a
+    command held for a tick can start us closing on the neighbor, and h then falls until
+    the next tick (4 cm in one 20 ms hold at the flight configuration from h = 0, c = 0,
+    the nominal into the neighbor). Under a held command such rows keep c ≤ 0 where h is
+    near 0 (`barrier._opening_rows`): h ≥ 0 until the next tick."""
+    assert _lowest_h_after_an_opening_row(FLIGHT) >= -1e-9
+    assert _lowest_h_after_an_opening_row(_held(FLIGHT, 0.0)) < -0.01
+
+
+def test_a_tick_longer_than_the_fastest_lag_is_refused() -> None:
+    """The sampled-data certificate needs the hold no longer than the fastest lag (its rate
+    at the hold's end is least for the slowest lag only then): refused, naming the keys."""
+    with pytest.raises(ConfigError) as err:
+        dataclasses.replace(FLIGHT.vehicle, hold_s=0.25)
+    assert "daemon.tick_hz" in str(err.value) and "vehicle.tau_min_s" in str(err.value)
 
 
 @pytest.mark.parametrize("alpha", [1.0, 3.0])

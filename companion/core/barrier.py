@@ -948,18 +948,22 @@ def _lagged_rows(
     parts: _Lagged, inv_ab: float | Arr, cfg: BarrierConfig, vehicle: VehicleConfig
 ) -> BarrierRows:
     """Lagged rows from their parts and the planned deceleration's inverse 1/a_b (one, or
-    per row): h = dist − r_h − bound − β(c), and for c > 0 (and near, and valid)
-    n·u ≥ n·v + (τ/β')(c − γ(h)) + τ rest over the lag interval (`_lag_interval`); else
-    0·u ≥ 0. h is −inf where the line is not near, NaN where the row is invalid."""
+    per row): h = dist − r_h − bound − β(c), and for c > 0 (and near, and valid) the row
+    that asks X = (c − γ(h))/β' + rest along n over the lag interval (`_lag_interval`);
+    for c ≤ 0 under a held command the row of `_opening_rows`; else 0·u ≥ 0. h is −inf
+    where the line is not near, NaN where the row is invalid."""
     tau = vehicle.tau_s
     closing = parts.closing
     with np.errstate(invalid="ignore", over="ignore"):  # invalid half-planes are raw NaN
         beta, scale = _standoff(closing, tau, cfg.reaction_delay_s, inv_ab)
         h = parts.dist - (cfg.r_h_m + parts.bound) - beta
         gamma = class_k(h, cfg)
-        rhs = parts.n_v + scale * (closing - gamma) + tau * parts.rest
-        rhs = _lag_interval(rhs, closing - gamma, scale, parts.rest, vehicle)
+        lead = (scale / tau) * gamma
+        accel = (scale / tau) * closing - lead + parts.rest
         live = closing > 0.0
+        if vehicle.hold_s > 0.0:
+            accel, live = _opening_rows(parts, closing, lead, accel, live, vehicle)
+        rhs = _lag_interval(parts.n_v, accel, vehicle)
     if parts.near is not None:
         live &= parts.near
         h = np.where(parts.near, h, -np.inf)
@@ -971,19 +975,41 @@ def _lagged_rows(
     )
 
 
-def _lag_interval(
-    rhs: Arr, lead: Arr, scale: Arr, rest: Arr | float, vehicle: VehicleConfig
-) -> Arr:
-    """A lagged row n·u ≥ n·v + τX (`rhs`: τ = `vehicle.tau_s`, X = (c − γ(h))/β' + `rest`
-    the acceleration along n it asks of the vehicle, `lead` = c − γ(h), `scale` = τ/β')
-    for any true time constant τ' in [τ_lo, τ_hi]: n·v̇ = n·(u − v)/τ' ≥ X needs τ_hi X
-    where X > 0 (a slower vehicle gets there later) and τ_lo X where X < 0 (a faster one
-    closes sooner). The rows unchanged where the interval is τ alone."""
-    lo, hi, tau = vehicle.tau_lo_s, vehicle.tau_hi_s, vehicle.tau_s
-    if lo == tau == hi:
-        return rhs
-    x = lead * (scale / tau) + rest
-    out: Arr = rhs + np.where(x > 0.0, (hi - tau) * x, (lo - tau) * x)
+def _opening_rows(
+    parts: _Lagged,
+    closing: Arr,
+    lead: Arr,
+    accel: Arr,
+    live: NDArray[np.bool_],
+    vehicle: VehicleConfig,
+) -> tuple[Arr, NDArray[np.bool_]]:
+    """Sampled data: a row with c ≤ 0 is empty in continuous time (h cannot fall), but a
+    command held for T = `vehicle.hold_s` can make c positive before the next tick, and h
+    then falls at β'·ċ from the moment it does (4 cm in one 20 ms hold from h = 0, c = 0).
+    So such a row asks X = c/T − γ(h)₊/β'(0) + rest (`lead` = γ(h)/β'(0)): ċ ≤ −c/T +
+    γ(h)₊/β'(0) keeps c ≤ T·γ(h)₊/β'(0) until the next tick; at c = 0 and h ≥ 0 it is the
+    c > 0 row's X, and below zero it keeps c ≤ 0 (h does not fall; the recovery starts
+    where c > 0, as in continuous time). It stays empty where every command inside the
+    limit rows meets it: τ_lo X ≤ −τ_slow (A_h |n_h| + A_v |n_z|)."""
+    n = parts.normal
+    free = (vehicle.tau_slow_s / vehicle.tau_lo_s) * (
+        vehicle.accel_hor_max_mps2 * np.hypot(n[:, 0], n[:, 1])
+        + vehicle.accel_vert_max_mps2 * np.abs(n[:, 2])
+    )
+    opening = closing / vehicle.hold_s - np.maximum(lead, 0.0) + parts.rest
+    accel = np.where(live, accel, opening)
+    out: NDArray[np.bool_] = live | (accel > -free)
+    return accel, out
+
+
+def _lag_interval(n_v: Arr, accel: Arr, vehicle: VehicleConfig) -> Arr:
+    """The right-hand side of a lagged row n·u ≥ rhs that asks the acceleration X =
+    `accel` along n (n·v = `n_v`) of a vehicle whose true time constant τ' is anywhere in
+    [τ_lo, τ_hi] and that holds the command for a tick: n·v̇ = n·(u − v)/τ' ≥ X needs
+    τ_slow X where X > 0 (a slower vehicle gets there later, and less so by the hold's end:
+    `VehicleConfig.tau_slow_s`) and τ_lo X where X < 0 (a faster one closes sooner)."""
+    lo, slow = vehicle.tau_lo_s, vehicle.tau_slow_s
+    out: Arr = n_v + (slow if lo == slow else np.where(accel > 0.0, slow, lo)) * accel
     return out
 
 
@@ -998,7 +1024,7 @@ def lag_part_rows(coef: Arr, rhs: Arr, v_ned_mps: Arr, vehicle: VehicleConfig) -
     Only rows with both a horizontal and a vertical part need them (the 3-D ball's); none
     where the interval is one lag. Along n both parts of n·(u − v) have n's sign, so a
     command along n that satisfies the row satisfies these (A4 as it was)."""
-    lo, hi = vehicle.tau_lo_s, vehicle.tau_hi_s
+    lo, hi = vehicle.tau_lo_s, vehicle.tau_slow_s
     if lo == hi:
         return _no_rows()
     mixed = (coef[:, 2] != 0.0) & ((coef[:, 0] != 0.0) | (coef[:, 1] != 0.0))
@@ -1029,17 +1055,23 @@ def floor_row(
 
     A horizontal plane `cfg.floor_alt_m` above the local origin, static and exactly known:
     ρ = −p_d − floor (height above it), n = (0, 0, −1) (up), closing speed c = v_d (the
-    descent rate), h = ρ − τ c₊ − c₊²/(2 a_b) and the row as for a neighbor with b ≡ 0.
-    Valid at h = 0 because a_b ≤ A_min ≤ accel_vert_max (A5).
+    descent rate), h = ρ − τ c₊ − c₊²/(2 a_b) and the row as for a neighbor with b ≡ 0
+    (climbing, c ≤ 0, as `_opening_rows` under a held command). Valid at h = 0 because
+    a_b ≤ A_min ≤ accel_vert_max (A5).
     """
-    tau, a_b, lead = vehicle.tau_s, cfg.brake_accel_mps2, vehicle.tau_s + cfg.reaction_delay_s
+    a_b, lead = cfg.brake_accel_mps2, vehicle.tau_s + cfg.reaction_delay_s
     closing = float(v_ned_mps[2])
     c_pos = max(closing, 0.0)
     h = float(-p_ned_m[2] - cfg.floor_alt_m) - (lead * c_pos + c_pos**2 / (2.0 * a_b))
-    if closing <= 0.0:
+    gamma = float(class_k(np.array(h), cfg))
+    if closing > 0.0:
+        accel = (closing - gamma) / (lead + c_pos / a_b)
+    elif vehicle.hold_s > 0.0:
+        accel = closing / vehicle.hold_s - max(gamma, 0.0) / lead
+        free = vehicle.tau_slow_s / vehicle.tau_lo_s * vehicle.accel_vert_max_mps2
+        if accel <= -free:
+            return _ZERO3, 0.0, h
+    else:
         return _ZERO3, 0.0, h
     # n·v = −v_d = −closing
-    scale, gap = tau / (lead + c_pos / a_b), closing - float(class_k(np.array(h), cfg))
-    rhs = -closing + scale * gap
-    rhs = float(_lag_interval(np.array(rhs), np.array(gap), np.array(scale), 0.0, vehicle))
-    return _UP, rhs, h
+    return _UP, float(_lag_interval(np.array(-closing), np.array(accel), vehicle)), h

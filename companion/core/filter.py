@@ -136,11 +136,17 @@ class SafetyFilter:
         logger: logging.Logger | None = None,
     ) -> None:
         self.cfg = cfg
-        # The vehicle as the rows' lag takes it: the slowest time constant the certificate
-        # covers (`VehicleConfig.tau_max_s`), for the limit rows and every check of a
-        # command's response; the rows themselves plan their standoff with `tau_s`.
+        # The vehicle as the rows' lag takes it: the slowest time constant they plan for
+        # (`VehicleConfig.tau_slow_s`: the interval's, stretched by the command's hold),
+        # for the limit rows and every check of a command's response; the rows themselves
+        # plan their standoff with `tau_s`.
         veh = cfg.vehicle
-        self._slow = replace(veh, tau_s=veh.tau_hi_s) if veh.tau_hi_s != veh.tau_s else veh
+        slow = veh.tau_slow_s
+        self._slow = (
+            replace(veh, tau_s=slow, tau_min_s=None, tau_max_s=None, hold_s=0.0)
+            if slow != veh.tau_s
+            else veh
+        )
         self._log = logger or logging.getLogger(__name__)
         self._qp = backend or make_backend(cfg.qp.backend, cfg.qp.max_iter)
         self._soft = make_backend(self._qp.name, cfg.qp.max_iter)
