@@ -51,8 +51,13 @@ never passes the nominal command while any h < 0). The horizontal-separation can
 (`barrier_rows`) is the case Q = diag(1, 1, 0), s = 1 of the same argument, braking at
 a_b,h with (A5) as a_b,h + a_max ≤ A_h cos 22.5° (a horizontal n needs no vertical
 acceleration). The sideways-escape candidates (`_half_plane_rows`) are the same argument
-along a fixed horizontal m (ṁ = 0, s = 1, a_b,h). The argument is continuous-time: the
-rows hold at each tick, not between ticks (docs/design.md §4.5). Paper form: h = ρ² − b − r_h (as
+along a fixed horizontal m (ṁ = 0, s = 1, a_b,h). Sampled data (docs/design.md §4.5): a
+command held for a tick T is answered, by the hold's end, no worse than by a lag of
+τ_slow = τ_hi·e^(T/τ_hi) at once (`VehicleConfig.tau_slow_s`, which the rows and the limit
+rows plan for), and a row with c ≤ 0 keeps c ≤ 0 where h is near zero (`_opening_rows`);
+then a fixed-normal row met at a tick keeps h ≥ 0 until the next. The turn of a rotating
+normal (the 3-D ball's, the horizontal candidate's) during the hold is not covered (a
+second-order term, measured below 1 mm per tick). Paper form: h = ρ² − b − r_h (as
 printed, no lag model, kept as a baseline).
 """
 
@@ -1015,11 +1020,11 @@ def _lag_interval(n_v: Arr, accel: Arr, vehicle: VehicleConfig) -> Arr:
 
 def lag_part_rows(coef: Arr, rhs: Arr, v_ned_mps: Arr, vehicle: VehicleConfig) -> BarrierRows:
     """The rows that keep a lagged row n·u ≥ rhs (as `_lag_interval` wrote it, so that
-    X = (rhs − n·v)/τ_hi where positive, /τ_lo where negative) for a vehicle whose
+    X = (rhs − n·v)/τ_slow where positive, /τ_lo where negative) for a vehicle whose
     horizontal or vertical part saturates alone: each part's rate k (u − v) has k anywhere
-    in [1/τ_hi, 1/τ_lo] (any τ' in the interval; a saturated part inside the limit rows of
-    the slowest lag), so n·v̇ ≥ X for every pair (k_h, k_z) of the interval's ends, and
-    the rows for the pairs other than (1/τ_hi, 1/τ_hi) and (1/τ_lo, 1/τ_lo) (the row itself
+    in [1/τ_slow, 1/τ_lo] over the hold (any τ' in the interval; a saturated part inside the
+    limit rows of the slowest lag), so n·v̇ ≥ X for every pair (k_h, k_z) of the ends, and
+    the rows for the pairs other than (1/τ_slow, 1/τ_slow) and (1/τ_lo, 1/τ_lo) (the row itself
     where X > 0 or X < 0) are added: k_h n_h·u_h + k_z n_z u_z ≥ X + k_h n_h·v_h + k_z n_z v_z.
     Only rows with both a horizontal and a vertical part need them (the 3-D ball's); none
     where the interval is one lag. Along n both parts of n·(u − v) have n's sign, so a
