@@ -29,6 +29,7 @@ _ADSB_EMITTER_UAV = 14  # ADSB_EMITTER_TYPE_UAV
 _REFUSED_KEYS = {
     "link.signing_key": "a signing key is never put in the configuration, where logs and "
     "copies would carry it; put it in a file and set link.signing_key_file",
+    "vehicle.hold_s": "the command's hold is the tick period: set daemon.tick_hz",
 }
 
 
@@ -687,6 +688,11 @@ def redacted(cfg: CompanionConfig) -> dict[str, Any]:
     """The configuration as plain data with every secret (`SECRET_KEYS`) replaced by
     `REDACTED`: what flight logs, status and the tools' written configurations carry."""
     data = asdict(cfg)
+    for section in fields(cfg):  # derived fields are not keys: the data loads again
+        body = getattr(cfg, section.name)
+        for f in fields(body):
+            if f.metadata.get("derived"):
+                del data[section.name][f.name]
     for dotted in SECRET_KEYS:
         section, key = dotted.split(".")
         if data[section][key]:

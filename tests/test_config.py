@@ -2,7 +2,14 @@ from pathlib import Path
 
 import pytest
 
-from companion.config import BarrierConfig, FilterConfig, load_config, load_section
+from companion.config import (
+    BarrierConfig,
+    CompanionConfig,
+    FilterConfig,
+    load_config,
+    load_section,
+    redacted,
+)
 from companion.errors import ConfigError
 from sim_bridge.scenario import load_scenario, parse_scenario
 from tools.demo import DEFAULT_CONFIG
@@ -13,6 +20,18 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_unknown_key_is_named() -> None:
     with pytest.raises(ConfigError, match=r"unknown key 'barrier\.r_mni_m'"):
         load_section(FilterConfig, {"barrier": {"r_mni_m": 3.0}})
+
+
+def test_the_command_hold_is_the_tick_period_not_a_key() -> None:
+    """`VehicleConfig.hold_s` (the sampled-data certificate's hold) comes from
+    daemon.tick_hz; written as a key it is refused by name, and the configuration the logs
+    and tools write (`redacted`) loads again."""
+    with pytest.raises(ConfigError, match=r"vehicle\.hold_s: .*daemon\.tick_hz"):
+        load_section(CompanionConfig, {"vehicle": {"hold_s": 0.02}})
+    cfg = load_config(ROOT / "configs" / "companion.toml")
+    assert cfg.vehicle.hold_s == 0.0
+    assert cfg.filter.vehicle.hold_s == pytest.approx(1.0 / cfg.daemon.tick_hz)
+    assert load_section(CompanionConfig, redacted(cfg)) == cfg
 
 
 def test_out_of_range_names_key_and_range() -> None:
