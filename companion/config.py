@@ -688,11 +688,10 @@ def redacted(cfg: CompanionConfig) -> dict[str, Any]:
     """The configuration as plain data with every secret (`SECRET_KEYS`) replaced by
     `REDACTED`: what flight logs, status and the tools' written configurations carry."""
     data = asdict(cfg)
-    for section in fields(cfg):  # derived fields are not keys: the data loads again
-        body = getattr(cfg, section.name)
-        for f in fields(body):
+    for part in fields(cfg):  # derived fields are not keys: the data loads again
+        for f in fields(getattr(cfg, part.name)):
             if f.metadata.get("derived"):
-                del data[section.name][f.name]
+                del data[part.name][f.name]
     for dotted in SECRET_KEYS:
         section, key = dotted.split(".")
         if data[section][key]:
