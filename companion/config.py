@@ -204,6 +204,14 @@ class VehicleConfig:
         hi = self.tau_hi_s
         return hi if self.hold_s == 0.0 else hi * math.exp(self.hold_s / hi)
 
+    def at_slowest(self) -> VehicleConfig:
+        """This vehicle as one lag, the slowest the rows plan for (`tau_slow_s`): the model
+        every check of a command's response takes."""
+        slow = self.tau_slow_s
+        if slow == self.tau_s:
+            return self
+        return replace(self, tau_s=slow, tau_min_s=None, tau_max_s=None, hold_s=0.0)
+
 
 @dataclass(frozen=True)
 class BarrierConfig:
@@ -303,6 +311,26 @@ class FilterConfig:
     goal: GoalConfig = field(default_factory=GoalConfig)
 
     @property
+    def hold_loss_share(self) -> float:
+        """κ: the largest share of h ≥ 0 that a row met at a tick can lose before the next
+        under a held command, κ = αT (1 + T (1 + D/a_b)/(2 τ_p)) with T = `vehicle.hold_s`,
+        τ_p = τ + δ, a_b the smallest planned deceleration and D = s·a_max + ‖(A_h, A_v)‖
+        the fastest the closing speed grows (docs/design.md §4.5, "Sampled data"; A6: κ ≤ 1).
+        0 in continuous time."""
+        veh, bar = self.vehicle, self.barrier
+        hold = veh.hold_s
+        if hold == 0.0 or not bar.lag_model:
+            return 0.0
+        a_b = min(
+            bar.brake_accel_mps2, bar.brake_hor_mps2, bar.brake_accel_hor_crowded_mps2 or math.inf
+        )
+        grow = bar.bound_scale * bar.neighbor_accel_max_mps2 + math.hypot(
+            veh.accel_hor_max_mps2, veh.accel_vert_max_mps2
+        )
+        tau_p = veh.tau_s + bar.reaction_delay_s
+        return bar.alpha_per_s * hold * (1.0 + hold * (1.0 + grow / a_b) / (2.0 * tau_p))
+
+    @property
     def deliverable_accel_mps2(self) -> float:
         """A_min: the acceleration the filter's limit rows deliver along any barrier normal,
         min(A_h cos 22.5°, A_v r_h/r_v) (companion.core.barrier, assumption A5)."""
@@ -337,6 +365,15 @@ class FilterConfig:
                 f"barrier.neighbor_accel_max_mps2 ({bar.neighbor_accel_max_mps2}) = "
                 f"{need_h:.3f} m/s² exceeds vehicle.accel_hor_max_mps2 × cos 22.5° = "
                 f"{have_h:.3f} m/s²"
+            )
+        loss = self.hold_loss_share
+        if loss > 1.0:
+            raise ConfigError(
+                "the barrier is not a valid sampled-data CBF with this configuration: "
+                f"barrier.alpha_per_s ({bar.alpha_per_s}) × the tick period "
+                f"({self.vehicle.hold_s:.3g} s = 1 / daemon.tick_hz) lets a row lose "
+                f"{loss:.2f} of h within one tick (more than all of it); lower "
+                "barrier.alpha_per_s or raise daemon.tick_hz"
             )
 
 

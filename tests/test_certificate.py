@@ -63,10 +63,7 @@ BUNDLED["crowded"] = dataclasses.replace(
 def _slow(cfg: FilterConfig) -> Any:
     """The vehicle as the filter checks a command's response: the slowest lag it covers,
     stretched by the command's hold (`VehicleConfig.tau_slow_s`)."""
-    veh = cfg.vehicle
-    return dataclasses.replace(
-        veh, tau_s=veh.tau_slow_s, tau_min_s=None, tau_max_s=None, hold_s=0.0
-    )
+    return cfg.vehicle.at_slowest()
 
 
 def _escape(cfg: FilterConfig, directions: int) -> FilterConfig:
@@ -404,7 +401,7 @@ def test_a_non_finite_estimate_is_never_passed_over() -> None:
     # descend: its row (held command, c = 0) binds at u_d = 0, met to the solver's accuracy.
     decel = FLIGHT.vehicle.tau_slow_s * FLIGHT.vehicle.accel_hor_max_mps2 * math.cos(math.pi / 8)
     assert res.u_ned_mps[:2] == pytest.approx([8.0 - decel, 0.0], abs=1e-5)
-    assert -1e-4 <= res.u_ned_mps[2] <= 0.0
+    assert -1e-4 <= res.u_ned_mps[2] <= 1e-6
     _check_leaving_command(FLIGHT, np.zeros(3), v, est.select(np.array([1])), res)
 
 
@@ -724,8 +721,8 @@ def _worst_hdot_over_lags(
         if parts.n and np.any(parts.coef @ u < parts.rhs - 1e-9):
             continue
         if not (
-            np.linalg.norm(u[:2] - v[:2]) <= veh.tau_hi_s * veh.accel_hor_max_mps2 * 0.9
-            and abs(u[2] - v[2]) <= veh.tau_hi_s * veh.accel_vert_max_mps2 * 0.9
+            np.linalg.norm(u[:2] - v[:2]) <= veh.tau_slow_s * veh.accel_hor_max_mps2 * 0.9
+            and abs(u[2] - v[2]) <= veh.tau_slow_s * veh.accel_vert_max_mps2 * 0.9
             and max(np.linalg.norm(u[:2]), np.linalg.norm(v[:2])) <= veh.speed_hor_max_mps * 0.9
             and max(abs(u[2]), abs(v[2])) <= veh.speed_vert_max_mps * 0.9
             and np.linalg.norm(p - nb[0]) > cfg.barrier.r_h_m
@@ -760,12 +757,14 @@ def _held(cfg: FilterConfig, hold_s: float) -> FilterConfig:
     return dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle, hold_s=hold_s))
 
 
-def _lowest_h_over_held_ticks(cfg: FilterConfig, seed: int, cases: int) -> tuple[float, float]:
+def _lowest_h_over_held_ticks(
+    cfg: FilterConfig, seed: int, cases: int, h0_m: float = 0.0
+) -> tuple[float, float]:
     """The lowest certificate h (the largest candidate's, `barrier_rows`) over one command
-    hold of the flight configuration's tick, from states placed so that the largest h is 0:
-    the filter's command for a nominal into the neighbor, held by a vehicle whose true lag
-    is either end of the interval (saturated, the configured limits), the estimate at
-    constant velocity and the bound growing at ḃ, b̈ meanwhile. Returned apart for the
+    hold of the flight configuration's tick, from states placed so that the largest h is
+    `h0_m`: the filter's command for a nominal into the neighbor, held by a vehicle whose
+    true lag is either end of the interval (saturated, the configured limits), the estimate
+    at constant velocity and the bound growing at ḃ, b̈ meanwhile. Returned apart for the
     states whose largest candidate at the tick is a half-plane (a fixed normal) and those
     where it is the 3-D ball or the horizontal candidate (a normal that turns)."""
     bar, hold = cfg.barrier, FLIGHT.vehicle.hold_s
@@ -773,7 +772,9 @@ def _lowest_h_over_held_ticks(cfg: FilterConfig, seed: int, cases: int) -> tuple
     filt = SafetyFilter(cfg)
     lowest = {True: math.inf, False: math.inf}
     flown = {True: 0, False: 0}
-    while min(flown.values()) < cases:
+    for _ in range(100 * cases):
+        if min(flown.values()) >= cases:
+            break
         v = rng.normal(0.0, 4.0, 3) * np.array([1.0, 1.0, 0.3])
         v_hat = rng.normal(0.0, 4.0, 3) * np.array([1.0, 1.0, 0.3])
         b = (float(rng.uniform(0, 20)), float(rng.uniform(0, 3)), bar.neighbor_accel_max_mps2)
@@ -789,12 +790,15 @@ def _lowest_h_over_held_ticks(cfg: FilterConfig, seed: int, cases: int) -> tuple
         def rows(p: Arr, v: Arr, dist: float, t: float) -> BarrierRows:
             return barrier_rows(p, v, est(dist, t), bar, cfg.vehicle)
 
+        def above(dist: float, v: Arr = v) -> float:
+            return float(rows(np.zeros(3), v, dist, 0.0).h[0]) - h0_m
+
         lo, hi = bar.r_h_m, 400.0
-        if not rows(np.zeros(3), v, lo, 0.0).h[0] < 0.0 < rows(np.zeros(3), v, hi, 0.0).h[0]:
+        if not above(lo) < 0.0 < above(hi):
             continue
-        for _ in range(60):  # the largest h is 0 at the neighbor's distance along the ray
+        for _ in range(60):  # the largest h is h0 at the neighbor's distance along the ray
             mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if rows(np.zeros(3), v, mid, 0.0).h[0] < 0.0 else (lo, mid)
+            lo, hi = (mid, hi) if above(mid) < 0.0 else (lo, mid)
         dist = hi
         res = filt.step(np.zeros(3), v, 8.0 * ray, est(dist, 0.0))
         coef = rows(np.zeros(3), v, dist, 0.0).coef[0]
@@ -811,6 +815,7 @@ def _lowest_h_over_held_ticks(cfg: FilterConfig, seed: int, cases: int) -> tuple
                 h = float(rows(car.state.p_ned_m, car.state.v_ned_mps, dist, i * hold / 25).h[0])
                 lowest[fixed] = min(lowest[fixed], h)
         flown[fixed] += 1
+    assert min(flown.values()) >= cases, flown
     return lowest[True], lowest[False]
 
 
@@ -822,14 +827,37 @@ def test_a_command_held_until_the_next_tick_keeps_the_certificate() -> None:
     configuration's 50 Hz) keep a half-plane's h ≥ 0 until the next tick from h = 0, at
     either end of the lag interval (the theorem); where the 3-D ball or the horizontal
     candidate is the row, its normal turns during the hold and that second-order part is
-    not covered (measured here: under 1 mm per tick in the tightest geometry, ρ near r_h).
-    The same rows for the instantaneous rate (T = 0) lose up to 2 cm per tick."""
+    not covered (measured here: 0.52 mm in the tightest geometry, ρ near r_h). The same
+    rows for the instantaneous rate (T = 0) lost 4.8 mm (half-planes) and 2.95 cm (turning)
+    on these states."""
     assert FLIGHT.vehicle.hold_s == pytest.approx(0.02)
     fixed, turning = _lowest_h_over_held_ticks(FLIGHT, 3, 25)
     assert fixed >= -1e-9
     assert turning >= -1e-3
     old_fixed, old_turning = _lowest_h_over_held_ticks(_held(FLIGHT, 0.0), 3, 25)
-    assert min(old_fixed, old_turning) < -2e-3
+    assert old_fixed < -1e-3 and old_turning < -1e-2
+
+
+@pytest.mark.slow
+def test_a_held_command_keeps_the_certificate_from_above_zero_at_the_largest_alpha() -> None:
+    """(A6): from h = h0 > 0 a row may lose up to κ h0 within the hold (its class-K term,
+    αh, is met at the tick only), κ = `FilterConfig.hold_loss_share`. At the largest α the
+    flight configuration's 50 Hz admits (κ = 0.95), a half-plane met at a tick from
+    h0 = 0.5 m still keeps h ≥ 0 until the next."""
+    bar = FLIGHT.barrier
+    alpha = bar.alpha_per_s * 0.95 / FLIGHT.hold_loss_share
+    cfg = dataclasses.replace(FLIGHT, barrier=dataclasses.replace(bar, alpha_per_s=alpha))
+    assert cfg.hold_loss_share == pytest.approx(0.95)
+    fixed, _ = _lowest_h_over_held_ticks(cfg, 5, 15, h0_m=0.5)
+    assert fixed >= -1e-9
+
+
+def test_a_class_k_slope_too_steep_for_the_tick_is_refused() -> None:
+    """(A6) refused where κ > 1, naming the keys (α = 50 per s at 50 Hz: κ = 1.2)."""
+    assert FLIGHT.hold_loss_share == pytest.approx(0.0716, abs=1e-3)
+    with pytest.raises(ConfigError) as err:
+        dataclasses.replace(FLIGHT, barrier=dataclasses.replace(FLIGHT.barrier, alpha_per_s=50.0))
+    assert "barrier.alpha_per_s" in str(err.value) and "daemon.tick_hz" in str(err.value)
 
 
 def _lowest_h_after_an_opening_row(cfg: FilterConfig) -> float:

@@ -25,7 +25,8 @@ uncertainty is counted once, in b, ḃ, b̈ as the estimator reports them):
 
     ḣ = −c − β'(c) ċ,   ċ = −ṅ·w − n·(v̇ − â) + b̈_Q,   ṅ·w = (wᵀQw − (n·w)²)/ρ ≥ 0
     c > 0:  n·u ≥ n·v + (τ/β')(c − α h) − τ ṅ·w + τ (n·â + b̈_Q),   β' = τ + c/a_b
-    c ≤ 0:  β' = 0 and ḣ = −c ≥ 0: h cannot decrease, the row is empty (0·u ≥ 0).
+    c ≤ 0:  β' = 0 and ḣ = −c ≥ 0: h cannot decrease now; the row is empty in continuous
+            time, and under a held command it keeps c ≤ 0 where h is near 0 (`_opening_rows`).
 
 Near coincidence ṅ·w ∝ 1/ρ would make the row vacuous; the turn term uses max(ρ, r_h)
 in its denominator (it only relieves the row, so a smaller value is conservative).
@@ -43,7 +44,7 @@ Validity (the certificate). Assume between reports
        box deliver ‖n_h‖ A_h cos 22.5° + |n_z| A_v ≥ A_min along any n with nᵀQ⁻¹n = 1.
 Then at h = 0 some u ∈ U(v) satisfies the row. Sketch: for c > 0, (τ/β')c < τ a_b and
 ṅ·w ≥ 0, so the row asks at most n·(u − v) ≥ τ(a_b + s a_max), which (A4) provides. For
-c ≤ 0 the row is empty. So h ≥ 0 is forward invariant
+c ≤ 0 the row is empty (continuous time). So h ≥ 0 is forward invariant
 between reports, and h ≥ 0 ⇒ ‖p − p_true‖_Q ≥ ρ − b_Q ≥ r_h + β(c) ≥ r_h: the true
 separation of the lagged vehicle holds. At a report p̂ and b jump; (A1) still gives the
 true separation wherever h ≥ 0, and a jump below 0 is recovered at `recovery_per_s` (the filter
@@ -55,9 +56,10 @@ along a fixed horizontal m (ṁ = 0, s = 1, a_b,h). Sampled data (docs/design.md
 command held for a tick T is answered, by the hold's end, no worse than by a lag of
 τ_slow = τ_hi·e^(T/τ_hi) at once (`VehicleConfig.tau_slow_s`, which the rows and the limit
 rows plan for), and a row with c ≤ 0 keeps c ≤ 0 where h is near zero (`_opening_rows`);
-then a fixed-normal row met at a tick keeps h ≥ 0 until the next. The turn of a rotating
-normal (the 3-D ball's, the horizontal candidate's) during the hold is not covered (a
-second-order term, measured below 1 mm per tick). Paper form: h = ρ² − b − r_h (as
+then a fixed-normal row met at a tick with h ≥ 0 keeps h ≥ (1 − κ) h until the next, κ =
+`FilterConfig.hold_loss_share` ≤ 1 (A6). The turn of a rotating normal (the 3-D ball's,
+the horizontal candidate's) during the hold is not covered (a second-order term,
+measured below 1 mm per tick). Paper form: h = ρ² − b − r_h (as
 printed, no lag model, kept as a baseline).
 """
 
@@ -532,7 +534,7 @@ def _choose(
         # clear was slowed for 1.5 s at a_b,h = 3). In a crowd its growth V counts: there
         # holding it as it runs down left three converging intruders 10.3 m away (656).
         opening = _Opening(rows.coef, vehicle)
-        empty = opening.empty  # c ≤ 0: h cannot fall, nothing to hold
+        empty = opening.empty  # opening (c ≤ 0) far from h = 0: nothing to hold
 
         def reach_growth() -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
             """The reachable ball's rows (growing at V), and the rows held with V counted."""
@@ -597,7 +599,7 @@ class _Opening:
 
     def __init__(self, coef: Arr, vehicle: VehicleConfig) -> None:
         self.norm = np.sqrt(row_dot(coef * coef, _ONES))
-        self.empty = coef.any(axis=1) == 0  # 0·u ≥ 0 (c ≤ 0: h cannot fall)
+        self.empty = coef.any(axis=1) == 0  # 0·u ≥ 0 (opening, far from h = 0)
         nhat = coef / np.maximum(self.norm, 1e-12)[:, None]
         ours = vehicle.speed_hor_max_mps * _COS_22_5 * np.hypot(nhat[:, 0], nhat[:, 1])
         self.ours = ours + vehicle.speed_vert_max_mps * np.abs(nhat[:, 2])
@@ -963,11 +965,11 @@ def _lagged_rows(
         beta, scale = _standoff(closing, tau, cfg.reaction_delay_s, inv_ab)
         h = parts.dist - (cfg.r_h_m + parts.bound) - beta
         gamma = class_k(h, cfg)
-        lead = (scale / tau) * gamma
-        accel = (scale / tau) * closing - lead + parts.rest
+        gamma_mps2 = (scale / tau) * gamma
+        accel = (scale / tau) * closing - gamma_mps2 + parts.rest
         live = closing > 0.0
         if vehicle.hold_s > 0.0:
-            accel, live = _opening_rows(parts, closing, lead, accel, live, vehicle)
+            accel, live = _opening_rows(parts, gamma_mps2, accel, live, vehicle)
         rhs = _lag_interval(parts.n_v, accel, vehicle)
     if parts.near is not None:
         live &= parts.near
@@ -981,29 +983,21 @@ def _lagged_rows(
 
 
 def _opening_rows(
-    parts: _Lagged,
-    closing: Arr,
-    lead: Arr,
-    accel: Arr,
-    live: NDArray[np.bool_],
-    vehicle: VehicleConfig,
+    parts: _Lagged, gamma_mps2: Arr, accel: Arr, live: NDArray[np.bool_], vehicle: VehicleConfig
 ) -> tuple[Arr, NDArray[np.bool_]]:
-    """Sampled data: a row with c ≤ 0 is empty in continuous time (h cannot fall), but a
-    command held for T = `vehicle.hold_s` can make c positive before the next tick, and h
-    then falls at β'·ċ from the moment it does (4 cm in one 20 ms hold from h = 0, c = 0).
-    So such a row asks X = c/T − γ(h)₊/β'(0) + rest (`lead` = γ(h)/β'(0)): ċ ≤ −c/T +
-    γ(h)₊/β'(0) keeps c ≤ T·γ(h)₊/β'(0) until the next tick; at c = 0 and h ≥ 0 it is the
-    c > 0 row's X, and below zero it keeps c ≤ 0 (h does not fall; the recovery starts
-    where c > 0, as in continuous time). It stays empty where every command inside the
-    limit rows meets it: τ_lo X ≤ −τ_slow (A_h |n_h| + A_v |n_z|)."""
+    """Sampled data: a command held for T = `vehicle.hold_s` can start an opening row
+    (c ≤ 0, empty in continuous time) closing before the next tick. Such a row asks
+    X = c/T − γ(h)₊/β'(0) + rest (`gamma_mps2` = γ(h)/β'(0)), which keeps c ≤ T γ(h)₊/β'(0)
+    meanwhile, and stays empty where every command inside the limit rows meets it:
+    τ_lo X ≤ −τ_slow (A_h ‖n_h‖ + A_v |n_z|) (their circumradii)."""
     n = parts.normal
-    free = (vehicle.tau_slow_s / vehicle.tau_lo_s) * (
+    shed_mps2 = (vehicle.tau_slow_s / vehicle.tau_lo_s) * (
         vehicle.accel_hor_max_mps2 * np.hypot(n[:, 0], n[:, 1])
         + vehicle.accel_vert_max_mps2 * np.abs(n[:, 2])
     )
-    opening = closing / vehicle.hold_s - np.maximum(lead, 0.0) + parts.rest
+    opening = parts.closing / vehicle.hold_s - np.maximum(gamma_mps2, 0.0) + parts.rest
     accel = np.where(live, accel, opening)
-    out: NDArray[np.bool_] = live | (accel > -free)
+    out: NDArray[np.bool_] = live | (accel > -shed_mps2)
     return accel, out
 
 
@@ -1029,15 +1023,15 @@ def lag_part_rows(coef: Arr, rhs: Arr, v_ned_mps: Arr, vehicle: VehicleConfig) -
     Only rows with both a horizontal and a vertical part need them (the 3-D ball's); none
     where the interval is one lag. Along n both parts of n·(u − v) have n's sign, so a
     command along n that satisfies the row satisfies these (A4 as it was)."""
-    lo, hi = vehicle.tau_lo_s, vehicle.tau_slow_s
-    if lo == hi:
+    lo, slow = vehicle.tau_lo_s, vehicle.tau_slow_s
+    if lo == slow:
         return _no_rows()
     mixed = (coef[:, 2] != 0.0) & ((coef[:, 0] != 0.0) | (coef[:, 1] != 0.0))
     if not mixed.any():
         return _no_rows()
     c, d = coef[mixed], rhs[mixed] - coef[mixed] @ v_ned_mps
-    x = np.where(d > 0.0, d / hi, d / lo)
-    rates = np.array([[1.0 / lo, 1.0 / lo, 1.0 / hi], [1.0 / hi, 1.0 / hi, 1.0 / lo]])
+    x = np.where(d > 0.0, d / slow, d / lo)
+    rates = np.array([[1.0 / lo, 1.0 / lo, 1.0 / slow], [1.0 / slow, 1.0 / slow, 1.0 / lo]])
     parts = (c[None, :, :] * rates[:, None, :]).reshape(-1, 3)  # [pair][row]
     out_rhs = np.tile(x, 2) + parts @ v_ned_mps
     m = parts.shape[0]
@@ -1064,17 +1058,16 @@ def floor_row(
     (climbing, c ≤ 0, as `_opening_rows` under a held command). Valid at h = 0 because
     a_b ≤ A_min ≤ accel_vert_max (A5).
     """
-    a_b, lead = cfg.brake_accel_mps2, vehicle.tau_s + cfg.reaction_delay_s
+    a_b, beta0_s = cfg.brake_accel_mps2, vehicle.tau_s + cfg.reaction_delay_s
     closing = float(v_ned_mps[2])
     c_pos = max(closing, 0.0)
-    h = float(-p_ned_m[2] - cfg.floor_alt_m) - (lead * c_pos + c_pos**2 / (2.0 * a_b))
+    h = float(-p_ned_m[2] - cfg.floor_alt_m) - (beta0_s * c_pos + c_pos**2 / (2.0 * a_b))
     gamma = float(class_k(np.array(h), cfg))
     if closing > 0.0:
-        accel = (closing - gamma) / (lead + c_pos / a_b)
+        accel = (closing - gamma) / (beta0_s + c_pos / a_b)
     elif vehicle.hold_s > 0.0:
-        accel = closing / vehicle.hold_s - max(gamma, 0.0) / lead
-        free = vehicle.tau_slow_s / vehicle.tau_lo_s * vehicle.accel_vert_max_mps2
-        if accel <= -free:
+        accel = closing / vehicle.hold_s - max(gamma, 0.0) / beta0_s
+        if accel <= -vehicle.tau_slow_s / vehicle.tau_lo_s * vehicle.accel_vert_max_mps2:
             return _ZERO3, 0.0, h
     else:
         return _ZERO3, 0.0, h

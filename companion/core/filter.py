@@ -33,7 +33,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -140,13 +140,7 @@ class SafetyFilter:
         # (`VehicleConfig.tau_slow_s`: the interval's, stretched by the command's hold),
         # for the limit rows and every check of a command's response; the rows themselves
         # plan their standoff with `tau_s`.
-        veh = cfg.vehicle
-        slow = veh.tau_slow_s
-        self._slow = (
-            replace(veh, tau_s=slow, tau_min_s=None, tau_max_s=None, hold_s=0.0)
-            if slow != veh.tau_s
-            else veh
-        )
+        self._slow = cfg.vehicle.at_slowest()
         self._log = logger or logging.getLogger(__name__)
         self._qp = backend or make_backend(cfg.qp.backend, cfg.qp.max_iter)
         self._soft = make_backend(self._qp.name, cfg.qp.max_iter)
@@ -338,8 +332,8 @@ class SafetyFilter:
         if turned is not target and not violated.any():
             reason = _join(reason, "passing right of a neighbor ahead on our path")
         target = turned
-        # Empty rows (0·u ≥ 0: opening neighbors) stay out of the solver: an interior-point
-        # method reads a zero row with a tight bound as infeasible (piqp did, measured).
+        # Empty rows (0·u ≥ 0: opening neighbors far from h = 0) stay out of the solver: an
+        # interior-point method reads a zero row with a tight bound as infeasible (piqp did).
         live = np.any(coef != 0.0, axis=1) | (rhs > 0.0)
         coef_live, rhs_live = (coef, rhs) if live.all() else (coef[live], rhs[live])
 
