@@ -75,15 +75,25 @@ def test_aggregate_reports_risk_nmac_nuisance_and_fallback_share() -> None:
 
 
 def test_aggregate_counts_softened_ticks_beside_one_intruder_slower_than_us() -> None:
-    def row(i: int, intruders: int, speed: float, softened: int) -> dict[str, object]:
+    def row(
+        i: int, intruders: int, speed: float, softened: int, scale: float = 1.0
+    ) -> dict[str, object]:
         r = _row(i, "ours", 20.0, 40.0, 0)
         r["intruders"] = intruders
-        r["params"] = {"own_speed_mps": 8.0, "intruder_speed_mps": speed}
+        r["params"] = {
+            "own_speed_mps": 8.0, "intruder_speed_mps": speed, "accel_scale": scale,
+            "speed_scale": 1.1,
+        }  # fmt: skip
         r["actions"] = {"pass": 100, "softened": softened}
         return r
 
-    rows = [row(0, 1, 5.0, 0), row(1, 1, 7.9, 4), row(2, 1, 8.1, 9), row(3, 2, 3.0, 7)]
+    rows = [
+        row(0, 1, 5.0, 0), row(1, 1, 7.9, 4), row(2, 1, 8.1, 9), row(3, 2, 3.0, 7),
+        row(4, 1, 2.0, 3, scale=0.9),
+    ]  # fmt: skip
     m = aggregate(rows, ("ours",))["methods"]["ours"]
     # faster than us (2) or two intruders (3): outside the claim, not counted
-    assert m["slow_single_encounters"] == 2
-    assert m["slow_single_softened"] == 1 and m["slow_single_softened_ticks"] == 4
+    assert m["slow_single_encounters"] == 3
+    assert m["slow_single_softened"] == 2 and m["slow_single_softened_ticks"] == 7
+    # a simulated vehicle weaker than configured (4, accel_scale 0.9) breaks A3: split out
+    assert m["slow_single_strong_encounters"] == 2 and m["slow_single_strong_softened"] == 1

@@ -1033,6 +1033,13 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
         and r.get("params", {}).get("intruder_speed_mps", math.inf)
         < r.get("params", {}).get("own_speed_mps", 0.0)
     ]
+    # ... of those, the ones whose simulated vehicle is no weaker than configured (its
+    # acceleration and speed limits at least the companion's: outside that, A3 is broken).
+    strong = [
+        r
+        for r in slow
+        if r["params"].get("accel_scale", 1.0) >= 1.0 and r["params"].get("speed_scale", 1.0) >= 1.0
+    ]
 
     return {
         "risk_ratio": los.ratio,
@@ -1068,6 +1075,8 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
         "slow_single_encounters": len(slow),
         "slow_single_softened": sum(r["actions"].get("softened", 0) > 0 for r in slow),
         "slow_single_softened_ticks": sum(r["actions"].get("softened", 0) for r in slow),
+        "slow_single_strong_encounters": len(strong),
+        "slow_single_strong_softened": sum(r["actions"].get("softened", 0) > 0 for r in strong),
     }
 
 

@@ -144,6 +144,7 @@ def write_html(out: Path, doc: dict[str, Any], rows: list[dict[str, Any]]) -> Pa
         "lead_time_p50_s", "lead_time_p95_s", "non_conflicts", "intervened_non_conflicts_rate",
         "interventions_per_conflict", "intervention_s_per_conflict", "fallback_share",
         "slow_single_encounters", "slow_single_softened", "slow_single_softened_ticks",
+        "slow_single_strong_encounters", "slow_single_strong_softened",
     ]  # fmt: skip
     fault_rows = [{"fault": k} | v for k, v in agg["faults"].items()]
     spec_arg = (

@@ -50,6 +50,20 @@ def _ci(x: float | None, ci: Sequence[float] | None) -> str:
     return _pct(x) + (f" ({100 * ci[0]:.0f}-{100 * ci[1]:.0f} %)" if ci else "")
 
 
+def _slow_single(m: dict[str, Any]) -> str:
+    """Encounters with a softened tick beside one intruder slower than us, and of those
+    whose simulated vehicle is no weaker than configured (where campaign.json has them)."""
+    if "slow_single_encounters" not in m:
+        return "–"
+    out = f"{m['slow_single_softened']} of {m['slow_single_encounters']}"
+    if "slow_single_strong_encounters" in m:
+        out += (
+            f" ({m['slow_single_strong_softened']} of {m['slow_single_strong_encounters']} "
+            "with limits ≥ configured)"
+        )
+    return out
+
+
 def campaign(doc: Doc) -> str:
     """One campaign: a row per method (the first is ours)."""
     name = doc["spec"].get("name", "campaign")
@@ -69,9 +83,7 @@ def campaign(doc: Doc) -> str:
                 _ci(m.get("nuisance_rate_with_velocity"), m.get("nuisance_rate_with_velocity_ci"))
                 + f" of {m.get('clear_passes_with_velocity', '?')}",
                 _cell(m.get("lead_time_p50_s")),
-                f"{m['slow_single_softened']} of {m['slow_single_encounters']}"
-                if "slow_single_encounters" in m
-                else "–",
+                _slow_single(m),
             ]
         )
     header = [
