@@ -4,6 +4,7 @@ rows, and no deadlock in symmetric conflicts (ground-truth separation in the clo
 
 import csv
 import dataclasses
+import functools
 import math
 import tomllib
 from pathlib import Path
@@ -757,6 +758,29 @@ def _held(cfg: FilterConfig, hold_s: float) -> FilterConfig:
     return dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle, hold_s=hold_s))
 
 
+def _lowest_h_over_the_hold(
+    cfg: FilterConfig, p: Arr, v: Arr, u: Arr, est_at: Any, rows: int = 25
+) -> float:
+    """The lowest certificate h (`barrier_rows`, the largest candidate's) while command u is
+    held for the flight configuration's tick from own state (p, v), flown by a vehicle whose
+    true lag is either end of the interval (saturated, the configured limits), on `rows`
+    substeps; `est_at(t)` the estimate t seconds into the hold."""
+    hold, lowest = FLIGHT.vehicle.hold_s, math.inf
+    for tau in (cfg.vehicle.tau_lo_s, cfg.vehicle.tau_hi_s):
+        true = dataclasses.replace(
+            cfg.vehicle, tau_s=tau, tau_min_s=None, tau_max_s=None, hold_s=0.0
+        )
+        car = PointMassVehicle(true, p, v)
+        for i in range(1, rows + 1):
+            car.step(u, hold / rows)
+            h = barrier_rows(
+                car.state.p_ned_m, car.state.v_ned_mps, est_at(i * hold / rows), cfg.barrier,
+                cfg.vehicle,
+            ).h[0]  # fmt: skip
+            lowest = min(lowest, float(h))
+    return lowest
+
+
 def _lowest_h_over_held_ticks(
     cfg: FilterConfig, seed: int, cases: int, h0_m: float = 0.0
 ) -> tuple[float, float]:
@@ -767,7 +791,7 @@ def _lowest_h_over_held_ticks(
     at constant velocity and the bound growing at ḃ, b̈ meanwhile. Returned apart for the
     states whose largest candidate at the tick is a half-plane (a fixed normal) and those
     where it is the 3-D ball or the horizontal candidate (a normal that turns)."""
-    bar, hold = cfg.barrier, FLIGHT.vehicle.hold_s
+    bar = cfg.barrier
     rng = np.random.default_rng(seed)
     filt = SafetyFilter(cfg)
     lowest = {True: math.inf, False: math.inf}
@@ -807,13 +831,10 @@ def _lowest_h_over_held_ticks(
         )
         if res.action is not Action.FILTER or flown[fixed] >= cases:
             continue
-        for tau in (cfg.vehicle.tau_lo_s, cfg.vehicle.tau_hi_s):
-            true = dataclasses.replace(cfg.vehicle, tau_s=tau, tau_min_s=None, tau_max_s=None)
-            car = PointMassVehicle(true, np.zeros(3), v)
-            for i in range(1, 26):
-                car.step(res.u_ned_mps, hold / 25)
-                h = float(rows(car.state.p_ned_m, car.state.v_ned_mps, dist, i * hold / 25).h[0])
-                lowest[fixed] = min(lowest[fixed], h)
+        low = _lowest_h_over_the_hold(
+            cfg, np.zeros(3), v, res.u_ned_mps, functools.partial(est, dist)
+        )
+        lowest[fixed] = min(lowest[fixed], low)
         flown[fixed] += 1
     assert min(flown.values()) >= cases, flown
     return lowest[True], lowest[False]
@@ -865,7 +886,7 @@ def _lowest_h_after_an_opening_row(cfg: FilterConfig) -> float:
     the 3-D ball, the horizontal candidate and the half-plane towards it: empty rows in
     continuous time) and the nominal at 8 m/s into it: the lowest h over the flight
     configuration's hold of the filter's command, at either end of the lag interval."""
-    bar, hold, a = cfg.barrier, FLIGHT.vehicle.hold_s, cfg.barrier.neighbor_accel_max_mps2
+    bar, a = cfg.barrier, cfg.barrier.neighbor_accel_max_mps2
     p, v = np.array([0.0, 0.0, -30.0]), np.zeros(3)
 
     def est(t: float) -> NeighborEstimates:
@@ -876,17 +897,7 @@ def _lowest_h_after_an_opening_row(cfg: FilterConfig) -> float:
 
     res = SafetyFilter(cfg).step(p, v, np.array([8.0, 0.0, 0.0]), est(0.0))
     assert float(res.h[0]) == pytest.approx(0.0, abs=1e-12)
-    lowest = math.inf
-    for tau in (cfg.vehicle.tau_lo_s, cfg.vehicle.tau_hi_s):
-        true = dataclasses.replace(cfg.vehicle, tau_s=tau, tau_min_s=None, tau_max_s=None)
-        car = PointMassVehicle(dataclasses.replace(true, hold_s=0.0), p, v)
-        for i in range(1, 26):
-            car.step(res.u_ned_mps, hold / 25)
-            rows = barrier_rows(
-                car.state.p_ned_m, car.state.v_ned_mps, est(i * hold / 25), bar, cfg.vehicle
-            )
-            lowest = min(lowest, float(rows.h[0]))
-    return lowest
+    return _lowest_h_over_the_hold(cfg, p, v, res.u_ned_mps, est)
 
 
 def test_a_held_command_cannot_start_closing_unseen() -> None:

@@ -1023,6 +1023,10 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
     def fallback(r: dict[str, Any]) -> bool:
         return bool(r["actions"].get("softened", 0) + r["actions"].get("brake", 0) > 0)
 
+    def softened(rows: list[dict[str, Any]]) -> int:
+        """How many of `rows` had a softened tick."""
+        return sum(r["actions"].get("softened", 0) > 0 for r in rows)
+
     # One intruder drawn slower than our cruise (a manoeuvring or loitering one may fly
     # faster): issue 36 asks for no softened tick there at any report link inside the
     # envelope.
@@ -1073,10 +1077,10 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
         else None,
         "fallback_share": sum(fallback(r) for r in rs) / n,
         "slow_single_encounters": len(slow),
-        "slow_single_softened": sum(r["actions"].get("softened", 0) > 0 for r in slow),
+        "slow_single_softened": softened(slow),
         "slow_single_softened_ticks": sum(r["actions"].get("softened", 0) for r in slow),
         "slow_single_strong_encounters": len(strong),
-        "slow_single_strong_softened": sum(r["actions"].get("softened", 0) > 0 for r in strong),
+        "slow_single_strong_softened": softened(strong),
     }
 
 

@@ -965,8 +965,9 @@ def _lagged_rows(
         beta, scale = _standoff(closing, tau, cfg.reaction_delay_s, inv_ab)
         h = parts.dist - (cfg.r_h_m + parts.bound) - beta
         gamma = class_k(h, cfg)
-        gamma_mps2 = (scale / tau) * gamma
-        accel = (scale / tau) * closing - gamma_mps2 + parts.rest
+        inv_beta = scale / tau  # 1/β'
+        gamma_mps2 = inv_beta * gamma
+        accel = inv_beta * closing - gamma_mps2 + parts.rest
         live = closing > 0.0
         if vehicle.hold_s > 0.0:
             accel, live = _opening_rows(parts, gamma_mps2, accel, live, vehicle)
