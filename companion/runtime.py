@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -33,6 +33,7 @@ from companion.core.filter import FLOATS_MAX_N, Action, Avoidance, FilterResult,
 from companion.core.nominal import goal_velocity
 from companion.core.observer import EstimatorBank, IngestResult
 from companion.core.report import NeighborReport
+from companion.core.vehicle import predict_state
 from companion.fleet.feed import FleetReport
 from companion.link import px4
 from companion.link.ardupilot import COPTER_TYPES, MESSAGE_RATES_HZ, STREAMS_HZ, CopterMode
@@ -247,6 +248,9 @@ class CompanionCore:
         self.last_collision_s = -math.inf
         self.ticks = 0
         self.setpoints_sent = 0
+        # The setpoints sent lately (tick time, setpoint): what the vehicle has flown since
+        # its last state was measured (`_own_now`).
+        self._sent: deque[tuple[float, Arr]] = deque(maxlen=8)
         self.reports_used = 0
         self.rejected_fleet: Counter[str] = Counter()
         self._events: list[TickEvent] = []
@@ -533,6 +537,7 @@ class CompanionCore:
         res: FilterResult | None = None
         u_nom: Arr | None = None
         threat: Threat | None = None
+        own: tuple[Arr, Arr] | None = None
         if reason:
             if self.commanding:
                 # Spoken (WARNING) only while avoiding; otherwise a notice
@@ -547,8 +552,7 @@ class CompanionCore:
                 self._event("takeover_end", reason)  # kept across a gap in the own state
                 self.takeover = None
         else:
-            assert self.own is not None
-            p, v = self.own.p_ned_m, self.own.v_ned_mps
+            p, v = own = self._own_now(t_s)
             goal = None
             mode = self.cfg.daemon.mode
             if mode == "goal":
@@ -567,6 +571,7 @@ class CompanionCore:
             if mode in ("goal", "filter") or self.takeover is not None:
                 packets.append(self.encoder.velocity_setpoint(t_s, res.u_ned_mps))
                 self.setpoints_sent += 1
+                self._sent.append((t_s, res.u_ned_mps))
                 if not self.commanding:
                     self.notices.push(SEVERITY_INFO, "Companion commanding velocity")
                     self._event("commanding_start")
@@ -588,9 +593,26 @@ class CompanionCore:
             packets.append(self.encoder.statustext(*note))
         compute_us = (time.perf_counter() - t0) * 1e6
         events, self._events = self._events, []
-        record = self._record(t_s, ids, est, res, u_nom, threat, reason, compute_us)
+        record = self._record(t_s, ids, est, res, u_nom, threat, reason, compute_us, own)
         record["jitter_ms"], record["events"] = jitter_ms, events
         return TickOutput(packets, record)
+
+    def _own_now(self, t_s: float) -> tuple[Arr, Arr]:
+        """The own state at the tick's time t_s (the neighbors' time): the last measured one
+        flown forward by the vehicle model, under the setpoints we sent where the vehicle
+        follows them (OFFBOARD / GUIDED), else at constant velocity."""
+        own = self.own
+        assert own is not None
+        held: list[tuple[float, Arr]] = []
+        st = self.status
+        if self.commanding and st is not None and st.offboard:
+            for t_sent, u in self._sent:
+                if t_sent <= own.t_s:
+                    held = [(t_sent - own.t_s, u)]
+                else:
+                    held.append((t_sent - own.t_s, u))
+        now = predict_state(own.p_ned_m, own.v_ned_mps, t_s - own.t_s, held, self.cfg.vehicle)
+        return now.p_ned_m, now.v_ned_mps
 
     def _shield(self, t_s: float, p: Arr, v: Arr, est: Any) -> tuple[FilterResult, Arr, Arr | None]:
         """Shield mode's tick: (the filter's result, its nominal, its goal). Watching, the
@@ -794,8 +816,11 @@ class CompanionCore:
         threat: Threat | None,
         reason: str,
         compute_us: float,
+        own: tuple[Arr, Arr] | None,
     ) -> TickRecord:
-        """The record without `jitter_ms` and `events` (the caller's), which `tick` sets."""
+        """The record without `jitter_ms` and `events` (the caller's), which `tick` sets.
+        `own`: the own state the filter read (at t_s); None: the last measured one."""
+        own_p, own_v = own or ((self.own.p_ned_m, self.own.v_ned_mps) if self.own else (None, None))
 
         def vec(a: Arr | None) -> list[float] | None:
             return None if a is None else np.asarray(a, dtype=float).tolist()
@@ -826,8 +851,8 @@ class CompanionCore:
                 )
         return {
             "t_s": t_s,
-            "own_p_ned_m": vec(self.own.p_ned_m) if self.own else None,
-            "own_v_ned_mps": vec(self.own.v_ned_mps) if self.own else None,
+            "own_p_ned_m": vec(own_p),
+            "own_v_ned_mps": vec(own_v),
             "commanding": self.commanding,
             "not_ready": reason,
             "u_nom_ned_mps": vec(res.u_nom_ned_mps) if res is not None else vec(u_nom),

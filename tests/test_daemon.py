@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,6 +19,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import CompanionConfig, load_config
+from companion.core.barrier import barrier_rows
+from companion.core.filter import SafetyFilter
 from companion.link.ardupilot import GUID_TIMEOUT_S, CopterMode
 from companion.link.px4 import Mode
 from companion.logs.flightlog import iter_log, read_ticks
@@ -52,6 +55,45 @@ def test_lockstep_encounters_keep_separation(name: str, autopilot: str, tmp_path
     assert s["reached_goal"], s
     assert s["ticks_commanding"] > 0.9 * s["ticks"]
     assert s["interventions_ticks"] > 0  # the intruders were actually in the way
+
+
+def test_the_rows_read_the_own_state_at_the_ticks_time(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The vehicle states its position at 30 Hz and the tick runs at 50 Hz, so the last
+    state is up to 33 ms old when the rows read it, while the neighbors are estimated at
+    the tick's time. The tick flies the state forward by the model under the setpoints
+    sent since (`CompanionCore._own_now`): on head_on (the simulated lag is the modelled
+    one), every commanding tick's h from the state the filter read is the h of the
+    simulator's true state at that tick to 1 mm. Read as measured (before), the ticks
+    between two states were certified up to 0.3 m off, in both directions, tick to tick."""
+    ls = Lockstep(load_scenario(SCENARIOS / "head_on.toml"), CFG, tmp_path, record=False)
+    filt = ls.core.filter
+    assert isinstance(filt, SafetyFilter)
+    step = filt.step
+    seen: list[tuple[Any, Any]] = []
+
+    def spy(p: Any, v: Any, u: Any, est: Any, goal: Any = None) -> Any:
+        res = step(p, v, u, est, goal)
+        seen.append((est, res.h))
+        return res
+
+    monkeypatch.setattr(filt, "step", spy)
+    worst = checked = 0.0
+    for _ in range(round(30.0 / ls.dt)):
+        seen.clear()
+        ls.step()
+        if not (seen and ls.core.commanding and ls.core.followed):
+            continue
+        est, h = seen[-1]
+        truth = ls.sim.vehicle.state
+        rows = barrier_rows(truth.p_ned_m, truth.v_ned_mps, est, filt.cfg.barrier, filt.cfg.vehicle)
+        ok = np.isfinite(h) & (np.abs(h) < 100.0)
+        if ok.any():
+            worst = max(worst, float(np.abs(rows.h[ok] - h[ok]).max()))
+            checked += 1
+    assert checked > 300  # ticks with the intruder within 100 m of h = 0
+    assert worst <= 1e-3, worst
 
 
 @pytest.mark.slow

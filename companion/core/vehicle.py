@@ -122,3 +122,30 @@ class PointMassVehicle:
             vx, vy, vz = nx, ny, nz
         self.state = VehicleState(np.array((px, py, pz)), np.array((vx, vy, vz)))
         return self.state
+
+
+def predict_state(
+    p_ned_m: Vec,
+    v_ned_mps: Vec,
+    age_s: float,
+    held: Sequence[tuple[float, Vec]],
+    limits: VehicleConfig,
+) -> VehicleState:
+    """The own state `age_s` after it was measured, by the model: each setpoint of `held`
+    ((time after the measurement it took effect, s, ≤ 0 for the one in force then;
+    setpoint), in time order) flown until the next, constant velocity where none is. The
+    tick's neighbors are estimated at the tick's time; the state the rows read must be of
+    that time too (a 30 Hz state on a 50 Hz tick is up to 33 ms old: 0.4 m at 12 m/s)."""
+    p = np.asarray(p_ned_m, dtype=float)
+    v = np.asarray(v_ned_mps, dtype=float)
+    if age_s <= 0.0:
+        return VehicleState(p, v)
+    if not held or held[0][0] > 0.0:
+        return VehicleState(p + v * age_s, v)
+    car = PointMassVehicle(limits, p, v)
+    for i, (t0, u) in enumerate(held):
+        t1 = held[i + 1][0] if i + 1 < len(held) else age_s
+        t0, t1 = max(t0, 0.0), min(t1, age_s)
+        if t1 > t0:
+            car.step(u, t1 - t0)
+    return car.state

@@ -69,8 +69,8 @@ class TickRecord(TypedDict):
     """One control tick of the drone safety companion (local NED, SI units)."""
 
     t_s: Annotated[float, "tick time, companion clock, s"]
-    own_p_ned_m: Annotated[Vec3 | None, "own position, local NED, m"]
-    own_v_ned_mps: Annotated[Vec3 | None, "own velocity, local NED, m/s"]
+    own_p_ned_m: Annotated[Vec3 | None, "own position at t_s (the filter's), local NED, m"]
+    own_v_ned_mps: Annotated[Vec3 | None, "own velocity at t_s (the filter's), local NED, m/s"]
     commanding: Annotated[bool, "a setpoint was sent this tick"]
     not_ready: Annotated[str, "why no setpoint was sent ('' if sent)"]
     u_nom_ned_mps: Annotated[Vec3 | None, "nominal command, m/s"]
