@@ -24,10 +24,13 @@ from sim_bridge.scenario import (
 )
 from tests.conftest import ROOT
 from tools.campaign import (
+    BORN_OUTSIDE,
     FAULTS,
+    TOO_CLOSE,
     CampaignSpec,
     Envelope,
     aggregate,
+    birth_h_m,
     deviation_episodes,
     generate,
     load_spec,
@@ -464,13 +467,20 @@ def test_draws_that_cannot_happen_are_drawn_again_in_their_class() -> None:
     meeting point is close) is refused the same way."""
     spec, cfg = load_spec(ENVELOPE)
     redrawn = []
+    reasons = {f"{c}: {why}" for c in spec.classes for why in (TOO_CLOSE, BORN_OUTSIDE)}
     for i in range(40):
         enc, raw = generate(spec, i, cfg=cfg), generate(spec, i)
         assert min(start_margins_m(enc.scenario, cfg)) >= 0.0
+        assert min(birth_h_m(enc.scenario, cfg)) >= 0.0
         assert enc.cls == raw.cls and enc == generate(spec, i, cfg=cfg)
         if enc.rejected_draws:
-            assert min(start_margins_m(raw.scenario, cfg)) < 0.0
-            assert set(enc.rejected_draws) == {f"{enc.cls}: intruder too close at start"}
+            assert (
+                min(start_margins_m(raw.scenario, cfg)) < 0.0
+                or min(birth_h_m(raw.scenario, cfg)) < 0.0
+            )
+            assert set(enc.rejected_draws) <= reasons and all(
+                k.startswith(f"{enc.cls}: ") for k in enc.rejected_draws
+            )
             assert enc.scenario != raw.scenario and enc.in_envelope
             redrawn.append(enc.cls)
         else:
@@ -491,6 +501,40 @@ def test_draws_that_cannot_happen_are_drawn_again_in_their_class() -> None:
     assert sum(bool(e.rejected_draws) for e in fixed) >= 5
     assert all(min(start_margins_m(e.scenario, cfg)) >= 0.0 for e in fixed)
     assert all(e.cls == "loitering" for e in fixed)
+
+
+@pytest.mark.parametrize("index", [50, 164])
+def test_a_draw_first_reported_outside_its_certificate_is_drawn_again(
+    index: int, tmp_path: Path
+) -> None:
+    """Background spec: an intruder far enough to react to by physics (`start_margins_m`)
+    may still be first reported outside its certificate, the bound it is born with being
+    the companion's (k σ of ADS-B's assumed 15 m, the hidden half-second, its growth at
+    k σ_V or, without a velocity, at the speed bound of 13 m/s). Nothing certified can
+    start there; such a draw is refused (`birth_h_m` < 0) and drawn again. Flown, the
+    refused draw's first recorded h is below 0 (within 2 m of the prediction) and the
+    redrawn one's is not."""
+    from tools.sitl import Lockstep
+
+    spec, cfg = load_spec(BACKGROUND)
+    raw, enc = generate(spec, index), generate(spec, index, cfg=cfg)
+    assert min(start_margins_m(raw.scenario, cfg)) >= 0.0
+    assert enc.rejected_draws.get(f"{enc.cls}: {BORN_OUTSIDE}", 0) >= 1
+
+    def first_h(e: Any) -> float:
+        ls = Lockstep(e.scenario, method_config(cfg, "ours", e), tmp_path, record=False)
+        for _ in range(round(5.0 / ls.dt)):
+            ls.step()
+            assert ls.last_record is not None
+            nbs = ls.last_record["neighbors"]
+            if nbs and nbs[0]["h"] is not None:
+                return float(nbs[0]["h"])
+        raise AssertionError("no track in 5 s")
+
+    predicted = birth_h_m(raw.scenario, cfg)[0]
+    assert predicted < 0.0 and first_h(raw) < 0.0
+    assert abs(first_h(raw) - predicted) <= 2.0
+    assert birth_h_m(enc.scenario, cfg)[0] >= 0.0 and first_h(enc) >= 0.0
 
 
 def test_deviation_episodes_are_held_deviations_only() -> None:

@@ -76,7 +76,7 @@ def test_aggregate_reports_risk_nmac_nuisance_and_fallback_share() -> None:
 
 def test_aggregate_counts_softened_ticks_beside_one_intruder_slower_than_us() -> None:
     def row(
-        i: int, intruders: int, speed: float, softened: int, scale: float = 1.0
+        i: int, intruders: int, speed: float, softened: int, scale: float = 1.0, certified: int = 0
     ) -> dict[str, object]:
         r = _row(i, "ours", 20.0, 40.0, 0)
         r["intruders"] = intruders
@@ -85,11 +85,12 @@ def test_aggregate_counts_softened_ticks_beside_one_intruder_slower_than_us() ->
             "speed_scale": 1.1,
         }  # fmt: skip
         r["actions"] = {"pass": 100, "softened": softened}
+        r["softened_certified_ticks"] = certified
         return r
 
     rows = [
-        row(0, 1, 5.0, 0), row(1, 1, 7.9, 4), row(2, 1, 8.1, 9), row(3, 2, 3.0, 7),
-        row(4, 1, 2.0, 3, scale=0.9),
+        row(0, 1, 5.0, 0), row(1, 1, 7.9, 4, certified=1), row(2, 1, 8.1, 9, certified=9),
+        row(3, 2, 3.0, 7, certified=7), row(4, 1, 2.0, 3, scale=0.9, certified=2),
     ]  # fmt: skip
     m = aggregate(rows, ("ours",))["methods"]["ours"]
     # faster than us (2) or two intruders (3): outside the claim, not counted
@@ -97,3 +98,7 @@ def test_aggregate_counts_softened_ticks_beside_one_intruder_slower_than_us() ->
     assert m["slow_single_softened"] == 2 and m["slow_single_softened_ticks"] == 7
     # a simulated vehicle weaker than configured (4, accel_scale 0.9) breaks A3: split out
     assert m["slow_single_strong_encounters"] == 2 and m["slow_single_strong_softened"] == 1
+    # softened with the certificate holding (h ≥ 0): 1 and 4, 3 ticks; of the strong, 1
+    assert m["slow_single_certified_softened"] == 2
+    assert m["slow_single_certified_softened_ticks"] == 3
+    assert m["slow_single_strong_certified_softened"] == 1

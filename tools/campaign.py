@@ -5,7 +5,8 @@ is a pure function of (spec, i) and the companion configuration the spec names:
 `generate(spec, i, cfg=cfg)` builds its scenario, configuration changes and fault from
 `numpy.random.default_rng([spec.seed, i])`, drawn again (same class) from
 [spec.seed, i, 100 + attempt] while an intruder starts too close for the own vehicle to
-react (`start_margins_m`), so any encounter is replayed by its index
+react (`start_margins_m`) or is first reported outside its certificate (`birth_h_m`), so
+any encounter is replayed by its index
 (`companion campaign --spec F --replay I`). Each encounter is flown
 in lockstep (`tools.sitl.Lockstep`: the simulator's MAVLink bytes through the
 companion's decoder, tick and encoder, as in flight) once per method, plus once with the
@@ -47,7 +48,9 @@ from companion.config import (
     read_toml,
     rng,
 )
-from companion.core.barrier import q_distance, q_weights
+from companion.core.barrier import barrier_rows, q_distance, q_weights
+from companion.core.observer import EstimatorBank
+from companion.core.report import NeighborReport
 from companion.errors import ConfigError
 from companion.geodesy import LocalFrame
 from companion.logs.flightlog import json_safe
@@ -285,6 +288,7 @@ class Draws(Protocol):
 
 MAX_DRAWS = 200  # draws of one encounter's class before `generate` gives up
 TOO_CLOSE = "intruder too close at start"
+BORN_OUTSIDE = "first report outside its certificate"
 
 
 def start_margins_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
@@ -322,6 +326,57 @@ def start_margins_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
     return out
 
 
+def birth_h_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
+    """Per intruder: the certificate's value h (the largest candidate's, `barrier_rows`)
+    at the own start, from rest, for its first report as the companion would hold it at
+    t = 0: exact, dated as the decoder dates it (ADS-B: half the hidden second earlier),
+    with its source's configured accuracies and speed bound (`cfg.traffic`), a velocity
+    where its reports carry one; for an aircraft heard on several sources, the largest
+    over them. Below 0 the track is born outside its certificate: the theorem cannot apply
+    from its first report, and the rows can only recover (`start_margins_m` checks the
+    physics; this, the bound the companion starts from: k σ and the hidden latency, and
+    its growth, the velocity's k σ_V or the reachable ball's speed bound)."""
+    tr, bar = cfg.traffic, cfg.barrier
+    own = np.asarray(sc.own.start_ned_m, dtype=float)
+    out = []
+    for spec_i, motion in zip(sc.intruders, sc.build_motions(), strict=True):
+        best = -math.inf
+        for announce, model in spec_i.sources:
+            src = SOURCES[announce]
+            half = 0.5 * tr.adsb_hidden_latency_s if announce == "adsb" else 0.0
+            rep = NeighborReport(
+                spec_i.identity(announce),
+                -half,
+                np.asarray(motion.p_ned_m, dtype=float),
+                np.asarray(motion.v_ned_mps, dtype=float) if model.velocity_valid else None,
+                getattr(tr, src.accuracy_key),
+                announce,
+                getattr(tr, src.accuracy_key.replace("_accuracy_m", "_velocity_accuracy_mps")),
+                half,
+                tr.pressure_altitude_extra_m if model.altitude_type == "pressure" else 0.0,
+                tr.speed_max(announce, spec_i.emitter_type),
+            )
+            bank = EstimatorBank(cfg.estimator, bar.velocity_error_mps, bar.neighbor_accel_max_mps2)
+            bank.ingest(rep, 0.0)
+            _, est = bank.step(0.0)
+            if est.n:
+                rows = barrier_rows(own, np.zeros(3), est, cfg.filter.barrier, cfg.filter.vehicle)
+                best = max(best, float(rows.h[0]))
+        out.append(best)
+    return out
+
+
+def _impossible(enc: Encounter, cfg: CompanionConfig) -> str | None:
+    """Why an encounter cannot happen (None: it can): an intruder too close to react to,
+    or, in a geometry class, first reported outside its certificate (a fault class may
+    start there on purpose: boxed_in is eight intruders the fallback must meet)."""
+    if min(start_margins_m(enc.scenario, cfg), default=0.0) < 0.0:
+        return TOO_CLOSE
+    if enc.cls not in FAULTS and min(birth_h_m(enc.scenario, cfg), default=0.0) < 0.0:
+        return BORN_OUTSIDE
+    return None
+
+
 def generate(
     spec: CampaignSpec,
     index: int,
@@ -332,15 +387,15 @@ def generate(
     taken from it instead (tools.search: a point of the encounter space).
 
     With `cfg` (the companion configuration the spec names), a draw in which an intruder
-    starts too close to react to (`start_margins_m` < 0) is refused: the class stays the
+    starts too close to react to (`start_margins_m` < 0) or is first reported outside its
+    certificate (`birth_h_m` < 0) is refused: the class stays the
     one drawn and the rest is drawn again from stream [seed, index, 100 + attempt], up to
     `MAX_DRAWS` times (`rejected_draws` counts the refusals). With `draws` there is no
     redraw: the encounter is marked `invalid`. Without `cfg`, nothing is checked."""
     if draws is not None:
         enc = _draw(spec, index, draws, None)
-        if cfg is not None and min(start_margins_m(enc.scenario, cfg), default=0.0) < 0.0:
-            enc = dataclasses.replace(enc, invalid=TOO_CLOSE)
-        return enc
+        why = None if cfg is None else _impossible(enc, cfg)
+        return enc if why is None else dataclasses.replace(enc, invalid=why)
     rejected = Counter[str]()
     cls: str | None = None
     for attempt in range(MAX_DRAWS):
@@ -349,12 +404,14 @@ def generate(
         if cfg is None:
             return enc
         cls = enc.cls
-        if min(start_margins_m(enc.scenario, cfg), default=0.0) >= 0.0:
+        why = _impossible(enc, cfg)
+        if why is None:
             return dataclasses.replace(enc, rejected_draws=dict(rejected))
-        rejected[f"{cls}: {TOO_CLOSE}"] += 1
+        rejected[f"{cls}: {why}"] += 1
     raise ConfigError(
         f"encounter {index} of {spec.name}: no draw of class {cls!r} in {MAX_DRAWS} has every "
-        "intruder far enough from the own start to react (tools.campaign.start_margins_m)"
+        "intruder far enough from the own start to react and first reported inside its "
+        "certificate (tools.campaign.start_margins_m, birth_h_m)"
     )
 
 
@@ -754,6 +811,10 @@ def run_method(
     deviating: list[bool] = []
     qp = Counter[str]()
     actions = Counter[str]()
+    # softened ticks at which every neighbor's certificate held (each h ≥ 0): the rows were
+    # infeasible inside the theorem's h ≥ 0, so (A4) or (A3) failed there; the others are
+    # recoveries (a track born inside its candidates, a report that moved the estimate in)
+    certified_softened = 0
     covered = checked = merged_ticks = mixed_ticks = 0
     bad_setpoints = 0
     stale_setpoints = 0
@@ -785,6 +846,10 @@ def run_method(
         prev = own
         act = rec["action"]
         actions[act] += 1
+        if act == "softened" and rec["neighbors"]:
+            certified_softened += all(
+                nb["h"] is not None and nb["h"] >= 0.0 for nb in rec["neighbors"]
+            )
         qp[rec["qp_status"]] += 1
         intervening.append(act not in ("pass", "none"))
         u_nom, u_cmd = rec["u_nom_ned_mps"], rec["u_cmd_ned_mps"]
@@ -850,6 +915,7 @@ def run_method(
         "qp_status": dict(qp),
         "actions": dict(actions),
         "softened_ticks": actions.get("softened", 0),
+        "softened_certified_ticks": certified_softened,
         "commanding_ticks": commanding_ticks,
         "bad_setpoints": bad_setpoints,
         "stale_setpoints": stale_setpoints,
@@ -1027,6 +1093,10 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
         """How many of `rows` had a softened tick."""
         return sum(r["actions"].get("softened", 0) > 0 for r in rows)
 
+    def certified(rows: list[dict[str, Any]]) -> int:
+        """How many of `rows` had a softened tick with every neighbor's h ≥ 0."""
+        return sum(r.get("softened_certified_ticks", 0) > 0 for r in rows)
+
     # One intruder drawn slower than our cruise (a manoeuvring or loitering one may fly
     # faster): issue 36 asks for no softened tick there at any report link inside the
     # envelope.
@@ -1081,6 +1151,12 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
         "slow_single_softened_ticks": sum(r["actions"].get("softened", 0) for r in slow),
         "slow_single_strong_encounters": len(strong),
         "slow_single_strong_softened": softened(strong),
+        # ... with the certificate holding at that tick (h ≥ 0): inside the theorem
+        "slow_single_certified_softened": certified(slow),
+        "slow_single_certified_softened_ticks": sum(
+            r.get("softened_certified_ticks", 0) for r in slow
+        ),
+        "slow_single_strong_certified_softened": certified(strong),
     }
 
 
@@ -1157,6 +1233,7 @@ CSV_COLUMNS = (
     "deviation_episodes", "lead_time_s", "velocity_reported",
     "bound_coverage", "bad_setpoints", "stale_setpoints", "resume_after_fault_s",
     "merged_track_ticks", "mixed_track_ticks", "expected_held", "softened_ticks",
+    "softened_certified_ticks",
 )  # fmt: skip
 
 

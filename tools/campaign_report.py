@@ -145,6 +145,8 @@ def write_html(out: Path, doc: dict[str, Any], rows: list[dict[str, Any]]) -> Pa
         "interventions_per_conflict", "intervention_s_per_conflict", "fallback_share",
         "slow_single_encounters", "slow_single_softened", "slow_single_softened_ticks",
         "slow_single_strong_encounters", "slow_single_strong_softened",
+        "slow_single_certified_softened", "slow_single_certified_softened_ticks",
+        "slow_single_strong_certified_softened",
     ]  # fmt: skip
     fault_rows = [{"fault": k} | v for k, v in agg["faults"].items()]
     spec_arg = (
@@ -160,7 +162,8 @@ def write_html(out: Path, doc: dict[str, Any], rows: list[dict[str, Any]]) -> Pa
     ]  # fmt: skip
     rejected = doc.get("rejected_draws") or {}
     refused = (
-        " Draws refused as impossible (an intruder too close to react to at the start) and "
+        " Draws refused as impossible (an intruder too close to react to at the start, or"
+        " first reported outside its certificate) and "
         f"drawn again: {html.escape(', '.join(f'{k} ({v})' for k, v in rejected.items()))}."
         if rejected
         else ""

@@ -51,16 +51,23 @@ def _ci(x: float | None, ci: Sequence[float] | None) -> str:
 
 
 def _slow_single(m: dict[str, Any]) -> str:
-    """Encounters with a softened tick beside one intruder slower than us, and of those
-    whose simulated vehicle is no weaker than configured (where campaign.json has them)."""
+    """Encounters with a softened tick beside one intruder slower than us, of those whose
+    simulated vehicle is no weaker than configured, and of both with a softened tick at
+    which the certificate held (h ≥ 0; where campaign.json has them)."""
     if "slow_single_encounters" not in m:
         return "–"
     out = f"{m['slow_single_softened']} of {m['slow_single_encounters']}"
     if "slow_single_strong_encounters" in m:
         out += (
             f" ({m['slow_single_strong_softened']} of {m['slow_single_strong_encounters']} "
-            "with limits ≥ configured)"
+            "with limits ≥ configured"
         )
+        if "slow_single_certified_softened" in m:
+            out += (
+                f"; {m['slow_single_certified_softened']} "
+                f"({m['slow_single_strong_certified_softened']}) at a tick with h ≥ 0"
+            )
+        out += ")"
     return out
 
 
@@ -94,7 +101,8 @@ def campaign(doc: Doc) -> str:
     ]  # fmt: skip
     rejected = doc.get("rejected_draws") or {}
     note = (
-        "\n\nDraws refused as impossible (an intruder too close to the start to react): "
+        "\n\nDraws refused as impossible (an intruder too close to the start to react, or "
+        "first reported outside its certificate): "
         + ", ".join(f"{k} {v}" for k, v in rejected.items())
         if rejected
         else ""

@@ -8,7 +8,8 @@ stay fixed, so a point is one deterministic encounter. CMA-ES (the `cma` package
 minimises min true separation / r_min of one method over a budget of flights; an encounter
 drawn outside the design envelope scores `_OUTSIDE_PENALTY` higher, so what is found lies
 inside it. A point whose encounter cannot happen (an intruder starting closer than the own
-vehicle needs to react from rest, `tools.campaign.start_margins_m`) is not flown: it scores
+vehicle needs to react from rest, `tools.campaign.start_margins_m`, or first reported outside
+its certificate, `birth_h_m`) is not flown: it scores
 `_INVALID_SCORE` plus its shortfall in metres, above every flown point's score (their
 ratios capped at `_RATIO_CAP`), so it is never the worst found; the result counts such
 points. This is what adaptive stress
@@ -34,6 +35,7 @@ from companion.errors import ConfigError
 from .campaign import (
     CampaignSpec,
     Encounter,
+    birth_h_m,
     generate,
     quiet_worker_logs,
     run_method,
@@ -133,7 +135,7 @@ def _evaluate(args: tuple[CampaignSpec, CompanionConfig, str, tuple[float, ...]]
     quiet_worker_logs()
     enc = encounter_at(spec, x, base)
     if enc.invalid is not None:
-        short_m = -min(start_margins_m(enc.scenario, base))
+        short_m = -min(*start_margins_m(enc.scenario, base), *birth_h_m(enc.scenario, base))
         score = _INVALID_SCORE + short_m  # graded: towards the points that can happen
         return Flight(x, score, math.nan, enc.in_envelope, enc.cls, dict(enc.params), enc.invalid)
     row = run_method(enc, base, method)
