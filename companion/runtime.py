@@ -250,7 +250,9 @@ class CompanionCore:
         self.setpoints_sent = 0
         # The setpoints sent lately (tick time, setpoint): what the vehicle has flown since
         # its last state was measured (`_own_now`).
-        self._sent: deque[tuple[float, Arr]] = deque(maxlen=8)
+        self._sent: deque[tuple[float, Arr]] = deque(
+            maxlen=math.ceil(d.own_state_timeout_s * d.tick_hz) + 2
+        )
         self.reports_used = 0
         self.rejected_fleet: Counter[str] = Counter()
         self._events: list[TickEvent] = []
@@ -546,6 +548,7 @@ class CompanionCore:
                 self._event("commanding_stop", reason)
                 self._end_episodes()
             self.commanding = False
+            self._sent.clear()  # what the vehicle flew meanwhile is not ours
             self.followed = False  # a mode change while we are not commanding is no override
             self.stream_since_s = None
             if self.takeover is not None and reason != "own state lost":
@@ -606,11 +609,11 @@ class CompanionCore:
         held: list[tuple[float, Arr]] = []
         st = self.status
         if self.commanding and st is not None and st.offboard:
-            for t_sent, u in self._sent:
+            for t_sent, u in reversed(self._sent):  # back to the one in force at the state
+                held.append((t_sent - own.t_s, u))
                 if t_sent <= own.t_s:
-                    held = [(t_sent - own.t_s, u)]
-                else:
-                    held.append((t_sent - own.t_s, u))
+                    break
+            held.reverse()
         now = predict_state(own.p_ned_m, own.v_ned_mps, t_s - own.t_s, held, self.cfg.vehicle)
         return now.p_ned_m, now.v_ned_mps
 

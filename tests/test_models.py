@@ -4,7 +4,12 @@ import numpy as np
 import pytest
 
 from companion.config import VehicleConfig
-from companion.core.vehicle import PointMassVehicle, effective_setpoint, velocity_rate
+from companion.core.vehicle import (
+    PointMassVehicle,
+    effective_setpoint,
+    predict_state,
+    velocity_rate,
+)
 from sim_bridge import intruders as im
 
 
@@ -27,6 +32,31 @@ def test_acceleration_and_speed_limits() -> None:
     assert np.linalg.norm(veh.state.v_ned_mps) == pytest.approx(10.0, abs=1e-3)
     u = np.array([30.0, 0.0, 0.0])
     assert effective_setpoint(u, np.zeros(3), lim) == pytest.approx([0.3 * 4.0, 0.0, 0.0])
+
+
+def test_a_state_is_flown_forward_under_the_setpoints_sent_since() -> None:
+    """`predict_state`: the setpoint in force at the measurement and those sent after, each
+    until the next, as the simulator's vehicle flies them (the same model); before the
+    first known setpoint, and with none, constant velocity; a state newer than the tick
+    (a clock step back) as it is."""
+    veh = VehicleConfig(tau_s=0.3)
+    p0, v0 = np.array([1.0, 2.0, -50.0]), np.array([4.0, -1.0, 0.5])
+    u1, u2 = np.array([8.0, 0.0, 0.0]), np.array([0.0, 6.0, -1.0])
+    truth = PointMassVehicle(veh, p0, v0)
+    truth.step(u1, 0.012)
+    truth.step(u2, 0.021)
+    got = predict_state(p0, v0, 0.033, [(-0.008, u1), (0.012, u2)], veh)
+    assert np.allclose(got.p_ned_m, truth.state.p_ned_m, atol=1e-9)
+    assert np.allclose(got.v_ned_mps, truth.state.v_ned_mps, atol=1e-9)
+    assert not np.allclose(got.v_ned_mps, v0, atol=0.1)  # it did change the velocity
+    late = predict_state(p0, v0, 0.033, [(0.012, u2)], veh)
+    after = PointMassVehicle(veh, p0 + v0 * 0.012, v0)
+    after.step(u2, 0.021)
+    assert np.allclose(late.p_ned_m, after.state.p_ned_m, atol=1e-9)
+    none = predict_state(p0, v0, 0.033, [], veh)
+    assert np.allclose(none.p_ned_m, p0 + v0 * 0.033) and np.array_equal(none.v_ned_mps, v0)
+    early = predict_state(p0, v0, -0.01, [(-0.008, u1)], veh)  # a state from the future
+    assert np.array_equal(early.p_ned_m, p0) and np.array_equal(early.v_ned_mps, v0)
 
 
 def test_motion_models_deterministic_and_bounded() -> None:

@@ -140,8 +140,11 @@ def predict_state(
     v = np.asarray(v_ned_mps, dtype=float)
     if age_s <= 0.0:
         return VehicleState(p, v)
-    if not held or held[0][0] > 0.0:
-        return VehicleState(p + v * age_s, v)
+    first = held[0][0] if held else age_s
+    if first > 0.0:  # no setpoint known to be in force yet: constant velocity until one is
+        p = p + v * min(first, age_s)
+        if first >= age_s:
+            return VehicleState(p, v)
     car = PointMassVehicle(limits, p, v)
     for i, (t0, u) in enumerate(held):
         t1 = held[i + 1][0] if i + 1 < len(held) else age_s
