@@ -248,8 +248,8 @@ class CompanionCore:
         self.last_collision_s = -math.inf
         self.ticks = 0
         self.setpoints_sent = 0
-        # The setpoints sent lately (tick time, setpoint): what the vehicle has flown since
-        # its last state was measured (`_own_now`).
+        # The setpoints sent lately (tick time, s; setpoint, m/s): what the vehicle has flown
+        # since its last state was measured (`_own_now`; those of this stream only).
         self._sent: deque[tuple[float, Arr]] = deque(
             maxlen=math.ceil(d.own_state_timeout_s * d.tick_hz) + 2
         )
@@ -548,7 +548,6 @@ class CompanionCore:
                 self._event("commanding_stop", reason)
                 self._end_episodes()
             self.commanding = False
-            self._sent.clear()  # what the vehicle flew meanwhile is not ours
             self.followed = False  # a mode change while we are not commanding is no override
             self.stream_since_s = None
             if self.takeover is not None and reason != "own state lost":
@@ -607,9 +606,13 @@ class CompanionCore:
         own = self.own
         assert own is not None
         held: list[tuple[float, Arr]] = []
-        st = self.status
-        if self.commanding and st is not None and st.offboard:
-            for t_sent, u in reversed(self._sent):  # back to the one in force at the state
+        st, since = self.status, self.stream_since_s
+        if self.commanding and since is not None and st is not None and st.offboard:
+            # back to the one in force at the state, within this stream (an earlier one's
+            # setpoints are not what the vehicle flew meanwhile)
+            for t_sent, u in reversed(self._sent):
+                if t_sent < since:
+                    break
                 held.append((t_sent - own.t_s, u))
                 if t_sent <= own.t_s:
                     break

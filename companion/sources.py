@@ -26,6 +26,7 @@ class Source:
     # theirs) and its speed bound.
     enable: str
     accuracy_key: str
+    velocity_accuracy_key: str  # its configured 95 % velocity accuracy ("": its reports')
     speed_key: str
     accuracy: str  # what `NeighborReport.accuracy_m` is for it
     simulated: bool  # `sim_bridge` scenarios can announce an intruder on it
@@ -36,24 +37,27 @@ SOURCES: dict[str, Source] = {
     s.name: s
     for s in (
         Source(
-            "adsb", "ADSB_VEHICLE", "icao", "adsb", "adsb_accuracy_m", "adsb_speed_max_mps",
+            "adsb", "ADSB_VEHICLE", "icao", "adsb", "adsb_accuracy_m",
+            "adsb_velocity_accuracy_mps", "adsb_speed_max_mps",
             "configured: ADSB_VEHICLE carries no NACp", True, True,
         ),
         Source(
             "mavlink", "GLOBAL_POSITION_INT of another system", "sys", "cooperative",
-            "cooperative_accuracy_m", "cooperative_speed_max_mps", "configured", True,
+            "cooperative_accuracy_m", "cooperative_velocity_accuracy_mps",
+            "cooperative_speed_max_mps", "configured", True,
         ),
         Source(
             "remote_id", "OPEN_DRONE_ID_LOCATION (+ BASIC_ID)", "rid", "remote_id",
-            "remote_id_accuracy_m", "remote_id_speed_max_mps",
+            "remote_id_accuracy_m", "remote_id_velocity_accuracy_mps", "remote_id_speed_max_mps",
             "its accuracy enums; configured where they say unknown", True, True,
         ),
         Source(
-            "utm", "UTM_GLOBAL_POSITION", "utm", "utm", "utm_accuracy_m", "utm_speed_max_mps",
+            "utm", "UTM_GLOBAL_POSITION", "utm", "utm", "utm_accuracy_m",
+            "utm_velocity_accuracy_mps", "utm_speed_max_mps",
             "its h_acc as a 95 % radius; configured where it is 0", True,
         ),
         Source(
-            "mqtt", "the fleet feed (MQTT)", "fleet", "", "", "cooperative_speed_max_mps",
+            "mqtt", "the fleet feed (MQTT)", "fleet", "", "", "", "cooperative_speed_max_mps",
             "the sender's own; mqtt.fleet_accuracy_m where it states none", False,
         ),
     )

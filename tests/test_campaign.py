@@ -513,7 +513,7 @@ def test_a_draw_first_reported_outside_its_certificate_is_drawn_again(
     k σ_V or, without a velocity, at the speed bound of 13 m/s). Nothing certified can
     start there; such a draw is refused (`birth_h_m` < 0) and drawn again. Flown, the
     refused draw's first recorded h is below 0 (within 2 m of the prediction) and the
-    redrawn one's is not."""
+    redrawn one's is not. A fault class starts where it was drawn (boxed_in, inside)."""
     from tools.sitl import Lockstep
 
     spec, cfg = load_spec(BACKGROUND)
@@ -531,6 +531,8 @@ def test_a_draw_first_reported_outside_its_certificate_is_drawn_again(
                 return float(nbs[0]["h"])
         raise AssertionError("no track in 5 s")
 
+    boxed = dataclasses.replace(spec, classes={"boxed_in": 1.0})  # a fault class: not checked
+    assert min(birth_h_m(generate(boxed, 3, cfg=cfg).scenario, cfg)) < 0.0
     predicted = birth_h_m(raw.scenario, cfg)[0]
     assert predicted < 0.0 and first_h(raw) < 0.0
     assert abs(first_h(raw) - predicted) <= 2.0

@@ -66,26 +66,39 @@ def test_the_rows_read_the_own_state_at_the_ticks_time(
     sent since (`CompanionCore._own_now`): on head_on (the simulated lag is the modelled
     one), every commanding tick's h from the state the filter read is the h of the
     simulator's true state at that tick to 1 mm. Read as measured (before), the ticks
-    between two states were certified up to 0.3 m off, in both directions, tick to tick."""
+    between two states were certified up to 0.3 m off, in both directions, tick to tick.
+    Before the vehicle follows (OFFBOARD), the state is flown at constant velocity; the
+    record holds the state the filter read."""
     ls = Lockstep(load_scenario(SCENARIOS / "head_on.toml"), CFG, tmp_path, record=False)
     filt = ls.core.filter
     assert isinstance(filt, SafetyFilter)
     step = filt.step
-    seen: list[tuple[Any, Any]] = []
+    seen: list[tuple[Any, Any, Any, Any]] = []
 
     def spy(p: Any, v: Any, u: Any, est: Any, goal: Any = None) -> Any:
         res = step(p, v, u, est, goal)
-        seen.append((est, res.h))
+        seen.append((np.array(p), np.array(v), est, res.h))
         return res
 
     monkeypatch.setattr(filt, "step", spy)
     worst = checked = 0.0
+    unfollowed = 0
     for _ in range(round(30.0 / ls.dt)):
         seen.clear()
         ls.step()
-        if not (seen and ls.core.commanding and ls.core.followed):
+        if not seen:
             continue
-        est, h = seen[-1]
+        p, v, est, h = seen[-1]
+        rec, own = ls.last_record, ls.core.own
+        assert rec is not None and own is not None
+        assert rec["own_p_ned_m"] == p.tolist() and rec["own_v_ned_mps"] == v.tolist()
+        if not (ls.core.commanding and ls.core.followed):  # not flying our setpoints yet
+            age_s = ls.sim.t_s - own.t_s
+            assert np.allclose(p, own.p_ned_m + own.v_ned_mps * age_s) and np.allclose(
+                v, own.v_ned_mps
+            )
+            unfollowed += 1
+            continue
         truth = ls.sim.vehicle.state
         rows = barrier_rows(truth.p_ned_m, truth.v_ned_mps, est, filt.cfg.barrier, filt.cfg.vehicle)
         ok = np.isfinite(h) & (np.abs(h) < 100.0)
@@ -93,6 +106,7 @@ def test_the_rows_read_the_own_state_at_the_ticks_time(
             worst = max(worst, float(np.abs(rows.h[ok] - h[ok]).max()))
             checked += 1
     assert checked > 300  # ticks with the intruder within 100 m of h = 0
+    assert unfollowed > 10  # before OFFBOARD: constant velocity
     assert worst <= 1e-3, worst
 
 

@@ -12,7 +12,7 @@ import pytest
 
 from companion.cli import main
 from tests.conftest import ROOT
-from tools.campaign import BORN_OUTSIDE, TOO_CLOSE, load_spec, run_method
+from tools.campaign import BORN_OUTSIDE, TOO_CLOSE, impossible, load_spec, run_method
 from tools.search import (
     _INVALID_SCORE,
     DIMENSIONS,
@@ -84,8 +84,8 @@ def test_search_command_writes_the_worst_and_its_replay(
 
 
 def test_a_point_that_cannot_happen_is_scored_invalid_and_never_the_worst() -> None:
-    """An overtaking point whose intruder starts too close to react to (or is first reported
-    outside its certificate) is not flown: its
+    """An overtaking point whose intruder starts too close to react to, or is first reported
+    outside its certificate, is not flown: its
     score lies above every flown point's (even an infinite ratio outside the envelope), the
     worst found is a flown point, and the summary counts it."""
     spec, cfg = load_spec(SMALL)
@@ -99,6 +99,9 @@ def test_a_point_that_cannot_happen_is_scored_invalid_and_never_the_worst() -> N
     assert encounter_at(spec, x).invalid is None  # not checked without the configuration
     bad = _evaluate((spec, cfg, "ours", tuple(float(v) for v in x)))
     assert bad.invalid in (TOO_CLOSE, BORN_OUTSIDE) and math.isnan(bad.min_sep_ratio)
+    why = impossible(encounter_at(spec, x), cfg)
+    assert why is not None and why[0] == bad.invalid and why[1] > 0.0
+    assert bad.score == _INVALID_SCORE + why[1]  # graded by its shortfall
     assert bad.score > _INVALID_SCORE > flown_score(math.inf, False) > flown_score(50.0, True)
     ok = Flight((0.5,) * DIMENSIONS, flown_score(50.0, True), 50.0, True, "overtaking", {})
     res = SearchResult("ours", 3, [bad, ok, bad])

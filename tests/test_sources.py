@@ -20,7 +20,8 @@ TRAFFIC = {f.name: f for f in dataclasses.fields(TrafficConfig)}
 def test_each_source_names_keys_the_configuration_has(name: str) -> None:
     src = SOURCES[name]
     assert src.name == name
-    for key, kind in ((src.enable, "bool"), (src.accuracy_key, "float"), (src.speed_key, "float")):
+    keys = (src.accuracy_key, src.velocity_accuracy_key, src.speed_key)
+    for key, kind in ((src.enable, "bool"), *((k, "float") for k in keys)):
         if key:
             assert TRAFFIC[key].type == kind, key
     assert src.track_kind in typing.get_args(tracks.Kind)
@@ -28,9 +29,15 @@ def test_each_source_names_keys_the_configuration_has(name: str) -> None:
 
 def test_every_switch_accuracy_and_speed_bound_of_the_configuration_is_a_sources() -> None:
     """A key the table does not name is a source the readers would not know."""
-    named = {k for s in SOURCES.values() for k in (s.enable, s.accuracy_key, s.speed_key)}
+    named = {
+        k
+        for s in SOURCES.values()
+        for k in (s.enable, s.accuracy_key, s.velocity_accuracy_key, s.speed_key)
+    }
     switches = {n for n, f in TRAFFIC.items() if f.type == "bool"}
-    per_source = {n for n in TRAFFIC if n.endswith(("_speed_max_mps", "_accuracy_m"))}
+    per_source = {
+        n for n in TRAFFIC if n.endswith(("_speed_max_mps", "_accuracy_m", "_accuracy_mps"))
+    }
     extra = {"adsb_uav_speed_max_mps"}  # ADS-B's UAV category: `TrafficConfig.speed_max`
     assert switches | per_source - extra == named - {""}
 

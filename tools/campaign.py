@@ -327,53 +327,58 @@ def start_margins_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
 
 
 def birth_h_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
-    """Per intruder: the certificate's value h (the largest candidate's, `barrier_rows`)
-    at the own start, from rest, for its first report as the companion would hold it at
-    t = 0: exact, dated as the decoder dates it (ADS-B: half the hidden second earlier),
-    with its source's configured accuracies and speed bound (`cfg.traffic`), a velocity
-    where its reports carry one; for an aircraft heard on several sources, the largest
-    over them. Below 0 the track is born outside its certificate: the theorem cannot apply
-    from its first report, and the rows can only recover (`start_margins_m` checks the
-    physics; this, the bound the companion starts from: k σ and the hidden latency, and
-    its growth, the velocity's k σ_V or the reachable ball's speed bound)."""
+    """Per intruder: the certificate's h (`barrier_rows`) at the own start, from rest, for
+    its first report at t = 0 as the companion holds it: exact, dated as the decoder dates
+    ADS-B (`adsb_latency_s` and half the hidden second earlier), with its source's
+    configured accuracies, altitude offset bound and speed bound, a velocity where its
+    reports carry one (Remote ID and UTM state their own accuracies: the configured ones,
+    their worst, make this stricter there). Each source's first report starts a track of
+    its own, so an aircraft heard on several has the smallest. Below 0 the track is born
+    outside its certificate (docs/design.md §4.5, "Where a softened tick comes from")."""
     tr, bar = cfg.traffic, cfg.barrier
     own = np.asarray(sc.own.start_ned_m, dtype=float)
+    extra_m = {"adsb": tr.pressure_altitude_extra_m, "remote_id": tr.remote_id_baro_extra_m}
     out = []
     for spec_i, motion in zip(sc.intruders, sc.build_motions(), strict=True):
-        best = -math.inf
+        worst = math.inf
         for announce, model in spec_i.sources:
             src = SOURCES[announce]
-            half = 0.5 * tr.adsb_hidden_latency_s if announce == "adsb" else 0.0
+            half_s = 0.5 * tr.adsb_hidden_latency_s if announce == "adsb" else 0.0
+            late_s = tr.adsb_latency_s + half_s if announce == "adsb" else 0.0
             rep = NeighborReport(
                 spec_i.identity(announce),
-                -half,
+                -late_s,
                 np.asarray(motion.p_ned_m, dtype=float),
                 np.asarray(motion.v_ned_mps, dtype=float) if model.velocity_valid else None,
                 getattr(tr, src.accuracy_key),
                 announce,
-                getattr(tr, src.accuracy_key.replace("_accuracy_m", "_velocity_accuracy_mps")),
-                half,
-                tr.pressure_altitude_extra_m if model.altitude_type == "pressure" else 0.0,
+                getattr(tr, src.velocity_accuracy_key),
+                half_s,
+                extra_m.get(announce, 0.0) if model.altitude_type == "pressure" else 0.0,
                 tr.speed_max(announce, spec_i.emitter_type),
             )
             bank = EstimatorBank(cfg.estimator, bar.velocity_error_mps, bar.neighbor_accel_max_mps2)
             bank.ingest(rep, 0.0)
             _, est = bank.step(0.0)
-            if est.n:
+            if est.n:  # a report the bank refuses starts no track and asks for no row
                 rows = barrier_rows(own, np.zeros(3), est, cfg.filter.barrier, cfg.filter.vehicle)
-                best = max(best, float(rows.h[0]))
-        out.append(best)
+                worst = min(worst, float(rows.h[0]))
+        out.append(worst)
     return out
 
 
-def _impossible(enc: Encounter, cfg: CompanionConfig) -> str | None:
-    """Why an encounter cannot happen (None: it can): an intruder too close to react to,
-    or, in a geometry class, first reported outside its certificate (a fault class may
-    start there on purpose: boxed_in is eight intruders the fallback must meet)."""
-    if min(start_margins_m(enc.scenario, cfg), default=0.0) < 0.0:
-        return TOO_CLOSE
-    if enc.cls not in FAULTS and min(birth_h_m(enc.scenario, cfg), default=0.0) < 0.0:
-        return BORN_OUTSIDE
+def impossible(enc: Encounter, cfg: CompanionConfig) -> tuple[str, float] | None:
+    """Why an encounter cannot happen and by how much (m), or None: an intruder too close
+    to react to (`start_margins_m`), or, in a geometry class, first reported outside its
+    certificate (`birth_h_m`; a fault class may start there on purpose: boxed_in's eight
+    intruders are for the fallback)."""
+    short_m = -min(start_margins_m(enc.scenario, cfg), default=0.0)
+    if short_m > 0.0:
+        return TOO_CLOSE, short_m
+    if enc.cls not in FAULTS:
+        short_m = -min(birth_h_m(enc.scenario, cfg), default=0.0)
+        if short_m > 0.0:
+            return BORN_OUTSIDE, short_m
     return None
 
 
@@ -394,8 +399,8 @@ def generate(
     redraw: the encounter is marked `invalid`. Without `cfg`, nothing is checked."""
     if draws is not None:
         enc = _draw(spec, index, draws, None)
-        why = None if cfg is None else _impossible(enc, cfg)
-        return enc if why is None else dataclasses.replace(enc, invalid=why)
+        why = None if cfg is None else impossible(enc, cfg)
+        return enc if why is None else dataclasses.replace(enc, invalid=why[0])
     rejected = Counter[str]()
     cls: str | None = None
     for attempt in range(MAX_DRAWS):
@@ -404,10 +409,10 @@ def generate(
         if cfg is None:
             return enc
         cls = enc.cls
-        why = _impossible(enc, cfg)
+        why = impossible(enc, cfg)
         if why is None:
             return dataclasses.replace(enc, rejected_draws=dict(rejected))
-        rejected[f"{cls}: {why}"] += 1
+        rejected[f"{cls}: {why[0]}"] += 1
     raise ConfigError(
         f"encounter {index} of {spec.name}: no draw of class {cls!r} in {MAX_DRAWS} has every "
         "intruder far enough from the own start to react and first reported inside its "

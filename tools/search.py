@@ -35,11 +35,10 @@ from companion.errors import ConfigError
 from .campaign import (
     CampaignSpec,
     Encounter,
-    birth_h_m,
     generate,
+    impossible,
     quiet_worker_logs,
     run_method,
-    start_margins_m,
 )
 
 DIMENSIONS = 64  # draws one encounter may take (a converging one with ten intruders uses ~90)
@@ -133,11 +132,11 @@ def flown_score(min_sep_ratio: float, in_envelope: bool) -> float:
 def _evaluate(args: tuple[CampaignSpec, CompanionConfig, str, tuple[float, ...]]) -> Flight:
     spec, base, method, x = args
     quiet_worker_logs()
-    enc = encounter_at(spec, x, base)
-    if enc.invalid is not None:
-        short_m = -min(*start_margins_m(enc.scenario, base), *birth_h_m(enc.scenario, base))
-        score = _INVALID_SCORE + short_m  # graded: towards the points that can happen
-        return Flight(x, score, math.nan, enc.in_envelope, enc.cls, dict(enc.params), enc.invalid)
+    enc = encounter_at(spec, x)
+    why = impossible(enc, base)
+    if why is not None:
+        score = _INVALID_SCORE + why[1]  # graded by the shortfall: towards what can happen
+        return Flight(x, score, math.nan, enc.in_envelope, enc.cls, dict(enc.params), why[0])
     row = run_method(enc, base, method)
     ratio = float(row["min_sep_ratio"])
     return Flight(
