@@ -73,6 +73,12 @@ def test_search_command_writes_the_worst_and_its_replay(
     doc = json.loads((tmp_path / "search-cpa_switch.json").read_text())
     assert doc["flights"] == 6 and len(doc["best_so_far"]) == 6
     assert "--replay-search" in doc["replay"]
+    page = tmp_path / "results.md"  # `companion results` prints it with its provenance
+    assert main(["results", str(tmp_path / "search-cpa_switch.json"), "--out", str(page)]) == 0
+    text = page.read_text()
+    assert doc["provenance"]["command"] in text and doc["provenance"]["code"] in text
+    row = next(line for line in text.splitlines() if line.startswith("| cpa_switch |"))
+    assert f"| {doc['worst']['class']} |" in row and "| 6 |" in row
     capsys.readouterr()
     found = tmp_path / "search-cpa_switch.json"
     out = tmp_path / "replay"

@@ -277,9 +277,10 @@ def _search(args: argparse.Namespace, spec: CampaignSpec, cfg: CompanionConfig, 
 
     out.mkdir(parents=True, exist_ok=True)
     methods = args.method or list(spec.methods)
+    prov = _provenance()  # the code as the search starts
     for method in methods:
         res = search(spec, cfg, method, args.budget, args.seed, args.workers)
-        doc = summary(res, args.spec, out)
+        doc = {"provenance": prov, **summary(res, args.spec, out)}
         (out / f"search-{method}.json").write_text(json.dumps(json_safe(doc), indent=2) + "\n")
         w = doc["worst"]
         print(

@@ -112,6 +112,27 @@ def campaign(doc: Doc) -> str:
     return f"## Campaign `{name}`\n\n{_source(doc)}.{wall}\n\n{_table(header, rows)}{note}\n"
 
 
+def search(doc: Doc) -> str:
+    """`companion campaign --search`: the worst encounter found within the budget."""
+    w = doc["worst"]
+    row = [
+        doc["method"], _cell(doc["budget"]), _cell(w["min_sep_ratio"]), w["class"],
+        "inside" if w["in_envelope"] else "outside", _cell(w["found_at_flight"]),
+        _cell(doc["invalid_flights"]), _cell(doc["violation_found"]),
+    ]  # fmt: skip
+    header = [
+        "method", "flights", "worst min sep / r_min", "class", "envelope", "found at flight",
+        "not flown (cannot happen)", "loss of separation found",
+    ]  # fmt: skip
+    reasons = ", ".join(f"{k} {v}" for k, v in doc.get("invalid_reasons", {}).items())
+    note = f"\n\nNot flown: {reasons}" if reasons else ""
+    took = f" It took {doc['elapsed_s'] / 60:.1f} min of wall time." if "elapsed_s" in doc else ""
+    return (
+        f"## Falsification search ({doc['method']})\n\n{_source(doc)}.{took}\n\n"
+        f"{_table(header, [row])}{note}\n"
+    )
+
+
 def bench_tick(doc: Doc) -> str:
     """`companion bench tick --json`: tick cost beside the bare solve."""
     rows = [
@@ -198,6 +219,8 @@ def bench_codec(doc: Doc) -> str:
 def _kind(doc: Doc) -> Callable[[Doc], str]:
     if "aggregate" in doc and "spec" in doc:
         return campaign
+    if "best_so_far" in doc and "worst" in doc:
+        return search
     rows = doc.get("rows") or [{}]
     if "overhead_ratio_p50" in rows[0]:
         return bench_tick
@@ -212,8 +235,8 @@ def _kind(doc: Doc) -> Callable[[Doc], str]:
     if "fastcodec_us" in rows[0]:
         return bench_codec
     raise ConfigError(
-        "not a campaign.json, nor `bench tick`, `bench lockstep`, `bench estimation`, "
-        "`bench structured`, `bench loop` or `bench codec` output"
+        "not a campaign.json or search-<method>.json, nor `bench tick`, `bench lockstep`, "
+        "`bench estimation`, `bench structured`, `bench loop` or `bench codec` output"
     )
 
 
