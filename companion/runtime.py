@@ -605,6 +605,9 @@ class CompanionCore:
         follows them (OFFBOARD / GUIDED), else at constant velocity."""
         own = self.own
         assert own is not None
+        age_s = t_s - own.t_s
+        if age_s <= 0.0:  # a state of this tick (PX4's 30 Hz: three ticks in five)
+            return own.p_ned_m, own.v_ned_mps
         held: list[tuple[float, Arr]] = []
         st, since = self.status, self.stream_since_s
         if self.commanding and since is not None and st is not None and st.offboard:
@@ -617,7 +620,7 @@ class CompanionCore:
                 if t_sent <= own.t_s:
                     break
             held.reverse()
-        now = predict_state(own.p_ned_m, own.v_ned_mps, t_s - own.t_s, held, self.cfg.vehicle)
+        now = predict_state(own.p_ned_m, own.v_ned_mps, age_s, held, self.cfg.vehicle)
         return now.p_ned_m, now.v_ned_mps
 
     def _shield(self, t_s: float, p: Arr, v: Arr, est: Any) -> tuple[FilterResult, Arr, Arr | None]:

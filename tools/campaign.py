@@ -53,6 +53,7 @@ from companion.core.observer import EstimatorBank
 from companion.core.report import NeighborReport
 from companion.errors import ConfigError
 from companion.geodesy import LocalFrame
+from companion.link.codec import adsb_measured_s
 from companion.logs.flightlog import json_safe
 from companion.sources import SOURCES
 from sim_bridge.scenario import (
@@ -335,7 +336,7 @@ def birth_h_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
     their worst, make this stricter there). Each source's first report starts a track of
     its own, so an aircraft heard on several has the smallest. Below 0 the track is born
     outside its certificate (docs/design.md §4.5, "Where a softened tick comes from")."""
-    tr, bar = cfg.traffic, cfg.barrier
+    tr, bar, filt = cfg.traffic, cfg.barrier, cfg.filter
     own = np.asarray(sc.own.start_ned_m, dtype=float)
     extra_m = {"adsb": tr.pressure_altitude_extra_m, "remote_id": tr.remote_id_baro_extra_m}
     out = []
@@ -343,11 +344,10 @@ def birth_h_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
         worst = math.inf
         for announce, model in spec_i.sources:
             src = SOURCES[announce]
-            half_s = 0.5 * tr.adsb_hidden_latency_s if announce == "adsb" else 0.0
-            late_s = tr.adsb_latency_s + half_s if announce == "adsb" else 0.0
+            t_meas_s, half_s = adsb_measured_s(tr, 0.0, 0.0) if announce == "adsb" else (0.0, 0.0)
             rep = NeighborReport(
                 spec_i.identity(announce),
-                -late_s,
+                t_meas_s,
                 np.asarray(motion.p_ned_m, dtype=float),
                 np.asarray(motion.v_ned_mps, dtype=float) if model.velocity_valid else None,
                 getattr(tr, src.accuracy_key),
@@ -361,7 +361,7 @@ def birth_h_m(sc: Scenario, cfg: CompanionConfig) -> list[float]:
             bank.ingest(rep, 0.0)
             _, est = bank.step(0.0)
             if est.n:  # a report the bank refuses starts no track and asks for no row
-                rows = barrier_rows(own, np.zeros(3), est, cfg.filter.barrier, cfg.filter.vehicle)
+                rows = barrier_rows(own, np.zeros(3), est, filt.barrier, filt.vehicle)
                 worst = min(worst, float(rows.h[0]))
         out.append(worst)
     return out
@@ -1094,13 +1094,15 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
     def fallback(r: dict[str, Any]) -> bool:
         return bool(r["actions"].get("softened", 0) + r["actions"].get("brake", 0) > 0)
 
-    def softened(rows: list[dict[str, Any]]) -> int:
-        """How many of `rows` had a softened tick."""
-        return sum(r["actions"].get("softened", 0) > 0 for r in rows)
+    def soft(r: dict[str, Any]) -> int:
+        return int(r["actions"].get("softened", 0))
 
-    def certified(rows: list[dict[str, Any]]) -> int:
-        """How many of `rows` had a softened tick with every neighbor's h ≥ 0."""
-        return sum(r.get("softened_certified_ticks", 0) > 0 for r in rows)
+    def certified(r: dict[str, Any]) -> int:  # softened with every neighbor's h ≥ 0
+        return int(r.get("softened_certified_ticks", 0))
+
+    def having(rows: list[dict[str, Any]], ticks: Callable[[dict[str, Any]], int]) -> int:
+        """How many of `rows` have a tick of the kind `ticks` counts."""
+        return sum(ticks(r) > 0 for r in rows)
 
     # One intruder drawn slower than our cruise (a manoeuvring or loitering one may fly
     # faster): issue 36 asks for no softened tick there at any report link inside the
@@ -1152,16 +1154,14 @@ def _field_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
         else None,
         "fallback_share": sum(fallback(r) for r in rs) / n,
         "slow_single_encounters": len(slow),
-        "slow_single_softened": softened(slow),
-        "slow_single_softened_ticks": sum(r["actions"].get("softened", 0) for r in slow),
+        "slow_single_softened": having(slow, soft),
+        "slow_single_softened_ticks": sum(map(soft, slow)),
         "slow_single_strong_encounters": len(strong),
-        "slow_single_strong_softened": softened(strong),
+        "slow_single_strong_softened": having(strong, soft),
         # ... with the certificate holding at that tick (h ≥ 0): inside the theorem
-        "slow_single_certified_softened": certified(slow),
-        "slow_single_certified_softened_ticks": sum(
-            r.get("softened_certified_ticks", 0) for r in slow
-        ),
-        "slow_single_strong_certified_softened": certified(strong),
+        "slow_single_certified_softened": having(slow, certified),
+        "slow_single_certified_softened_ticks": sum(map(certified, slow)),
+        "slow_single_strong_certified_softened": having(strong, certified),
     }
 
 

@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from .campaign import CLEAR_PASS_FACTOR, DEVIATION_HOLD_S, DEVIATION_MPS
-from .page import Verdict, figures, number, section, table, write_page
+from .page import REFUSED_DRAWS, Verdict, figures, number, section, table, write_page
 
 
 def _share(m: dict[str, Any], key: str) -> str:
@@ -162,9 +162,8 @@ def write_html(out: Path, doc: dict[str, Any], rows: list[dict[str, Any]]) -> Pa
     ]  # fmt: skip
     rejected = doc.get("rejected_draws") or {}
     refused = (
-        " Draws refused as impossible (an intruder too close to react to at the start, or"
-        " first reported outside its certificate) and "
-        f"drawn again: {html.escape(', '.join(f'{k} ({v})' for k, v in rejected.items()))}."
+        f" {REFUSED_DRAWS} and drawn again: "
+        f"{html.escape(', '.join(f'{k} ({v})' for k, v in rejected.items()))}."
         if rejected
         else ""
     )

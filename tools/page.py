@@ -49,6 +49,13 @@ class Verdict:
         )
 
 
+# The campaigns' sentence on the draws they refused and drew again (`tools.campaign.impossible`)
+REFUSED_DRAWS = (
+    "Draws refused as impossible (an intruder too close to react to at the start, or first "
+    "reported outside its certificate)"
+)
+
+
 def number(v: float, key: str = "") -> str:
     """A float rounded to what it means: 3 significant figures, integers as integers,
     shares as percentages, non-finite as a dash."""

@@ -11,7 +11,7 @@ from typing import Any
 
 from companion.errors import ConfigError
 
-from .page import number
+from .page import REFUSED_DRAWS, number
 
 Doc = dict[str, Any]
 
@@ -38,6 +38,11 @@ def _source(doc: Doc) -> str:
         f"`{p.get('command', '?')}` — {p.get('date', '?')}, code {p.get('code', '?')}, "
         f"{p.get('machine', '?')}"
     )
+
+
+def _wall(doc: Doc) -> str:
+    took = doc.get("elapsed_s")
+    return f" It took {took / 60:.1f} min of wall time." if took is not None else ""
 
 
 def _pct(x: float | None) -> str:
@@ -101,15 +106,11 @@ def campaign(doc: Doc) -> str:
     ]  # fmt: skip
     rejected = doc.get("rejected_draws") or {}
     note = (
-        "\n\nDraws refused as impossible (an intruder too close to the start to react, or "
-        "first reported outside its certificate): "
-        + ", ".join(f"{k} {v}" for k, v in rejected.items())
+        f"\n\n{REFUSED_DRAWS}: " + ", ".join(f"{k} {v}" for k, v in rejected.items())
         if rejected
         else ""
     )
-    took = doc.get("elapsed_s")
-    wall = f" It took {took / 60:.1f} min of wall time." if took is not None else ""
-    return f"## Campaign `{name}`\n\n{_source(doc)}.{wall}\n\n{_table(header, rows)}{note}\n"
+    return f"## Campaign `{name}`\n\n{_source(doc)}.{_wall(doc)}\n\n{_table(header, rows)}{note}\n"
 
 
 def search(doc: Doc) -> str:
@@ -126,9 +127,8 @@ def search(doc: Doc) -> str:
     ]  # fmt: skip
     reasons = ", ".join(f"{k} {v}" for k, v in doc.get("invalid_reasons", {}).items())
     note = f"\n\nNot flown: {reasons}" if reasons else ""
-    took = f" It took {doc['elapsed_s'] / 60:.1f} min of wall time." if "elapsed_s" in doc else ""
     return (
-        f"## Falsification search ({doc['method']})\n\n{_source(doc)}.{took}\n\n"
+        f"## Falsification search ({doc['method']})\n\n{_source(doc)}.{_wall(doc)}\n\n"
         f"{_table(header, [row])}{note}\n"
     )
 

@@ -74,6 +74,15 @@ def _course_velocity(course_cdeg: float, speed_cmps: float, climb_cmps: float) -
     return np.array([hor * math.cos(hdg), hor * math.sin(hdg), -climb_cmps / 100.0])
 
 
+def adsb_measured_s(traffic: TrafficConfig, t_rx_s: float, tslc_s: float) -> tuple[float, float]:
+    """(measurement time, its half-width) of an ADS-B report received at t_rx_s: tslc counts
+    whole seconds, so up to `adsb_hidden_latency_s` more is invisible; the report is dated
+    in the middle of that (after the known `adsb_latency_s`) and the bound covers the
+    other half."""
+    half_s = 0.5 * traffic.adsb_hidden_latency_s
+    return t_rx_s - tslc_s - traffic.adsb_latency_s - half_s, half_s
+
+
 def parse_frames(
     mav: Any, data: bytes, *, whole: bool = True
 ) -> tuple[list[MavMessage], list[str]]:
@@ -475,10 +484,7 @@ class Decoder:
             if msg.altitude_type == M.ADSB_ALTITUDE_TYPE_PRESSURE_QNH
             else 0.0
         )
-        # tslc counts whole seconds: up to adsb_hidden_latency_s more is invisible. Date the
-        # report in the middle of that and let the bound cover the other half.
-        half = 0.5 * self.traffic.adsb_hidden_latency_s
-        t_meas = t - float(msg.tslc) - self.traffic.adsb_latency_s - half
+        t_meas, half = adsb_measured_s(self.traffic, t, float(msg.tslc))
         if msg.flags & M.ADSB_FLAGS_VALID_CALLSIGN:
             self._callsign(tracks.adsb(icao), msg.callsign)
         return NeighborReport(
