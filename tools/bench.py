@@ -224,11 +224,11 @@ def _parser(mav: Any) -> Any:
 
 def bench_codec(repeats: int = 20_000) -> list[dict[str, Any]]:
     """Decoding one datagram of each hot message (the vehicle's and its traffic's), and
-    encoding the setpoint: pymavlink (`link.codec.parse_frames`, `pack`) beside ours
-    (`link.fastcodec`), in one process, alternating, best of five batches each."""
+    encoding the setpoint: pymavlink's own parser (`parse_buffer`, CRC checked) and `pack`
+    beside ours (`link.fastcodec`), in one process, alternating, best of five batches each.
+    Not `link.codec.parse_frames`: it hands such datagrams to `fastcodec` itself."""
     from pymavlink.dialects.v20 import common as mav
 
-    from companion.link.codec import parse_frames
     from companion.link.fastcodec import SETPOINT, decode_datagram, encode
 
     ap = mav.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -249,7 +249,7 @@ def bench_codec(repeats: int = 20_000) -> list[dict[str, Any]]:
     jobs: list[tuple[str, Callable[[], object], Callable[[], object], int]] = [
         (
             name,
-            functools.partial(parse_frames, _parser(mav), data),
+            functools.partial(_parser(mav).parse_buffer, data),
             functools.partial(decode_datagram, data),
             len(data),
         )
